@@ -1,0 +1,1 @@
+"""Shipped robots and scenes."""
