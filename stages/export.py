@@ -1,0 +1,546 @@
+"""Export stage: a verified plan -> files (CSV, controller files, report, MCAP log, plots).
+
+One pure function, `export_plan(outdir, plan) -> ExportManifest`. Everything is written into a
+temporary folder next to OUTDIR and renamed over it at the end, so a failed or interrupted export
+never leaves a half-written OUTDIR. A plan whose verification did not pass, or whose resampled
+joint trajectory breaks a joint limit, raises `VerificationError` and nothing is written.
+
+Units: SI and radians in every file except the controller file when `controller_units="deg"`
+(converted here, at the edge, together with the joint offsets).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import logging
+import math
+import os
+import shutil
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from types import MappingProxyType
+from typing import Any, Iterator, Mapping, Sequence
+
+import numpy as np
+
+from sloshplan.errors import SceneError, VerificationError
+from sloshplan.stages.artifacts import (ContainerSpec, GeometricPath, PathMotion, RobotPath, TimeLaw,
+                                        TrayLayout, Verification)
+
+logger = logging.getLogger(__name__)
+
+LIMIT_TOL_REL = 1.0e-6
+"""Relative slack on joint limits in the post-resampling re-check (round-off only)."""
+
+IK_TOL_RAD = 1.0e-6
+"""Joint samples in joints.csv / the controller file solve the IK to this accuracy (rad)."""
+
+TIME_EPS_S = 1.0e-9
+"""Two sample times closer than this are the same sample (s)."""
+
+TIME_FMT = "%.17g"
+"""Times in the CSV files round-trip exactly (the last row is t_end to the bit)."""
+VALUE_FMT = "%.12g"
+"""Positions (m) and angles (rad) in the CSV files: 12 significant digits."""
+CONTROLLER_FMT = "%.10g"
+"""Joint values in the controller file (the peer project's precision)."""
+
+REPORT_MARKER = "report.json"
+"""An existing OUTDIR is replaced only if it is empty or holds this file (a sloshplan output)."""
+
+
+def _frozen_mapping(values: Mapping[str, Any] | None) -> Mapping[str, Any]:
+    return MappingProxyType(dict(values or {}))
+
+
+# ---------------------------------------------------------------------------------------------
+# What goes in: the plan and the export options
+# ---------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class ExportOptions:
+    """How the plan is written (scene key `export`)."""
+
+    rate_hz: float = 500.0
+    controller_units: str = "rad"  # rad | deg (controller file only)
+    hold_s: float = 1.0  # start pose held this long before the motion (controller file)
+    joint_offsets_rad: tuple[float, ...] | None = None  # added to the controller's joints
+    plots: bool = True
+    mcap: bool = True
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.rate_hz) and self.rate_hz > 0):
+            raise ValueError("rate_hz must be positive")
+        if self.controller_units not in ("rad", "deg"):
+            raise ValueError("controller_units must be 'rad' or 'deg'")
+        if not (math.isfinite(self.hold_s) and self.hold_s >= 0):
+            raise ValueError("hold_s must be >= 0")
+        hold_rows = self.hold_s * self.rate_hz
+        if abs(hold_rows - round(hold_rows)) > 1e-6:
+            raise ValueError("hold_s * rate_hz must be a whole number of samples")
+        if self.joint_offsets_rad is not None:
+            object.__setattr__(self, "joint_offsets_rad", tuple(float(v) for v in self.joint_offsets_rad))
+
+    @property
+    def hold_rows(self) -> int:
+        return int(round(self.hold_s * self.rate_hz))
+
+    @classmethod
+    def from_scene_export(cls, export: Any) -> "ExportOptions":
+        """From a scene's `export` section (any object with the same attribute names)."""
+        if export is None:
+            return cls()
+        offsets = getattr(export, "joint_offsets_rad", None)
+        return cls(rate_hz=float(getattr(export, "rate_hz", 500.0)),
+                   controller_units=str(getattr(export, "controller_units", "rad")),
+                   hold_s=float(getattr(export, "hold_s", 1.0)),
+                   joint_offsets_rad=None if offsets is None else tuple(offsets),
+                   plots=bool(getattr(export, "plots", True)),
+                   mcap=bool(getattr(export, "mcap", True)))
+
+
+@dataclass(frozen=True)
+class Plan:
+    """Everything the exports are built from (artifacts only; no scene, no pipeline objects).
+
+    `stages` holds one mapping per pipeline stage: {name, wall_s, status, diagnostics}.
+    `robot` is a `sloshplan.robot.Robot` (or None for a free tray) and needs `robot_path`.
+    """
+
+    scene_name: str
+    path: GeometricPath
+    law: TimeLaw
+    verification: Verification
+    tray: TrayLayout
+    options: ExportOptions = field(default_factory=ExportOptions)
+    container: ContainerSpec | None = None
+    robot: Any = None
+    robot_path: RobotPath | None = None
+    stages: tuple[Mapping[str, Any], ...] = ()
+    solve_time_s: float | None = None
+    rounds: int | None = None
+    history: tuple[Mapping[str, Any], ...] = ()
+    baselines: Mapping[str, Any] = field(default_factory=dict)
+    start_time_ns: int = 0  # MCAP log time of t = 0 (ns since the epoch)
+    extra: Mapping[str, Any] = field(default_factory=dict)  # merged into report.json
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "stages", tuple(_frozen_mapping(s) for s in self.stages))
+        object.__setattr__(self, "history", tuple(self.history))
+        object.__setattr__(self, "baselines", _frozen_mapping(self.baselines))
+        object.__setattr__(self, "extra", _frozen_mapping(self.extra))
+        if (self.robot is None) != (self.robot_path is None):
+            raise ValueError("Plan: robot and robot_path go together")
+
+    @property
+    def joint_names(self) -> tuple[str, ...]:
+        return tuple(self.robot_path.joint_names) if self.robot_path is not None else ()
+
+    @property
+    def motion(self) -> PathMotion:
+        return PathMotion(self.path, self.law)
+
+
+@dataclass(frozen=True)
+class ExportManifest:
+    """What was written: files relative to `outdir`, row and message counts, joint margins."""
+
+    outdir: Path
+    files: tuple[str, ...]
+    rows: Mapping[str, int]
+    mcap_messages: Mapping[str, int]
+    joint_peaks: Mapping[str, Any]
+
+
+# ---------------------------------------------------------------------------------------------
+# Atomic output folder
+# ---------------------------------------------------------------------------------------------
+
+
+def check_outdir(outdir: Path) -> None:
+    """Raise SceneError unless OUTDIR may be (re)written: absent, empty, or a sloshplan output."""
+    outdir = Path(outdir)
+    if not outdir.exists():
+        return
+    if not outdir.is_dir():
+        raise SceneError(f"output folder {outdir} exists and is not a folder", key="OUTDIR", file=str(outdir))
+    if any(outdir.iterdir()) and not (outdir / REPORT_MARKER).is_file():
+        raise SceneError(f"output folder {outdir} is not empty and is not a sloshplan output "
+                         f"(no {REPORT_MARKER}); choose another -o", key="OUTDIR", file=str(outdir))
+
+
+@contextlib.contextmanager
+def atomic_outdir(outdir: Path) -> Iterator[Path]:
+    """Yield a temporary folder next to `outdir`; on success it replaces `outdir` by rename.
+
+    On any exception (or KeyboardInterrupt) the temporary folder is removed and `outdir` is left
+    as it was.
+    """
+    outdir = Path(outdir)
+    check_outdir(outdir)
+    outdir.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{outdir.name}.partial-", dir=outdir.parent))
+    try:
+        yield tmp
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    old = None
+    try:
+        if outdir.exists():
+            old = Path(tempfile.mkdtemp(prefix=f".{outdir.name}.old-", dir=outdir.parent))
+            os.rmdir(old)
+            os.replace(outdir, old)
+        os.replace(tmp, outdir)
+    except BaseException:
+        if old is not None and not outdir.exists():
+            os.replace(old, outdir)
+            old = None
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    finally:
+        if old is not None:
+            shutil.rmtree(old, ignore_errors=True)
+
+
+# ---------------------------------------------------------------------------------------------
+# JSON helpers (report.json)
+# ---------------------------------------------------------------------------------------------
+
+
+def jsonable(value: Any) -> Any:
+    """Plain JSON types from numpy scalars/arrays, tuples, mappings, paths; NaN/inf -> None."""
+    if isinstance(value, Verification):
+        return verification_summary(value)
+    if isinstance(value, TimeLaw):
+        return law_summary(value)
+    if isinstance(value, Mapping):
+        return {str(k): jsonable(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [jsonable(v) for v in value]
+    if isinstance(value, np.ndarray):
+        return jsonable(value.tolist())
+    if isinstance(value, (bool, np.bool_)):
+        return bool(value)
+    if isinstance(value, (int, np.integer)):
+        return int(value)
+    if isinstance(value, (float, np.floating)):
+        return float(value) if math.isfinite(float(value)) else None
+    if value is None or isinstance(value, str):
+        return value
+    if isinstance(value, Path):
+        return str(value)
+    if hasattr(value, "__dataclass_fields__"):
+        return {k: jsonable(getattr(value, k)) for k in value.__dataclass_fields__}
+    return str(value)
+
+
+def verification_summary(v: Verification) -> dict[str, Any]:
+    """The contract's `verify` block of report.json."""
+    return {
+        "model": v.model,
+        "passed": bool(v.passed),
+        "eta_limit_m": float(v.eta_limit_m),
+        "residual_limit_m": float(v.residual_limit_m),
+        "t_end_s": float(v.t_end_s),
+        "eta_max_m": float(v.eta_max_m),
+        "eta_residual_max_m": float(v.eta_residual_max_m),
+        "margin": jsonable(v.margin),
+        "containers": [{
+            "index": int(c.index),
+            "offset_m": [float(c.offset_m[0]), float(c.offset_m[1])],
+            "eta_max_m": float(c.eta_max_m),
+            "t_peak_s": float(c.t_peak_s),
+            "eta_residual_max_m": float(c.eta_residual_max_m),
+            "t_residual_peak_s": float(c.t_residual_peak_s),
+            "passed": bool(c.passed),
+        } for c in v.containers],
+        "diagnostics": jsonable(v.diagnostics),
+    }
+
+
+def law_summary(law: TimeLaw) -> dict[str, Any]:
+    return {"source": law.source, "status": law.status, "t_end_s": law.t_end_s,
+            "n_pieces": int(law.coeffs.shape[1]), "degree": int(law.coeffs.shape[0] - 1),
+            "diagnostics": jsonable(law.diagnostics)}
+
+
+def stages_summary(stages: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
+    """{name: {wall_s, status, diagnostics}} in pipeline order."""
+    return {str(s["name"]): {"wall_s": jsonable(s.get("wall_s")), "status": s.get("status"),
+                             "diagnostics": jsonable(s.get("diagnostics", {}))} for s in stages}
+
+
+def write_json(path: Path, payload: Mapping[str, Any]) -> None:
+    path.write_text(json.dumps(jsonable(payload), indent=2, allow_nan=False) + "\n")
+
+
+def plan_report(plan: Plan) -> dict[str, Any]:
+    """report.json of a planned, verified motion."""
+    report: dict[str, Any] = {
+        "scene": plan.scene_name,
+        "status": "planned",
+        "exit_code": 0,
+        "t_end_s": plan.law.t_end_s,
+        "solve_time_s": plan.solve_time_s,
+        "rounds": plan.rounds,
+        "law": law_summary(plan.law),
+        "path": {"kind": plan.path.kind, "length_m": plan.path.length_m, "degree": plan.path.degree,
+                 "theta_start_rad": plan.path.theta_start_rad, "theta_end_rad": plan.path.theta_end_rad},
+        "stages": stages_summary(plan.stages),
+        "verify": verification_summary(plan.verification),
+        "history": jsonable(plan.history),
+        "baselines": jsonable(plan.baselines),
+    }
+    report.update(jsonable(plan.extra))
+    return report
+
+
+# ---------------------------------------------------------------------------------------------
+# Sampling
+# ---------------------------------------------------------------------------------------------
+
+
+def time_grid(t_end_s: float, rate_hz: float) -> np.ndarray:
+    """t = k / rate for k = 0.. while below t_end, then t_end exactly (last sample)."""
+    n_steps = int(math.ceil(t_end_s * rate_hz - TIME_EPS_S * rate_hz))
+    t = np.arange(n_steps + 1, dtype=float) / rate_hz
+    t[-1] = t_end_s
+    return t
+
+
+@dataclass(frozen=True)
+class JointSamples:
+    """Joint trajectory on the export grid (URDF convention, rad)."""
+
+    t_s: np.ndarray
+    s: np.ndarray
+    q_rad: np.ndarray
+    qd_rad_s: np.ndarray
+    qdd_rad_s2: np.ndarray
+    ik_residual_rad: float
+
+
+def _refine_ik(robot: Any, path: GeometricPath, s: np.ndarray, q0: np.ndarray) -> tuple[np.ndarray, float]:
+    """IK at each sample warm-started from q0 (the RobotPath interpolation), if the robot offers it.
+
+    Returns the joint samples and the largest correction applied (rad).
+    """
+    solver = getattr(robot, "ik_tray", None) or getattr(robot, "inverse_kinematics", None)
+    if solver is None:
+        return q0, float("nan")
+    r = path.position_m(s)
+    th = path.theta_rad(s)
+    q = np.empty_like(q0)
+    for k in range(s.size):
+        q[k] = solver(r[k], float(th[k]), q0[k])
+    return q, float(np.max(np.abs(q - q0))) if q.size else 0.0
+
+
+def joint_samples(plan: Plan, t_s: np.ndarray) -> JointSamples:
+    """q, qd = q'(s) sd, qdd = q''(s) sd^2 + q'(s) sdd on the grid (robot plans only)."""
+    rp = plan.robot_path
+    assert rp is not None
+    s = np.clip(plan.law.evaluate(t_s, 0), 0.0, 1.0)
+    sd = plan.law.evaluate(t_s, 1)
+    sdd = plan.law.evaluate(t_s, 2)
+    q_guess = np.asarray(rp.q_at(s))
+    q, residual = _refine_ik(plan.robot, plan.path, s, q_guess)
+    dq = np.asarray(rp.dq_ds_at(s))
+    d2q = np.asarray(rp.d2q_ds2_at(s))
+    qd = dq * sd[:, None]
+    qdd = d2q * (sd**2)[:, None] + dq * sdd[:, None]
+    return JointSamples(t_s=t_s, s=s, q_rad=q, qd_rad_s=qd, qdd_rad_s2=qdd, ik_residual_rad=residual)
+
+
+def check_joint_limits(js: JointSamples, rp: RobotPath, rate_hz: float) -> dict[str, Any]:
+    """Re-check position, velocity, acceleration limits and |dq| per sample <= qd_max / rate.
+
+    Returns the peaks (ratios to the limits, per joint); raises VerificationError on a violation.
+    """
+    names = rp.joint_names
+    qmin, qmax, vmax = (np.asarray(rp.q_min_rad), np.asarray(rp.q_max_rad), np.asarray(rp.qd_max_rad_s))
+    amax = None if rp.qdd_max_rad_s2 is None else np.asarray(rp.qdd_max_rad_s2)
+    span = np.maximum(qmax - qmin, 1e-12)
+    tol = LIMIT_TOL_REL
+    problems: list[str] = []
+
+    low = js.q_rad < qmin - tol * span
+    high = js.q_rad > qmax + tol * span
+    for j in np.flatnonzero((low | high).any(axis=0)):
+        k = int(np.flatnonzero(low[:, j] | high[:, j])[0])
+        problems.append(f"joint {names[j]} position {js.q_rad[k, j]:.6g} rad outside "
+                        f"[{qmin[j]:.6g}, {qmax[j]:.6g}] at t = {js.t_s[k]:.4f} s")
+    qd_ratio = np.max(np.abs(js.qd_rad_s), axis=0) / vmax
+    for j in np.flatnonzero(qd_ratio > 1 + tol):
+        problems.append(f"joint {names[j]} velocity {qd_ratio[j]:.6f} x its limit")
+    # Per-sample step on the fixed-rate controller grid (the last step is shorter than 1/rate).
+    step_ratio = (np.max(np.abs(np.diff(js.q_rad, axis=0)), axis=0) * rate_hz / vmax
+                  if js.t_s.size > 1 else np.zeros(len(names)))
+    for j in np.flatnonzero(step_ratio > 1 + tol):
+        problems.append(f"joint {names[j]} step per sample {step_ratio[j]:.6f} x qd_max/rate")
+    qdd_ratio = None
+    if amax is not None:
+        qdd_ratio = np.max(np.abs(js.qdd_rad_s2), axis=0) / amax
+        for j in np.flatnonzero(qdd_ratio > 1 + tol):
+            problems.append(f"joint {names[j]} acceleration {qdd_ratio[j]:.6f} x its limit")
+    peaks = {"joint_names": list(names), "qd_ratio_max": qd_ratio.tolist(),
+             "step_ratio_max": step_ratio.tolist(),
+             "qdd_ratio_max": None if qdd_ratio is None else qdd_ratio.tolist(),
+             "ik_correction_max_rad": js.ik_residual_rad}
+    if problems:
+        raise VerificationError("resampled joint trajectory breaks a limit: " + "; ".join(problems[:3]),
+                                check="joint_limits", peaks=peaks)
+    return peaks
+
+
+# ---------------------------------------------------------------------------------------------
+# Writers
+# ---------------------------------------------------------------------------------------------
+
+
+def _write_csv(path: Path, header: Sequence[str], columns: Sequence[np.ndarray]) -> int:
+    data = np.column_stack([np.asarray(c, dtype=float) for c in columns])
+    fmt = [TIME_FMT] + [VALUE_FMT] * (data.shape[1] - 1)
+    np.savetxt(path, data, delimiter=",", header=",".join(header), comments="", fmt=fmt)
+    return int(data.shape[0])
+
+
+def write_tray_csv(path: Path, plan: Plan, t_s: np.ndarray) -> int:
+    st = plan.motion.state(t_s)
+    return _write_csv(path, ["t_s", "x_m", "y_m", "z_m", "theta_rad"],
+                      [t_s, st.r_m[:, 0], st.r_m[:, 1], st.r_m[:, 2], st.theta_rad])
+
+
+def _controller_joints(q_rad: np.ndarray, options: ExportOptions) -> np.ndarray:
+    q = np.array(q_rad, dtype=float)
+    if options.joint_offsets_rad is not None:
+        if len(options.joint_offsets_rad) != q.shape[1]:
+            raise SceneError(f"export.joint_offsets_rad: {len(options.joint_offsets_rad)} values for "
+                             f"{q.shape[1]} joints", key="export.joint_offsets_rad")
+        q = q + np.asarray(options.joint_offsets_rad)
+    return q
+
+
+def write_controller_file(path: Path, js: JointSamples, options: ExportOptions) -> int:
+    """Comau streaming file: one row per 1/rate, `;`-separated, no header, hold then motion.
+
+    Rows: hold_s * rate rows of the start pose, then the motion at k / rate, k = 0..K with
+    K / rate the first sample at or after t_end (the pose there is the goal, at rest), i.e.
+    rate * (hold_s + t_end) + 1 rows, rounded up.
+    """
+    q = _controller_joints(js.q_rad, options)
+    if options.controller_units == "deg":
+        q = np.degrees(q)
+    rows = np.vstack([np.repeat(q[:1], options.hold_rows, axis=0), q])
+    np.savetxt(path, rows, delimiter=";", fmt=CONTROLLER_FMT)
+    return int(rows.shape[0])
+
+
+def _duration(t: float) -> tuple[int, int]:
+    sec = int(math.floor(t))
+    nanosec = int(round((t - sec) * 1e9))
+    if nanosec >= 1_000_000_000:
+        sec, nanosec = sec + 1, nanosec - 1_000_000_000
+    return sec, nanosec
+
+
+def _yaml_list(values: np.ndarray) -> str:
+    return "[" + ", ".join(repr(float(v)) for v in values) + "]"
+
+
+def write_joint_trajectory(path: Path, js: JointSamples, names: Sequence[str], options: ExportOptions) -> int:
+    """ROS trajectory_msgs/JointTrajectory as YAML (rad, rad/s, rad/s^2; motion only, no hold)."""
+    q = _controller_joints(js.q_rad, options)
+    stamps = [_duration(float(t)) for t in js.t_s]
+    ns = [s * 1_000_000_000 + n for s, n in stamps]
+    if any(b <= a for a, b in zip(ns[:-1], ns[1:])):
+        raise VerificationError("JointTrajectory: time_from_start not strictly increasing", check="time")
+    lines = ["# trajectory_msgs/JointTrajectory (ROS 2 field names), written by sloshplan",
+             "header:", "  stamp: {sec: 0, nanosec: 0}", "  frame_id: ''",
+             "joint_names: [" + ", ".join(json.dumps(n) for n in names) + "]", "points:"]
+    for k, (sec, nanosec) in enumerate(stamps):
+        lines.append(f"- positions: {_yaml_list(q[k])}")
+        lines.append(f"  velocities: {_yaml_list(js.qd_rad_s[k])}")
+        lines.append(f"  accelerations: {_yaml_list(js.qdd_rad_s2[k])}")
+        lines.append("  effort: []")
+        lines.append(f"  time_from_start: {{sec: {sec}, nanosec: {nanosec}}}")
+    path.write_text("\n".join(lines) + "\n")
+    return len(stamps)
+
+
+def _safe_name(name: str) -> str:
+    keep = "".join(c if (c.isalnum() or c in "-_.") else "_" for c in name).strip("._")
+    return keep or "plan"
+
+
+# ---------------------------------------------------------------------------------------------
+# The stage
+# ---------------------------------------------------------------------------------------------
+
+
+def export_plan(outdir: Path, plan: Plan) -> ExportManifest:
+    """Write the verified plan into OUTDIR atomically; return what was written.
+
+    Raises VerificationError (nothing written) if the plan's verification did not pass or the
+    resampled joint trajectory breaks a joint limit; SceneError if OUTDIR may not be replaced.
+    """
+    outdir = Path(outdir)
+    if not plan.verification.passed:
+        raise VerificationError(
+            f"sloshing check ({plan.verification.model}) failed: peak {plan.verification.eta_max_m * 1e3:.3f} mm, "
+            f"residual {plan.verification.eta_residual_max_m * 1e3:.3f} mm for limits "
+            f"{plan.verification.eta_limit_m * 1e3:.3f} / {plan.verification.residual_limit_m * 1e3:.3f} mm; "
+            "nothing exported", verification=plan.verification)
+    opts = plan.options
+    t = time_grid(plan.law.t_end_s, opts.rate_hz)
+
+    # Everything that can fail on the numbers is computed before any file is written.
+    js = peaks = None
+    if plan.robot_path is not None:
+        js = joint_samples(plan, t)
+        peaks = check_joint_limits(js, plan.robot_path, opts.rate_hz)
+        if opts.joint_offsets_rad is not None:
+            _controller_joints(js.q_rad[:1], opts)
+
+    rows: dict[str, int] = {}
+    files: list[str] = []
+    mcap_counts: dict[str, int] = {}
+    with atomic_outdir(outdir) as tmp:
+        rows["tray.csv"] = write_tray_csv(tmp / "tray.csv", plan, t)
+        files.append("tray.csv")
+        if js is not None:
+            names = plan.joint_names
+            rows["joints.csv"] = _write_csv(tmp / "joints.csv", ["t_s", *names],
+                                            [t, *[js.q_rad[:, j] for j in range(len(names))]])
+            files.append("joints.csv")
+            (tmp / "controller").mkdir()
+            ctrl = f"controller/{_safe_name(plan.scene_name)}_joints.txt"
+            rows[ctrl] = write_controller_file(tmp / ctrl, js, opts)
+            rows["controller/joint_trajectory.yaml"] = write_joint_trajectory(
+                tmp / "controller/joint_trajectory.yaml", js, names, opts)
+            files += [ctrl, "controller/joint_trajectory.yaml"]
+        if opts.mcap:
+            from sloshplan.stages.export_mcap import write_mcap
+
+            mcap_counts = write_mcap(tmp / "run.mcap", plan, t, js)
+            files.append("run.mcap")
+        if opts.plots:
+            from sloshplan.stages.plots import write_plots
+
+            files += [f"plots/{p}" for p in write_plots(tmp / "plots", plan, js)]
+        report = plan_report(plan)
+        report["export"] = {
+            "rate_hz": opts.rate_hz, "hold_s": opts.hold_s, "controller_units": opts.controller_units,
+            "joint_offsets_rad": opts.joint_offsets_rad, "rows": rows, "mcap_messages": mcap_counts,
+            "joint_peaks": peaks, "files": sorted(files + [REPORT_MARKER]),
+        }
+        write_json(tmp / REPORT_MARKER, report)
+        files.append(REPORT_MARKER)
+    logger.info("exported %s into %s (%d files)", plan.scene_name, outdir, len(files))
+    return ExportManifest(outdir=outdir, files=tuple(sorted(files)), rows=MappingProxyType(rows),
+                          mcap_messages=MappingProxyType(mcap_counts),
+                          joint_peaks=MappingProxyType(peaks or {}))

@@ -1,0 +1,164 @@
+"""PNG figures of a verified plan, like the thesis' (matplotlib, Agg backend, imported here only).
+
+- `sloshing_height.png`: eta of every container vs time, the limit, the residual limit and the stop
+- `motion_law.png`: s, sd, sdd vs time
+- `joint_velocities.png`: |qd_j| / qd_max_j vs time (robot plans only)
+- `path_3d.png`: the path with the tray and its containers at a few instants
+- `baselines.png`: peak height per container of the plan vs the baseline laws (if any)
+"""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+from typing import Any, Mapping
+
+import numpy as np
+
+logger = logging.getLogger(__name__)
+
+DPI = 110
+TRAY_INSTANTS = 6
+"""Tray drawn at this many instants in path_3d.png."""
+
+
+def _pyplot():
+    import matplotlib
+
+    matplotlib.use("Agg", force=True)
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _save(fig: Any, path: Path) -> str:
+    fig.tight_layout()
+    fig.savefig(path, dpi=DPI)
+    _pyplot().close(fig)
+    return path.name
+
+
+def _sloshing(plt: Any, plan: Any, out: Path) -> str:
+    v = plan.verification
+    fig, ax = plt.subplots(figsize=(8, 4.5))
+    t = np.asarray(v.t_s)
+    for i, c in enumerate(v.containers):
+        ax.plot(t, np.asarray(v.eta_m[:, i]) * 1e3, lw=1.0, label=f"container {c.index}")
+    ax.axhline(v.eta_limit_m * 1e3, color="k", ls="--", lw=1.0, label="limit")
+    ax.hlines(v.residual_limit_m * 1e3, v.t_end_s, t[-1] if t.size else v.t_end_s, colors="k", ls=":",
+              lw=1.0, label="residual limit")
+    ax.axvline(v.t_end_s, color="r", lw=1.0, label=f"stop t = {v.t_end_s:.3f} s")
+    ax.set_xlabel("t (s)")
+    ax.set_ylabel("sloshing height eta (mm)")
+    ax.set_title(f"{plan.scene_name}: {v.model} check, peak {v.eta_max_m * 1e3:.2f} mm")
+    ax.legend(fontsize=7, ncol=2, loc="upper right")
+    ax.grid(alpha=0.3)
+    return _save(fig, out / "sloshing_height.png")
+
+
+def _law(plt: Any, plan: Any, out: Path) -> str:
+    t = np.linspace(0.0, plan.law.t_end_s, 600)
+    fig, axes = plt.subplots(3, 1, figsize=(7, 6), sharex=True)
+    for order, (ax, label) in enumerate(zip(axes, ["s", "sd (1/s)", "sdd (1/s^2)"])):
+        ax.plot(t, plan.law.evaluate(t, order), lw=1.2)
+        ax.set_ylabel(label)
+        ax.grid(alpha=0.3)
+    axes[0].set_title(f"motion law s(t) ({plan.law.source}), t_end = {plan.law.t_end_s:.3f} s")
+    axes[-1].set_xlabel("t (s)")
+    return _save(fig, out / "motion_law.png")
+
+
+def _joints(plt: Any, plan: Any, js: Any, out: Path) -> str:
+    vmax = np.asarray(plan.robot_path.qd_max_rad_s)
+    fig, ax = plt.subplots(figsize=(8, 4))
+    for j, name in enumerate(plan.joint_names):
+        ax.plot(js.t_s, np.abs(js.qd_rad_s[:, j]) / vmax[j], lw=1.0, label=name)
+    ax.axhline(1.0, color="k", ls="--", lw=1.0, label="limit")
+    ax.set_xlabel("t (s)")
+    ax.set_ylabel("|qd| / qd_max")
+    ax.set_title("normalized joint velocities")
+    ax.legend(fontsize=7, ncol=3)
+    ax.grid(alpha=0.3)
+    return _save(fig, out / "joint_velocities.png")
+
+
+def _path3d(plt: Any, plan: Any, out: Path) -> str:
+    fig = plt.figure(figsize=(7, 6))
+    ax = fig.add_subplot(projection="3d")
+    s = np.linspace(0.0, 1.0, 300)
+    r = plan.path.position_m(s)
+    ax.plot(r[:, 0], r[:, 1], r[:, 2], lw=1.5, label="path r(s)")
+    offsets = np.asarray(plan.tray.offsets_m)
+    ext = np.max(np.abs(offsets), axis=0) + (plan.container.radius_m if plan.container else 0.03)
+    corners = np.array([[-ext[0], -ext[1]], [ext[0], -ext[1]], [ext[0], ext[1]], [-ext[0], ext[1]],
+                        [-ext[0], -ext[1]]])
+    t = np.linspace(0.0, plan.law.t_end_s, TRAY_INSTANTS)
+    st = plan.motion.state(t)
+    for k in range(t.size):
+        c, sn = np.cos(st.theta_rad[k]), np.sin(st.theta_rad[k])
+        rot = np.array([[c, -sn], [sn, c]])
+        rim = corners @ rot.T + st.r_m[k, :2]
+        ax.plot(rim[:, 0], rim[:, 1], np.full(rim.shape[0], st.r_m[k, 2]), color="0.4", lw=0.8)
+        pts = offsets @ rot.T + st.r_m[k, :2]
+        ax.scatter(pts[:, 0], pts[:, 1], np.full(pts.shape[0], st.r_m[k, 2]), s=8, color="C1")
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    ax.set_zlabel("z (m)")
+    ax.set_title(f"path ({plan.path.length_m:.3f} m) and tray at {TRAY_INSTANTS} instants")
+    return _save(fig, out / "path_3d.png")
+
+
+def _baseline_peaks(baselines: Mapping[str, Any]) -> dict[str, np.ndarray]:
+    """Per-container peak heights (m) of each baseline that carries them."""
+    out: dict[str, np.ndarray] = {}
+    for name, b in baselines.items():
+        ver = getattr(b, "verification", None) or (b.get("verification") if isinstance(b, Mapping) else None)
+        if ver is None and hasattr(b, "containers"):
+            ver = b
+        if ver is not None and hasattr(ver, "containers"):
+            out[name] = np.array([c.eta_max_m for c in ver.containers])
+            continue
+        if isinstance(b, Mapping):
+            for key in ("eta_max_m", "eta_max_per_container_m", "peaks_m"):
+                val = b.get(key)
+                if isinstance(val, (list, tuple, np.ndarray)) and len(val) > 0:
+                    out[name] = np.asarray(val, dtype=float)
+                    break
+    return out
+
+
+def _baselines(plt: Any, plan: Any, out: Path) -> str | None:
+    peaks = _baseline_peaks(plan.baselines)
+    if not peaks:
+        return None
+    v = plan.verification
+    ours = np.array([c.eta_max_m for c in v.containers])
+    series = {f"plan ({plan.law.source})": ours, **{k: p for k, p in peaks.items() if p.size == ours.size}}
+    if len(series) < 2:
+        return None
+    fig, ax = plt.subplots(figsize=(8, 4))
+    width = 0.8 / len(series)
+    idx = np.arange(ours.size)
+    for k, (name, p) in enumerate(series.items()):
+        ax.bar(idx + k * width, p * 1e3, width, label=name)
+    ax.axhline(v.eta_limit_m * 1e3, color="k", ls="--", lw=1.0, label="limit")
+    ax.set_xticks(idx + 0.4 - width / 2, [str(c.index) for c in v.containers])
+    ax.set_xlabel("container")
+    ax.set_ylabel("peak eta (mm)")
+    ax.set_title("peak sloshing: plan vs baseline laws of equal duration")
+    ax.legend(fontsize=7)
+    ax.grid(alpha=0.3, axis="y")
+    return _save(fig, out / "baselines.png")
+
+
+def write_plots(outdir: Path, plan: Any, js: Any = None) -> list[str]:
+    """Write the figures into `outdir` (created); return their file names."""
+    plt = _pyplot()
+    outdir.mkdir(parents=True, exist_ok=True)
+    names = [_sloshing(plt, plan, outdir), _law(plt, plan, outdir), _path3d(plt, plan, outdir)]
+    if js is not None and plan.robot_path is not None:
+        names.append(_joints(plt, plan, js, outdir))
+    b = _baselines(plt, plan, outdir)
+    if b:
+        names.append(b)
+    return names
