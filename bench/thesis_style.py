@@ -1,0 +1,208 @@
+"""The thesis-style formulation of the assigned-path problem: a faithful, plain baseline.
+
+What the thesis (sec. 3.2.2, 5.2.1) and MATRIX do, in CasADi Opti with MX and IPOPT defaults:
+- state [s, sd, sdd, x_i, y_i, xd_i, yd_i for the constrained containers] (3.12), control
+  u = jerk of s, N = 150 equal intervals of a free final time T (dt = T / N) (3.13a);
+- direct multiple shooting with one classical RK4 step per interval, the right-hand side taken
+  from ``stages.slosh`` (ops=CASADI; no equation is re-typed here);
+- cost int_0^T (1 + k u^2) dt = T + k dt sum(u_j^2);
+- x(0) = 0, s(T) = 1, sd(T) = sdd(T) = 0, x_i(T) = y_i(T) = 0 (3.13c-d);
+- eta_i <= eta_lim at every node (3.13e), written squared, gain^2 (x^2 + y^2) <= (eta_lim -
+  vortex)^2 with eta_lim - vortex >= 0, because the sqrt of (2.39)/(2.46) has no derivative at
+  rest, where the initial guess sits; gain and vortex come from ``stages.slosh``;
+- residual (3.13f): instead of the thesis' settle phase (MATRIX: the motion ends at node 121 of
+  150 and the rest is a settle window) a simple bound: the free-energy bound of the model at T,
+  ``slosh.residual_radius_bound_sq``, times gain^2 <= (residual_ratio eta_lim)^2 (the same
+  residual criterion our OCP uses, so the two are compared on the same problem);
+- |u| <= u_max (3.13g); joint velocity limits |q'(s) sd| <= qd_max at the nodes (5.3i) when a
+  RobotPath is given, q'(s) linearly interpolated from its grid;
+- initial guess: the linear law s = t / 5 s, sd = 1/5, sdd = u = 0, sloshing states zero, T = 5 s.
+No scaling, no warm start, no expand, default IPOPT options (print_level 0 only).
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from typing import Any
+
+import numpy as np
+
+from sloshplan.stages import slosh
+from sloshplan.stages.artifacts import GeometricPath, RobotPath, SloshLimits, TimeLaw, TrayLayout
+
+logger = logging.getLogger(__name__)
+
+N_INTERVALS = 150
+GUESS_DURATION_S = 5.0
+T_MIN_S = 1e-2  # keeps dt positive while IPOPT explores
+
+
+def _ppoly_casadi(pp: Any, s: Any) -> list[Any]:
+    """CasADi SX expressions of a scipy PPoly (vector valued, axis 0 = intervals) at symbol s."""
+    import casadi as ca
+
+    breaks = np.asarray(pp.x)
+    coeffs = np.asarray(pp.c)  # (degree + 1, intervals, dims)
+    out = []
+    for dim in range(coeffs.shape[2]):
+        expr = 0
+        for j in range(breaks.size - 1):
+            if breaks[j + 1] <= breaks[j]:
+                continue
+            ds = s - breaks[j]
+            poly = 0
+            for c in coeffs[:, j, dim]:
+                poly = poly * ds + float(c)
+            last = j == breaks.size - 2 or breaks[j + 1] >= breaks[-1]
+            inside = ca.logic_and(s >= breaks[j], s <= breaks[j + 1] if last else s < breaks[j + 1])
+            expr = expr + ca.if_else(inside, poly, 0)
+        out.append(expr)
+    return out
+
+
+def _path_function(path: GeometricPath):
+    """CasADi Function s -> (r'(s), r''(s)) of the B-spline path (exact piecewise polynomials)."""
+    import casadi as ca
+
+    s = ca.SX.sym("s")
+    s_in = ca.fmin(ca.fmax(s, 0.0), 1.0)
+    d1 = ca.vertcat(*_ppoly_casadi(path.ppoly(1), s_in))
+    d2 = ca.vertcat(*_ppoly_casadi(path.ppoly(2), s_in))
+    return ca.Function("path_derivatives", [s], [d1, d2])
+
+
+def _dynamics(path: GeometricPath, tray: TrayLayout, constants: slosh.SloshConstants,
+              model: slosh.SloshModel, constrained: tuple[int, ...]):
+    """f(z, u) of the thesis' state z (3.12) as an MX-callable function of SX."""
+    import casadi as ca
+
+    nc = len(constrained)
+    z = ca.SX.sym("z", 3 + 4 * nc)
+    u = ca.SX.sym("u")
+    path_fn = _path_function(path)
+    s, sd, sdd = z[0], z[1], z[2]
+    d1, d2 = path_fn(s)
+    rdd = [d2[k] * sd**2 + d1[k] * sdd for k in range(3)]
+    k_th = path.dtheta_ds_rad
+    th = path.theta_start_rad + k_th * s
+    thd, thdd = k_th * sd, k_th * sdd
+    rhs = [sd, sdd, u]
+    for m, i in enumerate(constrained):
+        ox, oy = (float(v) for v in tray.offsets_m[i])
+        ax, ay, az = slosh.container_acceleration(ox, oy, rdd, th, thd, thdd, ops=slosh.CASADI)
+        state = [z[3 + 4 * m + q] for q in range(4)]
+        rhs += slosh.state_derivative(model, constants, state, ax, ay, az, th, thd, thdd, ops=slosh.CASADI)
+    return ca.Function("f", [z, u], [ca.vertcat(*rhs)])
+
+
+def _rk4(f, z, u, dt):
+    k1 = f(z, u)
+    k2 = f(z + dt / 2 * k1, u)
+    k3 = f(z + dt / 2 * k2, u)
+    k4 = f(z + dt * k3, u)
+    return z + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+
+
+def solve_thesis_style(path: GeometricPath, tray: TrayLayout, constants: slosh.SloshConstants,
+                       limits: SloshLimits, *, model: str | slosh.SloshModel,
+                       robot_path: RobotPath | None = None, jerk_weight_s6: float = 1e-3,
+                       jerk_max: float = 1000.0, n_intervals: int = N_INTERVALS,
+                       constrained: tuple[int, ...] | None = None) -> dict[str, Any]:
+    """Solve the thesis-style OCP; returns dict(t_end_s, solve_time_s, status, iterations, law, ...).
+
+    ``solve_time_s`` is IPOPT's wall time (the NLP solve only); ``build_time_s`` the construction.
+    A failed solve still returns (``status`` is IPOPT's return status, ``success`` False, ``law``
+    the last iterate or None if it is not a valid motion law).
+    """
+    import casadi as ca
+
+    t0 = time.perf_counter()
+    mdl = model if isinstance(model, slosh.SloshModel) else slosh.get_model(model)
+    if mdl.frame == "liquid":
+        raise ValueError("thesis-style formulation: the *_vd models are not supported")
+    idx = tuple(constrained) if constrained is not None else tray.outermost_indices()
+    nc = len(idx)
+    nz = 3 + 4 * nc
+    n = int(n_intervals)
+    f = _dynamics(path, tray, constants, mdl, idx)
+
+    opti = ca.Opti()
+    Z = opti.variable(nz, n + 1)
+    U = opti.variable(1, n)
+    T = opti.variable()
+    dt = T / n
+    opti.minimize(T + jerk_weight_s6 * dt * ca.sumsqr(U))
+    for j in range(n):
+        opti.subject_to(Z[:, j + 1] == _rk4(f, Z[:, j], U[:, j], dt))
+    opti.subject_to(Z[:, 0] == 0)
+    opti.subject_to(Z[0, n] == 1)
+    opti.subject_to(Z[1, n] == 0)
+    opti.subject_to(Z[2, n] == 0)
+    gain = slosh.height_gain(mdl, constants)
+    eta_lim = limits.eta_limit_m
+    for m in range(nc):
+        x, y = Z[3 + 4 * m, :], Z[4 + 4 * m, :]
+        opti.subject_to(Z[3 + 4 * m, n] == 0)
+        opti.subject_to(Z[4 + 4 * m, n] == 0)
+        if mdl.vortex:
+            room = eta_lim - slosh.vortex_height(constants, path.dtheta_ds_rad * Z[1, :])
+            opti.subject_to(room >= 0)
+        else:
+            room = eta_lim
+        opti.subject_to(gain**2 * (x**2 + y**2) <= room**2)
+        xd, yd = Z[5 + 4 * m, n], Z[6 + 4 * m, n]
+        bound_sq = slosh.residual_radius_bound_sq(mdl, constants, Z[3 + 4 * m, n], Z[4 + 4 * m, n], xd, yd)
+        opti.subject_to(gain**2 * bound_sq <= limits.residual_limit_m**2)
+    opti.subject_to(opti.bounded(-jerk_max, U, jerk_max))
+    opti.subject_to(T >= T_MIN_S)
+    if robot_path is not None:
+        s_grid = np.asarray(robot_path.s, dtype=float)
+        for jn in range(robot_path.n_joints):
+            dq = ca.interpolant(f"dq{jn}", "linear", [s_grid], np.asarray(robot_path.dq_ds_rad[:, jn]))
+            qd_max = float(robot_path.qd_max_rad_s[jn])
+            for j in range(n + 1):
+                qd = dq(Z[0, j]) * Z[1, j]
+                opti.subject_to(opti.bounded(-qd_max, qd, qd_max))
+
+    # Initial guess: the linear law over 5 s, sloshing at rest.
+    tg = np.linspace(0.0, GUESS_DURATION_S, n + 1)
+    guess = np.zeros((nz, n + 1))
+    guess[0] = tg / GUESS_DURATION_S
+    guess[1] = 1.0 / GUESS_DURATION_S
+    opti.set_initial(Z, guess)
+    opti.set_initial(U, 0.0)
+    opti.set_initial(T, GUESS_DURATION_S)
+    opti.solver("ipopt", {"print_time": False}, {"print_level": 0, "sb": "yes"})
+    build_s = time.perf_counter() - t0
+
+    t1 = time.perf_counter()
+    try:
+        sol = opti.solve()
+        values = sol.value
+        stats = sol.stats()
+    except RuntimeError as exc:  # IPOPT did not succeed: report its status, keep the last iterate
+        logger.info("thesis-style solve failed: %s", exc)
+        values = opti.debug.value
+        stats = opti.stats()
+    wall = time.perf_counter() - t1
+    status = str(stats.get("return_status", "unknown"))
+    t_end = float(values(T))
+    jerk = np.atleast_1d(np.asarray(values(U), dtype=float)).ravel()
+    law = None
+    if t_end > 0 and np.all(np.isfinite(jerk)):
+        law = TimeLaw.from_jerk(np.linspace(0.0, t_end, n + 1), jerk, source="thesis-style",
+                                status=status, diagnostics={"iterations": int(stats.get("iter_count", -1))})
+    return {
+        "t_end_s": t_end,
+        "solve_time_s": float(stats.get("t_wall_total", wall)),
+        "solve_wall_s": wall,
+        "build_time_s": build_s,
+        "status": status,
+        "success": bool(stats.get("success", False)),
+        "iterations": int(stats.get("iter_count", -1)),
+        "law": law,
+        "model": mdl.name,
+        "n_intervals": n,
+        "constrained": idx,
+    }
