@@ -168,7 +168,8 @@ class GeometricPath:
     def ppoly(self, order: int = 0) -> PPoly:
         """Piecewise-polynomial form of d^order r/ds^order (for exact CasADi expressions)."""
         spline = self._spline.derivative(order) if order > 0 else self._spline
-        return PPoly.from_spline(spline)
+        per_axis = [PPoly.from_spline(BSpline(spline.t, spline.c[:, d], spline.k)) for d in range(3)]
+        return PPoly(np.stack([pp.c for pp in per_axis], axis=-1), per_axis[0].x)
 
 
 # ---------------------------------------------------------------------------------------------
