@@ -1,0 +1,497 @@
+"""The scene file: pydantic models, loading, one-line errors, JSON Schema.
+
+This module is the boundary. YAML and pydantic stay here; stages receive plain frozen
+dataclasses built by the conversion methods of :class:`Scene` (``container_spec()``,
+``tray_layout()``, ``slosh_limits()``, ``motion_spec()``, ``timing_limits()``).
+SI units everywhere; key names carry their unit (``radius_m``, ``theta_rad``).
+"""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+from typing import Annotated, Any, Literal, Mapping
+
+import numpy as np
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+from sloshplan.errors import SceneError
+from sloshplan.stages.artifacts import ContainerSpec, SloshLimits, TrayLayout
+from sloshplan.stages.path import MotionSpec
+from sloshplan.stages.timing import TimingLimits
+
+logger = logging.getLogger(__name__)
+
+#: Two consecutive user points closer than this are "coincident" (m).
+COINCIDENT_TOL_M = 1e-9
+#: Robots shipped in sloshplan/data/robots (name -> joint count), for early length checks.
+SHIPPED_ROBOT_JOINTS = {"comau-smartsix": 6}
+
+# Strict numbers: int or float, never bool or str; NaN/inf rejected by allow_inf_nan=False.
+Num = Annotated[float, Field(strict=True)]
+PosNum = Annotated[float, Field(strict=True, gt=0)]
+NonNegNum = Annotated[float, Field(strict=True, ge=0)]
+Point3 = Annotated[list[Num], Field(min_length=3, max_length=3)]
+Point2 = Annotated[list[Num], Field(min_length=2, max_length=2)]
+
+
+class _Keyed(ValueError):
+    """A validator error that names a sub-key of the model being validated."""
+
+    def __init__(self, key: str, message: str):
+        super().__init__(message)
+        self.key = key
+
+
+class _Model(BaseModel):
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+
+
+# ---------------------------------------------------------------------------------------------
+# Robot
+# ---------------------------------------------------------------------------------------------
+
+
+class JointLimit(_Model):
+    """One joint's limits, MoveIt joint_limits.yaml style (rad, rad/s, rad/s^2)."""
+
+    has_position_limits: bool | None = None
+    min_position: Num | None = None
+    max_position: Num | None = None
+    has_velocity_limits: bool | None = None
+    max_velocity: PosNum | None = None
+    has_acceleration_limits: bool | None = None
+    max_acceleration: PosNum | None = None
+    # Accepted so MoveIt files paste in unchanged; not used by the planner.
+    has_jerk_limits: bool | None = None
+    max_jerk: PosNum | None = None
+    has_effort_limits: bool | None = None
+    max_effort: PosNum | None = None
+
+    @model_validator(mode="after")
+    def _check(self) -> "JointLimit":
+        if self.has_position_limits:
+            if self.min_position is None or self.max_position is None:
+                raise ValueError("has_position_limits needs min_position and max_position")
+            if not self.min_position < self.max_position:
+                raise _Keyed("max_position", f"must be > min_position (got {self.max_position} <= "
+                                             f"{self.min_position})")
+        if self.has_velocity_limits and self.max_velocity is None:
+            raise _Keyed("max_velocity", "required when has_velocity_limits is true")
+        if self.has_acceleration_limits and self.max_acceleration is None:
+            raise _Keyed("max_acceleration", "required when has_acceleration_limits is true")
+        return self
+
+    def as_dict(self) -> dict[str, Any]:
+        return self.model_dump(exclude_none=True)
+
+
+class RobotModel(_Model):
+    """The manipulator carrying the tray; without it the tray moves free (thesis ch. 3-4)."""
+
+    model: str = Field(min_length=1, description="'comau-smartsix' or a path to a serial URDF")
+    base_xyz_m: Point3 = Field(default_factory=lambda: [0.0, 0.0, 0.0])
+    tool_xyz_m: Point3 = Field(default_factory=lambda: [0.0, 0.0, 0.0],
+                               description="tray frame O' in the flange frame")
+    tool_rpy_rad: Point3 = Field(default_factory=lambda: [0.0, 0.0, 0.0])
+    q_seed_rad: Annotated[list[Num], Field(min_length=1)] | None = None
+    joint_limits: dict[str, JointLimit] | None = None
+    velocity_scale: Annotated[float, Field(strict=True, gt=0, le=1)] = 1.0
+
+    @model_validator(mode="after")
+    def _check(self) -> "RobotModel":
+        n = SHIPPED_ROBOT_JOINTS.get(self.model)
+        if n is not None and self.q_seed_rad is not None and len(self.q_seed_rad) != n:
+            raise _Keyed("q_seed_rad", f"{self.model} has {n} joints (got {len(self.q_seed_rad)} values)")
+        return self
+
+    def load_kwargs(self, *, base_dir: Path | None = None) -> dict[str, Any]:
+        """Keyword arguments for :func:`sloshplan.robot.load_robot` (model path made absolute)."""
+        model = self.model
+        if model not in SHIPPED_ROBOT_JOINTS and base_dir is not None and not Path(model).is_absolute():
+            model = str((base_dir / model).resolve())
+        return {
+            "model": model,
+            "base_xyz_m": tuple(self.base_xyz_m),
+            "tool_xyz_m": tuple(self.tool_xyz_m),
+            "tool_rpy_rad": tuple(self.tool_rpy_rad),
+            "joint_limits": ({k: v.as_dict() for k, v in self.joint_limits.items()}
+                             if self.joint_limits else None),
+            "velocity_scale": float(self.velocity_scale),
+        }
+
+
+# ---------------------------------------------------------------------------------------------
+# Tray and container
+# ---------------------------------------------------------------------------------------------
+
+
+class Row(_Model):
+    """`count` containers in line along x', centred on O', `pitch_m` apart."""
+
+    count: Annotated[int, Field(strict=True, ge=1)]
+    pitch_m: PosNum
+
+
+class Tray(_Model):
+    row: Row | None = None
+    containers_xy_m: Annotated[list[Point2], Field(min_length=1)] | None = None
+
+    @model_validator(mode="after")
+    def _one_layout(self) -> "Tray":
+        if (self.row is None) == (self.containers_xy_m is None):
+            raise ValueError("give exactly one of row or containers_xy_m")
+        return self
+
+    def offsets_m(self) -> np.ndarray:
+        if self.row is not None:
+            return TrayLayout.row(self.row.count, self.row.pitch_m).offsets_m
+        return np.asarray(self.containers_xy_m, dtype=float)
+
+
+class Liquid(_Model):
+    density_kg_m3: PosNum = 1000.0
+    viscosity_pa_s: PosNum = 1.0e-3
+
+
+class Friction(_Model):
+    """Loosely placed containers: Coulomb friction on the tray (non-slip / non-tip constraints)."""
+
+    mu: PosNum
+    mass_kg: PosNum
+    com_height_m: PosNum
+
+
+class Container(_Model):
+    radius_m: PosNum
+    fill_height_m: PosNum
+    liquid: Liquid = Field(default_factory=Liquid)
+    wall_height_m: PosNum | None = None
+    friction: Friction | None = None
+
+    @model_validator(mode="after")
+    def _fill_below_wall(self) -> "Container":
+        if self.wall_height_m is not None and not self.fill_height_m < self.wall_height_m:
+            raise _Keyed("fill_height_m", f"must be below wall_height_m = {self.wall_height_m} "
+                                          f"(got {self.fill_height_m})")
+        return self
+
+
+# ---------------------------------------------------------------------------------------------
+# Motion
+# ---------------------------------------------------------------------------------------------
+
+
+def _coincident_index(points: list[list[float]]) -> int | None:
+    p = np.asarray(points, dtype=float)
+    if p.shape[0] < 2:
+        return None
+    d = np.linalg.norm(np.diff(p, axis=0), axis=1)
+    bad = np.flatnonzero(d < COINCIDENT_TOL_M)
+    return int(bad[0]) + 1 if bad.size else None
+
+
+class Motion(_Model):
+    """The tray path: B-spline control points, points to pass through, or way-volumes."""
+
+    kind: Literal["path", "waypoints", "volumes"]
+    control_points_m: Annotated[list[Point3], Field(min_length=2)] | None = None
+    points_m: Annotated[list[Point3], Field(min_length=2)] | None = None
+    volume_radius_m: PosNum | None = None
+    theta_rad: Annotated[list[Num], Field(min_length=2, max_length=2)] = Field(
+        default_factory=lambda: [0.0, 0.0], description="tray yaw [start, goal], linear in s")
+    degree: Annotated[int, Field(strict=True, ge=2, le=7)] = 4
+    path_samples: Annotated[int, Field(strict=True, ge=11, le=100000)] = 201
+
+    @model_validator(mode="after")
+    def _check(self) -> "Motion":
+        if self.kind == "path":
+            if (self.control_points_m is None) == (self.points_m is None):
+                raise ValueError("kind path needs exactly one of control_points_m or points_m")
+        else:
+            if self.control_points_m is not None:
+                raise _Keyed("control_points_m", f"not used by kind {self.kind} (give points_m)")
+            if self.points_m is None:
+                raise _Keyed("points_m", f"required for kind {self.kind}")
+        if self.kind == "volumes":
+            if self.volume_radius_m is None:
+                raise _Keyed("volume_radius_m", "required for kind volumes")
+        elif self.volume_radius_m is not None:
+            raise _Keyed("volume_radius_m", "only used by kind volumes")
+        if self.points_m is not None:
+            i = _coincident_index(self.points_m)
+            if i is not None:
+                raise _Keyed(f"points_m[{i}]", f"coincides with the previous point {self.points_m[i - 1]}")
+        if self.control_points_m is not None:
+            p = np.asarray(self.control_points_m, dtype=float)
+            if np.max(np.linalg.norm(p - p[0], axis=1)) < COINCIDENT_TOL_M and \
+                    self.theta_rad[0] == self.theta_rad[1]:
+                raise _Keyed("control_points_m", "all control points coincide and the yaw does not "
+                                                 "change: nothing to move")
+        return self
+
+
+# ---------------------------------------------------------------------------------------------
+# Limits and options
+# ---------------------------------------------------------------------------------------------
+
+
+class Slosh(_Model):
+    eta_limit_m: PosNum
+    residual_ratio: Annotated[float, Field(strict=True, gt=0, le=1)] = 0.2
+    verify_model: Literal["NL", "L", "Lp", "NLp", "Lvd", "NLvd", "envelope"] = "NL"
+    rest_s: PosNum = 3.0
+
+
+class Limits(_Model):
+    """Kinematic tray bounds for the toppra stage (None disables one)."""
+
+    tray_velocity_m_s: PosNum | None = 3.0
+    tray_acceleration_m_s2: PosNum | None = 20.0
+    yaw_rate_rad_s: PosNum | None = 10.0
+    yaw_acceleration_rad_s2: PosNum | None = 100.0
+
+
+class Optimizer(_Model):
+    model: Literal["NL", "Lp", "L", "NLp"] = "NL"
+    n_intervals: Annotated[int, Field(strict=True, ge=10, le=5000)] = 150
+    jerk_weight_s6: NonNegNum = 1.0e-3
+    jerk_max: PosNum = 1000.0
+    solver: Literal["ipopt", "fatrop"] = "ipopt"
+    multi_start: bool = False
+    max_rounds: Annotated[int, Field(strict=True, ge=1, le=100)] = 6
+
+
+class Export(_Model):
+    rate_hz: PosNum = 500.0
+    controller_units: Literal["rad", "deg"] = "rad"
+    hold_s: NonNegNum = 1.0
+    joint_offsets_rad: Annotated[list[Num], Field(min_length=1)] | None = None
+    plots: bool = True
+    mcap: bool = True
+
+
+# ---------------------------------------------------------------------------------------------
+# The scene
+# ---------------------------------------------------------------------------------------------
+
+
+class Scene(_Model):
+    """A planning scene (see CONTRACT.md for the keys). SI units; angles in rad."""
+
+    name: str = Field(min_length=1, max_length=200, pattern=r"^[A-Za-z0-9][A-Za-z0-9._-]*$",
+                      description="used as the output folder name")
+    robot: RobotModel | None = None
+    tray: Tray
+    container: Container
+    motion: Motion
+    slosh: Slosh
+    limits: Limits = Field(default_factory=Limits)
+    optimizer: Optimizer = Field(default_factory=Optimizer)
+    export: Export = Field(default_factory=Export)
+
+    @model_validator(mode="after")
+    def _cross_checks(self) -> "Scene":
+        offsets = self.tray.offsets_m()
+        two_r = 2.0 * self.container.radius_m
+        if offsets.shape[0] > 1:
+            diff = offsets[:, None, :] - offsets[None, :, :]
+            dist = np.linalg.norm(diff, axis=-1)
+            np.fill_diagonal(dist, np.inf)
+            i, j = np.unravel_index(int(np.argmin(dist)), dist.shape)
+            if dist[i, j] < two_r - 1e-12:
+                key = "tray.row.pitch_m" if self.tray.row is not None else "tray.containers_xy_m"
+                raise _Keyed(key, f"containers {min(i, j)} and {max(i, j)} overlap: centre distance "
+                                  f"{dist[i, j]:.6g} m < 2 radius_m = {two_r:.6g} m")
+        if self.export.joint_offsets_rad is not None:
+            if self.robot is None:
+                raise _Keyed("export.joint_offsets_rad", "needs a robot")
+            n = SHIPPED_ROBOT_JOINTS.get(self.robot.model)
+            if n is not None and len(self.export.joint_offsets_rad) != n:
+                raise _Keyed("export.joint_offsets_rad",
+                             f"{self.robot.model} has {n} joints (got {len(self.export.joint_offsets_rad)})")
+        return self
+
+    # --- conversions to the stages' plain dataclasses -------------------------------------
+
+    def container_spec(self) -> ContainerSpec:
+        c = self.container
+        return ContainerSpec(radius_m=c.radius_m, fill_height_m=c.fill_height_m,
+                             density_kg_m3=c.liquid.density_kg_m3, viscosity_pa_s=c.liquid.viscosity_pa_s,
+                             wall_height_m=c.wall_height_m)
+
+    def tray_layout(self) -> TrayLayout:
+        return TrayLayout(self.tray.offsets_m())
+
+    def slosh_limits(self) -> SloshLimits:
+        return SloshLimits(eta_limit_m=self.slosh.eta_limit_m, residual_ratio=self.slosh.residual_ratio)
+
+    def motion_spec(self) -> MotionSpec:
+        m = self.motion
+        return MotionSpec(
+            kind=m.kind,
+            control_points_m=None if m.control_points_m is None else np.asarray(m.control_points_m, float),
+            points_m=None if m.points_m is None else np.asarray(m.points_m, float),
+            degree=m.degree,
+            theta_start_rad=float(m.theta_rad[0]),
+            theta_end_rad=float(m.theta_rad[1]),
+            volume_radius_m=m.volume_radius_m,
+        )
+
+    def timing_limits(self) -> TimingLimits:
+        lim = self.limits
+        return TimingLimits(tray_velocity_m_s=lim.tray_velocity_m_s,
+                            tray_acceleration_m_s2=lim.tray_acceleration_m_s2,
+                            yaw_rate_rad_s=lim.yaw_rate_rad_s,
+                            yaw_acceleration_rad_s2=lim.yaw_acceleration_rad_s2)
+
+
+# ---------------------------------------------------------------------------------------------
+# Loading and errors
+# ---------------------------------------------------------------------------------------------
+
+
+class _UniqueKeyLoader(yaml.SafeLoader):
+    """SafeLoader that rejects duplicated mapping keys (PyYAML silently keeps the last)."""
+
+
+def _construct_mapping(loader: yaml.SafeLoader, node: yaml.MappingNode, deep: bool = False):
+    seen: set[Any] = set()
+    for key_node, _ in node.value:
+        key = loader.construct_object(key_node, deep=deep)
+        if key in seen:
+            mark = key_node.start_mark
+            raise yaml.constructor.ConstructorError(
+                None, None, f"duplicated key {key!r} at line {mark.line + 1}", mark)
+        seen.add(key)
+    return loader.construct_mapping(node, deep=deep)
+
+
+_UniqueKeyLoader.add_constructor(yaml.resolver.BaseResolver.DEFAULT_MAPPING_TAG, _construct_mapping)
+
+
+def _key_path(loc: tuple[Any, ...]) -> str:
+    out = ""
+    for part in loc:
+        if isinstance(part, int):
+            out += f"[{part}]"
+        else:
+            out += ("." if out else "") + str(part)
+    return out
+
+
+def _short(value: Any, limit: int = 60) -> str:
+    text = repr(value)
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
+def _num(x: Any) -> str:
+    return f"{x:g}" if isinstance(x, float) else str(x)
+
+
+def _describe(err: Mapping[str, Any]) -> tuple[str, str]:
+    """(key path, message) for one pydantic error."""
+    loc = tuple(err.get("loc", ()))
+    typ = err.get("type", "")
+    ctx = err.get("ctx") or {}
+    value = err.get("input")
+    # pydantic puts the union branch / model class names into loc for some types; drop them.
+    loc = tuple(p for p in loc if not (isinstance(p, str) and (p.startswith("function-") or "[" in p)))
+    if typ == "value_error" and isinstance(ctx.get("error"), _Keyed):
+        sub = ctx["error"].key
+        key = _key_path(loc)
+        return (f"{key}.{sub}" if key else sub), str(ctx["error"])
+    key = _key_path(loc)
+    if typ == "missing":
+        return key, "required key is missing"
+    if typ == "extra_forbidden":
+        return key, "unknown key"
+    if typ == "greater_than":
+        return key, f"must be > {_num(ctx.get('gt'))} (got {_short(value)})"
+    if typ == "greater_than_equal":
+        return key, f"must be >= {_num(ctx.get('ge'))} (got {_short(value)})"
+    if typ == "less_than":
+        return key, f"must be < {_num(ctx.get('lt'))} (got {_short(value)})"
+    if typ == "less_than_equal":
+        return key, f"must be <= {_num(ctx.get('le'))} (got {_short(value)})"
+    if typ == "finite_number":
+        return key, f"must be a finite number (got {_short(value)})"
+    if typ in ("float_type", "float_parsing", "int_type", "int_parsing", "int_from_float"):
+        what = "an integer" if typ.startswith("int") else "a number"
+        return key, f"must be {what} (got {_short(value)})"
+    if typ in ("bool_type", "bool_parsing"):
+        return key, f"must be true or false (got {_short(value)})"
+    if typ in ("too_short", "too_long"):
+        if loc and isinstance(loc[-1], int) and len(loc) >= 2 and str(loc[-2]).endswith("_m"):
+            shape = "[x, y] pair" if "_xy_" in str(loc[-2]) else "[x, y, z] point"
+            return key, f"must be an {shape} (got {_short(value)})"
+        if loc and str(loc[-1]) in ("base_xyz_m", "tool_xyz_m", "tool_rpy_rad"):
+            return key, f"must be a list of 3 numbers (got {_short(value)})"
+        lo, hi = ctx.get("min_length"), ctx.get("max_length")
+        n = ctx.get("actual_length")
+        if typ == "too_short":
+            return key, f"needs at least {lo} entries (got {n})"
+        return key, f"takes at most {hi} entries (got {n})"
+    if typ == "literal_error":
+        return key, f"must be one of {ctx.get('expected')} (got {_short(value)})"
+    if typ in ("list_type", "dict_type", "model_type", "model_attributes_type"):
+        want = "a list" if typ == "list_type" else "a mapping"
+        return key, f"must be {want} (got {_short(value)})"
+    if typ == "string_pattern_mismatch":
+        return key, f"must match {ctx.get('pattern')} (got {_short(value)})"
+    if typ in ("string_type", "string_too_short"):
+        return key, f"must be a non-empty string (got {_short(value)})"
+    if typ == "value_error":
+        return key, str(ctx.get("error", err.get("msg", "")))
+    return key, str(err.get("msg", typ))
+
+
+def parse_scene(data: Any, *, file: str | None = None) -> Scene:
+    """Validate a parsed scene mapping; raise SceneError (one line, naming file and key)."""
+    prefix = f"{file}: " if file else ""
+    if not isinstance(data, Mapping):
+        raise SceneError(f"{prefix}the scene must be a mapping of keys (got {type(data).__name__})",
+                         file=file)
+    try:
+        return Scene.model_validate(dict(data))
+    except ValidationError as exc:
+        errors = exc.errors()
+        key, msg = _describe(errors[0])
+        more = f" (and {len(errors) - 1} more error{'s' if len(errors) > 2 else ''})" if len(errors) > 1 else ""
+        head = f"{key}: " if key else ""
+        raise SceneError(f"{prefix}{head}{msg}{more}", key=key or None, file=file) from None
+
+
+def load_scene(path: str | Path) -> Scene:
+    """Read and validate a scene YAML file. Any problem -> SceneError naming the file and key."""
+    file = str(path)
+    p = Path(path)
+    if not p.is_file():
+        raise SceneError(f"{file}: no such scene file", file=file)
+    try:
+        text = p.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as exc:
+        raise SceneError(f"{file}: cannot read the scene file ({exc.__class__.__name__}: {exc})",
+                         file=file) from None
+    try:
+        data = yaml.load(text, Loader=_UniqueKeyLoader)  # noqa: S506 (SafeLoader subclass)
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark is not None else ""
+        problem = getattr(exc, "problem", None) or str(exc)
+        raise SceneError(f"{file}: YAML syntax error{where}: {problem}", file=file) from None
+    if data is None:
+        raise SceneError(f"{file}: the scene file is empty", file=file)
+    scene = parse_scene(data, file=file)
+    logger.debug("loaded scene %s from %s", scene.name, file)
+    return scene
+
+
+def scene_json_schema() -> dict[str, Any]:
+    """The JSON Schema of the scene file (for `sloshplan schema`)."""
+    schema = Scene.model_json_schema()
+    schema.setdefault("$schema", "https://json-schema.org/draft/2020-12/schema")
+    schema.setdefault("title", "sloshplan scene")
+    return schema
+
