@@ -119,4 +119,23 @@ def test_semicircle_fit_is_close_to_the_semicircle():
 def test_scene_loads_with_load_scene(path: Path):
     scene_mod = pytest.importorskip("sloshplan.pipeline.scene")
     scene = scene_mod.load_scene(path)
-    assert scene is not None
+    raw = yaml.safe_load(path.read_text())
+    assert scene.name == raw["name"]
+    assert scene.slosh_limits().eta_limit_m == raw["slosh"]["eta_limit_m"]
+    assert scene.tray_layout().count == (raw["tray"]["row"]["count"] if "row" in raw["tray"]
+                                         else len(raw["tray"]["containers_xy_m"]))
+    assert (scene.robot is None) == ("robot" not in raw)
+
+
+def test_matrix_arc_through_the_path_stage():
+    scene_mod = pytest.importorskip("sloshplan.pipeline.scene")
+    path_mod = pytest.importorskip("sloshplan.stages.path")
+    scene = scene_mod.load_scene(SCENES_DIR / "matrix_arc.yaml")
+    path = path_mod.build_path(scene.motion_spec())
+    assert path.length_m == pytest.approx(PLAIN_ARC_LENGTH_M, abs=LENGTH_TOL_M)
+    np.testing.assert_allclose(path.position_m(0.0), [0.1508, -0.6, 1.2176], atol=1e-12)
+    assert path.theta_rad(1.0) == pytest.approx(math.pi, abs=1e-9)
+    assert scene.container.friction is not None and scene.container.friction.mu == 0.419677
+    assert scene.optimizer.model == "NL" and scene.optimizer.jerk_max == 1000.0
+    semi = path_mod.build_path(scene_mod.load_scene(SCENES_DIR / "semicircle.yaml").motion_spec())
+    assert semi.length_m == pytest.approx(math.pi * 0.4, rel=1e-5)
