@@ -1,0 +1,377 @@
+"""The verification stage: simulate every container through the motion and the rest after it.
+
+`simulate` integrates one of the six sloshing models of `sloshplan.stages.slosh` for every
+container of the tray, from rest, over [0, t_end + rest_s], driven by the tray motion's analytic
+accelerations. `verify` turns that into a `Verification` (peaks during and after the motion, pass or
+fail against the limits).
+
+Two integrators share the same right-hand side (`slosh.state_derivative`):
+- ``"rk4"`` (default): fixed-step classical Runge-Kutta at ``sample_hz``, one CasADi function per
+  (model, constants, container count) built once and iterated with ``Function.mapaccum``; the
+  error is estimated by step doubling (the same run at half the rate, compared peak by peak).
+- ``"adaptive"``: scipy ``solve_ivp`` DOP853 (rtol 1e-10, atol 1e-13) on the NumPy right-hand
+  side, dense output sampled at ``sample_hz``: the reference.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from dataclasses import dataclass, field
+from functools import lru_cache
+from types import MappingProxyType
+from typing import Any, Mapping
+
+import numpy as np
+
+from sloshplan.arrays import freeze_fields
+from sloshplan.stages import slosh
+from sloshplan.stages.artifacts import (ContainerCheck, SloshLimits, TrayLayout, TrayMotion,
+                                        Verification)
+from sloshplan.stages.slosh import SloshConstants
+
+logger = logging.getLogger(__name__)
+
+ENVELOPE = "envelope"
+ENVELOPE_MODELS = ("NL", "Lp")
+"""The conservative mode: per-sample maximum of the NL and L_p heights."""
+
+VERIFY_MODELS = (*slosh.MODELS, ENVELOPE)
+INTEGRATORS = ("rk4", "adaptive")
+
+ADAPTIVE_RTOL = 1e-10
+ADAPTIVE_ATOL = 1e-13
+ADAPTIVE_MAX_STEP_S = 0.02
+"""The reference integrator may not step over a short motion that follows a rest."""
+
+RK4_CHUNK_STEPS = 2000
+"""Steps per mapaccum call (building one mapaccum over all steps costs more than the loop)."""
+
+RK4_ORDER = 4
+
+
+@dataclass(frozen=True)
+class SloshSimulation:
+    """Sloshing of every container on a uniform time grid from t = 0 (motion start).
+
+    ``states[k, i]`` is container i's model state at ``t_s[k]``: [x, y, xd, yd] (m, m/s) in the
+    model's frame, plus [thl, thld] (rad, rad/s) for the *_vd models.
+    """
+
+    model: str
+    t_s: np.ndarray  # (k,)
+    eta_m: np.ndarray  # (k, n) sloshing height of each container
+    states: np.ndarray  # (k, n, n_states)
+    t_end_s: float  # end of the motion (rest afterwards)
+    offsets_m: np.ndarray  # (n, 2) container positions on the tray
+    diagnostics: Mapping[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        freeze_fields(self, t_s=(None,), eta_m=(None, None), states=(None, None, None),
+                      offsets_m=(None, 2))
+        object.__setattr__(self, "diagnostics", MappingProxyType(dict(self.diagnostics)))
+        k, n = self.eta_m.shape
+        if self.t_s.size != k or self.states.shape[:2] != (k, n) or self.offsets_m.shape[0] != n:
+            raise ValueError("SloshSimulation: t_s, eta_m, states and offsets_m disagree in shape")
+
+    @property
+    def sample_hz(self) -> float:
+        return 1.0 / float(self.t_s[1] - self.t_s[0])
+
+
+# ---------------------------------------------------------------------------------------------
+# Inputs: container accelerations on the time grid
+# ---------------------------------------------------------------------------------------------
+
+
+def _model_inputs(motion: TrayMotion, offsets_m: np.ndarray, t_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Right-hand-side inputs at `t_s`: rows [ax_0, ay_0, ..., ax_n-1, ay_n-1, az, th, thd, thdd].
+
+    Returns (inputs (2n + 4, k), tray yaw rate (k,)).
+    """
+    st = motion.state(t_s)
+    th, thd, thdd = (np.asarray(a, dtype=float)[:, None] for a in (st.theta_rad, st.thd_rad_s, st.thdd_rad_s2))
+    rdd = np.asarray(st.rdd_m_s2, dtype=float)
+    ax, ay, az = slosh.container_acceleration(offsets_m[None, :, 0], offsets_m[None, :, 1],
+                                              [rdd[:, 0:1], rdd[:, 1:2], rdd[:, 2]], th, thd, thdd)
+    n = offsets_m.shape[0]
+    u = np.empty((2 * n + 4, t_s.size))
+    u[0:2 * n:2] = ax.T
+    u[1:2 * n:2] = ay.T
+    u[2 * n] = az
+    u[2 * n + 1] = th[:, 0]
+    u[2 * n + 2] = thd[:, 0]
+    u[2 * n + 3] = thdd[:, 0]
+    return u, thd[:, 0]
+
+
+def _initial_state(model: slosh.SloshModel, n: int, theta0_rad: float) -> np.ndarray:
+    """From rest: sloshing states 0; *_vd liquid yaw at the tray's, rate 0. Shape (n, n_states)."""
+    x0 = np.zeros((n, model.n_states))
+    if model.frame == "liquid":
+        x0[:, 4] = theta0_rad
+    return x0
+
+
+# ---------------------------------------------------------------------------------------------
+# Fast path: CasADi RK4, built once per (model, constants, container count)
+# ---------------------------------------------------------------------------------------------
+
+
+@lru_cache(maxsize=64)
+def rhs_function(model_name: str, constants: SloshConstants, n: int):
+    """CasADi Function f(x (n*ns), u (2n+4)) -> dx/dt of all n containers (stacked)."""
+    import casadi as ca
+
+    model = slosh.get_model(model_name)
+    ns = model.n_states
+    x = ca.SX.sym("x", ns * n)
+    u = ca.SX.sym("u", 2 * n + 4)
+    az, th, thd, thdd = u[2 * n], u[2 * n + 1], u[2 * n + 2], u[2 * n + 3]
+    out = []
+    for i in range(n):
+        state = [x[ns * i + j] for j in range(ns)]
+        out += slosh.state_derivative(model, constants, state, u[2 * i], u[2 * i + 1], az, th, thd, thdd,
+                                      ops=slosh.CASADI)
+    return ca.Function(f"slosh_{model.name}_{n}", [x, u], [ca.vertcat(*out)], ["x", "u"], ["xdot"])
+
+
+@lru_cache(maxsize=64)
+def rk4_step_function(model_name: str, constants: SloshConstants, n: int):
+    """CasADi Function step(x, [u(t); u(t + h/2); u(t + h)], h) -> x(t + h), classical RK4."""
+    import casadi as ca
+
+    f = rhs_function(model_name, constants, n)
+    nx, nu = f.size1_in(0), f.size1_in(1)
+    x = ca.SX.sym("x", nx)
+    uu = ca.SX.sym("uu", 3 * nu)
+    h = ca.SX.sym("h")
+    u0, um, u1 = uu[:nu], uu[nu:2 * nu], uu[2 * nu:]
+    k1 = f(x, u0)
+    k2 = f(x + 0.5 * h * k1, um)
+    k3 = f(x + 0.5 * h * k2, um)
+    k4 = f(x + h * k3, u1)
+    x_next = x + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+    return ca.Function(f"rk4_{f.name()}", [x, uu, h], [x_next], ["x", "uu", "h"], ["x_next"],
+                       {"cse": True})
+
+
+@lru_cache(maxsize=64)
+def rk4_chunk_function(model_name: str, constants: SloshConstants, n: int, steps: int = RK4_CHUNK_STEPS):
+    """`steps` RK4 steps in one call (mapaccum): (x0, uu (3nu, steps), h) -> x (nx, steps)."""
+    return rk4_step_function(model_name, constants, n).mapaccum(f"rk4_chunk_{steps}", steps)
+
+
+def _integrate_rk4(model_name: str, constants: SloshConstants, n: int, x0: np.ndarray,
+                   nodes: np.ndarray, h_s: float) -> np.ndarray:
+    """RK4 with inputs at full and half steps: `nodes` (nu, 2m + 1) -> states (m + 1, nx)."""
+    m = (nodes.shape[1] - 1) // 2
+    uu = np.vstack([nodes[:, 0:2 * m:2], nodes[:, 1:2 * m:2], nodes[:, 2:2 * m + 1:2]])
+    chunk = rk4_chunk_function(model_name, constants, n)
+    out = np.empty((m + 1, x0.size))
+    out[0] = x0
+    x = x0
+    for start in range(0, m, RK4_CHUNK_STEPS):
+        block = uu[:, start:start + RK4_CHUNK_STEPS]
+        k = block.shape[1]
+        if k < RK4_CHUNK_STEPS:  # pad the last call; the padded steps are discarded
+            block = np.hstack([block, np.repeat(block[:, -1:], RK4_CHUNK_STEPS - k, axis=1)])
+        xs = np.asarray(chunk(x, block, h_s))
+        out[start + 1:start + 1 + k] = xs[:, :k].T
+        x = xs[:, k - 1]
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
+# Reference path: adaptive DOP853 on the NumPy right-hand side
+# ---------------------------------------------------------------------------------------------
+
+
+def _integrate_adaptive(model: slosh.SloshModel, constants: SloshConstants, motion: TrayMotion,
+                        offsets_m: np.ndarray, x0: np.ndarray, t_grid: np.ndarray) -> tuple[np.ndarray, dict]:
+    from scipy.integrate import solve_ivp
+
+    n, ns = x0.shape
+
+    def rhs(t: float, xflat: np.ndarray) -> np.ndarray:
+        u, _ = _model_inputs(motion, offsets_m, np.array([t]))
+        u = u[:, 0]
+        s = xflat.reshape(n, ns)
+        d = slosh.state_derivative(model, constants, [s[:, j] for j in range(ns)], u[0:2 * n:2],
+                                   u[1:2 * n:2], u[2 * n], u[2 * n + 1], u[2 * n + 2], u[2 * n + 3])
+        return np.stack([np.broadcast_to(v, (n,)) for v in d], axis=1).ravel()
+
+    sol = solve_ivp(rhs, (float(t_grid[0]), float(t_grid[-1])), x0.ravel(), method="DOP853",
+                    t_eval=t_grid, rtol=ADAPTIVE_RTOL, atol=ADAPTIVE_ATOL, max_step=ADAPTIVE_MAX_STEP_S)
+    if not sol.success:
+        from sloshplan.errors import SolverError
+
+        raise SolverError("sloshing simulation failed", solver="DOP853", status=str(sol.message))
+    return sol.y.T, {"rhs_evaluations": int(sol.nfev), "rtol": ADAPTIVE_RTOL, "atol": ADAPTIVE_ATOL}
+
+
+# ---------------------------------------------------------------------------------------------
+# simulate
+# ---------------------------------------------------------------------------------------------
+
+
+def _heights(model: slosh.SloshModel, constants: SloshConstants, states: np.ndarray,
+             thd: np.ndarray) -> np.ndarray:
+    """eta (k, n) from states (k, n, ns) and the tray yaw rate (k,)."""
+    return np.asarray(slosh.sloshing_height(model, constants, states[:, :, 0], states[:, :, 1], thd[:, None]))
+
+
+def _refined_peak(t_s: np.ndarray, eta: np.ndarray, mask: np.ndarray) -> tuple[float, float]:
+    """Largest value of `eta` where `mask`, refined by the parabola through its 3 samples.
+
+    The parabola's vertex is kept only if it stays inside the window; the result is never below
+    the largest sample. Returns (peak, time of the peak); (0, nan) for an empty window.
+    """
+    idx = np.flatnonzero(mask)
+    if idx.size == 0:
+        return 0.0, math.nan
+    i = int(idx[np.argmax(eta[idx])])
+    peak, t_peak = float(eta[i]), float(t_s[i])
+    if 0 < i < eta.size - 1:
+        ym, y0, yp = float(eta[i - 1]), float(eta[i]), float(eta[i + 1])
+        curvature = ym - 2.0 * y0 + yp
+        if curvature < 0.0:
+            delta = 0.5 * (ym - yp) / curvature  # vertex offset in samples, |delta| <= 1/2 at a max
+            dt = 0.5 * (t_s[i + 1] - t_s[i - 1])
+            t_vertex = t_s[i] + delta * dt
+            if mask[i - 1 if delta < 0 else i + 1]:
+                value = y0 - 0.25 * (ym - yp) * delta
+                if value > peak:
+                    peak, t_peak = value, float(t_vertex)
+    return peak, t_peak
+
+
+def _peaks(t_s: np.ndarray, eta_m: np.ndarray, t_end_s: float) -> np.ndarray:
+    """Per container [eta_max, t_peak, eta_residual_max, t_residual_peak], shape (n, 4)."""
+    during = t_s <= t_end_s
+    out = np.empty((eta_m.shape[1], 4))
+    for j in range(eta_m.shape[1]):
+        out[j, 0:2] = _refined_peak(t_s, eta_m[:, j], during)
+        out[j, 2:4] = _refined_peak(t_s, eta_m[:, j], ~during)
+    return out
+
+
+def _time_grid(t_end_s: float, rest_s: float, sample_hz: float) -> tuple[np.ndarray, float]:
+    """Uniform grid from 0 covering [0, t_end + rest] with an even number of steps."""
+    if not (sample_hz > 0 and math.isfinite(sample_hz)):
+        raise ValueError("sample_hz must be positive")
+    if not (rest_s >= 0 and math.isfinite(rest_s)):
+        raise ValueError("rest_s must be >= 0")
+    dt = 1.0 / sample_hz
+    steps = max(2, math.ceil((t_end_s + rest_s) * sample_hz - 1e-9))
+    steps += steps % 2
+    return np.arange(steps + 1) * dt, dt
+
+
+def simulate(motion: TrayMotion, tray: TrayLayout, constants: SloshConstants, *, model: str = "NL",
+             rest_s: float = 3.0, sample_hz: float = 2000.0, integrator: str = "rk4",
+             error_estimate: bool = True, initial_state: np.ndarray | None = None) -> SloshSimulation:
+    """Simulate every container of `tray` from rest over [0, t_end + rest_s] (s).
+
+    ``model``: one of L, NL, Lp, NLp, Lvd, NLvd; ``integrator``: 'rk4' (fixed step at
+    ``sample_hz``, with a step-doubling error estimate unless ``error_estimate=False``) or
+    'adaptive' (DOP853 reference). ``initial_state`` (n, n_states) replaces the rest state
+    (for free-oscillation checks). Heights are sampled at ``sample_hz`` (Hz).
+    """
+    m = slosh.get_model(model)
+    if integrator not in INTEGRATORS:
+        raise ValueError(f"unknown integrator {integrator!r}; choose one of {', '.join(INTEGRATORS)}")
+    wall0 = time.perf_counter()
+    t_end = float(motion.t_end_s)
+    offsets = np.asarray(tray.offsets_m, dtype=float)
+    n = offsets.shape[0]
+    t_grid, dt = _time_grid(t_end, rest_s, sample_hz)
+    steps = t_grid.size - 1
+    t_nodes = np.arange(2 * steps + 1) * (0.5 * dt)  # full and half steps
+    nodes, thd_nodes = _model_inputs(motion, offsets, t_nodes)
+    x0 = _initial_state(m, n, float(nodes[2 * n + 1, 0]))
+    if initial_state is not None:
+        x0 = np.array(initial_state, dtype=float).reshape(n, m.n_states)
+    thd = thd_nodes[::2]
+    diagnostics: dict[str, Any] = {"integrator": integrator, "model": m.name, "containers": n,
+                                   "sample_hz": float(sample_hz), "steps": int(steps)}
+    if integrator == "rk4":
+        flat = _integrate_rk4(m.name, constants, n, x0.ravel(), nodes, dt)
+        states = flat.reshape(steps + 1, n, m.n_states)
+        eta = _heights(m, constants, states, thd)
+        if error_estimate:
+            coarse = _integrate_rk4(m.name, constants, n, x0.ravel(), nodes[:, ::2], 2.0 * dt)
+            eta_coarse = _heights(m, constants, coarse.reshape(steps // 2 + 1, n, m.n_states), thd[::2])
+            fine_peaks = _peaks(t_grid, eta, t_end)[:, [0, 2]]
+            coarse_peaks = _peaks(t_grid[::2], eta_coarse, t_end)[:, [0, 2]]
+            change = float(np.max(np.abs(fine_peaks - coarse_peaks)))
+            diagnostics["peak_change_at_half_rate_m"] = change
+            diagnostics["error_estimate_m"] = change / (2**RK4_ORDER - 1)
+    else:
+        flat, extra = _integrate_adaptive(m, constants, motion, offsets, x0, t_grid)
+        diagnostics.update(extra)
+        states = flat.reshape(steps + 1, n, m.n_states)
+        eta = _heights(m, constants, states, thd)
+    diagnostics["wall_s"] = time.perf_counter() - wall0
+    logger.debug("simulated %s on %d containers, %d steps, %.3f s", m.name, n, steps, diagnostics["wall_s"])
+    return SloshSimulation(model=m.name, t_s=t_grid, eta_m=eta, states=states, t_end_s=t_end,
+                           offsets_m=offsets, diagnostics=diagnostics)
+
+
+def envelope_heights(motion: TrayMotion, tray: TrayLayout, constants: SloshConstants, *,
+                     rest_s: float = 3.0, sample_hz: float = 2000.0, integrator: str = "rk4",
+                     error_estimate: bool = True) -> tuple[np.ndarray, np.ndarray, dict[str, Any]]:
+    """Conservative heights: per-sample maximum of the NL and L_p models. Returns (t_s, eta_m, diag)."""
+    sims = [simulate(motion, tray, constants, model=name, rest_s=rest_s, sample_hz=sample_hz,
+                     integrator=integrator, error_estimate=error_estimate) for name in ENVELOPE_MODELS]
+    eta = np.maximum(sims[0].eta_m, sims[1].eta_m)
+    diag: dict[str, Any] = {"envelope_of": list(ENVELOPE_MODELS),
+                            "steps": sims[0].diagnostics["steps"],
+                            "wall_s": sum(s.diagnostics["wall_s"] for s in sims)}
+    estimates = [s.diagnostics.get("error_estimate_m") for s in sims]
+    if all(e is not None for e in estimates):
+        diag["error_estimate_m"] = max(estimates)
+    diag["share_of_samples_from_Lp"] = float(np.mean(sims[1].eta_m > sims[0].eta_m))
+    return sims[0].t_s, eta, diag
+
+
+# ---------------------------------------------------------------------------------------------
+# verify
+# ---------------------------------------------------------------------------------------------
+
+
+def verify(motion: TrayMotion, tray: TrayLayout, constants: SloshConstants, limits: SloshLimits, *,
+           model: str = "NL", rest_s: float = 3.0, sample_hz: float = 2000.0,
+           integrator: str = "rk4") -> Verification:
+    """Check every container: peak height during [0, t_end] <= eta_limit_m and after it
+    <= residual_limit_m (m). ``model`` is one of the six models or 'envelope' (NL and L_p)."""
+    wall0 = time.perf_counter()
+    if model.lower() == ENVELOPE:
+        t_s, eta, diag = envelope_heights(motion, tray, constants, rest_s=rest_s, sample_hz=sample_hz,
+                                          integrator=integrator)
+        name = ENVELOPE
+        diag["mode"] = "conservative: per-sample maximum of NL and Lp heights"
+    else:
+        sim = simulate(motion, tray, constants, model=model, rest_s=rest_s, sample_hz=sample_hz,
+                       integrator=integrator)
+        t_s, eta, diag, name = sim.t_s, sim.eta_m, dict(sim.diagnostics), sim.model
+    t_end = float(motion.t_end_s)
+    peaks = _peaks(t_s, eta, t_end)
+    checks = []
+    for j, (offset, row) in enumerate(zip(np.asarray(tray.offsets_m), peaks)):
+        passed = bool(row[0] <= limits.eta_limit_m and row[2] <= limits.residual_limit_m)
+        checks.append(ContainerCheck(index=j, offset_m=(float(offset[0]), float(offset[1])),
+                                     eta_max_m=float(row[0]), t_peak_s=float(row[1]),
+                                     eta_residual_max_m=float(row[2]), t_residual_peak_s=float(row[3]),
+                                     passed=passed))
+    diag = dict(diag)
+    diag.update(integrator=integrator, sample_hz=float(sample_hz), rest_s=float(rest_s),
+                wall_s=time.perf_counter() - wall0)
+    result = Verification(model=name, passed=all(c.passed for c in checks), eta_limit_m=limits.eta_limit_m,
+                          residual_limit_m=limits.residual_limit_m, t_end_s=t_end, containers=tuple(checks),
+                          t_s=t_s, eta_m=eta, diagnostics=diag)
+    logger.info("verify %s: %s, eta_max %.2f mm, residual %.2f mm, %.3f s", name,
+                "passed" if result.passed else "FAILED", 1e3 * result.eta_max_m,
+                1e3 * result.eta_residual_max_m, diag["wall_s"])
+    return result
