@@ -1,8 +1,212 @@
-"""The `sloshplan` command line (placeholder until the pipeline lands)."""
+"""The `sloshplan` command line: run, check, schema, simulate, bench.
 
+Exit codes (CONTRACT.md): 0 planned and verified; 2 bad input (one line on stderr naming the key
+or file, nothing written); 3 no plan meets the limits (OUTDIR/report.json says why, no
+controller file); 1 internal error (one line; `--debug` shows the traceback).
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import logging
 import sys
+from pathlib import Path
+from typing import Any, Callable, Optional
+
+import typer
+
+from sloshplan.errors import SceneError, SloshplanError
+
+logger = logging.getLogger(__name__)
+
+app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
+                  help="Time-optimal anti-sloshing motion planning for trays of liquid-filled containers.")
+
+_STATE = {"debug": False}
+
+
+def _err(line: str) -> None:
+    sys.stderr.write(" ".join(line.split()) + "\n")
+    sys.stderr.flush()
+
+
+def _error_line(exc: SloshplanError) -> str:
+    msg = exc.one_line()
+    if isinstance(exc, SceneError):
+        prefix = [p for p in (exc.file, exc.key) if p and str(p) not in msg]
+        msg = ": ".join([*map(str, prefix), msg])
+    return msg
+
+
+def _guarded(fn: Callable[..., Any]) -> Callable[..., Any]:
+    """Map errors to exit codes with one line on stderr; tracebacks only with --debug."""
+
+    @functools.wraps(fn)
+    def wrapper(*args: Any, **kwargs: Any) -> Any:
+        try:
+            return fn(*args, **kwargs)
+        except typer.Exit:
+            raise
+        except SloshplanError as exc:
+            if _STATE["debug"]:
+                logger.exception("failed")
+            code = exc.exit_code
+            kind = {2: "bad input", 3: "no plan"}.get(code, "error")
+            _err(f"sloshplan: {kind}: {_error_line(exc)}" +
+                 ("" if code in (2, 3) else " (rerun with --debug for the traceback)"))
+            raise typer.Exit(code)
+        except KeyboardInterrupt:
+            _err("sloshplan: interrupted")
+            raise typer.Exit(130)
+        except Exception as exc:  # a bug: keep the user's terminal clean unless asked
+            if _STATE["debug"]:
+                raise
+            _err(f"sloshplan: internal error: {type(exc).__name__}: {exc} "
+                 "(rerun with --debug for the traceback)")
+            raise typer.Exit(1)
+
+    return wrapper
+
+
+@app.callback()
+def _root(debug: bool = typer.Option(False, "--debug", help="Show tracebacks and debug logging.")) -> None:
+    _STATE["debug"] = debug
+    if debug:
+        logging.basicConfig(level=logging.DEBUG, format="%(levelname)s %(name)s: %(message)s")
+
+
+def _console() -> Any:
+    from rich.console import Console
+
+    return Console()
+
+
+class _StageProgress:
+    """A rich spinner per stage on a terminal; silent otherwise."""
+
+    def __init__(self, console: Any) -> None:
+        from rich.progress import Progress, SpinnerColumn, TextColumn, TimeElapsedColumn
+
+        self.console = console
+        self.progress = Progress(SpinnerColumn(), TextColumn("{task.description}"), TimeElapsedColumn(),
+                                 console=console, transient=True)
+        self.task: Any = None
+
+    def __enter__(self) -> "_StageProgress":
+        self.progress.start()
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.progress.stop()
+
+    def __call__(self, name: str, event: str, record: Any) -> None:
+        if event == "start":
+            self.task = self.progress.add_task(f"{name} ...", total=None)
+            return
+        if self.task is not None:
+            self.progress.remove_task(self.task)
+            self.task = None
+        mark = "[green]ok[/]" if record.status == "ok" else f"[red]{record.status}[/]"
+        self.console.print(f"  {name:<8} {mark}  {record.wall_s:7.3f} s")
+
+
+def _summary(console: Any, result: Any) -> None:
+    from rich.table import Table
+
+    from sloshplan.pipeline.report import summary_rows
+
+    table = Table(show_header=False, box=None, pad_edge=False)
+    table.add_column(style="bold")
+    table.add_column()
+    for label, value in summary_rows(result):
+        table.add_row(label, value)
+    console.print(table)
+
+
+@app.command()
+@_guarded
+def run(scene: Path = typer.Argument(..., help="Scene file (YAML)."),
+        outdir: Optional[Path] = typer.Option(None, "-o", "--outdir",
+                                              help="Output folder (default out/<scene name>/).")) -> None:
+    """Plan, verify and export SCENE into OUTDIR."""
+    from sloshplan.pipeline.run import plan_and_export
+
+    console = _console()
+    if console.is_terminal:
+        with _StageProgress(console) as progress:
+            result = plan_and_export(scene, outdir, progress=progress)
+    else:
+        result = plan_and_export(scene, outdir)
+    _summary(console, result)
+    if result.error is not None:
+        stage = f" in stage {result.failed_stage}" if result.failed_stage else ""
+        _err(f"sloshplan: no plan{stage}: {_error_line(result.error)}; see {result.outdir / 'report.json'}")
+        raise typer.Exit(result.error.exit_code)
+
+
+@app.command()
+@_guarded
+def check(scene: Path = typer.Argument(..., help="Scene file (YAML).")) -> None:
+    """Validate SCENE (keys, types, ranges, path geometry) without planning."""
+    from sloshplan.pipeline.run import run as run_stages
+    from sloshplan.pipeline.scene import load_scene
+
+    sc = load_scene(scene)
+    result = run_stages(sc, until="path")
+    if result.error is not None:
+        raise result.error
+    robot = sc.robot.model if sc.robot is not None else "free tray"
+    n = sc.tray_layout().count
+    typer.echo(f"ok: {scene}: scene '{sc.name}', {n} container(s), {robot}, "
+               f"path {result.path.length_m:.3f} m")
+
+
+@app.command()
+@_guarded
+def schema() -> None:
+    """Print the scene file's JSON Schema."""
+    from sloshplan.pipeline.scene import scene_json_schema
+
+    typer.echo(json.dumps(scene_json_schema(), indent=2))
+
+
+@app.command()
+@_guarded
+def simulate(motion: Path = typer.Argument(..., help="Tray motion CSV: t_s,x_m,y_m,z_m,theta_rad."),
+             radius_m: float = typer.Option(..., "--radius-m", help="Container radius (m)."),
+             fill_height_m: float = typer.Option(..., "--fill-height-m", help="Liquid fill height (m)."),
+             offsets_m: Optional[str] = typer.Option(None, "--offsets-m",
+                                                     help="Container offsets on the tray 'X1,Y1;X2,Y2' (m)."),
+             model: str = typer.Option("NL", "--model", help="NL | L | Lp | NLp | Lvd | NLvd."),
+             out: Path = typer.Option(..., "-o", "--out", help="Output CSV: t_s,eta_0_m,...")) -> None:
+    """Run a sloshing model on a given tray motion."""
+    from sloshplan.pipeline.simulate import parse_offsets, simulate_file
+
+    offsets = parse_offsets(offsets_m) if offsets_m is not None else None
+    kwargs: dict[str, Any] = {"radius_m": radius_m, "fill_height_m": fill_height_m, "model": model,
+                              "out_csv": out}
+    if offsets is not None:
+        kwargs["offsets_m"] = offsets
+    simulate_file(motion, **kwargs)
+    typer.echo(f"wrote {out}")
+
+
+@app.command()
+@_guarded
+def bench(full: bool = typer.Option(False, "--full", help="The whole reference set (slow)."),
+          out_dir: Path = typer.Option(Path("bench/out"), "-o", "--out-dir", help="Results folder.")) -> None:
+    """Run the reference benchmarks side by side with the thesis-style formulation."""
+    from sloshplan.pipeline.bench import run_bench
+
+    run_bench(full=full, out_dir=out_dir)
+    typer.echo(f"results in {out_dir}")
 
 
 def main() -> None:
-    print("sloshplan: under construction", file=sys.stderr)
-    sys.exit(1)
+    """Console-script entry point."""
+    app()
+
+
+if __name__ == "__main__":
+    main()

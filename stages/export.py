@@ -472,7 +472,8 @@ def write_joint_trajectory(path: Path, js: JointSamples, names: Sequence[str], o
     return len(stamps)
 
 
-def _safe_name(name: str) -> str:
+def safe_name(name: str) -> str:
+    """A file-name-safe form of a scene name."""
     keep = "".join(c if (c.isalnum() or c in "-_.") else "_" for c in name).strip("._")
     return keep or "plan"
 
@@ -518,7 +519,7 @@ def export_plan(outdir: Path, plan: Plan) -> ExportManifest:
                                             [t, *[js.q_rad[:, j] for j in range(len(names))]])
             files.append("joints.csv")
             (tmp / "controller").mkdir()
-            ctrl = f"controller/{_safe_name(plan.scene_name)}_joints.txt"
+            ctrl = f"controller/{safe_name(plan.scene_name)}_joints.txt"
             rows[ctrl] = write_controller_file(tmp / ctrl, js, opts)
             rows["controller/joint_trajectory.yaml"] = write_joint_trajectory(
                 tmp / "controller/joint_trajectory.yaml", js, names, opts)

@@ -35,11 +35,12 @@ def make_tray(n: int = 3) -> TrayLayout:
 
 def make_verification(t_end_s: float, tray: TrayLayout, *, passed: bool = True, rest_s: float = 1.0,
                       eta_limit_m: float = 0.015) -> Verification:
-    """A hand-built check: a decaying sine per container, peak scaled to 0.8 (or 1.2) x the limit."""
+    """A hand-built check: a decaying sine per container, the largest peak 0.8 (or 1.2) x the limit."""
     t = np.linspace(0.0, t_end_s + rest_s, 400)
     peak = (0.8 if passed else 1.2) * eta_limit_m
-    eta = np.stack([peak * (0.5 + 0.5 * i / max(tray.count - 1, 1)) * np.abs(np.sin(5 * t)) * np.exp(-t)
-                    for i in range(tray.count)], axis=1)
+    shape = np.abs(np.sin(5 * t)) * np.exp(-t)
+    shape /= shape.max()  # the last container peaks at exactly `peak` (during the motion)
+    eta = np.stack([peak * (0.5 + 0.5 * i / max(tray.count - 1, 1)) * shape for i in range(tray.count)], axis=1)
     after = t > t_end_s
     checks = tuple(ContainerCheck(index=i, offset_m=(float(tray.offsets_m[i, 0]), float(tray.offsets_m[i, 1])),
                                   eta_max_m=float(eta[~after, i].max()), t_peak_s=float(t[np.argmax(eta[:, i])]),

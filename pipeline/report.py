@@ -1,0 +1,77 @@
+"""report.json for runs that produced no plan, and the end-of-run summary rows for the CLI.
+
+A planned run's report is written by the export stage (`sloshplan.stages.export.plan_report`);
+this module covers the exit-3 case (why, which stage, solver status, verification numbers) with
+the same blocks, so a reader parses both the same way.
+"""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+from typing import Any, Mapping
+
+from sloshplan.stages.export import (atomic_outdir, jsonable, law_summary, stages_summary,
+                                     verification_summary, write_json)
+
+logger = logging.getLogger(__name__)
+
+
+def failure_report(result: Any, *, extra: Mapping[str, Any] | None = None) -> dict[str, Any]:
+    """Why no plan was exported: the error, the stage that raised it, and what is known."""
+    exc = result.error
+    details = {k: v for k, v in (exc.details if exc is not None else {}).items()
+               if k != "verification" and v is not None}
+    ver = result.verification
+    report: dict[str, Any] = {
+        "scene": getattr(result.scene, "name", None),
+        "status": "failed",
+        "exit_code": exc.exit_code if exc is not None else 1,
+        "why": exc.one_line() if exc is not None else "unknown",
+        "failed_stage": result.failed_stage,
+        "error": {"type": type(exc).__name__ if exc is not None else None, **jsonable(details)},
+        "solver_status": details.get("status"),
+        "t_end_s": None,
+        "solve_time_s": result.refinement.solve_time_s if result.refinement is not None else None,
+        "stages": stages_summary([r.as_dict() for r in result.records]),
+        "verify": verification_summary(ver) if ver is not None else None,
+        "timing": law_summary(result.timing) if result.timing is not None else None,
+    }
+    if result.refinement is not None:
+        report["t_end_s"] = result.refinement.law.t_end_s
+        report["rounds"] = result.refinement.rounds
+        report["history"] = jsonable(result.refinement.history)
+    report.update(jsonable(dict(extra or {})))
+    return report
+
+
+def write_report_only(outdir: Path, report: Mapping[str, Any]) -> None:
+    """Replace OUTDIR atomically by a folder holding report.json only (no controller files)."""
+    with atomic_outdir(Path(outdir)) as tmp:
+        write_json(tmp / "report.json", report)
+
+
+def summary_rows(result: Any) -> list[tuple[str, str]]:
+    """(label, value) rows for the end-of-run table."""
+    rows: list[tuple[str, str]] = [("scene", str(getattr(result.scene, "name", "?")))]
+    if result.timing is not None:
+        rows.append(("kinematic bound (toppra)", f"{result.timing.t_end_s:.4f} s"))
+    if result.refinement is not None:
+        ref = result.refinement
+        rows.append(("t_end", f"{ref.law.t_end_s:.4f} s"))
+        rows.append(("OCP solve time", f"{ref.solve_time_s:.3f} s ({ref.rounds} round(s))"))
+    ver = result.verification
+    if ver is not None:
+        res_lim = ver.residual_limit_m * 1e3
+        for c in ver.containers:
+            mark = "ok" if c.passed else "FAIL"
+            rows.append((f"container {c.index} peak / residual",
+                         f"{c.eta_max_m * 1e3:.2f} / {c.eta_residual_max_m * 1e3:.2f} mm "
+                         f"(limits {ver.eta_limit_m * 1e3:.1f} / {res_lim:.1f}) {mark}"))
+    total = sum(r.wall_s for r in result.records)
+    rows.append(("pipeline wall time", f"{total:.2f} s"))
+    if result.error is not None:
+        rows.append(("result", f"NO PLAN ({result.failed_stage}): {result.error.one_line()}"))
+    if result.outdir is not None:
+        rows.append(("output folder", str(result.outdir)))
+    return rows

@@ -1,0 +1,265 @@
+"""The runner: scene -> path -> joints (robot only) -> timing -> refine -> export. Sequencing only.
+
+`run(scene)` calls each stage, records a `StageRecord` (wall time, status, diagnostics) per stage,
+and stops at the first stage that raises a `SloshplanError`, keeping the error in the result.
+`plan_and_export(scene_path, outdir)` is what `sloshplan run` calls: it exports a verified plan,
+or, when no plan meets the limits (exit 3), writes only `report.json` saying why.
+The physics lives in the stages; nothing here computes any.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from types import MappingProxyType
+from typing import Any, Callable, Mapping
+
+from sloshplan.errors import SloshplanError, VerificationError
+
+logger = logging.getLogger(__name__)
+
+STAGES = ("path", "joints", "timing", "refine")
+"""Planning stages in order (`export` follows in plan_and_export)."""
+
+Progress = Callable[[str, str, "StageRecord | None"], None]
+"""progress(stage_name, event, record): event 'start' (record None) or 'done'."""
+
+
+@dataclass(frozen=True)
+class StageRecord:
+    """What one stage did: wall time (s), status ('ok' | 'failed' | 'skipped'), diagnostics."""
+
+    name: str
+    wall_s: float
+    status: str
+    diagnostics: Mapping[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "diagnostics", MappingProxyType(dict(self.diagnostics)))
+
+    def as_dict(self) -> dict[str, Any]:
+        return {"name": self.name, "wall_s": self.wall_s, "status": self.status,
+                "diagnostics": dict(self.diagnostics)}
+
+
+@dataclass(frozen=True)
+class PipelineResult:
+    """The artifacts each stage produced (None where it did not run) and the stage records."""
+
+    scene: Any
+    records: tuple[StageRecord, ...]
+    path: Any = None
+    robot: Any = None
+    robot_path: Any = None
+    timing: Any = None  # TimeLaw (toppra): the kinematic lower bound
+    refinement: Any = None  # RefinementResult
+    error: SloshplanError | None = None
+    failed_stage: str | None = None
+    start_time_ns: int = 0
+    manifest: Any = None  # ExportManifest, once exported
+    outdir: Path | None = None
+
+    @property
+    def ok(self) -> bool:
+        return self.error is None
+
+    @property
+    def verification(self) -> Any:
+        """The final verification: the refinement's, or the one a VerificationError carried."""
+        if self.refinement is not None:
+            return self.refinement.verification
+        return getattr(self.error, "verification", None)
+
+    @property
+    def law(self) -> Any:
+        return self.refinement.law if self.refinement is not None else None
+
+    def record(self, name: str) -> StageRecord | None:
+        return next((r for r in self.records if r.name == name), None)
+
+
+def _error_diagnostics(exc: SloshplanError) -> dict[str, Any]:
+    details = {k: v for k, v in exc.details.items() if v is not None and k != "verification"}
+    return {"error": type(exc).__name__, "message": exc.one_line(), **details}
+
+
+def _artifact_diagnostics(artifact: Any) -> dict[str, Any]:
+    diag = dict(getattr(artifact, "diagnostics", {}) or {})
+    for key in ("t_end_s", "length_m", "status", "source", "kind"):
+        val = getattr(artifact, key, None)
+        if isinstance(val, (int, float, str)) and key not in diag:
+            diag[key] = val
+    return diag
+
+
+def _refine_diagnostics(res: Any) -> dict[str, Any]:
+    ver = res.verification
+    return {"t_end_s": res.law.t_end_s, "solve_time_s": res.solve_time_s, "rounds": res.rounds,
+            "law_status": res.law.status, "verification_passed": bool(ver.passed),
+            "eta_max_m": ver.eta_max_m, "eta_residual_max_m": ver.eta_residual_max_m,
+            **{k: v for k, v in (res.law.diagnostics or {}).items() if isinstance(v, (int, float, str, bool))}}
+
+
+def _container_constants(scene: Any) -> Any:
+    from sloshplan.stages.slosh import container_constants
+
+    spec = scene.container_spec()
+    return container_constants(spec.radius_m, spec.fill_height_m, density_kg_m3=spec.density_kg_m3,
+                               viscosity_pa_s=spec.viscosity_pa_s)
+
+
+def run(scene: Any, *, until: str | None = None, progress: Progress | None = None,
+        base_dir: Path | None = None) -> PipelineResult:
+    """Run the planning stages on a loaded scene, up to and including `until` (default: all).
+
+    `base_dir` (the scene file's folder) resolves a relative URDF path. Never raises a
+    SloshplanError from a stage: it is recorded with its stage and returned in `result.error`.
+    Programming errors (anything else) propagate.
+    """
+    if until is not None and until not in STAGES:
+        raise ValueError(f"until must be one of {STAGES}, got {until!r}")
+    records: list[StageRecord] = []
+    art: dict[str, Any] = {"start_time_ns": time.time_ns()}
+
+    def stage(name: str, fn: Callable[[], Any], describe: Callable[[Any], Mapping[str, Any]]) -> Any:
+        if progress:
+            progress(name, "start", None)
+        t0 = time.perf_counter()
+        try:
+            out = fn()
+        except SloshplanError as exc:
+            rec = StageRecord(name, time.perf_counter() - t0, "failed", _error_diagnostics(exc))
+            records.append(rec)
+            if progress:
+                progress(name, "done", rec)
+            raise
+        rec = StageRecord(name, time.perf_counter() - t0, "ok", describe(out))
+        records.append(rec)
+        if progress:
+            progress(name, "done", rec)
+        logger.info("stage %s: ok in %.3f s", name, rec.wall_s)
+        return out
+
+    def finish(**extra: Any) -> PipelineResult:
+        return PipelineResult(scene=scene, records=tuple(records), **{**art, **extra})
+
+    try:
+        from sloshplan.stages.path import build_path
+
+        art["path"] = stage("path", lambda: build_path(scene.motion_spec()), _artifact_diagnostics)
+        if until == "path":
+            return finish()
+
+        if scene.robot is not None:
+            def joints() -> Any:
+                from sloshplan.robot import load_robot
+                from sloshplan.stages.joints import follow_path
+
+                r = scene.robot
+                kwargs = r.load_kwargs(base_dir=base_dir)
+                robot = load_robot(kwargs.pop("model"), **kwargs)
+                art["robot"] = robot
+                return follow_path(art["path"], robot, q_seed_rad=r.q_seed_rad,
+                                   n_samples=scene.motion.path_samples)
+
+            art["robot_path"] = stage("joints", joints, _artifact_diagnostics)
+        else:
+            records.append(StageRecord("joints", 0.0, "skipped", {"reason": "free tray (no robot)"}))
+        if until == "joints":
+            return finish()
+
+        from sloshplan.stages.timing import time_optimal
+
+        art["timing"] = stage("timing", lambda: time_optimal(art["path"], art.get("robot_path"),
+                                                             scene.timing_limits()), _artifact_diagnostics)
+        if until == "timing":
+            return finish()
+
+        def refine_stage() -> Any:
+            from sloshplan.stages.refine import RefineOptions, refine
+
+            res = refine(art["path"], art.get("robot_path"), scene.tray_layout(), _container_constants(scene),
+                         scene.slosh_limits(), RefineOptions.from_scene(scene), guess=art["timing"])
+            if not res.verification.passed:
+                art["refinement"] = res
+                raise VerificationError("the refined plan failed the sloshing check; not exported",
+                                        verification=res.verification)
+            return res
+
+        art["refinement"] = stage("refine", refine_stage, _refine_diagnostics)
+        return finish()
+    except SloshplanError as exc:
+        return finish(error=exc, failed_stage=records[-1].name if records else None)
+
+
+def export_options(scene: Any) -> Any:
+    from sloshplan.stages.export import ExportOptions
+
+    return ExportOptions.from_scene_export(getattr(scene, "export", None))
+
+
+def make_plan(result: PipelineResult, *, extra: Mapping[str, Any] | None = None) -> Any:
+    """The export stage's input from a successful run."""
+    from sloshplan.stages.export import Plan
+
+    if not result.ok or result.refinement is None:
+        raise ValueError("make_plan needs a run that reached the refine stage without error")
+    scene, ref = result.scene, result.refinement
+    return Plan(scene_name=scene.name, path=result.path, law=ref.law, verification=ref.verification,
+                tray=scene.tray_layout(), options=export_options(scene), container=scene.container_spec(),
+                robot=result.robot, robot_path=result.robot_path,
+                stages=tuple(r.as_dict() for r in result.records), solve_time_s=ref.solve_time_s,
+                rounds=ref.rounds, history=tuple(ref.history), baselines=dict(ref.baselines or {}),
+                start_time_ns=result.start_time_ns,
+                extra={"timing": {"t_end_s": result.timing.t_end_s, "source": result.timing.source},
+                       **(extra or {})})
+
+
+def plan_and_export(scene_path: str | Path, outdir: str | Path | None = None, *,
+                    progress: Progress | None = None) -> PipelineResult:
+    """Load, plan, verify and export a scene; the CLI's `run`.
+
+    Raises SceneError (exit 2: nothing written) for bad input. For exit-3 cases (no plan meets
+    the limits) returns a result with `.error` set, having written only OUTDIR/report.json.
+    The default OUTDIR is out/<scene name>/.
+    """
+    from sloshplan.pipeline.report import failure_report, write_report_only
+    from sloshplan.pipeline.scene import load_scene
+    from sloshplan.stages.export import check_outdir, export_plan
+
+    scene = load_scene(scene_path)
+    out = Path(outdir) if outdir is not None else default_outdir(scene)
+    check_outdir(out)
+    meta = {"scene_file": str(scene_path), "outdir": str(out)}
+    result = run(scene, progress=progress, base_dir=Path(scene_path).resolve().parent)
+    if result.error is not None and result.error.exit_code == 2:
+        raise result.error  # bad input found by a stage (e.g. degenerate control points)
+    if result.ok:
+        if progress:
+            progress("export", "start", None)
+        t0 = time.perf_counter()
+        try:
+            manifest = export_plan(out, make_plan(result, extra=meta))
+        except SloshplanError as exc:
+            rec = StageRecord("export", time.perf_counter() - t0, "failed", _error_diagnostics(exc))
+            result = replace(result, records=result.records + (rec,), error=exc, failed_stage="export")
+            if progress:
+                progress("export", "done", rec)
+            if exc.exit_code == 2:
+                raise
+        else:
+            rec = StageRecord("export", time.perf_counter() - t0, "ok",
+                              {"files": len(manifest.files), "rows": dict(manifest.rows)})
+            if progress:
+                progress("export", "done", rec)
+            return replace(result, records=result.records + (rec,), manifest=manifest, outdir=out)
+    write_report_only(out, failure_report(result, extra=meta))
+    return replace(result, outdir=out)
+
+
+def default_outdir(scene: Any) -> Path:
+    from sloshplan.stages.export import safe_name
+
+    return Path("out") / safe_name(str(scene.name))

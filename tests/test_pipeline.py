@@ -1,0 +1,206 @@
+"""The runner (pipeline/run.py): stage order, records, error capture, exit-3 report, end to end.
+
+The first tests replace every stage by a fake returning fabricated artifacts, so they check the
+sequencing alone; the end-to-end tests at the bottom run the real stages.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import types
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from export_fixtures import make_law, make_path, make_robot_path, make_tray, make_verification
+from sloshplan.errors import InfeasibleError, SceneError, SolverError, UnreachableError
+from sloshplan.pipeline import run as run_mod
+from sloshplan.pipeline.run import STAGES, plan_and_export, run
+from sloshplan.stages.artifacts import ContainerSpec, SloshLimits
+
+REPO = Path(__file__).resolve().parents[1]
+SCENES = REPO / "data" / "scenes"
+
+
+def _fake_scene(robot: bool = False) -> SimpleNamespace:
+    robot_ns = SimpleNamespace(load_kwargs=lambda base_dir=None: {"model": "fake"}, q_seed_rad=None) if robot else None
+    return SimpleNamespace(
+        name="fake-scene", robot=robot_ns, motion=SimpleNamespace(path_samples=51),
+        motion_spec=lambda: "spec", timing_limits=lambda: "limits", tray_layout=make_tray,
+        container_spec=lambda: ContainerSpec(0.035, 0.04), slosh_limits=lambda: SloshLimits(0.015),
+        export=SimpleNamespace(rate_hz=100.0, controller_units="rad", hold_s=1.0, joint_offsets_rad=None,
+                               plots=False, mcap=True))
+
+
+class _Stages:
+    """Fake stage modules installed into sys.modules; `calls` records the order they ran in."""
+
+    def __init__(self, monkeypatch, *, fail: str | None = None, exc: Exception | None = None,
+                 passed: bool = True):
+        self.calls: list[str] = []
+        self.t_end = 1.5
+        path, rp = make_path(), make_robot_path()
+
+        def maybe_fail(name):
+            self.calls.append(name)
+            if name == fail:
+                raise exc
+
+        def build_path(spec):
+            maybe_fail("path")
+            assert spec == "spec"
+            return path
+
+        def load_robot(model, **kw):
+            assert model == "fake"
+            return SimpleNamespace(name="fake-robot")
+
+        def follow_path(p, robot, *, q_seed_rad, n_samples):
+            maybe_fail("joints")
+            assert p is path and n_samples == 51
+            return rp
+
+        def time_optimal(p, robot_path, limits):
+            maybe_fail("timing")
+            assert p is path and limits == "limits"
+            return make_law(1.0)
+
+        class RefineOptions:
+            @classmethod
+            def from_scene(cls, scene):
+                return cls()
+
+        def refine(p, robot_path, tray, constants, limits, options, *, guess):
+            maybe_fail("refine")
+            assert guess.t_end_s == 1.0 and constants.radius_m == 0.035
+            law = make_law(self.t_end)
+            return SimpleNamespace(law=law, verification=make_verification(self.t_end, tray, passed=passed),
+                                   rounds=2, solve_time_s=0.25, build_time_s=0.1,
+                                   history=({"round": 1}, {"round": 2}), baselines={})
+
+        mods = {"sloshplan.stages.path": {"build_path": build_path},
+                "sloshplan.robot": {"load_robot": load_robot},
+                "sloshplan.stages.joints": {"follow_path": follow_path},
+                "sloshplan.stages.timing": {"time_optimal": time_optimal},
+                "sloshplan.stages.refine": {"RefineOptions": RefineOptions, "refine": refine}}
+        for name, attrs in mods.items():
+            mod = types.ModuleType(name)
+            mod.__dict__.update(attrs)
+            monkeypatch.setitem(sys.modules, name, mod)
+
+
+@pytest.mark.parametrize("robot", [False, True])
+def test_stages_run_in_order_with_records(monkeypatch, robot):
+    fake = _Stages(monkeypatch)
+    events = []
+    res = run(_fake_scene(robot), progress=lambda name, ev, rec: events.append((name, ev)))
+    assert res.ok and res.error is None
+    assert [r.name for r in res.records] == list(STAGES)
+    assert fake.calls == (["path", "joints", "timing", "refine"] if robot else ["path", "timing", "refine"])
+    assert res.record("joints").status == ("ok" if robot else "skipped")
+    assert all(r.wall_s >= 0 for r in res.records)
+    assert res.record("refine").diagnostics["rounds"] == 2
+    ran = [n for n in STAGES if n != "joints" or robot]
+    assert events == [(n, ev) for n in ran for ev in ("start", "done")]
+    assert res.law.t_end_s == fake.t_end and res.timing.t_end_s == 1.0
+
+
+def test_until_stops_after_the_named_stage(monkeypatch):
+    fake = _Stages(monkeypatch)
+    res = run(_fake_scene(), until="timing")
+    assert fake.calls == ["path", "timing"] and res.refinement is None and res.timing is not None
+    with pytest.raises(ValueError):
+        run(_fake_scene(), until="nowhere")
+
+
+@pytest.mark.parametrize("stage, exc", [
+    ("joints", UnreachableError("tray pose out of reach at s = 0.42", s=0.42, joint="joint_2", sigma_min=1e-4)),
+    ("timing", InfeasibleError("joint velocity limit", constraint="qd_max")),
+    ("refine", SolverError("sloshing OCP failed", solver="ipopt", status="Infeasible_Problem_Detected")),
+])
+def test_stage_error_is_recorded_and_stops(monkeypatch, stage, exc):
+    fake = _Stages(monkeypatch, fail=stage, exc=exc)
+    res = run(_fake_scene(robot=True))
+    assert res.error is exc and res.failed_stage == stage
+    assert fake.calls[-1] == stage
+    rec = res.records[-1]
+    assert rec.name == stage and rec.status == "failed"
+    assert rec.diagnostics["error"] == type(exc).__name__
+
+
+def test_failed_verification_is_an_error(monkeypatch):
+    _Stages(monkeypatch, passed=False)
+    res = run(_fake_scene())
+    assert res.failed_stage == "refine" and type(res.error).__name__ == "VerificationError"
+    assert res.verification is not None and not res.verification.passed
+
+
+def _patch_loader(monkeypatch, scene):
+    mod = types.ModuleType("sloshplan.pipeline.scene")
+    mod.load_scene = lambda path: scene
+    monkeypatch.setitem(sys.modules, "sloshplan.pipeline.scene", mod)
+
+
+def test_plan_and_export_writes_the_plan(monkeypatch, tmp_path):
+    _Stages(monkeypatch)
+    _patch_loader(monkeypatch, _fake_scene(robot=True))
+    res = plan_and_export("fake.yaml", tmp_path / "out")
+    assert res.ok and res.records[-1].name == "export" and res.records[-1].status == "ok"
+    out = tmp_path / "out"
+    assert (out / "controller" / "fake-scene_joints.txt").is_file() and (out / "joints.csv").is_file()
+    rep = json.loads((out / "report.json").read_text())
+    assert rep["status"] == "planned" and rep["t_end_s"] == 1.5 and rep["solve_time_s"] == 0.25
+    assert list(rep["stages"]) == list(STAGES)
+    assert rep["scene_file"] == "fake.yaml" and rep["timing"]["t_end_s"] == 1.0
+
+
+@pytest.mark.parametrize("stage, exc, status", [
+    ("refine", SolverError("sloshing OCP failed", solver="ipopt", status="Infeasible_Problem_Detected"),
+     "Infeasible_Problem_Detected"),
+    ("joints", UnreachableError("tray pose out of reach at s = 0.42", s=0.42, joint="joint_2"), None),
+])
+def test_exit3_writes_report_only(monkeypatch, tmp_path, stage, exc, status):
+    _Stages(monkeypatch, fail=stage, exc=exc)
+    _patch_loader(monkeypatch, _fake_scene(robot=True))
+    out = tmp_path / "out"
+    res = plan_and_export("fake.yaml", out)
+    assert res.error is exc
+    assert sorted(p.name for p in out.iterdir()) == ["report.json"]  # no controller, no joints.csv
+    rep = json.loads((out / "report.json").read_text())
+    assert rep["status"] == "failed" and rep["exit_code"] == 3 and rep["failed_stage"] == stage
+    assert rep["why"] == exc.one_line() and rep["solver_status"] == status
+    assert rep["stages"][stage]["status"] == "failed"
+
+
+def test_failed_verification_report_has_the_numbers(monkeypatch, tmp_path):
+    _Stages(monkeypatch, passed=False)
+    _patch_loader(monkeypatch, _fake_scene(robot=True))
+    out = tmp_path / "out"
+    res = plan_and_export("fake.yaml", out)
+    assert res.error.exit_code == 3
+    rep = json.loads((out / "report.json").read_text())
+    assert rep["verify"]["passed"] is False
+    assert len(rep["verify"]["containers"]) == 3
+    assert rep["verify"]["eta_max_m"] > rep["verify"]["eta_limit_m"]
+    assert not (out / "controller").exists()
+
+
+def test_exit3_replaces_a_previous_plan(monkeypatch, tmp_path):
+    _Stages(monkeypatch)
+    _patch_loader(monkeypatch, _fake_scene(robot=True))
+    out = tmp_path / "out"
+    assert plan_and_export("fake.yaml", out).ok
+    _Stages(monkeypatch, fail="refine", exc=SolverError("x", solver="ipopt", status="Maximum_Iterations_Exceeded"))
+    plan_and_export("fake.yaml", out)
+    assert sorted(p.name for p in out.iterdir()) == ["report.json"]  # the old controller file is gone
+
+
+def test_bad_input_from_a_stage_writes_nothing(monkeypatch, tmp_path):
+    _Stages(monkeypatch, fail="path", exc=SceneError("degenerate path", key="motion.control_points_m"))
+    _patch_loader(monkeypatch, _fake_scene())
+    with pytest.raises(SceneError):
+        plan_and_export("fake.yaml", tmp_path / "out")
+    assert list(tmp_path.iterdir()) == []
