@@ -1,0 +1,308 @@
+"""Serial-arm kinematics with pinocchio: tray pose, Jacobian, limits, upright-tray IK.
+
+Frames: world = robot base shifted by ``base_xyz_m`` (no base rotation). Tray frame O' =
+flange * tool, tool = Trans(tool_xyz_m) * Rz Ry Rx(tool_rpy_rad) (URDF rpy convention).
+Jacobians are "local world aligned": rows [v of the O' origin; omega], both in world axes.
+The tray is always upright: its orientation is Rz(yaw).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import xml.etree.ElementTree as ET
+from dataclasses import dataclass
+from importlib import resources
+from pathlib import Path
+from typing import Any, Mapping, Sequence
+
+import numpy as np
+
+from sloshplan.errors import InputFileError, SceneError, UnreachableError
+from sloshplan.robot.dh import COMAU_SMARTSIX, DHChain, rpy_to_rotation
+
+logger = logging.getLogger(__name__)
+
+#: Robots shipped in sloshplan.data/robots: name -> (URDF file, flange link, DH chain).
+SHIPPED = {"comau-smartsix": ("comau_smartsix.urdf", "flange", COMAU_SMARTSIX)}
+#: IK converged when the 6-D pose error norm (m and rad mixed) is below this.
+IK_TOL = 1e-12
+#: Largest joint step of one Newton iteration (rad).
+IK_MAX_STEP_RAD = 0.5
+IK_MAX_ITER = 200
+#: Joint positions may exceed their limits by this much before counting as outside (rad).
+LIMIT_TOL_RAD = 1e-9
+
+
+def rot_z(yaw: float) -> np.ndarray:
+    c, s = math.cos(yaw), math.sin(yaw)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def _log3(R: np.ndarray) -> np.ndarray:
+    """Rotation vector of R (rad), robust near 0 and pi."""
+    import pinocchio as pin
+
+    return np.asarray(pin.log3(np.asarray(R, dtype=float)))
+
+
+@dataclass(frozen=True)
+class IKResult:
+    q_rad: np.ndarray
+    converged: bool
+    error_norm: float
+    iterations: int
+
+
+class Robot:
+    """A serial arm (pinocchio model) carrying the tray at the flange via a tool transform."""
+
+    def __init__(self, model: Any, tip_frame: str, *, name: str, urdf_path: str,
+                 base_xyz_m: Sequence[float] = (0.0, 0.0, 0.0), tool_xyz_m: Sequence[float] = (0.0, 0.0, 0.0),
+                 tool_rpy_rad: Sequence[float] = (0.0, 0.0, 0.0), dh: DHChain | None = None,
+                 q_min_rad: np.ndarray, q_max_rad: np.ndarray, qd_max_rad_s: np.ndarray,
+                 qdd_max_rad_s2: np.ndarray | None = None):
+        import pinocchio as pin
+
+        self._pin = pin
+        self.name = name
+        self.urdf_path = urdf_path
+        self.dh = dh
+        self.base_xyz_m = np.array(base_xyz_m, dtype=float)
+        self.tool_xyz_m = np.array(tool_xyz_m, dtype=float)
+        self.tool_rpy_rad = np.array(tool_rpy_rad, dtype=float)
+        self.tool_rotation = rpy_to_rotation(tuple(self.tool_rpy_rad))
+        self.model = model
+        self.flange_frame_id = model.getFrameId(tip_frame)
+        flange = model.frames[self.flange_frame_id]
+        tool = pin.SE3(self.tool_rotation, self.tool_xyz_m)
+        tray = pin.Frame("sloshplan_tray", flange.parentJoint, self.flange_frame_id,
+                         flange.placement * tool, pin.FrameType.OP_FRAME)
+        self.tray_frame_id = model.addFrame(tray)
+        self.data = model.createData()
+        self.joint_names = tuple(model.names[1:])
+        for arr in (q_min_rad, q_max_rad, qd_max_rad_s):
+            arr.setflags(write=False)
+        self.q_min_rad, self.q_max_rad, self.qd_max_rad_s = q_min_rad, q_max_rad, qd_max_rad_s
+        if qdd_max_rad_s2 is not None:
+            qdd_max_rad_s2.setflags(write=False)
+        self.qdd_max_rad_s2 = qdd_max_rad_s2
+
+    # --- basic properties ------------------------------------------------------------------
+
+    @property
+    def n_joints(self) -> int:
+        return int(self.model.nq)
+
+    @property
+    def q_mid_rad(self) -> np.ndarray:
+        """Middle of the joint ranges (0 for unlimited joints)."""
+        lo, hi = self.q_min_rad, self.q_max_rad
+        mid = np.where(np.isfinite(lo) & np.isfinite(hi), 0.5 * (lo + hi), 0.0)
+        return mid
+
+    def _q(self, q_rad) -> np.ndarray:
+        q = np.asarray(q_rad, dtype=float)
+        if q.shape != (self.n_joints,):
+            raise ValueError(f"q_rad: expected {self.n_joints} values, got shape {q.shape}")
+        return q
+
+    # --- kinematics ------------------------------------------------------------------------
+
+    def _fk(self, q: np.ndarray) -> None:
+        self._pin.framesForwardKinematics(self.model, self.data, q)
+
+    def flange_pose(self, q_rad) -> tuple[np.ndarray, np.ndarray]:
+        """Flange (URDF tip link) position (m) and rotation in the world frame."""
+        self._fk(self._q(q_rad))
+        M = self.data.oMf[self.flange_frame_id]
+        return np.array(M.translation) + self.base_xyz_m, np.array(M.rotation)
+
+    def tray_pose(self, q_rad) -> tuple[np.ndarray, np.ndarray]:
+        """Tray frame O' position (m, shape (3,)) and rotation (3, 3) in the world frame."""
+        self._fk(self._q(q_rad))
+        M = self.data.oMf[self.tray_frame_id]
+        return np.array(M.translation) + self.base_xyz_m, np.array(M.rotation)
+
+    def tray_jacobian(self, q_rad) -> np.ndarray:
+        """(6, n) Jacobian of O': rows [linear velocity of O'; angular velocity], world axes."""
+        q = self._q(q_rad)
+        return np.array(self._pin.computeFrameJacobian(self.model, self.data, q, self.tray_frame_id,
+                                                       self._pin.ReferenceFrame.LOCAL_WORLD_ALIGNED))
+
+    def tray_bias_acceleration(self, q_rad, qd_rad_s) -> np.ndarray:
+        """dJ/dt qd: classical acceleration [a of O'; alpha] (world axes) at qdd = 0."""
+        pin = self._pin
+        q = self._q(q_rad)
+        v = np.asarray(qd_rad_s, dtype=float)
+        pin.forwardKinematics(self.model, self.data, q, v, np.zeros(self.model.nv))
+        pin.updateFramePlacements(self.model, self.data)
+        acc = pin.getFrameClassicalAcceleration(self.model, self.data, self.tray_frame_id,
+                                                pin.ReferenceFrame.LOCAL_WORLD_ALIGNED)
+        return np.concatenate([np.array(acc.linear), np.array(acc.angular)])
+
+    def sigma_min(self, q_rad) -> float:
+        """Smallest singular value of the tray Jacobian (mixed m / rad units)."""
+        return float(np.linalg.svd(self.tray_jacobian(q_rad), compute_uv=False)[-1])
+
+    def pose_error(self, q_rad, position_m, rotation) -> np.ndarray:
+        """6-D error [target - p(q); log3(R_target R(q)^T)] in world axes."""
+        p, R = self.tray_pose(q_rad)
+        return np.concatenate([np.asarray(position_m, float) - p, _log3(np.asarray(rotation) @ R.T)])
+
+    # --- inverse kinematics ----------------------------------------------------------------
+
+    def ik_solve(self, position_m, yaw_rad: float, q_seed_rad, *, tol: float = IK_TOL,
+                 max_iter: int = IK_MAX_ITER) -> IKResult:
+        """Damped Newton on the 6-D pose error, tray upright (R = Rz(yaw)). Never raises."""
+        pin = self._pin
+        q = self._q(q_seed_rad).copy()
+        target_p = np.asarray(position_m, dtype=float) - self.base_xyz_m
+        target_R = rot_z(float(yaw_rad))
+        lwa = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
+        err_norm = math.inf
+        for it in range(max_iter + 1):
+            pin.framesForwardKinematics(self.model, self.data, q)
+            M = self.data.oMf[self.tray_frame_id]
+            e = np.concatenate([target_p - M.translation, _log3(target_R @ M.rotation.T)])
+            err_norm = float(np.linalg.norm(e))
+            if err_norm < tol:
+                return IKResult(q, True, err_norm, it)
+            if it == max_iter:
+                break
+            J = pin.computeFrameJacobian(self.model, self.data, q, self.tray_frame_id, lwa)
+            mu = min(1e-2, err_norm**2) * 1e-2
+            dq = J.T @ np.linalg.solve(J @ J.T + mu * np.eye(6), e)
+            step = float(np.max(np.abs(dq)))
+            if step > IK_MAX_STEP_RAD:
+                dq *= IK_MAX_STEP_RAD / step
+            q = q + dq
+        return IKResult(q, False, err_norm, max_iter)
+
+    def ik(self, position_m, yaw_rad: float, q_seed_rad, *, tol: float = IK_TOL,
+           max_iter: int = IK_MAX_ITER) -> np.ndarray:
+        """Joint angles (rad) placing O' at `position_m` with orientation Rz(yaw).
+
+        Raises UnreachableError if Newton does not converge or the answer is outside the limits.
+        """
+        res = self.ik_solve(position_m, yaw_rad, q_seed_rad, tol=tol, max_iter=max_iter)
+        if not res.converged:
+            raise UnreachableError(f"IK did not converge for position {np.round(position_m, 6).tolist()} m, "
+                                   f"yaw {yaw_rad:.6g} rad (pose error {res.error_norm:.3g})",
+                                   sigma_min=self.sigma_min(res.q_rad))
+        bad = self.limit_violation(res.q_rad)
+        if bad is not None:
+            j, value = bad
+            raise UnreachableError(f"IK solution outside the limits of {self.joint_names[j]}: "
+                                   f"{value:.6g} rad not in [{self.q_min_rad[j]:.6g}, {self.q_max_rad[j]:.6g}]",
+                                   joint=self.joint_names[j])
+        return res.q_rad
+
+    def limit_violation(self, q_rad, tol: float = LIMIT_TOL_RAD) -> tuple[int, float] | None:
+        """(joint index, value) of the worst joint outside its position range, or None."""
+        q = self._q(q_rad)
+        over = np.maximum(self.q_min_rad - q, q - self.q_max_rad)
+        j = int(np.argmax(over))
+        return (j, float(q[j])) if over[j] > tol else None
+
+
+# ---------------------------------------------------------------------------------------------
+# Loading
+# ---------------------------------------------------------------------------------------------
+
+
+def _urdf_tip_link(path: Path) -> str:
+    """The single leaf link of a serial URDF (InputFileError if branched or empty)."""
+    try:
+        root = ET.parse(path).getroot()
+    except ET.ParseError as exc:
+        raise InputFileError(f"{path}: not valid XML ({exc})", file=str(path)) from None
+    if root.tag != "robot":
+        raise InputFileError(f"{path}: not a URDF (root element <{root.tag}>, expected <robot>)", file=str(path))
+    links = [ln.get("name") for ln in root.findall("link")]
+    parents = {j.find("parent").get("link") for j in root.findall("joint") if j.find("parent") is not None}
+    leaves = [ln for ln in links if ln not in parents]
+    if len(leaves) != 1:
+        raise InputFileError(f"{path}: not a serial chain ({len(leaves)} leaf links: {leaves[:5]})",
+                             file=str(path))
+    return leaves[0]
+
+
+def _apply_limit_overrides(names: tuple[str, ...], q_min, q_max, qd_max, qdd_max,
+                           overrides: Mapping[str, Mapping[str, Any]]) -> None:
+    for name, lim in overrides.items():
+        if name not in names:
+            key = f"robot.joint_limits.{name}"
+            raise SceneError(f"{key}: no such joint (joints: {', '.join(names)})", key=key)
+        j = names.index(name)
+        if "has_position_limits" in lim:
+            if lim["has_position_limits"]:
+                q_min[j], q_max[j] = float(lim["min_position"]), float(lim["max_position"])
+            else:
+                q_min[j], q_max[j] = -np.inf, np.inf
+        if "has_velocity_limits" in lim:
+            qd_max[j] = float(lim["max_velocity"]) if lim["has_velocity_limits"] else np.inf
+        elif "max_velocity" in lim:
+            qd_max[j] = float(lim["max_velocity"])
+        if "has_acceleration_limits" in lim:
+            qdd_max[j] = float(lim["max_acceleration"]) if lim["has_acceleration_limits"] else np.inf
+        elif "max_acceleration" in lim:
+            qdd_max[j] = float(lim["max_acceleration"])
+
+
+def load_robot(model: str, *, base_xyz_m: Sequence[float] = (0.0, 0.0, 0.0),
+               tool_xyz_m: Sequence[float] = (0.0, 0.0, 0.0), tool_rpy_rad: Sequence[float] = (0.0, 0.0, 0.0),
+               joint_limits: Mapping[str, Mapping[str, Any]] | None = None,
+               velocity_scale: float = 1.0) -> Robot:
+    """Load a shipped robot ('comau-smartsix') or any serial URDF by path.
+
+    ``joint_limits`` (MoveIt joint_limits.yaml style, rad, rad/s, rad/s^2) override the URDF;
+    ``velocity_scale`` in (0, 1] scales every velocity limit. Missing / invalid file ->
+    InputFileError.
+    """
+    import pinocchio as pin
+
+    if not 0 < velocity_scale <= 1:
+        raise SceneError(f"robot.velocity_scale: must be in (0, 1] (got {velocity_scale})", key="robot.velocity_scale")
+    dh = None
+    if model in SHIPPED:
+        filename, tip, dh = SHIPPED[model]
+        ref = resources.files("sloshplan.data").joinpath("robots", filename)
+        with resources.as_file(ref) as p:
+            path = Path(p)
+        if not path.is_file():
+            raise InputFileError(f"{model}: shipped URDF {filename} is missing from the installation", file=filename)
+        name = model
+    else:
+        path = Path(model)
+        if not path.is_file():
+            shipped = ", ".join(SHIPPED)
+            raise InputFileError(f"{model}: no such URDF file (shipped robots: {shipped})", file=model)
+        tip = None
+        name = path.stem
+    leaf = _urdf_tip_link(path)
+    tip = tip or leaf
+    try:
+        pmodel = pin.buildModelFromUrdf(str(path))
+    except Exception as exc:  # pinocchio raises ValueError/RuntimeError with long text
+        raise InputFileError(f"{path}: cannot build a kinematic model ({' '.join(str(exc).split())[:200]})",
+                             file=str(path)) from None
+    if pmodel.nq != pmodel.nv or pmodel.nq != pmodel.njoints - 1 or pmodel.nq == 0:
+        raise InputFileError(f"{path}: only serial chains of revolute/prismatic joints are supported "
+                             f"(nq={pmodel.nq}, nv={pmodel.nv}, joints={pmodel.njoints - 1})", file=str(path))
+    if not pmodel.existFrame(tip):
+        raise InputFileError(f"{path}: tip link {tip!r} not found", file=str(path))
+    names = tuple(pmodel.names[1:])
+    q_min = np.array(pmodel.lowerPositionLimit, dtype=float)
+    q_max = np.array(pmodel.upperPositionLimit, dtype=float)
+    qd_max = np.array(pmodel.velocityLimit, dtype=float)
+    qd_max = np.where(qd_max > 0, qd_max, np.inf)  # URDF velocity 0 / missing = unknown
+    qdd_max = np.full(len(names), np.inf)
+    if joint_limits:
+        _apply_limit_overrides(names, q_min, q_max, qd_max, qdd_max, joint_limits)
+    qd_max = qd_max * float(velocity_scale)
+    robot = Robot(pmodel, tip, name=name, urdf_path=str(path), base_xyz_m=base_xyz_m, tool_xyz_m=tool_xyz_m,
+                  tool_rpy_rad=tool_rpy_rad, dh=dh, q_min_rad=q_min, q_max_rad=q_max, qd_max_rad_s=qd_max,
+                  qdd_max_rad_s2=qdd_max if np.any(np.isfinite(qdd_max)) else None)
+    logger.debug("loaded robot %s (%d joints) from %s", name, robot.n_joints, path)
+    return robot
