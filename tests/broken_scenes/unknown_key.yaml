@@ -1,0 +1,13 @@
+# container.colour is not a scene key: exit 2 naming it
+name: broken-unknown-key
+tray:
+  row: {count: 2, pitch_m: 0.09}
+container:
+  radius_m: 0.035
+  fill_height_m: 0.04
+  colour: blue
+motion:
+  kind: path
+  control_points_m: [[0.5, -0.2, 1.3], [0.6, 0.0, 1.4], [0.5, 0.2, 1.3]]
+slosh:
+  eta_limit_m: 0.015
