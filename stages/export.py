@@ -34,8 +34,8 @@ logger = logging.getLogger(__name__)
 LIMIT_TOL_REL = 1.0e-6
 """Relative slack on joint limits in the post-resampling re-check (round-off only)."""
 
-IK_TOL_RAD = 1.0e-6
-"""Joint samples in joints.csv / the controller file solve the IK to this accuracy (rad)."""
+IK_BRANCH_TOL_RAD = 1.0e-3
+"""IK on the export grid may move a joint this far from the planned q(s) (rad); more = a branch jump."""
 
 TIME_EPS_S = 1.0e-9
 """Two sample times closer than this are the same sample (s)."""
@@ -321,39 +321,80 @@ class JointSamples:
     q_rad: np.ndarray
     qd_rad_s: np.ndarray
     qdd_rad_s2: np.ndarray
-    ik_residual_rad: float
+    ik_correction_rad: float
 
 
-def _refine_ik(robot: Any, path: GeometricPath, s: np.ndarray, q0: np.ndarray) -> tuple[np.ndarray, float]:
-    """IK at each sample warm-started from q0 (the RobotPath interpolation), if the robot offers it.
+def _has_kinematics(robot: Any) -> bool:
+    return all(hasattr(robot, m) for m in ("ik_solve", "tray_jacobian", "tray_bias_acceleration"))
 
-    Returns the joint samples and the largest correction applied (rad).
+
+def _solve_jacobian(jac: np.ndarray, rhs: np.ndarray) -> np.ndarray:
+    """Solve J x = rhs per sample (square J: exact; otherwise least squares / minimum norm)."""
+    if jac.shape[1] == jac.shape[2]:
+        return np.linalg.solve(jac, rhs[..., None])[..., 0]
+    return np.einsum("kij,kj->ki", np.linalg.pinv(jac), rhs)
+
+
+def _robot_kinematics(robot: Any, plan: Plan, s: np.ndarray, sd: np.ndarray, sdd: np.ndarray,
+                      q_guess: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """q by IK at each sample (seeded by the RobotPath), qd and qdd from the tray Jacobian.
+
+    qd solves J qd = [r'(s) sd; theta' sd e_z] and qdd solves J qdd = [a; alpha] - dJ/dt qd, so
+    the exported derivatives are those of the exported positions, not of an interpolation.
     """
-    solver = getattr(robot, "ik_tray", None) or getattr(robot, "inverse_kinematics", None)
-    if solver is None:
-        return q0, float("nan")
+    path = plan.path
     r = path.position_m(s)
     th = path.theta_rad(s)
-    q = np.empty_like(q0)
+    d1, d2 = path.derivative(s, 1), path.derivative(s, 2)
+    k_th = path.dtheta_ds_rad
+    twist = np.zeros((s.size, 6))
+    twist[:, :3] = d1 * sd[:, None]
+    twist[:, 5] = k_th * sd
+    accel = np.zeros((s.size, 6))
+    accel[:, :3] = d2 * (sd**2)[:, None] + d1 * sdd[:, None]
+    accel[:, 5] = k_th * sdd
+    q = np.empty_like(q_guess)
     for k in range(s.size):
-        q[k] = solver(r[k], float(th[k]), q0[k])
-    return q, float(np.max(np.abs(q - q0))) if q.size else 0.0
+        res = robot.ik_solve(r[k], float(th[k]), q_guess[k])
+        if not res.converged:
+            raise VerificationError(f"IK on the export grid did not converge at t-sample {k} (s = {s[k]:.6f}, "
+                                    f"pose error {res.error_norm:.3g})", check="ik", s=float(s[k]))
+        q[k] = res.q_rad
+    jac = np.stack([robot.tray_jacobian(qk) for qk in q])
+    qd = _solve_jacobian(jac, twist)
+    bias = np.stack([robot.tray_bias_acceleration(q[k], qd[k]) for k in range(s.size)])
+    qdd = _solve_jacobian(jac, accel - bias)
+    jump = np.max(np.abs(q - q_guess), axis=1) if q.size else np.zeros(0)
+    if jump.size and jump.max() > IK_BRANCH_TOL_RAD:
+        k = int(np.argmax(jump))
+        raise VerificationError(f"IK on the export grid left the planned joint path by {jump[k]:.3g} rad at "
+                                f"s = {s[k]:.6f} (branch change?)", check="ik", s=float(s[k]))
+    return q, qd, qdd
 
 
 def joint_samples(plan: Plan, t_s: np.ndarray) -> JointSamples:
-    """q, qd = q'(s) sd, qdd = q''(s) sd^2 + q'(s) sdd on the grid (robot plans only)."""
+    """q, qd, qdd on the grid (robot plans only).
+
+    With a kinematic robot model: IK at every sample warm-started from the RobotPath's q(s), and
+    qd, qdd from the tray Jacobian. Otherwise (a bare RobotPath): q(s) interpolated,
+    qd = q'(s) sd, qdd = q''(s) sd^2 + q'(s) sdd.
+    """
     rp = plan.robot_path
     assert rp is not None
     s = np.clip(plan.law.evaluate(t_s, 0), 0.0, 1.0)
     sd = plan.law.evaluate(t_s, 1)
     sdd = plan.law.evaluate(t_s, 2)
     q_guess = np.asarray(rp.q_at(s))
-    q, residual = _refine_ik(plan.robot, plan.path, s, q_guess)
-    dq = np.asarray(rp.dq_ds_at(s))
-    d2q = np.asarray(rp.d2q_ds2_at(s))
-    qd = dq * sd[:, None]
-    qdd = d2q * (sd**2)[:, None] + dq * sdd[:, None]
-    return JointSamples(t_s=t_s, s=s, q_rad=q, qd_rad_s=qd, qdd_rad_s2=qdd, ik_residual_rad=residual)
+    if _has_kinematics(plan.robot):
+        q, qd, qdd = _robot_kinematics(plan.robot, plan, s, sd, sdd, q_guess)
+        correction = float(np.max(np.abs(q - q_guess))) if q.size else 0.0
+    else:
+        dq = np.asarray(rp.dq_ds_at(s))
+        d2q = np.asarray(rp.d2q_ds2_at(s))
+        q, qd = q_guess, dq * sd[:, None]
+        qdd = d2q * (sd**2)[:, None] + dq * sdd[:, None]
+        correction = float("nan")
+    return JointSamples(t_s=t_s, s=s, q_rad=q, qd_rad_s=qd, qdd_rad_s2=qdd, ik_correction_rad=correction)
 
 
 def check_joint_limits(js: JointSamples, rp: RobotPath, rate_hz: float) -> dict[str, Any]:
@@ -390,7 +431,7 @@ def check_joint_limits(js: JointSamples, rp: RobotPath, rate_hz: float) -> dict[
     peaks = {"joint_names": list(names), "qd_ratio_max": qd_ratio.tolist(),
              "step_ratio_max": step_ratio.tolist(),
              "qdd_ratio_max": None if qdd_ratio is None else qdd_ratio.tolist(),
-             "ik_correction_max_rad": js.ik_residual_rad}
+             "ik_correction_max_rad": js.ik_correction_rad}
     if problems:
         raise VerificationError("resampled joint trajectory breaks a limit: " + "; ".join(problems[:3]),
                                 check="joint_limits", peaks=peaks)

@@ -238,3 +238,61 @@ def test_refuses_to_replace_a_foreign_folder(tmp_path):
     with pytest.raises(SceneError, match="not a sloshplan output"):
         export_plan(tmp_path / "o", make_plan(options=NO_FILES))
     assert (tmp_path / "o" / "notes.txt").read_text() == "mine"
+
+
+# --- with the real robot model: IK on the export grid, derivatives from the Jacobian -----------
+
+FK_TOL_M = 1e-9
+"""FK of the exported joints reproduces the tray pose (CSV keeps 12 significant digits)."""
+TWIST_TOL = 1e-9
+"""J(q) qd equals the tray's twist [r' sd; theta' sd e_z] (m/s, rad/s)."""
+
+
+def _comau_plan(options):
+    from sloshplan.robot import load_robot
+    from sloshplan.stages.artifacts import GeometricPath, RobotPath
+
+    robot = load_robot("comau-smartsix", tool_xyz_m=(0.0, 0.0, 0.108))
+    ctrl = np.array([[0.1508, -0.6, 1.2176], [0.309971, -0.571156, 1.309497], [0.455164, -0.486296, 1.393324],
+                     [0.570504, -0.353739, 1.459916], [0.64468, -0.186487, 1.502742]])
+    path = GeometricPath(np.r_[np.zeros(5), np.ones(5)], ctrl, 4, 0.0, 0.5)
+    s = np.linspace(0.0, 1.0, 41)
+    q = np.array([1.319143, -0.329823, -2.086285, 0.0, -1.756462, 1.822449])
+    qs, dqs = [], []
+    for si in s:
+        q = robot.ik(path.position_m(si), float(path.theta_rad(si)), q)
+        tw = np.r_[path.derivative(si, 1), 0.0, 0.0, path.dtheta_ds_rad]
+        qs.append(q)
+        dqs.append(np.linalg.solve(robot.tray_jacobian(q), tw))
+    rp = RobotPath(s=s, q_rad=np.array(qs), dq_ds_rad=np.array(dqs), d2q_ds2_rad=np.zeros((s.size, 6)),
+                   joint_names=robot.joint_names, q_min_rad=robot.q_min_rad, q_max_rad=robot.q_max_rad,
+                   qd_max_rad_s=robot.qd_max_rad_s)
+    base = make_plan(options=options, t_end_s=2.0)
+    from dataclasses import replace
+
+    return replace(base, path=path, robot=robot, robot_path=rp,
+                   verification=base.verification), robot
+
+
+def test_robot_joints_reproduce_the_tray_pose(tmp_path):
+    plan, robot = _comau_plan(NO_FILES)
+    m = export_plan(tmp_path / "o", plan)
+    _, tray = _csv(tmp_path / "o" / "tray.csv")
+    jheader, joints = _csv(tmp_path / "o" / "joints.csv")
+    assert jheader[1:] == list(robot.joint_names)
+    for k in range(0, joints.shape[0], 25):
+        p, R = robot.tray_pose(joints[k, 1:])
+        assert np.allclose(p, tray[k, 1:4], atol=FK_TOL_M, rtol=0)
+        yaw = tray[k, 4]
+        assert np.allclose(R, [[np.cos(yaw), -np.sin(yaw), 0], [np.sin(yaw), np.cos(yaw), 0], [0, 0, 1]],
+                           atol=FK_TOL_M)
+    # The IK correction of the Hermite-interpolated seed is small (no branch change).
+    assert m.joint_peaks["ik_correction_max_rad"] < 1e-3
+    doc = yaml.safe_load((tmp_path / "o" / "controller" / "joint_trajectory.yaml").read_text())
+    for k in range(0, len(doc["points"]), 50):
+        pt = doc["points"][k]
+        t = pt["time_from_start"]["sec"] + pt["time_from_start"]["nanosec"] * 1e-9
+        s, sd = float(plan.law.evaluate(t, 0)), float(plan.law.evaluate(t, 1))
+        twist = np.r_[plan.path.derivative(s, 1) * sd, 0.0, 0.0, plan.path.dtheta_ds_rad * sd]
+        assert np.allclose(robot.tray_jacobian(np.array(pt["positions"])) @ np.array(pt["velocities"]), twist,
+                           atol=TWIST_TOL)
