@@ -17,6 +17,8 @@ from __future__ import annotations
 
 import logging
 import math
+import os
+import shutil
 import time
 from dataclasses import dataclass, field
 from functools import lru_cache
@@ -49,6 +51,12 @@ RK4_CHUNK_STEPS = 2000
 """Steps per mapaccum call (building one mapaccum over all steps costs more than the loop)."""
 
 RK4_ORDER = 4
+
+JIT_ENV = "SLOSHPLAN_CASADI_JIT"
+JIT_MIN_CONTAINER_STEPS = 50_000
+"""auto: compile the RK4 step when containers x steps reaches this (the compile costs about 1 s)."""
+JIT_COMPILER = "gcc"
+JIT_FLAGS = ["-O2"]
 
 
 @dataclass(frozen=True)
@@ -137,9 +145,28 @@ def rhs_function(model_name: str, constants: SloshConstants, n: int):
     return ca.Function(f"slosh_{model.name}_{n}", [x, u], [ca.vertcat(*out)], ["x", "u"], ["xdot"])
 
 
+@lru_cache(maxsize=1)
+def _compiler_available() -> bool:
+    return shutil.which(JIT_COMPILER) is not None
+
+
+def jit_wanted(n: int, steps: int) -> bool:
+    """Compile the RK4 step to machine code? Env SLOSHPLAN_CASADI_JIT = auto (default) | 0 | 1."""
+    mode = os.environ.get(JIT_ENV, "auto").strip().lower()
+    if mode in ("0", "off", "false", "no"):
+        return False
+    if mode in ("1", "on", "true", "yes"):
+        return _compiler_available()
+    return n * steps >= JIT_MIN_CONTAINER_STEPS and _compiler_available()
+
+
 @lru_cache(maxsize=64)
-def rk4_step_function(model_name: str, constants: SloshConstants, n: int):
-    """CasADi Function step(x, [u(t); u(t + h/2); u(t + h)], h) -> x(t + h), classical RK4."""
+def rk4_step_function(model_name: str, constants: SloshConstants, n: int, jit: bool = False):
+    """CasADi Function step(x, [u(t); u(t + h/2); u(t + h)], h) -> x(t + h), classical RK4.
+
+    ``jit``: compile it with the system C compiler (about 1 s once, then about 4x faster); falls
+    back to CasADi's virtual machine if compiling fails.
+    """
     import casadi as ca
 
     f = rhs_function(model_name, constants, n)
@@ -153,22 +180,30 @@ def rk4_step_function(model_name: str, constants: SloshConstants, n: int):
     k3 = f(x + 0.5 * h * k2, um)
     k4 = f(x + h * k3, u1)
     x_next = x + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
-    return ca.Function(f"rk4_{f.name()}", [x, uu, h], [x_next], ["x", "uu", "h"], ["x_next"],
-                       {"cse": True})
+    args = (f"rk4_{f.name()}", [x, uu, h], [x_next], ["x", "uu", "h"], ["x_next"])
+    if jit:
+        try:
+            return ca.Function(*args, {"cse": True, "jit": True, "compiler": "shell",
+                                       "jit_options": {"compiler": JIT_COMPILER, "flags": JIT_FLAGS}})
+        except RuntimeError as exc:  # no working compiler: the virtual machine is only slower
+            logger.warning("CasADi JIT compilation failed, using the virtual machine: %s",
+                           str(exc).splitlines()[0] if str(exc) else exc.__class__.__name__)
+    return ca.Function(*args, {"cse": True})
 
 
 @lru_cache(maxsize=64)
-def rk4_chunk_function(model_name: str, constants: SloshConstants, n: int, steps: int = RK4_CHUNK_STEPS):
+def rk4_chunk_function(model_name: str, constants: SloshConstants, n: int, steps: int = RK4_CHUNK_STEPS,
+                       jit: bool = False):
     """`steps` RK4 steps in one call (mapaccum): (x0, uu (3nu, steps), h) -> x (nx, steps)."""
-    return rk4_step_function(model_name, constants, n).mapaccum(f"rk4_chunk_{steps}", steps)
+    return rk4_step_function(model_name, constants, n, jit).mapaccum(f"rk4_chunk_{steps}", steps)
 
 
 def _integrate_rk4(model_name: str, constants: SloshConstants, n: int, x0: np.ndarray,
-                   nodes: np.ndarray, h_s: float) -> np.ndarray:
+                   nodes: np.ndarray, h_s: float, jit: bool = False) -> np.ndarray:
     """RK4 with inputs at full and half steps: `nodes` (nu, 2m + 1) -> states (m + 1, nx)."""
     m = (nodes.shape[1] - 1) // 2
     uu = np.vstack([nodes[:, 0:2 * m:2], nodes[:, 1:2 * m:2], nodes[:, 2:2 * m + 1:2]])
-    chunk = rk4_chunk_function(model_name, constants, n)
+    chunk = rk4_chunk_function(model_name, constants, n, RK4_CHUNK_STEPS, jit)
     out = np.empty((m + 1, x0.size))
     out[0] = x0
     x = x0
@@ -297,11 +332,13 @@ def simulate(motion: TrayMotion, tray: TrayLayout, constants: SloshConstants, *,
     diagnostics: dict[str, Any] = {"integrator": integrator, "model": m.name, "containers": n,
                                    "sample_hz": float(sample_hz), "steps": int(steps)}
     if integrator == "rk4":
-        flat = _integrate_rk4(m.name, constants, n, x0.ravel(), nodes, dt)
+        jit = jit_wanted(n, steps)
+        diagnostics["jit"] = jit
+        flat = _integrate_rk4(m.name, constants, n, x0.ravel(), nodes, dt, jit)
         states = flat.reshape(steps + 1, n, m.n_states)
         eta = _heights(m, constants, states, thd)
         if error_estimate:
-            coarse = _integrate_rk4(m.name, constants, n, x0.ravel(), nodes[:, ::2], 2.0 * dt)
+            coarse = _integrate_rk4(m.name, constants, n, x0.ravel(), nodes[:, ::2], 2.0 * dt, jit)
             eta_coarse = _heights(m, constants, coarse.reshape(steps // 2 + 1, n, m.n_states), thd[::2])
             fine_peaks = _peaks(t_grid, eta, t_end)[:, [0, 2]]
             coarse_peaks = _peaks(t_grid[::2], eta_coarse, t_end)[:, [0, 2]]

@@ -150,3 +150,20 @@ def test_sampled_motion_reproduces_an_analytic_motion(motion):
     assert np.allclose(after.r_m[0], st.r_m[-1]) and np.allclose(after.r_m[1], st.r_m[0])
     assert np.all(after.rd_m_s == 0.0) and np.all(after.rdd_m_s2 == 0.0) and np.all(after.thd_rad_s == 0.0)
     assert sampled.t_end_s == pytest.approx(motion.t_end_s)
+
+
+def test_jit_and_virtual_machine_agree(motion, monkeypatch):
+    """The compiled RK4 step (SLOSHPLAN_CASADI_JIT=1, needs gcc) gives the VM's numbers."""
+    import shutil
+
+    from sloshplan.stages import verify as verify_module
+
+    if shutil.which(verify_module.JIT_COMPILER) is None:
+        pytest.skip("no C compiler for CasADi's JIT")
+    tray = TrayLayout.row(2, 0.09)
+    monkeypatch.setenv(verify_module.JIT_ENV, "0")
+    vm = simulate(motion, tray, C_ROW, model="NL", rest_s=0.5)
+    monkeypatch.setenv(verify_module.JIT_ENV, "1")
+    jit = simulate(motion, tray, C_ROW, model="NL", rest_s=0.5)
+    assert vm.diagnostics["jit"] is False and jit.diagnostics["jit"] is True
+    assert np.max(np.abs(vm.eta_m - jit.eta_m)) <= 1e-12
