@@ -20,8 +20,9 @@ from sloshplan.errors import SloshplanError, VerificationError
 
 logger = logging.getLogger(__name__)
 
-STAGES = ("path", "joints", "timing", "refine")
-"""Planning stages in order (`export` follows in plan_and_export)."""
+STAGES = ("path", "joints", "timing", "refine", "baselines")
+"""Planning stages in order (`export` follows in plan_and_export). `baselines` simulates the
+non-optimized laws of the same duration (thesis fig. 5.6, eq. 5.9) unless refine already did."""
 
 Progress = Callable[[str, str, "StageRecord | None"], None]
 """progress(stage_name, event, record): event 'start' (record None) or 'done'."""
@@ -100,6 +101,11 @@ def _refine_diagnostics(res: Any) -> dict[str, Any]:
             "law_status": res.law.status, "verification_passed": bool(ver.passed),
             "eta_max_m": ver.eta_max_m, "eta_residual_max_m": ver.eta_residual_max_m,
             **{k: v for k, v in (res.law.diagnostics or {}).items() if isinstance(v, (int, float, str, bool))}}
+
+
+def _baseline_diagnostics(comparison: Mapping[str, Any]) -> dict[str, Any]:
+    return {f"{name}_gamma_min_percent": b.get("gamma_min_percent")
+            for name, b in (comparison.get("baselines") or {}).items()}
 
 
 def _container_constants(scene: Any) -> Any:
@@ -189,6 +195,27 @@ def run(scene: Any, *, until: str | None = None, progress: Progress | None = Non
             return res
 
         art["refinement"] = stage("refine", refine_stage, _refine_diagnostics)
+        if until == "refine":
+            return finish()
+
+        if art["refinement"].baselines:
+            records.append(StageRecord("baselines", 0.0, "skipped", {"reason": "computed by refine"}))
+        else:
+            def baselines_stage() -> Any:
+                from sloshplan.stages.baseline import baseline_comparison, baseline_laws
+
+                ref = art["refinement"]
+                laws = baseline_laws(art["path"], art.get("robot_path"), ref.law.t_end_s)
+                return baseline_comparison(art["path"], scene.tray_layout(), _container_constants(scene),
+                                           scene.slosh_limits(), ref.verification, laws,
+                                           model=scene.slosh.verify_model, rest_s=scene.slosh.rest_s)
+
+            try:
+                comparison = stage("baselines", baselines_stage, _baseline_diagnostics)
+            except SloshplanError as exc:  # informative only: the plan stands without it
+                logger.warning("baselines failed: %s", exc.one_line())
+            else:
+                art["refinement"] = replace(art["refinement"], baselines=comparison)
         return finish()
     except SloshplanError as exc:
         return finish(error=exc, failed_stage=records[-1].name if records else None)

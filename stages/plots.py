@@ -40,7 +40,7 @@ def _save(fig: Any, path: Path) -> str:
 
 def _sloshing(plt: Any, plan: Any, out: Path) -> str:
     v = plan.verification
-    fig, ax = plt.subplots(figsize=(8, 4.5))
+    fig, ax = plt.subplots(figsize=(9.5, 4.5))
     t = np.asarray(v.t_s)
     for i, c in enumerate(v.containers):
         ax.plot(t, np.asarray(v.eta_m[:, i]) * 1e3, lw=1.0, label=f"container {c.index}")
@@ -51,7 +51,7 @@ def _sloshing(plt: Any, plan: Any, out: Path) -> str:
     ax.set_xlabel("t (s)")
     ax.set_ylabel("sloshing height eta (mm)")
     ax.set_title(f"{plan.scene_name}: {v.model} check, peak {v.eta_max_m * 1e3:.2f} mm")
-    ax.legend(fontsize=7, ncol=2, loc="upper right")
+    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))
     ax.grid(alpha=0.3)
     return _save(fig, out / "sloshing_height.png")
 
@@ -101,6 +101,14 @@ def _path3d(plt: Any, plan: Any, out: Path) -> str:
         ax.plot(rim[:, 0], rim[:, 1], np.full(rim.shape[0], st.r_m[k, 2]), color="0.4", lw=0.8)
         pts = offsets @ rot.T + st.r_m[k, :2]
         ax.scatter(pts[:, 0], pts[:, 1], np.full(pts.shape[0], st.r_m[k, 2]), s=8, color="C1")
+    # Equal scale on the three axes, so the tray keeps its shape.
+    pts_all = np.vstack([r, st.r_m + np.r_[ext, 0.0], st.r_m - np.r_[ext, 0.0]])
+    centre = 0.5 * (pts_all.max(axis=0) + pts_all.min(axis=0))
+    half = 0.5 * float(np.max(pts_all.max(axis=0) - pts_all.min(axis=0)))
+    ax.set_xlim(centre[0] - half, centre[0] + half)
+    ax.set_ylim(centre[1] - half, centre[1] + half)
+    ax.set_zlim(centre[2] - half, centre[2] + half)
+    ax.set_box_aspect((1, 1, 1))
     ax.set_xlabel("x (m)")
     ax.set_ylabel("y (m)")
     ax.set_zlabel("z (m)")
@@ -111,6 +119,9 @@ def _path3d(plt: Any, plan: Any, out: Path) -> str:
 def _baseline_peaks(baselines: Mapping[str, Any]) -> dict[str, np.ndarray]:
     """Per-container peak heights (m) of each baseline that carries them."""
     out: dict[str, np.ndarray] = {}
+    nested = baselines.get("baselines") if isinstance(baselines, Mapping) else None
+    if isinstance(nested, Mapping):  # stages.baseline.baseline_comparison's layout
+        return _baseline_peaks(nested)
     for name, b in baselines.items():
         ver = getattr(b, "verification", None) or (b.get("verification") if isinstance(b, Mapping) else None)
         if ver is None and hasattr(b, "containers"):

@@ -183,11 +183,16 @@ def test_free_tray_has_no_joint_files(tmp_path):
 
 
 def test_plots_are_pngs(tmp_path):
+    from dataclasses import replace
+
     plan = make_plan(options=ExportOptions(mcap=False))
+    # stages.baseline.baseline_comparison's layout
+    plan = replace(plan, baselines={"model": "NL", "baselines": {
+        "modified_trapezoid": {"eta_max_m": [0.02, 0.021, 0.022]}, "ruckig": {"eta_max_m": [0.018] * 3}}})
     m = export_plan(tmp_path / "o", plan)
     pngs = sorted(p for p in m.files if p.startswith("plots/"))
-    assert pngs == ["plots/joint_velocities.png", "plots/motion_law.png", "plots/path_3d.png",
-                    "plots/sloshing_height.png"]
+    assert pngs == ["plots/baselines.png", "plots/joint_velocities.png", "plots/motion_law.png",
+                    "plots/path_3d.png", "plots/sloshing_height.png"]
     for p in pngs:
         assert (tmp_path / "o" / p).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 

@@ -10,6 +10,7 @@ import json
 import sys
 import types
 from pathlib import Path
+from dataclasses import dataclass
 from types import SimpleNamespace
 
 import numpy as np
@@ -31,15 +32,27 @@ def _fake_scene(robot: bool = False) -> SimpleNamespace:
         name="fake-scene", robot=robot_ns, motion=SimpleNamespace(path_samples=51),
         motion_spec=lambda: "spec", timing_limits=lambda: "limits", tray_layout=make_tray,
         container_spec=lambda: ContainerSpec(0.035, 0.04), slosh_limits=lambda: SloshLimits(0.015),
+        slosh=SimpleNamespace(verify_model="NL", rest_s=3.0),
         export=SimpleNamespace(rate_hz=100.0, controller_units="rad", hold_s=1.0, joint_offsets_rad=None,
                                plots=False, mcap=True))
+
+
+@dataclass(frozen=True)
+class _Refinement:
+    law: object
+    verification: object
+    rounds: int
+    solve_time_s: float
+    build_time_s: float
+    history: tuple
+    baselines: dict
 
 
 class _Stages:
     """Fake stage modules installed into sys.modules; `calls` records the order they ran in."""
 
     def __init__(self, monkeypatch, *, fail: str | None = None, exc: Exception | None = None,
-                 passed: bool = True):
+                 passed: bool = True, baselines: dict | None = None):
         self.calls: list[str] = []
         self.t_end = 1.5
         path, rp = make_path(), make_robot_path()
@@ -77,15 +90,27 @@ class _Stages:
             maybe_fail("refine")
             assert guess.t_end_s == 1.0 and constants.radius_m == 0.035
             law = make_law(self.t_end)
-            return SimpleNamespace(law=law, verification=make_verification(self.t_end, tray, passed=passed),
-                                   rounds=2, solve_time_s=0.25, build_time_s=0.1,
-                                   history=({"round": 1}, {"round": 2}), baselines={})
+            return _Refinement(law=law, verification=make_verification(self.t_end, tray, passed=passed),
+                               rounds=2, solve_time_s=0.25, build_time_s=0.1,
+                               history=({"round": 1}, {"round": 2}),
+                               baselines={"from": "refine"} if baselines is None else baselines)
+
+        def baseline_laws(p, robot_path, duration_s):
+            maybe_fail("baselines")
+            assert p is path and duration_s == self.t_end
+            return {"modified_trapezoid": make_law(duration_s)}
+
+        def baseline_comparison(p, tray, constants, limits, ver, laws, *, model, rest_s):
+            return {"model": model, "baselines": {"modified_trapezoid": {
+                "eta_max_m": [0.02] * tray.count, "gamma_min_percent": 30.0}}}
 
         mods = {"sloshplan.stages.path": {"build_path": build_path},
                 "sloshplan.robot": {"load_robot": load_robot},
                 "sloshplan.stages.joints": {"follow_path": follow_path},
                 "sloshplan.stages.timing": {"time_optimal": time_optimal},
-                "sloshplan.stages.refine": {"RefineOptions": RefineOptions, "refine": refine}}
+                "sloshplan.stages.refine": {"RefineOptions": RefineOptions, "refine": refine},
+                "sloshplan.stages.baseline": {"baseline_laws": baseline_laws,
+                                              "baseline_comparison": baseline_comparison}}
         for name, attrs in mods.items():
             mod = types.ModuleType(name)
             mod.__dict__.update(attrs)
@@ -101,11 +126,23 @@ def test_stages_run_in_order_with_records(monkeypatch, robot):
     assert [r.name for r in res.records] == list(STAGES)
     assert fake.calls == (["path", "joints", "timing", "refine"] if robot else ["path", "timing", "refine"])
     assert res.record("joints").status == ("ok" if robot else "skipped")
+    assert res.record("baselines").status == "skipped"  # refine brought its own
     assert all(r.wall_s >= 0 for r in res.records)
     assert res.record("refine").diagnostics["rounds"] == 2
-    ran = [n for n in STAGES if n != "joints" or robot]
+    ran = [n for n in STAGES if (n != "joints" or robot) and n != "baselines"]
     assert events == [(n, ev) for n in ran for ev in ("start", "done")]
     assert res.law.t_end_s == fake.t_end and res.timing.t_end_s == 1.0
+
+
+def test_baselines_stage_runs_when_refine_has_none(monkeypatch, tmp_path):
+    fake = _Stages(monkeypatch, baselines={})
+    res = run(_fake_scene())
+    assert fake.calls[-1] == "baselines" and res.record("baselines").status == "ok"
+    assert res.refinement.baselines["baselines"]["modified_trapezoid"]["gamma_min_percent"] == 30.0
+    # A failing baseline is recorded but does not cost the plan.
+    _Stages(monkeypatch, baselines={}, fail="baselines", exc=SolverError("x", solver="ruckig", status="bad"))
+    res = run(_fake_scene())
+    assert res.ok and res.record("baselines").status == "failed" and res.refinement.baselines == {}
 
 
 def test_until_stops_after_the_named_stage(monkeypatch):
