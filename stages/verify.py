@@ -9,6 +9,8 @@ Two integrators share the same right-hand side (`slosh.state_derivative`):
 - ``"rk4"`` (default): fixed-step classical Runge-Kutta at ``sample_hz``, one CasADi function per
   (model, constants, container count) built once and iterated with ``Function.mapaccum``; the
   error is estimated by step doubling (the same run at half the rate, compared peak by peak).
+  Large runs (containers x steps >= 50 000) compile the step with the C compiler (CasADi JIT,
+  about 1 s once per process, then about 4x faster); env SLOSHPLAN_CASADI_JIT=0/1 forces it.
 - ``"adaptive"``: scipy ``solve_ivp`` DOP853 (rtol 1e-10, atol 1e-13) on the NumPy right-hand
   side, dense output sampled at ``sample_hz``: the reference.
 """
