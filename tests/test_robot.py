@@ -145,3 +145,80 @@ def test_joint_limit_overrides_and_velocity_scale():
     with pytest.raises(SceneError) as info:
         load_robot("comau-smartsix", joint_limits={"joint_9": {"max_velocity": 1.0}})
     assert info.value.key == "robot.joint_limits.joint_9"
+
+
+# ---------------------------------------------------------------------------------------------
+# stages.joints.follow_path (the IK along a path)
+# ---------------------------------------------------------------------------------------------
+
+from sloshplan.stages.joints import follow_path  # noqa: E402
+from sloshplan.stages.path import MotionSpec, build_path  # noqa: E402
+
+ARC_CTRL = np.array([
+    [0.150800, 0.309971, 0.455164, 0.570504, 0.644680, 0.670415, 0.645185, 0.571466, 0.456487, 0.311525, 0.150800],
+    [-0.600000, -0.571156, -0.486296, -0.353739, -0.186487, -0.000943, 0.184692, 0.352213, 0.485188, 0.570576, 0.600000],
+    [1.217600, 1.309497, 1.393324, 1.459916, 1.502742, 1.517600, 1.503033, 1.460471, 1.394088, 1.310395, 1.217600]]).T
+PATH_TOL_M = 1e-9
+DERIV_FD_RTOL = 1e-3
+
+
+@pytest.fixture(scope="module")
+def arc_robot():
+    return load_robot("comau-smartsix", tool_xyz_m=(0.0, 0.0, 0.108))
+
+
+@pytest.fixture(scope="module")
+def arc_path():
+    return build_path(MotionSpec("path", control_points_m=ARC_CTRL, theta_end_rad=np.pi))
+
+
+def test_follow_path_tracks_the_path(arc_robot, arc_path):
+    rp = follow_path(arc_path, arc_robot, q_seed_rad=ARC_SEED)
+    assert rp.q_rad.shape == (201, 6) and rp.joint_names == arc_robot.joint_names
+    for s, q in zip(rp.s[::10], rp.q_rad[::10]):
+        p, R = arc_robot.tray_pose(q)
+        assert np.max(np.abs(p - arc_path.position_m(s))) <= PATH_TOL_M
+        assert np.max(np.abs(R - rot_z(float(arc_path.theta_rad(s))))) <= PATH_TOL_M
+    assert np.all(rp.q_rad >= arc_robot.q_min_rad) and np.all(rp.q_rad <= arc_robot.q_max_rad)
+    assert np.max(np.abs(np.diff(rp.q_rad, axis=0))) < 0.05  # no flips
+    assert rp.sigma_min.min() > 0.1
+    # the start is the IK solution next to the seed (the same branch)
+    assert np.max(np.abs(rp.q_rad[0] - ARC_SEED)) < 0.02
+
+
+def test_follow_path_derivatives_are_exact(arc_robot, arc_path):
+    rp = follow_path(arc_path, arc_robot, q_seed_rad=ARC_SEED, n_samples=2001)
+    h = rp.s[1] - rp.s[0]
+    fd1 = (rp.q_rad[2:] - rp.q_rad[:-2]) / (2 * h)
+    fd2 = (rp.dq_ds_rad[2:] - rp.dq_ds_rad[:-2]) / (2 * h)
+    assert np.max(np.abs(fd1 - rp.dq_ds_rad[1:-1])) <= DERIV_FD_RTOL * np.max(np.abs(rp.dq_ds_rad))
+    assert np.max(np.abs(fd2 - rp.d2q_ds2_rad[1:-1])) <= DERIV_FD_RTOL * np.max(np.abs(rp.d2q_ds2_rad))
+    # exact tangent: J q' = [r'; 0, 0, theta']
+    J = arc_robot.tray_jacobian(rp.q_rad[700])
+    twist = np.concatenate([arc_path.derivative(rp.s[700], 1), [0.0, 0.0, np.pi]])
+    np.testing.assert_allclose(J @ rp.dq_ds_rad[700], twist, atol=1e-12)
+
+
+def test_follow_path_default_seed(arc_robot, arc_path):
+    rp = follow_path(arc_path, arc_robot)
+    assert rp.diagnostics["seed"] == "middle of the joint ranges"
+    np.testing.assert_allclose(arc_robot.tray_pose(rp.q_rad[-1])[0], ARC_CTRL[-1], atol=PATH_TOL_M)
+
+
+def _line(a, b):
+    return build_path(MotionSpec("path", control_points_m=np.array([a, b], dtype=float)))
+
+
+def test_follow_path_errors(arc_robot):
+    with pytest.raises(UnreachableError) as info:  # out of reach from the start
+        follow_path(_line([3.0, 0.0, 1.2], [3.5, 0.0, 1.2]), arc_robot, q_seed_rad=ARC_SEED)
+    assert info.value.s == 0.0
+    with pytest.raises(UnreachableError) as info:  # stretches the arm: elbow singularity
+        follow_path(_line([0.15, -0.6, 1.2176], [0.15, -2.0, 1.2176]), arc_robot, q_seed_rad=ARC_SEED)
+    err = info.value
+    assert 0.0 < err.s < 1.0 and err.sigma_min < 0.01 and "near-singular" in err.one_line()
+    with pytest.raises(UnreachableError) as info:  # swings past the base: joint 1 range
+        follow_path(_line([0.5, -0.6, 1.3], [-0.3, 0.3, 1.3]), arc_robot, q_seed_rad=ARC_SEED)
+    err = info.value
+    assert err.joint == "joint_1" and 0.0 < err.s < 1.0
+    assert f"s = {err.s:.4f}" in err.one_line() and "sigma_min" in err.one_line()

@@ -1,0 +1,199 @@
+"""Joints stage: GeometricPath + Robot -> RobotPath (IK by continuation along s).
+
+Convention: the tray twist is [r'(s); 0, 0, theta'(s)] in world axes (linear velocity of O'
+and angular velocity, "local world aligned"); the tray stays upright with yaw theta(s).
+From the Jacobian J of O' (robot.tray_jacobian):
+
+    J q'  = [r'(s); 0, 0, theta']                 (exact dq/ds)
+    J q'' = [r''(s); 0, 0, 0] - (dJ/ds) q'        (exact d2q/ds2; (dJ/ds) q' = the classical
+                                                    acceleration of O' at qdd = 0, pinocchio)
+
+Continuation: from the IK solution at s = 0 (seeded by ``q_seed_rad`` or, without one, by
+middle-of-range configurations), each sample is predicted with q + q' ds and corrected by
+Newton; a step whose corrected solution lands more than ``JUMP_TOL_RAD`` from its prediction
+(a branch flip) or fails to converge is halved, down to ``MAX_HALVINGS`` times. Failure, a joint
+outside its range, or sigma_min(J) below ``sigma_min_limit`` -> UnreachableError naming s, the
+joint and sigma_min.
+"""
+
+from __future__ import annotations
+
+import logging
+
+import numpy as np
+
+from sloshplan.errors import UnreachableError
+from sloshplan.robot.model import Robot
+from sloshplan.stages.artifacts import GeometricPath, RobotPath
+
+logger = logging.getLogger(__name__)
+
+#: Smallest allowed singular value of the tray Jacobian (mixed m / rad units).
+SIGMA_MIN_LIMIT = 1e-2
+#: Largest distance between the predicted and corrected joint vector of one step (rad).
+JUMP_TOL_RAD = 0.05
+#: Step halvings before the continuation gives up.
+MAX_HALVINGS = 8
+#: Newton iterations per continuation step (from a first-order prediction).
+CONT_MAX_ITER = 30
+#: Newton iterations for the first sample (from the seed).
+SEED_MAX_ITER = 300
+#: Stand-in for an unknown / absent limit in RobotPath (whose arrays must be finite).
+UNLIMITED = 1e30
+#: Middle-of-range seeds move joint 5 (if there is one) off the wrist singularity by this (rad).
+WRIST_OFFSETS_RAD = (0.8, -0.8, 1.6, -1.6)
+
+
+def _tangent(robot: Robot, q: np.ndarray, dr: np.ndarray, dtheta: float) -> tuple[np.ndarray, float, np.ndarray]:
+    """(dq/ds, sigma_min, right singular vector of sigma_min) at q."""
+    J = robot.tray_jacobian(q)
+    twist = np.concatenate([dr, [0.0, 0.0, dtheta]])
+    u, sv, vt = np.linalg.svd(J, full_matrices=False)
+    if J.shape[0] == J.shape[1] and sv[-1] > 0:
+        dq = np.linalg.solve(J, twist)
+    else:
+        dq = np.linalg.lstsq(J, twist, rcond=None)[0]
+    return dq, float(sv[-1]), vt[-1]
+
+
+def _second(robot: Robot, q: np.ndarray, dq: np.ndarray, d2r: np.ndarray) -> np.ndarray:
+    J = robot.tray_jacobian(q)
+    rhs = np.concatenate([d2r, np.zeros(3)]) - robot.tray_bias_acceleration(q, dq)
+    if J.shape[0] == J.shape[1]:
+        return np.linalg.solve(J, rhs)
+    return np.linalg.lstsq(J, rhs, rcond=None)[0]
+
+
+def _seeds(robot: Robot, q_seed_rad) -> list[np.ndarray]:
+    if q_seed_rad is not None:
+        return [np.asarray(q_seed_rad, dtype=float)]
+    mid = robot.q_mid_rad
+    seeds = [mid]
+    if robot.n_joints >= 5:
+        for off in WRIST_OFFSETS_RAD:
+            q = mid.copy()
+            q[4] += off
+            seeds.append(q)
+    return seeds
+
+
+def _fail(message: str, *, s: float, joint: str | None, sigma_min: float | None) -> UnreachableError:
+    sig = f"; sigma_min = {sigma_min:.3g}" if sigma_min is not None else ""
+    return UnreachableError(f"{message} at s = {s:.4f}{sig}", s=float(s), joint=joint, sigma_min=sigma_min)
+
+
+def _start(robot: Robot, path: GeometricPath, q_seed_rad, sigma_min_limit: float) -> tuple[np.ndarray, str]:
+    p0, th0 = path.position_m(0.0), float(path.theta_rad(0.0))
+    best, best_key, last_err, last_q = None, None, None, None
+    for i, seed in enumerate(_seeds(robot, q_seed_rad)):
+        if seed.shape != (robot.n_joints,):
+            raise UnreachableError(f"IK seed has {seed.size} values, the robot has {robot.n_joints} joints",
+                                   s=0.0)
+        res = robot.ik_solve(p0, th0, seed, max_iter=SEED_MAX_ITER)
+        last_q = res.q_rad
+        if not res.converged:
+            last_err = ("the start pose is out of reach (IK pose error "
+                        f"{res.error_norm:.3g} at position {np.round(p0, 4).tolist()} m)", None)
+            continue
+        bad = robot.limit_violation(res.q_rad)
+        if bad is not None:
+            j, v = bad
+            last_err = (f"the IK solution at the start puts {robot.joint_names[j]} at {v:.4g} rad, outside "
+                        f"[{robot.q_min_rad[j]:.4g}, {robot.q_max_rad[j]:.4g}]", robot.joint_names[j])
+            continue
+        sig = robot.sigma_min(res.q_rad)
+        key = (sig < sigma_min_limit, float(np.linalg.norm(res.q_rad - seed)))
+        if best is None or key < best_key:
+            best, best_key = res.q_rad, key
+        if q_seed_rad is not None or i == 0 and sig >= sigma_min_limit:
+            break
+    if best is None:
+        msg, joint = last_err
+        raise _fail(msg, s=0.0, joint=joint, sigma_min=robot.sigma_min(last_q))
+    return best, ("scene q_seed_rad" if q_seed_rad is not None else "middle of the joint ranges")
+
+
+def follow_path(path: GeometricPath, robot: Robot, *, q_seed_rad=None, n_samples: int = 201,
+                sigma_min_limit: float = SIGMA_MIN_LIMIT) -> RobotPath:
+    """Joint path q(s), q'(s), q''(s) (rad per unit s) on a uniform grid of n_samples in [0, 1]."""
+    if n_samples < 2:
+        raise ValueError("n_samples must be >= 2")
+    s_grid = np.linspace(0.0, 1.0, n_samples)
+    dth = path.dtheta_ds_rad
+    names = robot.joint_names
+
+    def target(s: float):
+        return path.position_m(s), float(path.theta_rad(s)), path.derivative(s, 1)
+
+    q0, seed_kind = _start(robot, path, q_seed_rad, sigma_min_limit)
+    nj = robot.n_joints
+    q = np.zeros((n_samples, nj))
+    dq = np.zeros((n_samples, nj))
+    sig = np.zeros(n_samples)
+    q[0] = q0
+    dq[0], sig[0], _ = _tangent(robot, q0, path.derivative(0.0, 1), dth)
+    stats = {"halvings": 0, "max_jump_rad": 0.0, "max_ik_error": 0.0}
+
+    def check(s: float, qs: np.ndarray, sg: float, v: np.ndarray) -> None:
+        bad = robot.limit_violation(qs)
+        if bad is not None:
+            j, val = bad
+            raise _fail(f"{names[j]} leaves its range ({val:.4g} rad not in [{robot.q_min_rad[j]:.4g}, "
+                        f"{robot.q_max_rad[j]:.4g}])", s=s, joint=names[j], sigma_min=sg)
+        if sg < sigma_min_limit:
+            j = int(np.argmax(np.abs(v)))
+            raise _fail(f"near-singular pose (sigma_min < {sigma_min_limit:g}; weakest direction mostly "
+                        f"{names[j]}, q = {np.round(qs, 4).tolist()} rad)", s=s, joint=names[j], sigma_min=sg)
+
+    _, _, v0 = _tangent(robot, q0, path.derivative(0.0, 1), dth)
+    check(0.0, q0, sig[0], v0)
+
+    def advance(sa: float, qa: np.ndarray, dqa: np.ndarray, sb: float, depth: int) -> np.ndarray:
+        pb, thb, _ = target(sb)
+        pred = qa + dqa * (sb - sa)
+        res = robot.ik_solve(pb, thb, pred, max_iter=CONT_MAX_ITER)
+        jump = float(np.max(np.abs(res.q_rad - pred)))
+        if res.converged and jump <= JUMP_TOL_RAD:
+            stats["max_jump_rad"] = max(stats["max_jump_rad"], jump)
+            stats["max_ik_error"] = max(stats["max_ik_error"], res.error_norm)
+            return res.q_rad
+        if depth >= MAX_HALVINGS:
+            sg = robot.sigma_min(qa)
+            if not res.converged:
+                raise _fail(f"the path leaves the workspace (IK pose error {res.error_norm:.3g} at position "
+                            f"{np.round(pb, 4).tolist()} m)", s=sb, joint=None, sigma_min=sg)
+            j = int(np.argmax(np.abs(res.q_rad - pred)))
+            raise _fail(f"the IK branch flips ({names[j]} jumps {jump:.3g} rad)", s=sb, joint=names[j],
+                        sigma_min=sg)
+        stats["halvings"] += 1
+        sm = 0.5 * (sa + sb)
+        qm = advance(sa, qa, dqa, sm, depth + 1)
+        dqm, sgm, vm = _tangent(robot, qm, path.derivative(sm, 1), dth)
+        check(sm, qm, sgm, vm)
+        return advance(sm, qm, dqm, sb, depth + 1)
+
+    for i in range(1, n_samples):
+        q[i] = advance(s_grid[i - 1], q[i - 1], dq[i - 1], s_grid[i], 0)
+        dq[i], sig[i], v = _tangent(robot, q[i], path.derivative(s_grid[i], 1), dth)
+        check(float(s_grid[i]), q[i], sig[i], v)
+
+    d2r = path.derivative(s_grid, 2)
+    d2q = np.array([_second(robot, q[i], dq[i], d2r[i]) for i in range(n_samples)])
+    margin = np.minimum(q - robot.q_min_rad, robot.q_max_rad - q)
+    k = int(np.argmin(sig))
+    diag = {
+        "n_samples": n_samples, "seed": seed_kind, "q_start_rad": q0.tolist(),
+        "sigma_min_min": float(sig[k]), "s_at_sigma_min": float(s_grid[k]),
+        "sigma_min_limit": sigma_min_limit, "halvings": stats["halvings"],
+        "max_jump_rad": stats["max_jump_rad"], "max_ik_error": stats["max_ik_error"],
+        "min_limit_margin_rad": float(np.min(margin)),
+        "min_limit_margin_joint": names[int(np.unravel_index(np.argmin(margin), margin.shape)[1])],
+    }
+    logger.debug("follow_path: %s", diag)
+    def fin(a):
+        return None if a is None else np.clip(np.asarray(a, dtype=float), -UNLIMITED, UNLIMITED)
+
+    return RobotPath(s=s_grid, q_rad=q, dq_ds_rad=dq, d2q_ds2_rad=d2q, joint_names=names,
+                     q_min_rad=fin(robot.q_min_rad), q_max_rad=fin(robot.q_max_rad),
+                     qd_max_rad_s=fin(robot.qd_max_rad_s), qdd_max_rad_s2=fin(robot.qdd_max_rad_s2),
+                     sigma_min=sig, diagnostics=diag)
