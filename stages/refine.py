@@ -1,0 +1,765 @@
+"""The sloshing-constrained time-optimal s(t) problem (thesis ch. 3, sec. 5.2.1; MODEL.md sec. 5).
+
+Building is separate from solving: `build_refinement` turns the path, the robot's joint path, the
+tray and the limits into a `RefinementProblem` (a CasADi NLP, built once); `solve_refinement`
+solves it from a guess and returns a `TimeLaw`. `refine` sequences the two with the
+continuous-time NL check (the authority) and tightens the OCP's limit until the check passes.
+
+Formulation (direct multiple shooting, free final time T, N equal intervals h = T/N):
+- state z = [s, sd, sdd, (x, y, xd, yd) of each constrained container], control u = d3s/dt3,
+  piecewise constant; s, sd, sdd follow the exact cubic of constant jerk on each interval, the
+  sloshing states a classical RK4 step (sub-steps optional) of the model in `stages.slosh`;
+- cost T + k h sum(u^2) (3.13a); s(0) = sd = sdd = 0, s(T) = 1, sd(T) = sdd(T) = 0, sloshing at
+  rest at t = 0;
+- eta_i <= eta_lim at every node (squared and normalized), residual after the stop bounded by the
+  model's free energy at T (exact for the free response: energy never increases at rest), so no
+  settle window is needed;
+- |u| <= u_max, sd >= 0, joint velocity (and acceleration) limits through q'(s), q''(s) from the
+  RobotPath, optional tray speed/acceleration bounds and the friction (non-slip, non-tip) bounds
+  of loosely placed containers.
+Variables are scaled (sloshing coordinates by the radial limit, their rates by omega times it,
+jerk by u_max) so that IPOPT sees O(1) numbers.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from dataclasses import dataclass, field, replace
+from types import MappingProxyType
+from typing import Any, Mapping, Sequence
+
+import numpy as np
+
+from sloshplan.errors import InfeasibleError, SolverError, VerificationError
+from sloshplan.stages import slosh
+from sloshplan.stages.artifacts import (GeometricPath, PathMotion, RobotPath, SloshLimits, TimeLaw,
+                                        TrayLayout, Verification)
+
+logger = logging.getLogger(__name__)
+
+G_M_S2 = slosh.G_M_S2
+OCP_MODELS = ("NL", "Lp", "L", "NLp")
+SOLVERS = ("ipopt", "fatrop")
+GUESS_MARGIN = 0.9
+"""The time-scaled warm start is stretched until its peak is this fraction of the OCP limit."""
+TIGHTEN_SAFETY = 0.995
+"""Each tightening round scales the OCP limit by (limit / NL peak) times this factor."""
+
+
+@dataclass(frozen=True)
+class FrictionSpec:
+    """Loosely placed containers: non-lift, non-slip (mu) and non-tip (R / h_G) at every node."""
+
+    mu: float
+    com_height_m: float
+    mass_kg: float | None = None
+
+
+@dataclass(frozen=True)
+class RefineOptions:
+    """Options of the sloshing OCP; defaults follow the thesis (N = 150, NL, k = 1e-3 s^6)."""
+
+    model: str = "NL"
+    n_intervals: int = 150
+    jerk_weight_s6: float = 1.0e-3
+    jerk_max: float | None = 1000.0
+    solver: str = "ipopt"
+    multi_start: bool = False
+    max_rounds: int = 6
+    rk4_substeps: int = 1
+    verify_model: str = "NL"
+    rest_s: float = 3.0
+    constrained: tuple[int, ...] | None = None  # default: the tray layout's hull (IC and EC)
+    tray_velocity_m_s: float | None = None
+    tray_acceleration_m_s2: float | None = None
+    yaw_rate_rad_s: float | None = None
+    yaw_acceleration_rad_s2: float | None = None
+    friction: FrictionSpec | None = None
+    max_iterations: int = 1000
+    tolerance: float = 1.0e-8
+    expand: bool = False  # expand the NLP to SX (slower to build, a little faster to solve)
+    transcription: str = "hermite-simpson"  # or "rk4" (multiple shooting)
+    structured_derivatives: bool = True  # assemble Jacobian/Hessian from per-interval blocks
+
+    def __post_init__(self) -> None:
+        if self.model not in OCP_MODELS:
+            raise ValueError(f"optimizer.model: {self.model!r} is not one of {', '.join(OCP_MODELS)}")
+        if self.solver not in SOLVERS:
+            raise ValueError(f"optimizer.solver: {self.solver!r} is not one of {', '.join(SOLVERS)}")
+        if self.n_intervals < 10:
+            raise ValueError("optimizer.n_intervals: at least 10")
+        if self.jerk_weight_s6 < 0:
+            raise ValueError("optimizer.jerk_weight_s6: must be >= 0")
+        if self.jerk_max is not None and self.jerk_max <= 0:
+            raise ValueError("optimizer.jerk_max: must be > 0")
+
+    @classmethod
+    def from_scene(cls, scene: Any) -> "RefineOptions":
+        """Options from a validated scene (pipeline.scene.Scene)."""
+        opt = scene.optimizer
+        lim = getattr(scene, "limits", None)
+        fr = getattr(scene.container, "friction", None)
+        friction = None if fr is None else FrictionSpec(mu=fr.mu, com_height_m=fr.com_height_m,
+                                                        mass_kg=getattr(fr, "mass_kg", None))
+        return cls(
+            model=opt.model, n_intervals=opt.n_intervals, jerk_weight_s6=opt.jerk_weight_s6,
+            jerk_max=opt.jerk_max, solver=opt.solver, multi_start=opt.multi_start,
+            max_rounds=opt.max_rounds, verify_model=scene.slosh.verify_model, rest_s=scene.slosh.rest_s,
+            tray_velocity_m_s=getattr(lim, "tray_velocity_m_s", None),
+            tray_acceleration_m_s2=getattr(lim, "tray_acceleration_m_s2", None),
+            yaw_rate_rad_s=getattr(lim, "yaw_rate_rad_s", None),
+            yaw_acceleration_rad_s2=getattr(lim, "yaw_acceleration_rad_s2", None),
+            friction=friction,
+        )
+
+
+# ---------------------------------------------------------------------------------------------
+# CasADi helpers
+# ---------------------------------------------------------------------------------------------
+
+
+def _ppoly_expr(pp: Any, s: Any) -> list[Any]:
+    """Exact CasADi expression of a scipy PPoly (vector-valued) at symbolic s.
+
+    Written in the truncated-power form p_0(s) + sum_j sum_m delta_jm (s - x_j)_+^m, where
+    delta_j is the jump of the polynomial pieces at breakpoint x_j: for a spline of continuity
+    C^r only the powers m > r survive, so the expression is short and branch-free.
+    """
+    import casadi as ca
+    from numpy.polynomial import Polynomial
+
+    c = np.asarray(pp.c)  # (order+1, pieces, dims), highest power first
+    x = np.asarray(pp.x)
+    if c.ndim == 2:
+        c = c[:, :, None]
+    _, pieces, dims = c.shape
+    scale = max(float(np.max(np.abs(c))), 1e-300)
+    out = []
+    for d in range(dims):
+        polys = [Polynomial(c[::-1, j, d]) for j in range(pieces)]
+        ds0 = s - x[0]
+        expr = 0
+        for m, coef in enumerate(polys[0].coef):
+            if coef != 0.0:
+                expr = expr + coef * ds0**m
+        for j in range(1, pieces):
+            if x[j + 1] <= x[j]:
+                continue
+            shifted = polys[j - 1](Polynomial([x[j] - x[j - 1], 1.0]))  # previous piece about x_j
+            delta = np.zeros(max(len(polys[j].coef), len(shifted.coef)))
+            delta[: len(polys[j].coef)] += polys[j].coef
+            delta[: len(shifted.coef)] -= shifted.coef
+            ramp = ca.fmax(s - x[j], 0.0)
+            for m, dm in enumerate(delta):
+                if abs(dm) <= 1e-12 * scale:
+                    continue
+                expr = expr + (ca.if_else(s >= x[j], dm, 0.0) if m == 0 else dm * ramp**m)
+        out.append(expr)
+    return out
+
+
+def _interp_expr(grid: np.ndarray, values: np.ndarray, s: Any, name: str) -> list[Any]:
+    """q(s)-like data on a grid as CasADi B-spline interpolants (one per column)."""
+    import casadi as ca
+
+    out = []
+    for j in range(values.shape[1]):
+        f = ca.interpolant(f"{name}_{j}", "bspline", [np.asarray(grid, float)], np.asarray(values[:, j], float))
+        out.append(f(s))
+    return out
+
+
+def _assemble(n_rows: int, n_cols: int, rows: np.ndarray, cols: np.ndarray, values: Any) -> Any:
+    """Sparse MX matrix from block triplets (duplicates summed) and their MX values (block order)."""
+    import casadi as ca
+    import scipy.sparse as sps
+
+    key = cols.astype(np.int64) * n_rows + rows.astype(np.int64)
+    uniq, inverse = np.unique(key, return_inverse=True)
+    urows, ucols = (uniq % n_rows).astype(int), (uniq // n_rows).astype(int)
+    sp = ca.Sparsity.triplet(n_rows, n_cols, urows.tolist(), ucols.tolist())
+    # Sparsity.triplet orders nonzeros column-major, as np.unique did on `key`.
+    if uniq.size == key.size and np.all(np.diff(inverse) == 1):
+        nz = values
+    elif uniq.size == key.size:
+        order = np.empty(key.size, dtype=int)
+        order[inverse] = np.arange(key.size)
+        nz = values[order.tolist()]
+    else:
+        A = sps.csc_matrix((np.ones(key.size), (inverse, np.arange(key.size))), shape=(uniq.size, key.size))
+        nz = ca.mtimes(ca.DM(A), values)
+    return ca.MX(sp, nz)
+
+
+def _local_derivatives(fun_out: Any, v: Any, lam: Any, sigma_cost: Any = None) -> tuple[Any, ...]:
+    """Nonzeros and patterns of the Jacobian of `fun_out` and the upper Hessian of its Lagrangian."""
+    import casadi as ca
+
+    J = ca.jacobian(fun_out, v)
+    lag = ca.dot(lam, fun_out) + (sigma_cost if sigma_cost is not None else 0)
+    H = ca.triu(ca.hessian(lag, v)[0])
+    jr, jc = J.sparsity().get_triplet()
+    hr, hc = H.sparsity().get_triplet()
+    return (ca.vertcat(*J.nonzeros()) if J.nnz() else ca.SX(0, 1), np.array(jr, int), np.array(jc, int),
+            ca.vertcat(*H.nonzeros()) if H.nnz() else ca.SX(0, 1), np.array(hr, int), np.array(hc, int))
+
+
+def _structured_derivatives(N: int, nx: int, nc: int, collocation: Any, node_fun: Any, residual_fun: Any,
+                            w: Any, p: Any, g_all: Any, T: Any, X: Any, U: Any, M: Any,
+                            jerk_cost: float) -> tuple[Any, Any]:
+    """Constraint Jacobian and Lagrangian Hessian assembled from per-interval and per-node blocks.
+
+    The NLP is a chain of small identical pieces; differentiating each piece once (SX) and
+    mapping it over the horizon is far cheaper to build than differentiating the whole NLP.
+    """
+    import casadi as ca
+
+    nm = 4 * nc
+    nv = 1 + 2 * nx + 1 + nm
+    v = ca.SX.sym("v", nv)
+    vT, vz, vz1, vu, vm = v[0], v[1:1 + nx], v[1 + nx:1 + 2 * nx], v[1 + 2 * nx], v[2 + 2 * nx:]
+    d = collocation(vz, vz1, vu, vT / N, vm)
+    nd = d.numel()
+    lam_d = ca.SX.sym("lam_d", nd)
+    sig = ca.SX.sym("sigma")
+    cost_k = vT / N * (1.0 + jerk_cost * vu**2)
+    jd, jdr, jdc, hd, hdr, hdc = _local_derivatives(d, v, lam_d, sig * cost_k)
+    zp = ca.SX.sym("z", nx)
+    ps = ca.SX.sym("p")
+    gn = node_fun(zp, ps)
+    nn = gn.numel()
+    lam_n = ca.SX.sym("lam_n", nn)
+    jn, jnr, jnc, hn, hnr, hnc = _local_derivatives(gn, zp, lam_n)
+    gr = residual_fun(zp, ps)
+    nr = gr.numel()
+    lam_r = ca.SX.sym("lam_r", nr)
+    jr, jrr, jrc, hr, hrr, hrc = _local_derivatives(gr, zp, lam_r)
+    fj_int = ca.Function("interval_jac", [v], [jd])
+    fh_int = ca.Function("interval_hess", [v, lam_d, sig], [hd])
+    fj_node = ca.Function("node_jac", [zp, ps], [jn])
+    fh_node = ca.Function("node_hess", [zp, ps, lam_n], [hn])
+    fj_res = ca.Function("residual_jac", [zp, ps], [jr])
+    fh_res = ca.Function("residual_hess", [zp, ps, lam_r], [hr])
+
+    n_w = int(w.numel())
+    n_g = int(g_all.numel())
+    xcol = lambda k: 1 + nx * k + np.arange(nx)  # noqa: E731  (global indices of node k)
+    ucol = 1 + nx * (N + 1)
+    mcol = ucol + N
+    idx = [np.concatenate([[0], xcol(k), xcol(k + 1), [ucol + k], mcol + nm * k + np.arange(nm)])
+           for k in range(N)]
+    # Global triplets (block order: intervals, nodes, residual).
+    J_rows = np.concatenate([k * nd + jdr for k in range(N)] + [N * nd + k * nn + jnr for k in range(N + 1)]
+                            + [N * nd + (N + 1) * nn + jrr])
+    J_cols = np.concatenate([idx[k][jdc] for k in range(N)] + [xcol(k)[jnc] for k in range(N + 1)]
+                            + [xcol(N)[jrc]])
+    H_rows = np.concatenate([idx[k][hdr] for k in range(N)] + [xcol(k)[hnr] for k in range(N + 1)] + [xcol(N)[hrr]])
+    H_cols = np.concatenate([idx[k][hdc] for k in range(N)] + [xcol(k)[hnc] for k in range(N + 1)] + [xcol(N)[hrc]])
+
+    lam_g = ca.MX.sym("lam_g", n_g)
+    lam_f = ca.MX.sym("lam_f")
+    V = ca.vertcat(ca.repmat(T, 1, N), X[:, :N], X[:, 1:], U, M)
+    LD = ca.reshape(lam_g[:N * nd], nd, N)
+    LN = ca.reshape(lam_g[N * nd:N * nd + (N + 1) * nn], nn, N + 1)
+    LR = lam_g[N * nd + (N + 1) * nn:]
+    P = ca.repmat(p, 1, N + 1)
+    JD, HD = fj_int.map(N)(V), fh_int.map(N)(V, LD, ca.repmat(lam_f, 1, N))
+    JN, HN = fj_node.map(N + 1)(X, P), fh_node.map(N + 1)(X, P, LN)
+    JR, HR = fj_res(X[:, N], p), fh_res(X[:, N], p, LR)
+    jac = _assemble(n_g, n_w, J_rows, J_cols, ca.vertcat(ca.vec(JD), ca.vec(JN), JR))
+    hess = _assemble(n_w, n_w, H_rows, H_cols, ca.vertcat(ca.vec(HD), ca.vec(HN), HR))
+    jac_g_fun = ca.Function("nlp_jac_g", [w, p], [g_all, jac], ["x", "p"], ["g", "jac_g_x"])
+    hess_fun = ca.Function("nlp_hess_l", [w, p, lam_f, lam_g], [hess], ["x", "p", "lam_f", "lam_g"],
+                           ["hess_gamma_x_x"])
+    return jac_g_fun, hess_fun
+
+
+# ---------------------------------------------------------------------------------------------
+# The problem
+# ---------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class RefinementProblem:
+    """A built sloshing OCP: the NLP solver, its bounds and the scaling (see module doc)."""
+
+    path: GeometricPath
+    robot_path: RobotPath | None
+    tray: TrayLayout
+    constants: slosh.SloshConstants
+    limits: SloshLimits
+    options: RefineOptions
+    constrained: tuple[int, ...]
+    solver: Any  # casadi nlpsol Function
+    rollout: Any  # casadi Function: sloshing response of the model to a given law on the grid
+    lbx: np.ndarray
+    ubx: np.ndarray
+    lbg: np.ndarray
+    ubg: np.ndarray
+    rho_ref_m: float  # radial displacement at eta = eta_limit (scale of x, y)
+    u_ref: float
+    build_wall_s: float
+    n_constraints: int
+    n_variables: int
+
+    @property
+    def n_states(self) -> int:
+        return 3 + 4 * len(self.constrained)
+
+    @property
+    def model(self) -> slosh.SloshModel:
+        return slosh.get_model(self.options.model)
+
+
+def build_refinement(path: GeometricPath, robot_path: RobotPath | None, tray: TrayLayout,
+                     constants: slosh.SloshConstants, limits: SloshLimits,
+                     options: RefineOptions) -> RefinementProblem:
+    """Build the CasADi NLP of the sloshing OCP (no solving). See the module docstring."""
+    import casadi as ca
+
+    t0 = time.perf_counter()
+    model = slosh.get_model(options.model)
+    c = constants
+    N = options.n_intervals
+    constrained = tuple(options.constrained) if options.constrained is not None else tray.outermost_indices()
+    if any(i < 0 or i >= tray.count for i in constrained):
+        raise ValueError(f"constrained containers {constrained} outside 0..{tray.count - 1}")
+    offsets = np.asarray(tray.offsets_m)[list(constrained)]
+    nc = len(constrained)
+    nx = 3 + 4 * nc
+    gain = slosh.height_gain(model, c)
+    rho_ref = limits.eta_limit_m / gain
+    xd_ref = rho_ref * c.omega_rad_s
+    u_ref = float(options.jerk_max) if options.jerk_max else 100.0
+    dth = path.dtheta_ds_rad
+
+    # Path derivatives as exact piecewise polynomials of s.
+    d1_pp, d2_pp = path.ppoly(1), path.ppoly(2)
+
+    s_sym = ca.SX.sym("s")
+    d1 = ca.vertcat(*_ppoly_expr(d1_pp, s_sym))
+    d2 = ca.vertcat(*_ppoly_expr(d2_pp, s_sym))
+    path_derivs = ca.Function("path_derivs", [s_sym], [d1, d2])
+
+    def excitation(s: Any, sd: Any, sdd: Any) -> list[tuple[Any, Any, Any, Any, Any, Any]]:
+        """Per constrained container: world acceleration (ax, ay, az) and yaw (th, thd, thdd)."""
+        r1, r2 = path_derivs(s)
+        rdd = [r2[k] * sd**2 + r1[k] * sdd for k in range(3)]
+        th, thd, thdd = path.theta_start_rad + dth * s, dth * sd, dth * sdd
+        return [slosh.container_acceleration(offsets[i, 0], offsets[i, 1], rdd, th, thd, thdd,
+                                             ops=slosh.CASADI) + (th, thd, thdd) for i in range(nc)]
+
+    def slosh_rhs(zs: Any, exc: list[tuple[Any, ...]]) -> Any:
+        """d/dt of the scaled sloshing states of every constrained container."""
+        out = []
+        for i in range(nc):
+            x, y = zs[4 * i] * rho_ref, zs[4 * i + 1] * rho_ref
+            xd, yd = zs[4 * i + 2] * xd_ref, zs[4 * i + 3] * xd_ref
+            ax, ay, az, th, thd, thdd = exc[i]
+            xdd, ydd = slosh.slosh_acceleration(model, c, x, y, xd, yd, ax, ay, az, th, thd, thdd,
+                                                ops=slosh.CASADI)
+            out += [zs[4 * i + 2] * xd_ref / rho_ref, zs[4 * i + 3] * xd_ref / rho_ref,
+                    xdd / xd_ref, ydd / xd_ref]
+        return ca.vertcat(*out)
+
+    # One interval: exact cubic for s, RK4 (with sub-steps) for the sloshing states.
+    z = ca.SX.sym("z", nx)
+    uh = ca.SX.sym("u_scaled")
+    h = ca.SX.sym("h")
+    u = uh * u_ref
+    s0, sd0, sdd0 = z[0], z[1], z[2]
+
+    def chain(tau: Any) -> tuple[Any, Any, Any]:
+        return (s0 + sd0 * tau + sdd0 * tau**2 / 2 + u * tau**3 / 6,
+                sd0 + sdd0 * tau + u * tau**2 / 2, sdd0 + u * tau)
+
+    zs = z[3:]
+    m = options.rk4_substeps
+    hs = h / m
+    for j in range(m):
+        ta = j * hs
+        e0, e1, e2 = (excitation(*chain(ta)), excitation(*chain(ta + hs / 2)), excitation(*chain(ta + hs)))
+        k1 = slosh_rhs(zs, e0)
+        k2 = slosh_rhs(zs + hs / 2 * k1, e1)
+        k3 = slosh_rhs(zs + hs / 2 * k2, e1)
+        k4 = slosh_rhs(zs + hs * k3, e2)
+        zs = zs + hs / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+    s1, sd1, sdd1 = chain(h)
+    step = ca.Function("step", [z, uh, h], [ca.vertcat(s1, sd1, sdd1, zs)])
+
+    # Hermite-Simpson collocation of the sloshing states on one interval (separated form: the
+    # midpoint states are variables), the s-chain exact as above.
+    z1 = ca.SX.sym("z1", nx)
+    zm = ca.SX.sym("zm", 4 * nc)
+    f0 = slosh_rhs(z[3:], excitation(s0, sd0, sdd0))
+    f1 = slosh_rhs(z1[3:], excitation(z1[0], z1[1], z1[2]))
+    fm = slosh_rhs(zm, excitation(*chain(h / 2)))
+    hs_defect = ca.vertcat(
+        z1[:3] - ca.vertcat(s1, sd1, sdd1),
+        z1[3:] - z[3:] - h / 6 * (f0 + 4 * fm + f1),
+        zm - (z[3:] + z1[3:]) / 2 - h / 8 * (f0 - f1),
+    )
+    collocation = ca.Function("hermite_simpson", [z, z1, uh, h, zm], [hs_defect])
+
+    # Sloshing response to a prescribed law (for the warm start): only the sloshing part.
+    zs_in = ca.SX.sym("zs", 4 * nc)
+    law_k = ca.SX.sym("law_k", 3)
+    nxt = step(ca.vertcat(law_k, zs_in), uh, h)
+    rollout = ca.Function("rollout_step", [zs_in, ca.vertcat(law_k, uh, h)], [nxt[3:]]).mapaccum("rollout", N)
+
+    # Per-node constraints g_node(z, eta_scale) (same bounds at every node).
+    zn = ca.SX.sym("zn", nx)
+    p_scale = ca.SX.sym("eta_scale")  # the OCP's limit as a fraction of eta_limit (tightening)
+    gn: list[Any] = []
+    lbn: list[float] = []
+    ubn: list[float] = []
+
+    def add(expr: Any, lo: float, hi: float) -> None:
+        gn.append(expr)
+        lbn.extend([lo] * expr.numel())
+        ubn.extend([hi] * expr.numel())
+
+    s_k, sd_k, sdd_k = zn[0], zn[1], zn[2]
+    for i in range(nc):
+        xs, ys = zn[3 + 4 * i], zn[4 + 4 * i]
+        r2 = xs**2 + ys**2
+        if model.vortex:
+            vort = slosh.vortex_height(c, dth * sd_k) / limits.eta_limit_m
+            add(r2 - (p_scale - vort) ** 2, -ca.inf, 0.0)
+            add(vort - p_scale, -ca.inf, 0.0)
+        else:
+            add(r2 - p_scale**2, -ca.inf, 0.0)
+    r1, r2v = path_derivs(s_k)
+    if options.tray_velocity_m_s is not None:
+        add(ca.sumsqr(r1) * sd_k**2 / options.tray_velocity_m_s**2, -ca.inf, 1.0)
+    if options.tray_acceleration_m_s2 is not None:
+        add(ca.sumsqr(r2v * sd_k**2 + r1 * sdd_k) / options.tray_acceleration_m_s2**2, -ca.inf, 1.0)
+    if options.yaw_rate_rad_s is not None and dth != 0:
+        add(dth * sd_k / options.yaw_rate_rad_s, -1.0, 1.0)
+    if options.yaw_acceleration_rad_s2 is not None and dth != 0:
+        add(dth * sdd_k / options.yaw_acceleration_rad_s2, -1.0, 1.0)
+    if options.friction is not None:
+        fr = options.friction
+        mu_eff = min(fr.mu, c.radius_m / fr.com_height_m)
+        rdd = [r2v[j] * sd_k**2 + r1[j] * sdd_k for j in range(3)]
+        th = path.theta_start_rad + dth * s_k
+        for i in range(nc):
+            ax, ay, az = slosh.container_acceleration(offsets[i, 0], offsets[i, 1], rdd, th, dth * sd_k,
+                                                      dth * sdd_k, ops=slosh.CASADI)
+            add(-(G_M_S2 + az) / G_M_S2, -ca.inf, 0.0)  # non-lift
+            add((ax**2 + ay**2 - mu_eff**2 * (G_M_S2 + az) ** 2) / G_M_S2**2, -ca.inf, 0.0)
+    if robot_path is not None:
+        # Joint limits through q'(s), q''(s) (B-spline interpolants of the exact IK samples).
+        sg = np.asarray(robot_path.s)
+        jd1 = ca.vertcat(*_interp_expr(sg, np.asarray(robot_path.dq_ds_rad), s_k, "dq_ds"))
+        add(jd1 * sd_k / np.asarray(robot_path.qd_max_rad_s), -1.0, 1.0)
+        if robot_path.qdd_max_rad_s2 is not None:
+            jd2 = ca.vertcat(*_interp_expr(sg, np.asarray(robot_path.d2q_ds2_rad), s_k, "d2q_ds2"))
+            add((jd2 * sd_k**2 + jd1 * sdd_k) / np.asarray(robot_path.qdd_max_rad_s2), -1.0, 1.0)
+    node_fun = ca.Function("node_constraints", [zn, p_scale], [ca.vertcat(*gn)])
+
+    # Residual sloshing after the stop: the free-energy bound at T, per constrained container.
+    res_ref = limits.residual_limit_m / limits.eta_limit_m
+    gres = []
+    for i in range(nc):
+        xs, ys, xds, yds = (zn[3 + 4 * i] * rho_ref, zn[4 + 4 * i] * rho_ref,
+                            zn[5 + 4 * i] * xd_ref, zn[6 + 4 * i] * xd_ref)
+        bound = slosh.residual_radius_bound_sq(model, c, xs, ys, xds, yds) / rho_ref**2
+        gres.append(bound - (p_scale * res_ref) ** 2)
+    residual_fun = ca.Function("residual_bound", [zn, p_scale], [ca.vertcat(*gres)])
+
+    # The NLP, structured: maps over intervals and nodes (no full expansion: fast to build).
+    T = ca.MX.sym("T")
+    Xv = ca.MX.sym("X", nx * (N + 1))
+    Uv = ca.MX.sym("U", N)
+    p = ca.MX.sym("p")
+    X = ca.reshape(Xv, nx, N + 1)
+    U = ca.reshape(Uv, 1, N)
+    hT = T / N
+    n_mid = 4 * nc * N if options.transcription == "hermite-simpson" else 0
+    Mv = ca.MX.sym("M", n_mid)
+    if n_mid:
+        M = ca.reshape(Mv, 4 * nc, N)
+        defects = collocation.map(N)(X[:, :N], X[:, 1:], U, ca.repmat(hT, 1, N), M)
+    else:
+        defects = step.map(N)(X[:, :N], U, ca.repmat(hT, 1, N)) - X[:, 1:]
+    n_def = int(defects.numel())
+    g_nodes = node_fun.map(N + 1)(X, ca.repmat(p, 1, N + 1))
+    g_res = residual_fun(X[:, N], p)
+    g_all = ca.vertcat(ca.vec(defects), ca.vec(g_nodes), g_res)
+    lbg = np.concatenate([np.zeros(n_def), np.tile(lbn, N + 1), -np.inf * np.ones(nc)])
+    ubg = np.concatenate([np.zeros(n_def), np.tile(ubn, N + 1), np.zeros(nc)])
+    w = ca.vertcat(T, Xv, Uv, Mv)
+    cost = T + options.jerk_weight_s6 * hT * u_ref**2 * ca.sumsqr(Uv)
+    nlp = {"x": w, "f": cost, "g": g_all, "p": p}
+
+    # Bounds on the variables.
+    inf = np.inf
+    lbX = -inf * np.ones((nx, N + 1))
+    ubX = inf * np.ones((nx, N + 1))
+    lbX[0, :], ubX[0, :] = 0.0, 1.0
+    lbX[1, :] = 0.0
+    lbX[:, 0] = ubX[:, 0] = 0.0  # rest at t = 0, sloshing at rest
+    lbX[0, N] = ubX[0, N] = 1.0
+    lbX[1:3, N] = ubX[1:3, N] = 0.0
+    u_bound = 1.0 if options.jerk_max else inf
+    lbx = np.concatenate([[1e-3], lbX.ravel(order="F"), -u_bound * np.ones(N), -inf * np.ones(n_mid)])
+    ubx = np.concatenate([[1e3], ubX.ravel(order="F"), u_bound * np.ones(N), inf * np.ones(n_mid)])
+
+    solver_opts: dict[str, Any] = {"print_time": False, "expand": options.expand}
+    if n_mid and options.structured_derivatives:
+        jac_g_fun, hess_fun = _structured_derivatives(
+            N, nx, nc, collocation, node_fun, residual_fun, w, p, g_all, T, X, U, M,
+            options.jerk_weight_s6 * u_ref**2)
+        if options.expand:
+            jac_g_fun, hess_fun = jac_g_fun.expand(), hess_fun.expand()
+        solver_opts.update({"jac_g": jac_g_fun, "hess_lag": hess_fun})
+    if options.solver == "ipopt":
+        solver_opts.update({
+            "ipopt.print_level": 0, "ipopt.sb": "yes", "ipopt.max_iter": options.max_iterations,
+            "ipopt.tol": options.tolerance, "ipopt.mu_strategy": "adaptive",
+            "ipopt.linear_solver": "mumps",
+        })
+        solver = ca.nlpsol("refine", "ipopt", nlp, solver_opts)
+    else:
+        solver_opts.update({"structure_detection": "auto", "fatrop.print_level": 0,
+                            "fatrop.max_iter": options.max_iterations, "fatrop.tol": options.tolerance})
+        solver = ca.nlpsol("refine", "fatrop", nlp, solver_opts)
+
+    wall = time.perf_counter() - t0
+    logger.debug("built sloshing OCP: %d variables, %d constraints in %.3f s", w.numel(), lbg.size, wall)
+    return RefinementProblem(
+        path=path, robot_path=robot_path, tray=tray, constants=c, limits=limits, options=options,
+        constrained=constrained, solver=solver, rollout=rollout, lbx=lbx, ubx=ubx,
+        lbg=lbg, ubg=ubg, rho_ref_m=rho_ref, u_ref=u_ref,
+        build_wall_s=wall, n_constraints=int(lbg.size), n_variables=int(w.numel()),
+    )
+
+
+# ---------------------------------------------------------------------------------------------
+# Warm start: a law stretched in time until the model's sloshing fits the limit
+# ---------------------------------------------------------------------------------------------
+
+
+def _law_on_grid(law: TimeLaw, duration_s: float, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Nodes (s, sd, sdd) and jerk of `law` stretched to `duration_s`, on n equal intervals."""
+    lam = duration_s / law.t_end_s
+    t = np.linspace(0.0, duration_s, n + 1)
+    tau = t / lam
+    s = np.clip(law.evaluate(tau, 0), 0.0, 1.0)
+    sd = law.evaluate(tau, 1) / lam
+    sdd = law.evaluate(tau, 2) / lam**2
+    nodes = np.vstack([s, sd, sdd])
+    jerk = np.diff(sdd) / (duration_s / n)
+    return nodes, jerk
+
+
+def _guess_peak(problem: RefinementProblem, nodes: np.ndarray, jerk: np.ndarray, duration_s: float
+                ) -> tuple[float, np.ndarray]:
+    """Largest node value of (r/rho_ref) or residual-bound ratio for a prescribed law; states."""
+    N = problem.options.n_intervals
+    nc = len(problem.constrained)
+    h = duration_s / N
+    inputs = np.vstack([nodes[:, :-1], jerk[None, :] / problem.u_ref, h * np.ones((1, N))])
+    zs = np.asarray(problem.rollout(np.zeros(4 * nc), inputs))  # (4 nc, N)
+    zs = np.hstack([np.zeros((4 * nc, 1)), zs])
+    model = problem.model
+    c = problem.constants
+    worst = 0.0
+    for i in range(nc):
+        r = np.hypot(zs[4 * i], zs[4 * i + 1])
+        if model.vortex:
+            vort = slosh.vortex_height(c, problem.path.dtheta_ds_rad * nodes[1]) / problem.limits.eta_limit_m
+            r = r + vort
+        worst = max(worst, float(np.max(r)))
+        xd_ref = problem.rho_ref_m * c.omega_rad_s
+        bound = slosh.residual_radius_bound_sq(model, c, zs[4 * i, -1] * problem.rho_ref_m,
+                                               zs[4 * i + 1, -1] * problem.rho_ref_m,
+                                               zs[4 * i + 2, -1] * xd_ref, zs[4 * i + 3, -1] * xd_ref)
+        res_ratio = problem.limits.residual_limit_m / problem.limits.eta_limit_m
+        worst = max(worst, math.sqrt(bound) / problem.rho_ref_m / res_ratio)
+    return worst, zs
+
+
+def feasible_guess(problem: RefinementProblem, law: TimeLaw, *, eta_scale: float = 1.0
+                   ) -> tuple[np.ndarray, float]:
+    """Stretch `law` in time until the model's node sloshing is within GUESS_MARGIN of the limit.
+
+    Returns the initial NLP vector and the stretched duration (s).
+    """
+    N = problem.options.n_intervals
+    target = GUESS_MARGIN * eta_scale
+    lo, hi = law.t_end_s, law.t_end_s
+    peak, _ = _guess_peak(problem, *_law_on_grid(law, hi, N), hi)
+    grow = 0
+    while peak > target:
+        lo, hi = hi, hi * 1.5
+        peak, _ = _guess_peak(problem, *_law_on_grid(law, hi, N), hi)
+        grow += 1
+        if grow > 30:
+            raise InfeasibleError("no time scaling of the initial law meets the sloshing limit",
+                                  constraint="slosh.eta_limit_m")
+    if grow:
+        for _ in range(25):  # bisection on the duration
+            mid = 0.5 * (lo + hi)
+            pk, _ = _guess_peak(problem, *_law_on_grid(law, mid, N), mid)
+            if pk > target:
+                lo = mid
+            else:
+                hi = mid
+            if hi - lo < 1e-3 * hi:
+                break
+    nodes, jerk = _law_on_grid(law, hi, N)
+    _, zs = _guess_peak(problem, nodes, jerk, hi)
+    X = np.vstack([nodes, zs])
+    u = np.clip(jerk / problem.u_ref, -1.0, 1.0) if problem.options.jerk_max else jerk / problem.u_ref
+    mids = 0.5 * (zs[:, :-1] + zs[:, 1:]) if problem.options.transcription == "hermite-simpson" else zs[:, :0]
+    w0 = np.concatenate([[hi], X.ravel(order="F"), u, mids.ravel(order="F")])
+    return w0, hi
+
+
+# ---------------------------------------------------------------------------------------------
+# Solving
+# ---------------------------------------------------------------------------------------------
+
+
+def _unpack(problem: RefinementProblem, w: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
+    N, nx = problem.options.n_intervals, problem.n_states
+    T = float(w[0])
+    X = w[1:1 + nx * (N + 1)].reshape((nx, N + 1), order="F")
+    U = w[1 + nx * (N + 1):1 + nx * (N + 1) + N] * problem.u_ref
+    return T, X, U
+
+
+def solve_refinement(problem: RefinementProblem, guess: TimeLaw | np.ndarray, *,
+                     eta_scale: float = 1.0) -> TimeLaw:
+    """Solve the built OCP from `guess` (a law, stretched to be feasible, or an NLP vector).
+
+    `eta_scale` (<= 1) tightens the OCP's sloshing limits. Raises SolverError with the solver's
+    status when it does not succeed.
+    """
+    if isinstance(guess, TimeLaw):
+        w0, _ = feasible_guess(problem, guess, eta_scale=eta_scale)
+    else:
+        w0 = np.asarray(guess, float)
+    t0 = time.perf_counter()
+    sol = problem.solver(x0=w0, lbx=problem.lbx, ubx=problem.ubx, lbg=problem.lbg, ubg=problem.ubg,
+                         p=eta_scale)
+    wall = time.perf_counter() - t0
+    stats = problem.solver.stats()
+    status = str(stats.get("return_status", stats.get("success")))
+    w = np.asarray(sol["x"]).ravel()
+    T, X, U = _unpack(problem, w)
+    iters = int(stats.get("iter_count", -1))
+    if not stats.get("success", False):
+        raise SolverError("the sloshing OCP did not converge", solver=problem.options.solver, status=status,
+                          iterations=iters, t_end_s=T)
+    t_nodes = np.linspace(0.0, T, problem.options.n_intervals + 1)
+    law = TimeLaw.from_jerk(t_nodes, U, source="ocp", status=status, diagnostics={
+        "solver": problem.options.solver, "status": status, "iterations": iters, "solve_time_s": wall,
+        "t_end_s": T, "cost": float(sol["f"]), "eta_scale": eta_scale, "model": problem.options.model,
+        "n_intervals": problem.options.n_intervals, "constrained": list(problem.constrained),
+        "w_opt": w,
+    })
+    return law
+
+
+# ---------------------------------------------------------------------------------------------
+# Build + solve + continuous-time NL check, tightened until it passes
+# ---------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class RefinementResult:
+    """The verified OCP law, its NL check, and how it was reached."""
+
+    law: TimeLaw
+    verification: Verification
+    rounds: int
+    solve_time_s: float
+    build_time_s: float
+    history: tuple[Mapping[str, Any], ...]
+    baselines: Mapping[str, Any] = field(default_factory=dict)
+
+
+def _verify(problem: RefinementProblem, law: TimeLaw) -> Verification:
+    from sloshplan.stages.verify import verify
+
+    return verify(PathMotion(problem.path, law), problem.tray, problem.constants, problem.limits,
+                  model=problem.options.verify_model, rest_s=problem.options.rest_s)
+
+
+def _tightening(ver: Verification) -> float:
+    """Factor (< 1) by which the OCP limit must shrink for the NL check to pass."""
+    worst = 1.0
+    for cc in ver.containers:
+        worst = min(worst, ver.eta_limit_m / max(cc.eta_max_m, 1e-300),
+                    ver.residual_limit_m / max(cc.eta_residual_max_m, 1e-300))
+    return worst
+
+
+def refine(path: GeometricPath, robot_path: RobotPath | None, tray: TrayLayout,
+           constants: slosh.SloshConstants, limits: SloshLimits, options: RefineOptions, *,
+           guess: TimeLaw) -> RefinementResult:
+    """Shortest law along `path` whose NL-checked sloshing stays under the limits (all containers).
+
+    Solves the OCP from `guess` (stretched until feasible), checks the result with the
+    continuous-time verifier on every container, and while the check fails scales the OCP's limit
+    by limit/peak and re-solves from the previous optimum (at most options.max_rounds rounds).
+    """
+    problem = build_refinement(path, robot_path, tray, constants, limits, options)
+    starts: list[tuple[str, TimeLaw]] = [("guess", guess)]
+    if options.multi_start:
+        from sloshplan.stages.laws import INITIAL_LAWS, initial_law
+
+        starts += [(name, initial_law(name, 5.0)) for name in INITIAL_LAWS]
+    best: RefinementResult | None = None
+    errors: list[str] = []
+    for start_name, start_law in starts:
+        try:
+            res = _refine_from(problem, start_law, start_name)
+        except (SolverError, VerificationError, InfeasibleError) as exc:
+            errors.append(f"{start_name}: {exc}")
+            logger.info("start %s failed: %s", start_name, exc)
+            continue
+        if best is None or res.law.t_end_s < best.law.t_end_s:
+            best = res
+    if best is None:
+        raise SolverError("no start of the sloshing OCP gave a verified plan: " + "; ".join(errors),
+                          solver=options.solver, status=errors[-1] if errors else "unknown")
+    return best
+
+
+def _refine_from(problem: RefinementProblem, guess: TimeLaw, start_name: str) -> RefinementResult:
+    options = problem.options
+    history: list[dict[str, Any]] = []
+    scale = 1.0
+    w_start: TimeLaw | np.ndarray = guess
+    solve_total = 0.0
+    for rnd in range(1, options.max_rounds + 1):
+        law = solve_refinement(problem, w_start, eta_scale=scale)
+        solve_total += law.diagnostics["solve_time_s"]
+        ver = _verify(problem, law)
+        history.append({
+            "round": rnd, "start": start_name, "eta_scale": scale, "t_end_s": law.t_end_s,
+            "status": law.status, "iterations": law.diagnostics["iterations"],
+            "solve_time_s": law.diagnostics["solve_time_s"], "eta_max_m": ver.eta_max_m,
+            "eta_residual_max_m": ver.eta_residual_max_m, "passed": ver.passed,
+        })
+        logger.info("round %d: T = %.4f s, NL peak %.3f mm, passed %s", rnd, law.t_end_s,
+                    ver.eta_max_m * 1e3, ver.passed)
+        if ver.passed:
+            diag = dict(law.diagnostics)
+            diag.pop("w_opt", None)
+            diag.update({"rounds": rnd, "start": start_name})
+            final = TimeLaw(law.breaks_s, law.coeffs, source="ocp", status=law.status, diagnostics=diag)
+            return RefinementResult(law=final, verification=ver, rounds=rnd, solve_time_s=solve_total,
+                                    build_time_s=problem.build_wall_s, history=tuple(history))
+        scale *= _tightening(ver) * TIGHTEN_SAFETY
+        w_start = np.asarray(law.diagnostics["w_opt"])
+    raise VerificationError(
+        f"the NL check still fails after {options.max_rounds} tightening rounds "
+        f"(peak {ver.eta_max_m * 1e3:.2f} mm, residual {ver.eta_residual_max_m * 1e3:.2f} mm, "
+        f"limit {ver.eta_limit_m * 1e3:.2f} mm)", verification=ver, history=history)
