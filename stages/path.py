@@ -15,8 +15,8 @@ Three ways to describe the path (``MotionSpec.kind``):
   the spline minimizing the integral of |d^((k+1)/2) r / ds^((k+1)/2)|^2 among interpolants.
 - ``volumes``: start and goal fixed, one point chosen inside each sphere of radius
   ``volume_radius_m`` around each intermediate point, minimizing the length of the interpolating
-  spline plus a small curvature term (a convex problem for a fixed parametrization, solved by
-  SLSQP with exact gradients; the parametrization is then updated from the new points a few times).
+  spline plus a small curvature term (a convex problem for a fixed parametrization, solved with
+  CasADi/IPOPT; the parametrization is then updated from the new points a few times).
   The best candidate by actual spline length is kept, the centres included, so the result is never
   longer than the path through the centres. Then as ``waypoints``.
 
@@ -30,7 +30,6 @@ from dataclasses import dataclass
 
 import numpy as np
 from scipy.interpolate import BSpline, make_interp_spline
-from scipy.optimize import minimize
 
 from sloshplan.arrays import frozen
 from sloshplan.errors import SceneError
@@ -138,6 +137,29 @@ def _check_points(points: np.ndarray, key: str) -> None:
         raise _err(f"{key}[{i}]", f"coincides with the previous point {points[i - 1].tolist()}")
 
 
+def _solve_volume_nlp(d1: np.ndarray, d2: np.ndarray, wq: np.ndarray, start: np.ndarray, centres: np.ndarray,
+                      radius_m: float, w_curv: float) -> tuple[np.ndarray, str]:
+    """min sum_q wq |d1 P|_q + w_curv sum_q wq |d2 P|_q^2 s.t. |p_i - c_i| <= radius (CasADi/IPOPT).
+
+    P = start with its intermediate rows free; returns those rows flattened and IPOPT's status.
+    """
+    import casadi as ca
+
+    n = start.shape[0]
+    X = ca.MX.sym("x", 3 * (n - 2))
+    rows = ca.reshape(X, 3, n - 2).T
+    P = ca.vertcat(ca.DM(start[:1]), rows, ca.DM(start[-1:]))
+    V = ca.mtimes(ca.DM(d1), P)
+    A = ca.mtimes(ca.DM(d2), P)
+    f = ca.dot(ca.DM(wq), ca.sqrt(ca.sum2(V**2) + 1e-18)) + w_curv * ca.dot(ca.DM(wq), ca.sum2(A**2))
+    g = ca.sum2((rows - ca.DM(centres[1:-1])) ** 2)
+    opts = {"ipopt.print_level": 0, "ipopt.sb": "yes", "print_time": 0, "ipopt.tol": 1e-12,
+            "ipopt.max_iter": 500}
+    solver = ca.nlpsol("volumes", "ipopt", {"x": X, "f": f, "g": g}, opts)
+    res = solver(x0=start[1:-1].ravel(), lbg=-ca.inf, ubg=radius_m**2)
+    return np.asarray(res["x"]).ravel(), str(solver.stats().get("return_status", "?"))
+
+
 def _select_in_volumes(points: np.ndarray, radius_m: float, degree: int) -> tuple[np.ndarray, dict]:
     """Choose one point per intermediate sphere minimizing spline length (+ small curvature)."""
     n = points.shape[0]
@@ -164,38 +186,15 @@ def _select_in_volumes(points: np.ndarray, radius_m: float, degree: int) -> tupl
         d1 = basis.derivative(1)(sq)  # (nq, n): r'(s_q) = d1 @ P
         d2 = basis.derivative(2)(sq) if k >= 2 else np.zeros_like(d1)
         w_curv = VOLUME_CURVATURE_WEIGHT / max(l_centres, 1e-12)
+        x_opt, stat = _solve_volume_nlp(d1, d2, wq, current, centres, radius_m, w_curv)
+        status.append(stat)
 
         def unpack(z):
             p = current.copy()
-            p[inner] = z.reshape(n - 2, 3)
+            p[inner] = np.asarray(z).reshape(n - 2, 3)
             return p
 
-        def objective(z):
-            p = unpack(z)
-            v = d1 @ p
-            sp = np.linalg.norm(v, axis=1)
-            acc = d2 @ p
-            val = float(wq @ sp) + w_curv * float(wq @ np.sum(acc**2, axis=1))
-            gp = d1.T @ (wq[:, None] * v / np.maximum(sp, 1e-15)[:, None]) \
-                + 2.0 * w_curv * (d2.T @ (wq[:, None] * acc))
-            return val, gp[inner].ravel()
-
-        def cons(z):
-            q = z.reshape(n - 2, 3) - centres[inner]
-            return radius_m**2 - np.sum(q**2, axis=1)
-
-        def cons_jac(z):
-            q = z.reshape(n - 2, 3) - centres[inner]
-            jac = np.zeros((n - 2, 3 * (n - 2)))
-            for i in range(n - 2):
-                jac[i, 3 * i:3 * i + 3] = -2.0 * q[i]
-            return jac
-
-        res = minimize(objective, current[inner].ravel(), jac=True, method="SLSQP",
-                       constraints=[{"type": "ineq", "fun": cons, "jac": cons_jac}],
-                       options={"maxiter": 200, "ftol": 1e-12})
-        status.append(str(res.message))
-        cand = unpack(res.x)
+        cand = unpack(x_opt)
         off = cand[inner] - centres[inner]
         dist = np.linalg.norm(off, axis=1)
         lim = radius_m * (1.0 - VOLUME_INSET)

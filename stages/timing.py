@@ -77,7 +77,7 @@ class TimingLimits:
 class _Bound:
     """One named constraint sampled on the grid; all bounds in unscaled units.
 
-    Kinds: 'x' (x <= xmax), 'u' (|u| <= umax), 'lin' (F (a u + b x) <= g, F shared, both sides of
+    Kinds: 'x' (x <= xmax), 'u' (|u| <= umax), 'lin' (F (a u + b x) <= g = 1, rows normalized, F shared, both sides of
     each grid point), 'xlin' (a u_i + b x_i <= 1 row-wise: bounds over the interval after s_i).
     """
 
@@ -170,8 +170,9 @@ def _tray_bounds(path: GeometricPath, s: np.ndarray, limits: TimingLimits) -> li
                 a_col[i] = [0.0, 0.0]
                 b_col[i] = [np.linalg.norm(A[:, 1]), 0.0]
         if np.any(np.abs(a_col) + np.abs(b_col) > TINY_DERIVATIVE):
-            out.append(_Bound("tray acceleration", "lin", a=a_col, b=b_col, F=normals,
-                              g=np.full(normals.shape[0], limits.tray_acceleration_m_s2 * edge)))
+            bound = limits.tray_acceleration_m_s2 * edge
+            out.append(_Bound("tray acceleration", "lin", a=a_col / bound, b=b_col / bound, F=normals,
+                              g=np.ones(normals.shape[0])))
     if abs(dth) > TINY_DERIVATIVE:
         if limits.yaw_rate_rad_s is not None:
             out.append(_Bound("yaw rate", "x", xmax=np.full(s.size, (limits.yaw_rate_rad_s / dth) ** 2)))
@@ -212,8 +213,8 @@ def _joint_bounds(robot_path: RobotPath, s: np.ndarray) -> list[_Bound]:
         if np.any(use):
             k = int(np.sum(use))
             F = np.vstack([np.eye(k), -np.eye(k)])
-            out.append(_Bound("joint acceleration", "lin", a=dq[:, use], b=d2q[:, use], F=F,
-                              g=np.concatenate([amax[use], amax[use]])))
+            out.append(_Bound("joint acceleration", "lin", a=dq[:, use] / amax[use], b=d2q[:, use] / amax[use],
+                              F=F, g=np.ones(2 * k)))
     return out
 
 
@@ -283,8 +284,8 @@ def _toppra_constraints(bounds: list[_Bound], scale: float):
             c = np.zeros_like(b.a)
             if b.kind == "xlin":
                 m = b.a.shape[1]
-                return b.a, b.b, c, np.eye(m), np.full(m, scale), None, None
-            a, bb, c, F, g, _, _ = canlinear_colloc_to_interpolate(b.a, b.b, c, b.F, b.g * scale, None, None,
+                return b.a / scale, b.b / scale, c, np.eye(m), np.ones(m), None, None
+            a, bb, c, F, g, _, _ = canlinear_colloc_to_interpolate(b.a / scale, b.b / scale, c, b.F, b.g, None, None,
                                                                    gridpoints, identical=True)
             return a, bb, c, F, g, None, None
 
