@@ -7,10 +7,13 @@ controller file); 1 internal error (one line; `--debug` shows the traceback).
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import json
 import logging
+import os
 import sys
+import tempfile
 from pathlib import Path
 from typing import Any, Callable, Optional
 
@@ -76,6 +79,37 @@ def _root(debug: bool = typer.Option(False, "--debug", help="Show tracebacks and
         logging.basicConfig(level=logging.DEBUG, format="%(levelname)s %(name)s: %(message)s")
 
 
+@contextlib.contextmanager
+def _native_stderr_captured() -> Any:
+    """Route file descriptor 2 into a temporary file while the planner runs (not with --debug).
+
+    Numerical libraries (CasADi, IPOPT) print warnings from C++ straight to fd 2; the contract
+    allows one line on stderr, so their text goes to the debug log instead.
+    """
+    if _STATE["debug"]:
+        yield
+        return
+    try:
+        sys.stderr.flush()
+        saved = os.dup(2)
+    except (OSError, ValueError):
+        yield
+        return
+    with tempfile.TemporaryFile() as sink:
+        os.dup2(sink.fileno(), 2)
+        try:
+            yield
+        finally:
+            with contextlib.suppress(Exception):
+                sys.stderr.flush()
+            os.dup2(saved, 2)
+            os.close(saved)
+            sink.seek(0)
+            text = sink.read().decode(errors="replace").strip()
+            if text:
+                logger.debug("solver output on stderr:\n%s", text)
+
+
 def _console() -> Any:
     from rich.console import Console
 
@@ -112,9 +146,14 @@ class _StageProgress:
 
 
 def _summary(console: Any, result: Any) -> None:
-    from rich.table import Table
-
+    """The end-of-run table: rich on a terminal, plain unwrapped lines otherwise."""
     from sloshplan.pipeline.report import summary_rows
+
+    if not console.is_terminal:
+        for label, value in summary_rows(result):
+            typer.echo(f"{label:<30} {value}")
+        return
+    from rich.table import Table
 
     table = Table(show_header=False, box=None, pad_edge=False)
     table.add_column(style="bold")
@@ -133,11 +172,12 @@ def run(scene: Path = typer.Argument(..., help="Scene file (YAML)."),
     from sloshplan.pipeline.run import plan_and_export
 
     console = _console()
-    if console.is_terminal:
-        with _StageProgress(console) as progress:
-            result = plan_and_export(scene, outdir, progress=progress)
-    else:
-        result = plan_and_export(scene, outdir)
+    with _native_stderr_captured():
+        if console.is_terminal:
+            with _StageProgress(console) as progress:
+                result = plan_and_export(scene, outdir, progress=progress)
+        else:
+            result = plan_and_export(scene, outdir)
     _summary(console, result)
     if result.error is not None:
         stage = f" in stage {result.failed_stage}" if result.failed_stage else ""
@@ -153,7 +193,8 @@ def check(scene: Path = typer.Argument(..., help="Scene file (YAML).")) -> None:
     from sloshplan.pipeline.scene import load_scene
 
     sc = load_scene(scene)
-    result = run_stages(sc, until="path")
+    with _native_stderr_captured():
+        result = run_stages(sc, until="path")
     if result.error is not None:
         raise result.error
     robot = sc.robot.model if sc.robot is not None else "free tray"
