@@ -20,7 +20,7 @@ from sloshplan.pipeline import cli
 
 HERE = Path(__file__).resolve().parent
 BROKEN = HERE / "broken_scenes"
-SCENES = HERE / "scenes"
+SCENES = HERE / "pipeline_scenes"
 
 # broken scene -> a word its one-line error must contain (the key or the file's problem)
 BAD_INPUT = {
@@ -189,3 +189,57 @@ def test_bench_passes_full_and_out_dir(monkeypatch, tmp_path):
     assert seen == {"full": True, "out_dir": tmp_path / "b"}
     res = CliRunner().invoke(cli.app, ["bench"])
     assert seen["full"] is False
+
+
+# --- the real pipeline: exit 0 with every file, exit 3 with report.json only -------------------
+
+def _report_only(out: Path) -> dict:
+    assert sorted(p.name for p in out.iterdir()) == ["report.json"]  # no controller, no joints.csv
+    rep = json.loads((out / "report.json").read_text())
+    assert rep["status"] == "failed" and rep["exit_code"] == 3 and rep["why"]
+    return rep
+
+
+def test_unreachable_point_exits_3_with_report(tmp_path):
+    out = tmp_path / "out"
+    proc = sloshplan("run", BROKEN / "unreachable_point.yaml", "-o", out, cwd=tmp_path)
+    assert proc.returncode == 3, proc.stderr
+    line = _one_line(proc.stderr)
+    assert "report.json" in line
+    rep = _report_only(out)
+    assert rep["failed_stage"] == "joints" and rep["error"]["type"] == "UnreachableError"
+    assert 0.0 <= rep["error"]["s"] <= 1.0  # names the path parameter
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["out"]
+
+
+@pytest.mark.slow
+def test_eta_limit_too_small_exits_3_with_report(tmp_path):
+    out = tmp_path / "out"
+    proc = sloshplan("run", BROKEN / "eta_limit_infeasible.yaml", "-o", out, cwd=tmp_path, timeout=900)
+    assert proc.returncode == 3, proc.stderr
+    _one_line(proc.stderr)  # solver warnings from C++ do not reach the terminal
+    rep = _report_only(out)
+    assert rep["failed_stage"] == "refine"
+    assert rep["stages"]["timing"]["status"] == "ok" and rep["stages"]["refine"]["status"] == "failed"
+
+
+def test_small_robot_scene_end_to_end(tmp_path):
+    out = tmp_path / "out"
+    proc = sloshplan("run", SCENES / "small_robot.yaml", "-o", out, cwd=tmp_path, timeout=900)
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stderr == ""
+    assert "t_end" in proc.stdout and str(out) in proc.stdout.replace("\n", "")
+    rep = json.loads((out / "report.json").read_text())
+    assert rep["verify"]["passed"] is True
+    assert rep["t_end_s"] >= rep["timing"]["t_end_s"]  # never below the kinematic bound
+    for c in rep["verify"]["containers"]:
+        assert c["eta_max_m"] <= rep["verify"]["eta_limit_m"]
+        assert c["eta_residual_max_m"] <= rep["verify"]["residual_limit_m"]
+    rows = np.loadtxt(out / "controller" / "small-robot_joints.txt", delimiter=";")
+    assert rows.shape == (int(np.ceil(500 * (1.0 + rep["t_end_s"]) - 1e-9)) + 1, 6)
+    _, joints = (out / "joints.csv").read_text().splitlines()[0], np.loadtxt(out / "joints.csv", delimiter=",",
+                                                                              skiprows=1)
+    # The controller file is in degrees with +0.6 rad on joint 1 (export.controller_units, joint_offsets_rad).
+    assert np.allclose(rows[0], np.degrees(joints[0, 1:] + np.r_[0.6, 0, 0, 0, 0, 0]), atol=1e-6)
+    assert {"tray.csv", "joints.csv", "run.mcap", "report.json", "plots", "controller"} <= {
+        p.name for p in out.iterdir()}

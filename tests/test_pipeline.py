@@ -241,3 +241,31 @@ def test_bad_input_from_a_stage_writes_nothing(monkeypatch, tmp_path):
     with pytest.raises(SceneError):
         plan_and_export("fake.yaml", tmp_path / "out")
     assert list(tmp_path.iterdir()) == []
+
+
+# --- the real stages ---------------------------------------------------------------------------
+
+SMALL_ROBOT = Path(__file__).resolve().parent / "pipeline_scenes" / "small_robot.yaml"
+
+
+def test_real_stages_until_timing():
+    from sloshplan.pipeline.scene import load_scene
+
+    res = run(load_scene(SMALL_ROBOT), until="timing")
+    assert res.ok and [r.name for r in res.records] == ["path", "joints", "timing"]
+    assert res.robot_path.joint_names == res.robot.joint_names
+    assert res.timing.t_end_s > 0 and res.refinement is None
+
+
+def test_real_stages_plan_and_export(tmp_path):
+    res = plan_and_export(SMALL_ROBOT, tmp_path / "out")
+    assert res.ok, res.error
+    assert [r.name for r in res.records] == [*STAGES, "export"]
+    assert all(r.status in ("ok", "skipped") for r in res.records)
+    assert res.law.t_end_s >= res.timing.t_end_s  # the toppra law is the lower bound
+    assert res.verification.passed and len(res.verification.containers) == 2
+    assert all(c.eta_max_m <= res.verification.eta_limit_m for c in res.verification.containers)
+    n = int(np.ceil(500 * res.law.t_end_s - 1e-9)) + 1
+    assert res.manifest.rows["joints.csv"] == n
+    assert res.manifest.mcap_messages["/joint_states"] == n
+    assert max(res.manifest.joint_peaks["qd_ratio_max"]) <= 1.0
