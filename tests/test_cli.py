@@ -243,3 +243,13 @@ def test_small_robot_scene_end_to_end(tmp_path):
     assert np.allclose(rows[0], np.degrees(joints[0, 1:] + np.r_[0.6, 0, 0, 0, 0, 0]), atol=1e-6)
     assert {"tray.csv", "joints.csv", "run.mcap", "report.json", "plots", "controller"} <= {
         p.name for p in out.iterdir()}
+
+
+def test_readme_scene_is_valid(tmp_path):
+    """The scene walk-through in README.md is a scene `check` accepts (the README stays true)."""
+    readme = (HERE.parent / "README.md").read_text()
+    block = readme.split("```yaml\n", 1)[1].split("```", 1)[0]
+    (tmp_path / "readme.yaml").write_text(block)
+    res = CliRunner().invoke(cli.app, ["check", str(tmp_path / "readme.yaml")])
+    assert res.exit_code == 0, res.stderr
+    assert res.stdout.startswith("ok:")
