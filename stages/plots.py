@@ -1,4 +1,4 @@
-"""PNG figures of a verified plan, like the thesis' (matplotlib, Agg backend, imported here only).
+"""PNG figures of a verified plan, like the thesis' (matplotlib's Agg canvas, imported here only).
 
 - `sloshing_height.png`: eta of every container vs time, the limit, the residual limit and the stop
 - `motion_law.png`: s, sd, sdd vs time
@@ -22,19 +22,28 @@ TRAY_INSTANTS = 6
 """Tray drawn at this many instants in path_3d.png."""
 
 
-def _pyplot():
-    import matplotlib
+class _Figures:
+    """Figures drawn on the Agg canvas directly: pyplot's global state is never touched."""
 
-    matplotlib.use("Agg", force=True)
-    import matplotlib.pyplot as plt
+    def __init__(self) -> None:
+        from matplotlib.backends.backend_agg import FigureCanvasAgg
+        from matplotlib.figure import Figure
 
-    return plt
+        self._figure, self._canvas = Figure, FigureCanvasAgg
+
+    def figure(self, figsize: tuple[float, float]) -> Any:
+        fig = self._figure(figsize=figsize)
+        self._canvas(fig)
+        return fig
+
+    def subplots(self, *args: Any, figsize: tuple[float, float], **kwargs: Any) -> tuple[Any, Any]:
+        fig = self.figure(figsize)
+        return fig, fig.subplots(*args, **kwargs)
 
 
 def _save(fig: Any, path: Path) -> str:
     fig.tight_layout()
     fig.savefig(path, dpi=DPI)
-    _pyplot().close(fig)
     return path.name
 
 
@@ -83,7 +92,7 @@ def _joints(plt: Any, plan: Any, js: Any, out: Path) -> str:
 
 
 def _path3d(plt: Any, plan: Any, out: Path) -> str:
-    fig = plt.figure(figsize=(7, 6))
+    fig = plt.figure((7, 6))
     ax = fig.add_subplot(projection="3d")
     s = np.linspace(0.0, 1.0, 300)
     r = plan.path.position_m(s)
@@ -164,7 +173,7 @@ def _baselines(plt: Any, plan: Any, out: Path) -> str | None:
 
 def write_plots(outdir: Path, plan: Any, js: Any = None) -> list[str]:
     """Write the figures into `outdir` (created); return their file names."""
-    plt = _pyplot()
+    plt = _Figures()
     outdir.mkdir(parents=True, exist_ok=True)
     names = [_sloshing(plt, plan, outdir), _law(plt, plan, outdir), _path3d(plt, plan, outdir)]
     if js is not None and plan.robot_path is not None:
