@@ -42,10 +42,14 @@ def make_verification(t_end_s: float, tray: TrayLayout, *, passed: bool = True, 
     shape /= shape.max()  # the last container peaks at exactly `peak` (during the motion)
     eta = np.stack([peak * (0.5 + 0.5 * i / max(tray.count - 1, 1)) * shape for i in range(tray.count)], axis=1)
     after = t > t_end_s
+    eta[after] *= 0.5  # a settled residual (below 0.2 x the limit when passing)
+    residual = 0.2 * eta_limit_m
     checks = tuple(ContainerCheck(index=i, offset_m=(float(tray.offsets_m[i, 0]), float(tray.offsets_m[i, 1])),
                                   eta_max_m=float(eta[~after, i].max()), t_peak_s=float(t[np.argmax(eta[:, i])]),
                                   eta_residual_max_m=float(eta[after, i].max()), t_residual_peak_s=t_end_s,
-                                  passed=passed) for i in range(tray.count))
+                                  passed=bool(eta[~after, i].max() <= eta_limit_m and eta[after, i].max() <= residual))
+                   for i in range(tray.count))
+    assert all(c.passed for c in checks) == passed
     return Verification(model="NL", passed=passed, eta_limit_m=eta_limit_m, residual_limit_m=0.2 * eta_limit_m,
                         t_end_s=t_end_s, containers=checks, t_s=t, eta_m=eta)
 
