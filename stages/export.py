@@ -18,6 +18,7 @@ import math
 import os
 import shutil
 import tempfile
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import MappingProxyType
@@ -531,6 +532,7 @@ def export_plan(outdir: Path, plan: Plan) -> ExportManifest:
     resampled joint trajectory breaks a joint limit; SceneError if OUTDIR may not be replaced.
     """
     outdir = Path(outdir)
+    t_start = time.perf_counter()
     if not plan.verification.passed:
         raise VerificationError(
             f"sloshing check ({plan.verification.model}) failed: peak {plan.verification.eta_max_m * 1e3:.3f} mm, "
@@ -575,6 +577,8 @@ def export_plan(outdir: Path, plan: Plan) -> ExportManifest:
 
             files += [f"plots/{p}" for p in write_plots(tmp / "plots", plan, js)]
         report = plan_report(plan)
+        report["stages"]["export"] = {"wall_s": time.perf_counter() - t_start, "status": "ok",
+                                      "diagnostics": {"files": len(files) + 1}}
         report["export"] = {
             "rate_hz": opts.rate_hz, "hold_s": opts.hold_s, "controller_units": opts.controller_units,
             "joint_offsets_rad": opts.joint_offsets_rad, "rows": rows, "mcap_messages": mcap_counts,

@@ -190,7 +190,7 @@ def test_plan_and_export_writes_the_plan(monkeypatch, tmp_path):
     assert (out / "controller" / "fake-scene_joints.txt").is_file() and (out / "joints.csv").is_file()
     rep = json.loads((out / "report.json").read_text())
     assert rep["status"] == "planned" and rep["t_end_s"] == 1.5 and rep["solve_time_s"] == 0.25
-    assert list(rep["stages"]) == list(STAGES)
+    assert list(rep["stages"]) == [*STAGES, "export"]
     assert rep["scene_file"] == "fake.yaml" and rep["timing"]["t_end_s"] == 1.0
 
 
