@@ -39,7 +39,7 @@ T_MIN_S = 1e-2  # keeps dt positive while IPOPT explores
 
 
 def _ppoly_casadi(pp: Any, s: Any) -> list[Any]:
-    """CasADi SX expressions of a scipy PPoly (vector valued, axis 0 = intervals) at symbol s."""
+    """CasADi expressions of a scipy PPoly (vector valued, axis 0 = intervals) at symbol s."""
     import casadi as ca
 
     breaks = np.asarray(pp.x)
@@ -62,10 +62,10 @@ def _ppoly_casadi(pp: Any, s: Any) -> list[Any]:
 
 
 def _path_function(path: GeometricPath):
-    """CasADi Function s -> (r'(s), r''(s)) of the B-spline path (exact piecewise polynomials)."""
+    """CasADi MX Function s -> (r'(s), r''(s)) of the B-spline path (exact piecewise polynomials)."""
     import casadi as ca
 
-    s = ca.SX.sym("s")
+    s = ca.MX.sym("s")
     s_in = ca.fmin(ca.fmax(s, 0.0), 1.0)
     d1 = ca.vertcat(*_ppoly_casadi(path.ppoly(1), s_in))
     d2 = ca.vertcat(*_ppoly_casadi(path.ppoly(2), s_in))
@@ -74,12 +74,12 @@ def _path_function(path: GeometricPath):
 
 def _dynamics(path: GeometricPath, tray: TrayLayout, constants: slosh.SloshConstants,
               model: slosh.SloshModel, constrained: tuple[int, ...]):
-    """f(z, u) of the thesis' state z (3.12) as an MX-callable function of SX."""
+    """f(z, u) of the thesis' state z (3.12): a plain MX function (no SX, no expand)."""
     import casadi as ca
 
     nc = len(constrained)
-    z = ca.SX.sym("z", 3 + 4 * nc)
-    u = ca.SX.sym("u")
+    z = ca.MX.sym("z", 3 + 4 * nc)
+    u = ca.MX.sym("u")
     path_fn = _path_function(path)
     s, sd, sdd = z[0], z[1], z[2]
     d1, d2 = path_fn(s)
@@ -145,7 +145,7 @@ def solve_thesis_style(path: GeometricPath, tray: TrayLayout, constants: slosh.S
         x, y = Z[3 + 4 * m, :], Z[4 + 4 * m, :]
         opti.subject_to(Z[3 + 4 * m, n] == 0)
         opti.subject_to(Z[4 + 4 * m, n] == 0)
-        if mdl.vortex:
+        if mdl.vortex and path.dtheta_ds_rad != 0.0:
             room = eta_lim - slosh.vortex_height(constants, path.dtheta_ds_rad * Z[1, :])
             opti.subject_to(room >= 0)
         else:

@@ -35,6 +35,9 @@ def small_case():
     return path, tray, constants, limits, res
 
 
+pytestmark = pytest.mark.slow  # the plain MX formulation takes 5-25 s here
+
+
 def test_small_case_solves_rest_to_rest(small_case):
     path, tray, constants, limits, res = small_case
     assert res["success"], res["status"]

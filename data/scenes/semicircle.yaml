@@ -38,4 +38,3 @@ optimizer:
   model: Lp
   n_intervals: 150
   jerk_weight_s6: 0.001
-  multi_start: true

@@ -1,0 +1,333 @@
+"""`sloshplan bench`: the reference scenes, our pipeline and the thesis-style OCP side by side.
+
+Per scene, in one process: the whole pipeline (`pipeline.run.run`: path, joints, toppra, the
+sloshing OCP with its NL check, baselines) and the thesis-style formulation of the same problem
+(`bench/thesis_style.py`: N = 150, RK4 multiple shooting, free T, linear 5 s guess, IPOPT
+defaults), each law then checked by the same NL verifier on every container. Published numbers
+(thesis tables 3.x and 5.x, MATRIX) are printed next to ours. Quick mode runs a few scenes (< 2 min),
+full mode all of them plus the sec. 3.3.1 sweep, and writes docs/RESULTS.md.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import importlib
+import importlib.util
+import json
+import logging
+import math
+import os
+import platform
+import sys
+import time
+from pathlib import Path
+from typing import Any, Callable, Mapping, Sequence
+
+logger = logging.getLogger(__name__)
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+SCENES_DIR = REPO_ROOT / "data" / "scenes"
+
+QUICK_SCENES: tuple[str, ...] = ("semicircle", "trajectory_1a_4", "matrix_arc")
+FULL_SCENES: tuple[str, ...] = (
+    "semicircle",
+    *(f"trajectory_{t}_{n}" for t in ("1a", "1b", "2") for n in (4, 6, 8)),
+    "experiment_1a", "experiment_1b", "experiment_2",
+    "matrix_arc", "matrix_arc_nofriction",
+)
+
+# Published answers: thesis MODEL.md sec. 6 (tables 3.x), sec. 3.3.1, ch. 5; MATRIX (reference README).
+PUBLISHED: dict[str, dict[str, Any]] = {
+    "trajectory_1a_4": {"source": "thesis (assigned path, L_p)", "t_end_s": 2.28, "solve_s": 11.89},
+    "trajectory_1a_6": {"source": "thesis (assigned path, L_p)", "t_end_s": 2.45, "solve_s": 12.45},
+    "trajectory_1a_8": {"source": "thesis (assigned path, L_p)", "t_end_s": 2.63, "solve_s": 13.02},
+    "trajectory_1b_4": {"source": "thesis (assigned path, L_p)", "t_end_s": 2.87, "solve_s": 11.75},
+    "trajectory_1b_6": {"source": "thesis (assigned path, L_p)", "t_end_s": 3.33, "solve_s": 10.18},
+    "trajectory_1b_8": {"source": "thesis (assigned path, L_p)", "t_end_s": 3.71, "solve_s": 13.18},
+    "trajectory_2_4": {"source": "thesis (assigned path, L_p)", "t_end_s": 4.73, "solve_s": 89.70},
+    "trajectory_2_6": {"source": "thesis (assigned path, L_p)", "t_end_s": 4.87, "solve_s": 71.57},
+    "trajectory_2_8": {"source": "thesis (assigned path, L_p)", "t_end_s": 5.01, "solve_s": 129.89},
+    "semicircle": {"source": "thesis sec. 3.3.1 (best of six initial laws; 1.7239 s from the others)",
+                   "t_end_s": 1.5319, "solve_s": None},
+    "experiment_1a": {"source": "thesis ch. 5 (measured run, 15 mm); gamma IC 19.0 %, EC 37.4 %",
+                      "t_end_s": 2.01, "solve_s": None, "gamma_percent": {"IC": 19.0, "EC": 37.4}},
+    "experiment_1b": {"source": "thesis ch. 5 (measured run, 15 mm); gamma IC 52.8 %, EC 54.1 %",
+                      "t_end_s": 2.52, "solve_s": None, "gamma_percent": {"IC": 52.8, "EC": 54.1}},
+    "experiment_2": {"source": "thesis ch. 5 (measured run, 15 mm); gamma vs a 6 s law IC 60.2 %, EC 71.2 %",
+                     "t_end_s": 4.24, "solve_s": None, "gamma_percent": {"IC": 60.2, "EC": 71.2}},
+    "matrix_arc": {"source": "MATRIX (MATLAB, friction on; Python port 113-600 s)", "t_end_s": 1.8413,
+                   "solve_s": 185.0},
+    "matrix_arc_nofriction": {"source": "MATRIX's answer is with friction (1.8413 s)", "t_end_s": None,
+                              "solve_s": None},
+}
+
+CLAIMS = (
+    # (scene, description, check(record) -> bool | None)
+    ("matrix_arc", "t_end <= 1.8413 s (MATRIX), NL-verified",
+     lambda r: _ours(r, "t_end_s") is not None and r["ours"]["t_end_s"] <= 1.8413 and r["ours"]["passed"]),
+    ("matrix_arc", "OCP solve <= 1 s", lambda r: _ours(r, "solve_time_s") is not None
+     and r["ours"]["solve_time_s"] <= 1.0),
+    ("matrix_arc_nofriction", "planned and NL-verified", lambda r: bool(_ours(r, "passed"))),
+    ("semicircle", "t_end <= 1.5319 s (thesis' best of six)",
+     lambda r: _ours(r, "t_end_s") is not None and r["ours"]["t_end_s"] <= 1.5319),
+    ("semicircle", ">= 30x faster than the thesis-style formulation (OCP solve)",
+     lambda r: r.get("speed_ratio") is not None and r["speed_ratio"] >= 30.0),
+)
+
+
+def _ours(record: Mapping[str, Any], key: str) -> Any:
+    return (record.get("ours") or {}).get(key)
+
+
+def _thesis_style_module():
+    """bench/thesis_style.py (installed as sloshplan.bench if packaged, else from the repository)."""
+    try:
+        return importlib.import_module("sloshplan.bench.thesis_style")
+    except ImportError:
+        pass
+    file = REPO_ROOT / "bench" / "thesis_style.py"
+    spec = importlib.util.spec_from_file_location("sloshplan_bench_thesis_style", file)
+    if spec is None or spec.loader is None or not file.exists():
+        raise ImportError(f"thesis-style formulation not found at {file}")
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = mod
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def machine_info() -> dict[str, Any]:
+    """Where and when the numbers were measured."""
+    import casadi
+
+    return {"platform": platform.platform(), "processor": platform.processor() or platform.machine(),
+            "cores": os.cpu_count(), "python": platform.python_version(), "casadi": casadi.__version__,
+            "date_utc": _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")}
+
+
+def _constants(scene: Any):
+    from sloshplan.stages.slosh import container_constants
+
+    spec = scene.container_spec()
+    return container_constants(spec.radius_m, spec.fill_height_m, density_kg_m3=spec.density_kg_m3,
+                               viscosity_pa_s=spec.viscosity_pa_s)
+
+
+def _real_runner(scene: Any) -> Any:
+    from sloshplan.pipeline.run import run
+
+    return run(scene, base_dir=SCENES_DIR)
+
+
+def _real_thesis_solver(**kwargs: Any) -> dict[str, Any]:
+    return _thesis_style_module().solve_thesis_style(**kwargs)
+
+
+def _verify_law(path: Any, law: Any, scene: Any) -> Any:
+    from sloshplan.stages.artifacts import PathMotion
+    from sloshplan.stages.verify import verify
+
+    return verify(PathMotion(path, law), scene.tray_layout(), _constants(scene), scene.slosh_limits(),
+                  model=scene.slosh.verify_model, rest_s=scene.slosh.rest_s)
+
+
+def bench_scene(name: str, *, runner: Callable[[Any], Any] | None = None,
+                thesis_solver: Callable[..., dict[str, Any]] | None = None,
+                thesis_style: bool = True) -> dict[str, Any]:
+    """One scene: our pipeline, then the thesis-style OCP on the same path, tray, limits and model."""
+    from sloshplan.pipeline.scene import load_scene
+
+    runner = runner or _real_runner
+    thesis_solver = thesis_solver or _real_thesis_solver
+    scene = load_scene(SCENES_DIR / f"{name}.yaml")
+    tray = scene.tray_layout()
+    rec: dict[str, Any] = {"scene": name, "containers": tray.count, "model": scene.optimizer.model,
+                           "robot": scene.robot is not None, "published": PUBLISHED.get(name, {})}
+    t0 = time.perf_counter()
+    result = runner(scene)
+    rec["pipeline_wall_s"] = time.perf_counter() - t0
+    rec["stages"] = {r.name: {"wall_s": r.wall_s, "status": r.status} for r in result.records}
+    ref = result.refinement
+    if result.error is not None:
+        rec["error"] = f"{type(result.error).__name__} in {result.failed_stage}: {result.error.one_line()}"
+    if ref is not None:
+        ver = ref.verification
+        rec["ours"] = {
+            "t_end_s": ref.law.t_end_s, "solve_time_s": ref.solve_time_s,
+            "build_time_s": getattr(ref, "build_time_s", None), "rounds": ref.rounds,
+            "passed": bool(ver.passed), "verify_model": ver.model,
+            "eta_max_mm": [1e3 * c.eta_max_m for c in ver.containers],
+            "eta_residual_max_mm": [1e3 * c.eta_residual_max_m for c in ver.containers],
+            "toppra_t_end_s": None if result.timing is None else result.timing.t_end_s,
+        }
+        gammas = {}
+        for bname, b in ((ref.baselines or {}).get("baselines") or {}).items():
+            gammas[bname] = {"gamma_percent": b.get("gamma_percent"),
+                             "eta_max_mm": [1e3 * v for v in b.get("eta_max_m", [])]}
+        rec["ours"]["baselines"] = gammas
+    if thesis_style and result.path is not None:
+        kwargs = dict(path=result.path, tray=tray, constants=_constants(scene), limits=scene.slosh_limits(),
+                      model=scene.optimizer.model, robot_path=result.robot_path,
+                      jerk_weight_s6=scene.optimizer.jerk_weight_s6, jerk_max=scene.optimizer.jerk_max)
+        t1 = time.perf_counter()
+        try:
+            ts = thesis_solver(**kwargs)
+        except Exception as exc:  # noqa: BLE001 - the baseline may crash; the bench reports it
+            logger.warning("thesis-style on %s raised %s", name, exc)
+            ts = {"status": f"raised {type(exc).__name__}: {exc}", "t_end_s": None, "solve_time_s": None,
+                  "law": None}
+        tsr = {"t_end_s": ts.get("t_end_s"), "solve_time_s": ts.get("solve_time_s"),
+               "status": ts.get("status"), "iterations": ts.get("iterations"),
+               "wall_s": time.perf_counter() - t1}
+        if ts.get("law") is not None:
+            try:
+                v = _verify_law(result.path, ts["law"], scene)
+                tsr.update(passed=bool(v.passed), eta_max_mm=[1e3 * c.eta_max_m for c in v.containers])
+            except Exception as exc:  # noqa: BLE001
+                tsr["verify_error"] = str(exc)
+        rec["thesis_style"] = tsr
+        ours_solve = _ours(rec, "solve_time_s")
+        if ours_solve and tsr["solve_time_s"]:
+            rec["speed_ratio"] = tsr["solve_time_s"] / ours_solve
+            rec["speed_ratio_pipeline"] = tsr["solve_time_s"] / rec["pipeline_wall_s"]
+    return rec
+
+
+def _fmt(v: Any, spec: str = ".3f", none: str = "-") -> str:
+    if v is None or (isinstance(v, float) and not math.isfinite(v)):
+        return none
+    return format(v, spec)
+
+
+def results_markdown(records: Sequence[Mapping[str, Any]], machine: Mapping[str, Any],
+                     claims: Sequence[Mapping[str, Any]], sweep: Mapping[str, Any] | None = None,
+                     title: str = "sloshplan benchmark results") -> str:
+    """The benchmark as Markdown (docs/RESULTS.md in full mode)."""
+    out = [f"# {title}", "",
+           f"Generated by `sloshplan bench{' --full' if sweep is not None else ''}` on {machine['date_utc']}: "
+           f"{machine['platform']}, {machine['processor']}, {machine['cores']} cores, Python "
+           f"{machine['python']}, CasADi {machine['casadi']}.", "",
+           "Ours: the whole pipeline (`sloshplan.pipeline.run.run`); 'OCP' is the sloshing OCP's solve time "
+           "summed over its NL-check rounds. Thesis-style: `bench/thesis_style.py` (N = 150, RK4 multiple "
+           "shooting, free T, linear 5 s guess, IPOPT defaults), same path, tray, limits and model, run in "
+           "the same process. Peaks: NL-verified, every container, mm. Ratio = thesis-style solve / our OCP "
+           "solve.", "",
+           "| scene | n | model | ours t_end (s) | OCP (s) | rounds | pipeline (s) | NL peaks (mm) | passed "
+           "| thesis-style t_end (s) | solve (s) | status | its NL peak (mm) | ratio | published t_end / solve (s) |",
+           "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    for r in records:
+        o, t, p = r.get("ours") or {}, r.get("thesis_style") or {}, r.get("published") or {}
+        peaks = ", ".join(f"{v:.2f}" for v in o.get("eta_max_mm", [])) or "-"
+        ts_peak = _fmt(max(t["eta_max_mm"]), ".2f") if t.get("eta_max_mm") else "-"
+        pub = f"{_fmt(p.get('t_end_s'), '.4g')} / {_fmt(p.get('solve_s'), '.4g')}" if p else "-"
+        out.append(f"| {r['scene']} | {r['containers']} | {r['model']} | {_fmt(o.get('t_end_s'), '.4f')} | "
+                   f"{_fmt(o.get('solve_time_s'))} | {o.get('rounds', '-')} | {_fmt(r.get('pipeline_wall_s'), '.2f')} | "
+                   f"{peaks} | {o.get('passed', '-')} | {_fmt(t.get('t_end_s'), '.4f')} | "
+                   f"{_fmt(t.get('solve_time_s'), '.2f')} | {t.get('status', '-')} | {ts_peak} | "
+                   f"{_fmt(r.get('speed_ratio'), '.1f')} | {pub} |")
+    errors = [r for r in records if r.get("error")]
+    if errors:
+        out += ["", "Failures:", ""] + [f"- {r['scene']}: {r['error']}" for r in errors]
+    out += ["", "Published sources: " + "; ".join(f"{r['scene']}: {r['published'].get('source')}"
+                                                  for r in records if r.get("published")), ""]
+    base_rows = [(r["scene"], name, b) for r in records for name, b in ((r.get("ours") or {}).get("baselines")
+                                                                        or {}).items()]
+    if base_rows:
+        out += ["## Baselines of equal duration (NL), peak reduction gamma (eq. 5.9) per container", "",
+                "| scene | baseline | its NL peaks (mm) | gamma per container (%) | thesis gamma (%) |",
+                "|---|---|---|---|---|"]
+        for scene, name, b in base_rows:
+            pub = PUBLISHED.get(scene, {}).get("gamma_percent")
+            pubs = ", ".join(f"{k} {v}" for k, v in pub.items()) if pub and name == "modified_trapezoid" else "-"
+            out.append(f"| {scene} | {name} | {', '.join(f'{v:.2f}' for v in b['eta_max_mm'])} | "
+                       f"{', '.join(_fmt(g, '.1f') for g in (b['gamma_percent'] or []))} | {pubs} |")
+        out.append("")
+    out += ["## Claims (issue 6)", "", "| scene | claim | holds |", "|---|---|---|"]
+    out += [f"| {c['scene']} | {c['claim']} | {c['holds']} |" for c in claims]
+    if sweep is not None:
+        out += ["", "## Initial-guess sweep (thesis sec. 3.3.1, table 3.2)", "", sweep.get("markdown", ""),
+                f"Parameter box (Halton points): {json.dumps(sweep.get('bounds'))}, fill height "
+                f"{sweep.get('fill_height_m')} m, OCP model {sweep.get('model')}, check {sweep.get('verify_model')}."]
+    return "\n".join(out) + "\n"
+
+
+def evaluate_claims(records: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
+    by_name = {r["scene"]: r for r in records}
+    out = []
+    for scene, claim, check in CLAIMS:
+        rec = by_name.get(scene)
+        holds: Any = "not run"
+        if rec is not None:
+            try:
+                holds = bool(check(rec))
+            except (KeyError, TypeError):
+                holds = False
+        out.append({"scene": scene, "claim": claim, "holds": holds})
+    return out
+
+
+def run_bench(*, full: bool = False, out_dir: Path, scenes: Sequence[str] | None = None,
+              sweep: bool | None = None, runner: Callable[[Any], Any] | None = None,
+              thesis_solver: Callable[..., dict[str, Any]] | None = None,
+              results_md: Path | None = None, echo: Callable[[str], None] = print) -> dict[str, Any]:
+    """Benchmark the reference scenes; write bench.json and bench.md into `out_dir`.
+
+    ``full``: every reference scene and the sec. 3.3.1 sweep, and docs/RESULTS.md (when run from
+    the repository; ``results_md`` overrides the file). ``scenes`` overrides the scene list,
+    ``runner`` / ``thesis_solver`` replace the real stages (tests).
+    """
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    names = tuple(scenes) if scenes is not None else (FULL_SCENES if full else QUICK_SCENES)
+    machine = machine_info()
+    records = []
+    t0 = time.perf_counter()
+    for name in names:
+        echo(f"bench: {name} ...")
+        try:
+            rec = bench_scene(name, runner=runner, thesis_solver=thesis_solver)
+        except Exception as exc:  # noqa: BLE001 - one broken scene must not hide the others
+            logger.exception("bench scene %s failed", name)
+            rec = {"scene": name, "containers": "-", "model": "-", "error": f"{type(exc).__name__}: {exc}",
+                   "published": PUBLISHED.get(name, {})}
+        records.append(rec)
+        o, t = rec.get("ours") or {}, rec.get("thesis_style") or {}
+        echo(f"  ours t_end {_fmt(o.get('t_end_s'), '.4f')} s, OCP {_fmt(o.get('solve_time_s'))} s, "
+             f"pipeline {_fmt(rec.get('pipeline_wall_s'), '.2f')} s, peaks "
+             f"{', '.join(f'{v:.2f}' for v in o.get('eta_max_mm', []))} mm | thesis-style t_end "
+             f"{_fmt(t.get('t_end_s'), '.4f')} s, solve {_fmt(t.get('solve_time_s'), '.2f')} s "
+             f"({t.get('status', '-')}) | ratio {_fmt(rec.get('speed_ratio'), '.1f')}"
+             + (f" | ERROR {rec['error']}" if rec.get("error") else ""))
+    sweep_summary = None
+    if sweep if sweep is not None else full:
+        from sloshplan.pipeline.batch import run_sweep
+
+        echo("bench: sweep of thesis sec. 3.3.1 ...")
+        sweep_summary = run_sweep(out_dir=out_dir)
+        echo(sweep_summary["markdown"])
+    claims = evaluate_claims(records)
+    summary = {"machine": machine, "full": full, "wall_s": time.perf_counter() - t0, "scenes": records,
+               "claims": claims, "sweep": None if sweep_summary is None else
+               {k: v for k, v in sweep_summary.items() if k != "results"}}
+    (out_dir / "bench.json").write_text(json.dumps(summary, indent=1, default=str))
+    md = results_markdown(records, machine, claims, sweep_summary)
+    (out_dir / "bench.md").write_text(md)
+    if full:
+        target = results_md or (REPO_ROOT / "docs" / "RESULTS.md"
+                                if (REPO_ROOT / "pyproject.toml").exists() else out_dir / "RESULTS.md")
+        target.parent.mkdir(parents=True, exist_ok=True)
+        target.write_text(md)
+        summary["results_md"] = str(target)
+    for c in claims:
+        echo(f"claim {c['scene']}: {c['claim']}: {c['holds']}")
+    return summary
+
+
+if __name__ == "__main__":
+    import argparse
+
+    ap = argparse.ArgumentParser(prog="sloshplan-bench")
+    ap.add_argument("--full", action="store_true")
+    ap.add_argument("--scenes", nargs="*")
+    ap.add_argument("-o", "--out-dir", type=Path, default=Path("bench/out"))
+    a = ap.parse_args()
+    run_bench(full=a.full, out_dir=a.out_dir, scenes=a.scenes)
