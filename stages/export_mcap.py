@@ -4,8 +4,8 @@ Topics (log time = plan.start_time_ns + trajectory time):
 - `/tray/pose`   foxglove.PoseInFrame   tray frame O' in `world`, one per export sample
 - `/tf`          foxglove.FrameTransform world -> tray, one per export sample
 - `/joint_states` sloshplan.JointState  name, position (rad), velocity (rad/s) (robot plans only)
-- `/slosh/eta`   sloshplan.SloshHeights every container's height and the limits, one per
-                 verification sample (motion and rest after it)
+- `/slosh/eta`   sloshplan.SloshHeights every container's height and the limits, on the
+                 verification's samples (motion and rest after it) thinned to about rate_hz
 - `/path`        foxglove.SceneUpdate   the path as a line strip, once
 - `/tray/containers` foxglove.SceneUpdate the containers as cylinders in the tray frame, once
 - `/log`         foxglove.Log           one entry per pipeline stage, then the verification
@@ -88,6 +88,16 @@ def _log_time(start_ns: int, t_s: float) -> int:
     return int(start_ns + round(float(t_s) * 1e9))
 
 
+def eta_indices(t_s: np.ndarray, rate_hz: float) -> np.ndarray:
+    """Verification samples published on `/slosh/eta`: every k-th, k chosen for about rate_hz."""
+    t = np.asarray(t_s, dtype=float)
+    if t.size < 2:
+        return np.arange(t.size)
+    step = max(1, int(round(1.0 / (rate_hz * float(np.median(np.diff(t)))))))
+    idx = np.arange(0, t.size, step)
+    return idx if idx[-1] == t.size - 1 else np.r_[idx, t.size - 1]
+
+
 def _messages(plan: Any, t_s: np.ndarray, js: Any) -> Iterable[tuple[str, int, dict[str, Any]]]:
     """(topic, log_time_ns, message) in time order."""
     t0 = int(plan.start_time_ns)
@@ -138,7 +148,8 @@ def _messages(plan: Any, t_s: np.ndarray, js: Any) -> Iterable[tuple[str, int, d
              if js is not None else [])))
     v = plan.verification
     eta_msgs = []
-    for k, t in enumerate(np.asarray(v.t_s)):
+    for k in eta_indices(v.t_s, plan.options.rate_hz):
+        t = float(v.t_s[k])
         ns = _log_time(t0, t)
         moving = bool(t <= v.t_end_s)
         eta_msgs.append((ns, [("/slosh/eta", {
@@ -163,7 +174,7 @@ def _messages(plan: Any, t_s: np.ndarray, js: Any) -> Iterable[tuple[str, int, d
 def expected_counts(plan: Any, t_s: np.ndarray, with_joints: bool) -> dict[str, int]:
     n = int(np.asarray(t_s).size)
     counts = {"/log": len(plan.stages) + 1, "/path": 1, "/tray/containers": 1, "/tray/pose": n, "/tf": n,
-              "/slosh/eta": int(plan.verification.t_s.size)}
+              "/slosh/eta": int(eta_indices(plan.verification.t_s, plan.options.rate_hz).size)}
     if with_joints:
         counts["/joint_states"] = n
     return counts
@@ -182,7 +193,7 @@ def read_counts(path: Path) -> dict[str, int]:
     counts: Counter[str] = Counter()
     with open(path, "rb") as f:
         reader = make_reader(f, validate_crcs=True)
-        for schema, channel, message in reader.iter_messages():
+        for schema, channel, message in reader.iter_messages(log_time_order=False):
             if schema is None or schema.name != TOPIC_SCHEMAS.get(channel.topic):
                 raise SloshplanError(f"run.mcap: topic {channel.topic} has schema "
                                      f"{schema.name if schema else None}")

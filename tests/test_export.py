@@ -13,7 +13,7 @@ from export_fixtures import JOINTS, make_plan, make_robot_path
 from sloshplan.errors import SceneError, VerificationError
 from sloshplan.stages import export as export_mod
 from sloshplan.stages.export import ExportOptions, export_plan, time_grid
-from sloshplan.stages.export_mcap import read_counts
+from sloshplan.stages.export_mcap import eta_indices, read_counts
 
 PATH_TOL_M = 1e-9
 """tray.csv rows equal r(s(t)) to this (12 significant digits on ~1 m)."""
@@ -160,6 +160,14 @@ def test_mcap_topics_counts_and_crc(tmp_path):
     assert abs(poses[-1][0] - (plan.start_time_ns + plan.law.t_end_s * 1e9)) <= NS_TOL
     last = poses[-1][1]["pose"]["position"]
     assert np.allclose([last["x"], last["y"], last["z"]], plan.path.position_m(1.0), atol=1e-12)
+
+
+def test_eta_topic_is_thinned_to_the_export_rate_and_keeps_the_rest_phase():
+    t = np.arange(12001) / 2000.0  # 2 kHz over 6 s
+    idx = eta_indices(t, 500.0)
+    assert np.all(np.diff(t[idx]) <= 1 / 500.0 + 1e-12) and np.allclose(np.diff(t[idx]), 1 / 500.0)
+    assert idx[0] == 0 and idx[-1] == t.size - 1 and idx.size == 3001
+    assert eta_indices(t, 5000.0).size == t.size  # never more than the samples there are
 
 
 def test_mcap_corruption_is_detected(tmp_path):
