@@ -22,7 +22,7 @@ import logging
 
 import numpy as np
 
-from sloshplan.errors import UnreachableError
+from sloshplan.errors import SceneError, UnreachableError
 from sloshplan.robot.model import Robot
 from sloshplan.stages.artifacts import GeometricPath, RobotPath
 
@@ -87,8 +87,8 @@ def _start(robot: Robot, path: GeometricPath, q_seed_rad, sigma_min_limit: float
     best, best_key, last_err, last_q = None, None, None, None
     for i, seed in enumerate(_seeds(robot, q_seed_rad)):
         if seed.shape != (robot.n_joints,):
-            raise UnreachableError(f"IK seed has {seed.size} values, the robot has {robot.n_joints} joints",
-                                   s=0.0)
+            raise SceneError(f"robot.q_seed_rad: {seed.size} values, the robot has {robot.n_joints} joints",
+                             key="robot.q_seed_rad")
         res = robot.ik_solve(p0, th0, seed, max_iter=SEED_MAX_ITER)
         last_q = res.q_rad
         if not res.converged:

@@ -222,3 +222,11 @@ def test_follow_path_errors(arc_robot):
     err = info.value
     assert err.joint == "joint_1" and 0.0 < err.s < 1.0
     assert f"s = {err.s:.4f}" in err.one_line() and "sigma_min" in err.one_line()
+
+
+def test_follow_path_seed_length_is_a_scene_error(arc_robot, arc_path):
+    from sloshplan.errors import SceneError
+
+    with pytest.raises(SceneError) as info:
+        follow_path(arc_path, arc_robot, q_seed_rad=[0.0, 1.0])
+    assert info.value.key == "robot.q_seed_rad"
