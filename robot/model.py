@@ -150,6 +150,45 @@ class Robot:
         p, R = self.tray_pose(q_rad)
         return np.concatenate([np.asarray(position_m, float) - p, _log3(np.asarray(rotation) @ R.T)])
 
+    def casadi_tray_pose(self):
+        """CasADi Function q (n,) -> (p (3,), R (3, 3)) of O' in the world, built from the same
+        joint placements as the pinocchio model (revolute and prismatic joints)."""
+        if getattr(self, "_casadi_fk", None) is not None:
+            return self._casadi_fk
+        import casadi as ca
+
+        model = self.model
+        q = ca.SX.sym("q", self.n_joints)
+        axes = {"RX": (1, 0, 0), "RY": (0, 1, 0), "RZ": (0, 0, 1), "PX": (1, 0, 0), "PY": (0, 1, 0), "PZ": (0, 0, 1)}
+        R_of = {0: ca.SX.eye(3)}
+        p_of = {0: ca.SX.zeros(3)}
+        for i in range(1, model.njoints):
+            joint = model.joints[i]
+            kind = joint.shortname().replace("JointModel", "")
+            if kind in ("RevoluteUnaligned", "PrismaticUnaligned"):
+                axis = np.asarray(joint.extract().axis, dtype=float)
+            elif kind in axes:
+                axis = np.asarray(axes[kind], dtype=float)
+            else:
+                raise NotImplementedError(f"casadi_tray_pose: joint type {kind} not supported")
+            qi = q[joint.idx_q]
+            M = model.jointPlacements[i]
+            parent = model.parents[i]
+            R = R_of[parent] @ ca.DM(np.asarray(M.rotation))
+            p = p_of[parent] + R_of[parent] @ ca.DM(np.asarray(M.translation))
+            if kind.startswith("R"):
+                K = ca.DM([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
+                R = R @ (ca.DM.eye(3) + ca.sin(qi) * K + (1 - ca.cos(qi)) * (K @ K))
+            else:
+                p = p + R @ ca.DM(axis) * qi
+            R_of[i], p_of[i] = R, p
+        frame = model.frames[self.tray_frame_id]
+        j = frame.parentJoint
+        R_t = R_of[j] @ ca.DM(np.asarray(frame.placement.rotation))
+        p_t = p_of[j] + R_of[j] @ ca.DM(np.asarray(frame.placement.translation)) + ca.DM(self.base_xyz_m)
+        self._casadi_fk = ca.Function("tray_pose", [q], [p_t, R_t], ["q_rad"], ["position_m", "rotation"])
+        return self._casadi_fk
+
     # --- inverse kinematics ----------------------------------------------------------------
 
     def ik_solve(self, position_m, yaw_rad: float, q_seed_rad, *, tol: float = IK_TOL,

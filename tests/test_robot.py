@@ -230,3 +230,15 @@ def test_follow_path_seed_length_is_a_scene_error(arc_robot, arc_path):
     with pytest.raises(SceneError) as info:
         follow_path(arc_path, arc_robot, q_seed_rad=[0.0, 1.0])
     assert info.value.key == "robot.q_seed_rad"
+
+
+def test_casadi_fk_matches_pinocchio():
+    robot = load_robot("comau-smartsix", base_xyz_m=(0.1, 0.2, 0.0), tool_xyz_m=(0.01, 0.0, 0.108),
+                       tool_rpy_rad=(0.0, 0.1, 0.2))
+    fk = robot.casadi_tray_pose()
+    rng = np.random.default_rng(21)
+    for q in random_q(robot, rng, 10):
+        p_ca, R_ca = fk(q)
+        p, R = robot.tray_pose(q)
+        assert np.max(np.abs(np.asarray(p_ca).ravel() - p)) <= FK_TOL_M
+        assert np.max(np.abs(np.asarray(R_ca) - R)) <= FK_TOL_ROT
