@@ -39,15 +39,13 @@ def test_every_expectation_has_a_scene():
     assert set(EXPECTED) <= files
 
 
-UNLISTED = sorted({p.name for p in SCENES.glob("*.yaml")} - {"expected.yaml"} - set(EXPECTED))
-
-
-@pytest.mark.parametrize("name", UNLISTED)
-def test_unlisted_scene_runs_or_fails_cleanly(name):
-    try:
-        plan(SCENES / name)
-    except SloshplanError as err:
-        assert "\n" not in err.one_line()
+def test_unlisted_scenes_run_or_fail_cleanly():
+    unlisted = sorted({p.name for p in SCENES.glob("*.yaml")} - {"expected.yaml"} - set(EXPECTED))
+    for name in unlisted:  # scenes others drop here: any outcome but a bare exception
+        try:
+            plan(SCENES / name)
+        except SloshplanError as err:
+            assert "\n" not in err.one_line(), name
 
 
 @pytest.mark.parametrize("name", sorted(EXPECTED))
