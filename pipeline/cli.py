@@ -142,7 +142,7 @@ class _StageProgress:
             self.progress.remove_task(self.task)
             self.task = None
         mark = "[green]ok[/]" if record.status == "ok" else f"[red]{record.status}[/]"
-        self.console.print(f"  {name:<8} {mark}  {record.wall_s:7.3f} s")
+        self.console.print(f"  {name:<10} {mark}  {record.wall_s:7.3f} s", highlight=False)
 
 
 def _summary(console: Any, result: Any) -> None:

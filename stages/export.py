@@ -416,9 +416,12 @@ def check_joint_limits(js: JointSamples, rp: RobotPath, rate_hz: float) -> dict[
         k = int(np.flatnonzero(low[:, j] | high[:, j])[0])
         problems.append(f"joint {names[j]} position {js.q_rad[k, j]:.6g} rad outside "
                         f"[{qmin[j]:.6g}, {qmax[j]:.6g}] at t = {js.t_s[k]:.4f} s")
-    qd_ratio = np.max(np.abs(js.qd_rad_s), axis=0) / vmax
+    qd_all = np.abs(js.qd_rad_s) / vmax
+    qd_ratio = np.max(qd_all, axis=0)
     for j in np.flatnonzero(qd_ratio > 1 + tol):
-        problems.append(f"joint {names[j]} velocity {qd_ratio[j]:.6f} x its limit")
+        k = int(np.argmax(qd_all[:, j]))
+        problems.append(f"joint {names[j]} velocity {qd_ratio[j]:.6f} x its limit at t = {js.t_s[k]:.4f} s "
+                        f"(s = {js.s[k]:.4f})")
     # Per-sample step on the fixed-rate controller grid (the last step is shorter than 1/rate).
     step_ratio = (np.max(np.abs(np.diff(js.q_rad, axis=0)), axis=0) * rate_hz / vmax
                   if js.t_s.size > 1 else np.zeros(len(names)))
@@ -426,9 +429,12 @@ def check_joint_limits(js: JointSamples, rp: RobotPath, rate_hz: float) -> dict[
         problems.append(f"joint {names[j]} step per sample {step_ratio[j]:.6f} x qd_max/rate")
     qdd_ratio = None
     if amax is not None:
-        qdd_ratio = np.max(np.abs(js.qdd_rad_s2), axis=0) / amax
+        qdd_all = np.abs(js.qdd_rad_s2) / amax
+        qdd_ratio = np.max(qdd_all, axis=0)
         for j in np.flatnonzero(qdd_ratio > 1 + tol):
-            problems.append(f"joint {names[j]} acceleration {qdd_ratio[j]:.6f} x its limit")
+            k = int(np.argmax(qdd_all[:, j]))
+            problems.append(f"joint {names[j]} acceleration {qdd_ratio[j]:.6f} x its limit at t = "
+                            f"{js.t_s[k]:.4f} s (s = {js.s[k]:.4f})")
     peaks = {"joint_names": list(names), "qd_ratio_max": qd_ratio.tolist(),
              "step_ratio_max": step_ratio.tolist(),
              "qdd_ratio_max": None if qdd_ratio is None else qdd_ratio.tolist(),
