@@ -212,7 +212,6 @@ def test_unreachable_point_exits_3_with_report(tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["out"]
 
 
-@pytest.mark.slow
 def test_eta_limit_too_small_exits_3_with_report(tmp_path):
     out = tmp_path / "out"
     proc = sloshplan("run", BROKEN / "eta_limit_infeasible.yaml", "-o", out, cwd=tmp_path, timeout=900)

@@ -1,4 +1,4 @@
-# a 1 micrometre sloshing limit: no plan meets it (exit 3, report.json says why)
+# a 10 nm sloshing limit: no plan meets it (exit 3, report.json says why)
 name: broken-eta-infeasible
 tray:
   row: {count: 2, pitch_m: 0.09}
@@ -15,4 +15,4 @@ motion:
   - [0.5, 0.2, 1.3]
   theta_rad: [0.0, 1.0]
 slosh:
-  eta_limit_m: 1.0e-6
+  eta_limit_m: 1.0e-8
