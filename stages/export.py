@@ -28,7 +28,7 @@ import numpy as np
 
 from sloshplan.errors import SceneError, VerificationError
 from sloshplan.stages.artifacts import (ContainerSpec, GeometricPath, PathMotion, RobotPath, TimeLaw,
-                                        TrayLayout, Verification)
+                                        TrayLayout, Verification, _frozen_mapping)
 
 logger = logging.getLogger(__name__)
 
@@ -50,10 +50,6 @@ CONTROLLER_FMT = "%.10g"
 
 REPORT_MARKER = "report.json"
 """An existing OUTDIR is replaced only if it is empty or holds this file (a sloshplan output)."""
-
-
-def _frozen_mapping(values: Mapping[str, Any] | None) -> Mapping[str, Any]:
-    return MappingProxyType(dict(values or {}))
 
 
 # ---------------------------------------------------------------------------------------------

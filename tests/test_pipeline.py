@@ -18,7 +18,6 @@ import pytest
 
 from export_fixtures import make_law, make_path, make_robot_path, make_tray, make_verification
 from sloshplan.errors import InfeasibleError, SceneError, SolverError, UnreachableError
-from sloshplan.pipeline import run as run_mod
 from sloshplan.pipeline.run import STAGES, plan_and_export, run
 from sloshplan.stages.artifacts import ContainerSpec, SloshLimits
 
