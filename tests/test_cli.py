@@ -223,11 +223,11 @@ def test_eta_limit_too_small_exits_3_with_report(tmp_path):
 
 
 def test_small_robot_scene_end_to_end(tmp_path):
-    out = tmp_path / "out"
-    proc = sloshplan("run", SCENES / "small_robot.yaml", "-o", out, cwd=tmp_path, timeout=900)
+    out = tmp_path / "out" / "small-robot"  # the default OUTDIR: out/<scene name>/
+    proc = sloshplan("run", SCENES / "small_robot.yaml", cwd=tmp_path, timeout=900)
     assert proc.returncode == 0, proc.stderr
     assert proc.stderr == ""
-    assert "t_end" in proc.stdout and str(out) in proc.stdout.replace("\n", "")
+    assert "t_end" in proc.stdout and "out/small-robot" in proc.stdout
     rep = json.loads((out / "report.json").read_text())
     assert rep["verify"]["passed"] is True
     assert rep["t_end_s"] >= rep["timing"]["t_end_s"]  # never below the kinematic bound

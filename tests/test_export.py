@@ -245,6 +245,16 @@ def test_failed_export_keeps_previous_outdir(tmp_path, monkeypatch):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["o"]
 
 
+def test_rerun_replaces_the_previous_output(tmp_path):
+    out = tmp_path / "o"
+    export_plan(out, make_plan(options=NO_FILES, t_end_s=2.0))
+    (out / "stale.txt").write_text("from an older version")
+    export_plan(out, make_plan(options=NO_FILES, robot=False, t_end_s=1.0))
+    assert sorted(p.name for p in out.iterdir()) == ["report.json", "tray.csv"]  # nothing stale survives
+    assert json.loads((out / "report.json").read_text())["t_end_s"] == 1.0
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["o"]
+
+
 def test_refuses_to_replace_a_foreign_folder(tmp_path):
     (tmp_path / "o").mkdir()
     (tmp_path / "o" / "notes.txt").write_text("mine")
