@@ -108,12 +108,15 @@ def solve_thesis_style(path: GeometricPath, tray: TrayLayout, constants: slosh.S
                        limits: SloshLimits, *, model: str | slosh.SloshModel,
                        robot_path: RobotPath | None = None, jerk_weight_s6: float = 1e-3,
                        jerk_max: float = 1000.0, n_intervals: int = N_INTERVALS,
-                       constrained: tuple[int, ...] | None = None) -> dict[str, Any]:
+                       constrained: tuple[int, ...] | None = None,
+                       max_wall_time_s: float | None = None) -> dict[str, Any]:
     """Solve the thesis-style OCP; returns dict(t_end_s, solve_time_s, status, iterations, law, ...).
 
     ``solve_time_s`` is IPOPT's wall time (the NLP solve only); ``build_time_s`` the construction.
     A failed solve still returns (``status`` is IPOPT's return status, ``success`` False, ``law``
-    the last iterate or None if it is not a valid motion law).
+    the last iterate or None if it is not a valid motion law). ``max_wall_time_s`` (IPOPT's
+    max_wall_time, default: none, as in IPOPT) lets a benchmark cap a very long solve; the status is
+    then Maximum_WallTime_Exceeded and the measured time a lower bound.
     """
     import casadi as ca
 
@@ -173,7 +176,10 @@ def solve_thesis_style(path: GeometricPath, tray: TrayLayout, constants: slosh.S
     opti.set_initial(Z, guess)
     opti.set_initial(U, 0.0)
     opti.set_initial(T, GUESS_DURATION_S)
-    opti.solver("ipopt", {"print_time": False}, {"print_level": 0, "sb": "yes"})
+    ipopt_opts: dict[str, Any] = {"print_level": 0, "sb": "yes"}
+    if max_wall_time_s is not None:
+        ipopt_opts["max_wall_time"] = float(max_wall_time_s)
+    opti.solver("ipopt", {"print_time": False}, ipopt_opts)
     build_s = time.perf_counter() - t0
 
     t1 = time.perf_counter()

@@ -29,6 +29,12 @@ REPO_ROOT = Path(__file__).resolve().parents[1]
 SCENES_DIR = REPO_ROOT / "data" / "scenes"
 
 QUICK_SCENES: tuple[str, ...] = ("semicircle", "trajectory_1a_4", "matrix_arc")
+QUICK_THESIS_STYLE: frozenset[str] = frozenset({"semicircle", "trajectory_1a_4"})
+"""Quick mode runs the thesis-style formulation only here (on matrix_arc it takes 100-600 s)."""
+THESIS_STYLE_MAX_WALL_S = 240.0
+"""Cap on one thesis-style solve in the bench (IPOPT max_wall_time): the full set stays under an
+hour. A capped solve reports Maximum_WallTime_Exceeded and its ratio is a lower bound (>=)."""
+CAPPED = "Maximum_WallTime_Exceeded"
 FULL_SCENES: tuple[str, ...] = (
     "semicircle",
     *(f"trajectory_{t}_{n}" for t in ("1a", "1b", "2") for n in (4, 6, 8)),
@@ -132,7 +138,8 @@ def _verify_law(path: Any, law: Any, scene: Any) -> Any:
 
 def bench_scene(name: str, *, runner: Callable[[Any], Any] | None = None,
                 thesis_solver: Callable[..., dict[str, Any]] | None = None,
-                thesis_style: bool = True) -> dict[str, Any]:
+                thesis_style: bool = True, max_wall_time_s: float | None = THESIS_STYLE_MAX_WALL_S
+                ) -> dict[str, Any]:
     """One scene: our pipeline, then the thesis-style OCP on the same path, tray, limits and model."""
     from sloshplan.pipeline.scene import load_scene
 
@@ -167,7 +174,8 @@ def bench_scene(name: str, *, runner: Callable[[Any], Any] | None = None,
     if thesis_style and result.path is not None:
         kwargs = dict(path=result.path, tray=tray, constants=_constants(scene), limits=scene.slosh_limits(),
                       model=scene.optimizer.model, robot_path=result.robot_path,
-                      jerk_weight_s6=scene.optimizer.jerk_weight_s6, jerk_max=scene.optimizer.jerk_max)
+                      jerk_weight_s6=scene.optimizer.jerk_weight_s6, jerk_max=scene.optimizer.jerk_max,
+                      max_wall_time_s=max_wall_time_s)
         t1 = time.perf_counter()
         try:
             ts = thesis_solver(**kwargs)
@@ -189,6 +197,7 @@ def bench_scene(name: str, *, runner: Callable[[Any], Any] | None = None,
         if ours_solve and tsr["solve_time_s"]:
             rec["speed_ratio"] = tsr["solve_time_s"] / ours_solve
             rec["speed_ratio_pipeline"] = tsr["solve_time_s"] / rec["pipeline_wall_s"]
+            rec["speed_ratio_is_lower_bound"] = tsr["status"] == CAPPED
     return rec
 
 
@@ -210,7 +219,9 @@ def results_markdown(records: Sequence[Mapping[str, Any]], machine: Mapping[str,
            "summed over its NL-check rounds. Thesis-style: `bench/thesis_style.py` (N = 150, RK4 multiple "
            "shooting, free T, linear 5 s guess, IPOPT defaults), same path, tray, limits and model, run in "
            "the same process. Peaks: NL-verified, every container, mm. Ratio = thesis-style solve / our OCP "
-           "solve.", "",
+           "solve (>= when the thesis-style solve hit the bench's cap of "
+           f"{THESIS_STYLE_MAX_WALL_S:.0f} s, IPOPT max_wall_time). The thesis-style formulation has no "
+           "friction constraints (MODEL.md sec. 5); on matrix_arc ours has them.", "",
            "| scene | n | model | ours t_end (s) | OCP (s) | rounds | pipeline (s) | NL peaks (mm) | passed "
            "| thesis-style t_end (s) | solve (s) | status | its NL peak (mm) | ratio | published t_end / solve (s) |",
            "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
@@ -223,7 +234,7 @@ def results_markdown(records: Sequence[Mapping[str, Any]], machine: Mapping[str,
                    f"{_fmt(o.get('solve_time_s'))} | {o.get('rounds', '-')} | {_fmt(r.get('pipeline_wall_s'), '.2f')} | "
                    f"{peaks} | {o.get('passed', '-')} | {_fmt(t.get('t_end_s'), '.4f')} | "
                    f"{_fmt(t.get('solve_time_s'), '.2f')} | {t.get('status', '-')} | {ts_peak} | "
-                   f"{_fmt(r.get('speed_ratio'), '.1f')} | {pub} |")
+                   f"{'>= ' if r.get('speed_ratio_is_lower_bound') else ''}{_fmt(r.get('speed_ratio'), '.1f')} | {pub} |")
     errors = [r for r in records if r.get("error")]
     if errors:
         out += ["", "Failures:", ""] + [f"- {r['scene']}: {r['error']}" for r in errors]
@@ -284,7 +295,8 @@ def run_bench(*, full: bool = False, out_dir: Path, scenes: Sequence[str] | None
     for name in names:
         echo(f"bench: {name} ...")
         try:
-            rec = bench_scene(name, runner=runner, thesis_solver=thesis_solver)
+            rec = bench_scene(name, runner=runner, thesis_solver=thesis_solver,
+                              thesis_style=full or scenes is not None or name in QUICK_THESIS_STYLE)
         except Exception as exc:  # noqa: BLE001 - one broken scene must not hide the others
             logger.exception("bench scene %s failed", name)
             rec = {"scene": name, "containers": "-", "model": "-", "error": f"{type(exc).__name__}: {exc}",
