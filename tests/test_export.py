@@ -25,6 +25,11 @@ NS_TOL = 1
 NO_FILES = ExportOptions(plots=False, mcap=False)
 
 
+def _load_yaml(path):
+    """A YAML file through libyaml's safe loader when present (same grammar, 10x faster)."""
+    return yaml.load(path.read_text(), Loader=getattr(yaml, "CSafeLoader", yaml.SafeLoader))
+
+
 def _csv(path):
     lines = path.read_text().splitlines()
     return lines[0].split(","), np.loadtxt(path, delimiter=",", skiprows=1, ndmin=2)
@@ -100,7 +105,7 @@ def test_controller_degrees_and_offsets(tmp_path):
 def test_joint_trajectory_yaml(tmp_path):
     plan = make_plan(options=NO_FILES)
     export_plan(tmp_path / "o", plan)
-    doc = yaml.safe_load((tmp_path / "o" / "controller" / "joint_trajectory.yaml").read_text())
+    doc = _load_yaml(tmp_path / "o" / "controller" / "joint_trajectory.yaml")
     assert doc["joint_names"] == list(JOINTS)
     pts = doc["points"]
     ns = np.array([p["time_from_start"]["sec"] * 10**9 + p["time_from_start"]["nanosec"] for p in pts])
@@ -311,7 +316,7 @@ def test_robot_joints_reproduce_the_tray_pose(tmp_path):
                            atol=FK_TOL_M)
     # The IK correction of the Hermite-interpolated seed is small (no branch change).
     assert m.joint_peaks["ik_correction_max_rad"] < 1e-3
-    doc = yaml.safe_load((tmp_path / "o" / "controller" / "joint_trajectory.yaml").read_text())
+    doc = _load_yaml(tmp_path / "o" / "controller" / "joint_trajectory.yaml")
     for k in range(0, len(doc["points"]), 50):
         pt = doc["points"][k]
         t = pt["time_from_start"]["sec"] + pt["time_from_start"]["nanosec"] * 1e-9
