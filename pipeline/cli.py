@@ -245,8 +245,18 @@ def bench(full: bool = typer.Option(False, "--full", help="The whole reference s
 
 
 def main() -> None:
-    """Console-script entry point."""
-    app()
+    """Console-script entry point: command-line usage errors are one line too (exit 2)."""
+    try:
+        code = app(standalone_mode=False, prog_name="sloshplan")
+    except typer.TyperException as exc:  # from the argument parser: missing or malformed options
+        message = exc.format_message() if hasattr(exc, "format_message") else str(exc)
+        if message.strip():  # (bare `sloshplan` has printed the help instead)
+            _err(f"sloshplan: bad input: {message} (see sloshplan --help)")
+        code = int(getattr(exc, "exit_code", 2) or 2)
+    except KeyboardInterrupt:
+        _err("sloshplan: interrupted")
+        code = 130
+    sys.exit(code or 0)
 
 
 if __name__ == "__main__":

@@ -252,3 +252,16 @@ def test_readme_scene_is_valid(tmp_path):
     res = CliRunner().invoke(cli.app, ["check", str(tmp_path / "readme.yaml")])
     assert res.exit_code == 0, res.stderr
     assert res.stdout.startswith("ok:")
+
+
+@pytest.mark.parametrize("args, word", [
+    (["run"], "scene"),
+    (["simulate", "m.csv", "--radius-m", "abc", "--fill-height-m", "0.04", "-o", "eta.csv"], "--radius-m"),
+    (["simulate", "m.csv", "-o", "eta.csv"], "--radius-m"),
+    (["nosuchcommand"], "nosuchcommand"),
+])
+def test_usage_errors_are_one_line_exit_2(tmp_path, args, word):
+    proc = sloshplan(*args, cwd=tmp_path)
+    assert proc.returncode == 2
+    assert word in _one_line(proc.stderr)
+    assert list(tmp_path.iterdir()) == []
