@@ -15,7 +15,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the repository's
 from bench.thesis_style import solve_thesis_style  # noqa: E402
 from sloshplan.pipeline.batch import semicircle_control_points_m  # noqa: E402
 from sloshplan.stages import slosh  # noqa: E402
-from sloshplan.stages.artifacts import GeometricPath, PathMotion, SloshLimits, TrayLayout  # noqa: E402
+from sloshplan.stages.artifacts import (GeometricPath, PathMotion, RobotPath, SloshLimits,  # noqa: E402
+                                        TrayLayout)
 
 REST_TOL = 1e-6  # s(T) = 1, sd(T) = sdd(T) = 0 (equality constraints, IPOPT tol 1e-8)
 NODE_OVERSHOOT = 1.05  # node-only constraints: continuous peaks may exceed the limit slightly
@@ -75,3 +76,20 @@ def test_small_case_respects_the_limit_in_simulation(small_case):
     assert np.max(eta[~during]) <= NODE_OVERSHOOT * limits.residual_limit_m
     # The limit binds: the optimum uses (most of) the allowed sloshing.
     assert np.max(eta[during]) > 0.8 * limits.eta_limit_m
+
+
+def test_joint_velocity_limit_binds():
+    """With q'(s) = 2 rad and qd_max = 1 rad/s, sd <= 0.5 1/s at every node, so T >= 2 s."""
+    knots, ctrl = semicircle_control_points_m(0.15, 0.0)
+    path = GeometricPath(knots=knots, control_points_m=ctrl, degree=4, theta_start_rad=0.0, theta_end_rad=0.0)
+    s = np.linspace(0.0, 1.0, 11)
+    rp = RobotPath(s=s, q_rad=2.0 * s[:, None], dq_ds_rad=np.full((11, 1), 2.0), d2q_ds2_rad=np.zeros((11, 1)),
+                   joint_names=("j1",), q_min_rad=[-10.0], q_max_rad=[10.0], qd_max_rad_s=[1.0])
+    res = solve_thesis_style(path, TrayLayout(np.array([[0.0, 0.0]])), slosh.container_constants(0.049, 0.08),
+                             SloshLimits(0.2), model="Lp", robot_path=rp, n_intervals=30)
+    assert res["success"], res["status"]
+    law = res["law"]
+    t_nodes = np.linspace(0.0, law.t_end_s, 31)
+    assert np.max(2.0 * law.evaluate(t_nodes, 1)) <= 1.0 + 1e-6
+    assert law.t_end_s >= 2.0 - 1e-6
+    assert np.max(2.0 * law.evaluate(t_nodes, 1)) > 0.99  # the limit is active
