@@ -10,10 +10,11 @@ What the thesis (sec. 3.2.2, 5.2.1) and MATRIX do, in CasADi Opti with MX and IP
 - eta_i <= eta_lim at every node (3.13e), written squared, gain^2 (x^2 + y^2) <= (eta_lim -
   vortex)^2 with eta_lim - vortex >= 0, because the sqrt of (2.39)/(2.46) has no derivative at
   rest, where the initial guess sits; gain and vortex come from ``stages.slosh``;
-- residual (3.13f): instead of the thesis' settle phase (MATRIX: the motion ends at node 121 of
-  150 and the rest is a settle window) a simple bound: the free-energy bound of the model at T,
+- residual (3.13f), ``residual="bound"`` (default): the free-energy bound of the model at T,
   ``slosh.residual_radius_bound_sq``, times gain^2 <= (residual_ratio eta_lim)^2 (the same
   residual criterion our OCP uses, so the two are compared on the same problem);
+  ``residual="settle"``: MATRIX's settle phase, the motion ends at node 121 of N = 150, the last
+  29 intervals (same dt, u = 0) are free sloshing with eta <= residual limit at their nodes;
 - |u| <= u_max (3.13g); joint velocity limits |q'(s) sd| <= qd_max at the nodes (5.3i) when a
   RobotPath is given, q'(s) linearly interpolated from its grid;
 - initial guess: the linear law s = t / 5 s, sd = 1/5, sdd = u = 0, sloshing states zero, T = 5 s.
@@ -36,6 +37,9 @@ logger = logging.getLogger(__name__)
 N_INTERVALS = 150
 GUESS_DURATION_S = 5.0
 T_MIN_S = 1e-2  # keeps dt positive while IPOPT explores
+RESIDUAL_MODES = ("bound", "settle")
+SETTLE_MOTION_FRACTION = 121.0 / 150.0
+"""MATRIX's settle phase: of N = 150 intervals the motion ends at node 121, the rest is settling."""
 
 
 def _ppoly_casadi(pp: Any, s: Any) -> list[Any]:
@@ -109,7 +113,7 @@ def solve_thesis_style(path: GeometricPath, tray: TrayLayout, constants: slosh.S
                        robot_path: RobotPath | None = None, jerk_weight_s6: float = 1e-3,
                        jerk_max: float = 1000.0, n_intervals: int = N_INTERVALS,
                        constrained: tuple[int, ...] | None = None,
-                       max_wall_time_s: float | None = None) -> dict[str, Any]:
+                       max_wall_time_s: float | None = None, residual: str = "bound") -> dict[str, Any]:
     """Solve the thesis-style OCP; returns dict(t_end_s, solve_time_s, status, iterations, law, ...).
 
     ``solve_time_s`` is IPOPT's wall time (the NLP solve only); ``build_time_s`` the construction.
@@ -128,35 +132,43 @@ def solve_thesis_style(path: GeometricPath, tray: TrayLayout, constants: slosh.S
     nc = len(idx)
     nz = 3 + 4 * nc
     n = int(n_intervals)
+    if residual not in RESIDUAL_MODES:
+        raise ValueError(f"residual must be one of {RESIDUAL_MODES}, got {residual!r}")
+    # 'settle' (MATRIX): the motion ends at node n_m, the remaining intervals are a free settle phase.
+    n_m = round(n * SETTLE_MOTION_FRACTION) if residual == "settle" else n
     f = _dynamics(path, tray, constants, mdl, idx)
 
     opti = ca.Opti()
     Z = opti.variable(nz, n + 1)
-    U = opti.variable(1, n)
-    T = opti.variable()
-    dt = T / n
+    U = opti.variable(1, n_m)
+    T = opti.variable()  # the motion time t_end
+    dt = T / n_m
     opti.minimize(T + jerk_weight_s6 * dt * ca.sumsqr(U))
     for j in range(n):
-        opti.subject_to(Z[:, j + 1] == _rk4(f, Z[:, j], U[:, j], dt))
+        opti.subject_to(Z[:, j + 1] == _rk4(f, Z[:, j], U[:, j] if j < n_m else 0.0, dt))
     opti.subject_to(Z[:, 0] == 0)
-    opti.subject_to(Z[0, n] == 1)
-    opti.subject_to(Z[1, n] == 0)
-    opti.subject_to(Z[2, n] == 0)
+    opti.subject_to(Z[0, n_m] == 1)
+    opti.subject_to(Z[1, n_m] == 0)
+    opti.subject_to(Z[2, n_m] == 0)
     gain = slosh.height_gain(mdl, constants)
     eta_lim = limits.eta_limit_m
     for m in range(nc):
-        x, y = Z[3 + 4 * m, :], Z[4 + 4 * m, :]
-        opti.subject_to(Z[3 + 4 * m, n] == 0)
-        opti.subject_to(Z[4 + 4 * m, n] == 0)
+        x, y = Z[3 + 4 * m, :n_m + 1], Z[4 + 4 * m, :n_m + 1]
+        opti.subject_to(Z[3 + 4 * m, n_m] == 0)
+        opti.subject_to(Z[4 + 4 * m, n_m] == 0)
         if mdl.vortex and path.dtheta_ds_rad != 0.0:
-            room = eta_lim - slosh.vortex_height(constants, path.dtheta_ds_rad * Z[1, :])
+            room = eta_lim - slosh.vortex_height(constants, path.dtheta_ds_rad * Z[1, :n_m + 1])
             opti.subject_to(room >= 0)
         else:
             room = eta_lim
         opti.subject_to(gain**2 * (x**2 + y**2) <= room**2)
-        xd, yd = Z[5 + 4 * m, n], Z[6 + 4 * m, n]
-        bound_sq = slosh.residual_radius_bound_sq(mdl, constants, Z[3 + 4 * m, n], Z[4 + 4 * m, n], xd, yd)
-        opti.subject_to(gain**2 * bound_sq <= limits.residual_limit_m**2)
+        if residual == "settle":
+            xs, ys = Z[3 + 4 * m, n_m:], Z[4 + 4 * m, n_m:]
+            opti.subject_to(gain**2 * (xs**2 + ys**2) <= limits.residual_limit_m**2)
+        else:
+            xd, yd = Z[5 + 4 * m, n], Z[6 + 4 * m, n]
+            bound_sq = slosh.residual_radius_bound_sq(mdl, constants, Z[3 + 4 * m, n], Z[4 + 4 * m, n], xd, yd)
+            opti.subject_to(gain**2 * bound_sq <= limits.residual_limit_m**2)
     opti.subject_to(opti.bounded(-jerk_max, U, jerk_max))
     opti.subject_to(T >= T_MIN_S)
     if robot_path is not None:
@@ -164,15 +176,16 @@ def solve_thesis_style(path: GeometricPath, tray: TrayLayout, constants: slosh.S
         for jn in range(robot_path.n_joints):
             dq = ca.interpolant(f"dq{jn}", "linear", [s_grid], np.asarray(robot_path.dq_ds_rad[:, jn]))
             qd_max = float(robot_path.qd_max_rad_s[jn])
-            for j in range(n + 1):
+            for j in range(n_m + 1):
                 qd = dq(Z[0, j]) * Z[1, j]
                 opti.subject_to(opti.bounded(-qd_max, qd, qd_max))
 
     # Initial guess: the linear law over 5 s, sloshing at rest.
-    tg = np.linspace(0.0, GUESS_DURATION_S, n + 1)
+    tg = np.linspace(0.0, GUESS_DURATION_S, n_m + 1)
     guess = np.zeros((nz, n + 1))
-    guess[0] = tg / GUESS_DURATION_S
-    guess[1] = 1.0 / GUESS_DURATION_S
+    guess[0, :n_m + 1] = tg / GUESS_DURATION_S
+    guess[0, n_m + 1:] = 1.0
+    guess[1, :n_m + 1] = 1.0 / GUESS_DURATION_S
     opti.set_initial(Z, guess)
     opti.set_initial(U, 0.0)
     opti.set_initial(T, GUESS_DURATION_S)
@@ -197,7 +210,7 @@ def solve_thesis_style(path: GeometricPath, tray: TrayLayout, constants: slosh.S
     jerk = np.atleast_1d(np.asarray(values(U), dtype=float)).ravel()
     law = None
     if t_end > 0 and np.all(np.isfinite(jerk)):
-        law = TimeLaw.from_jerk(np.linspace(0.0, t_end, n + 1), jerk, source="thesis-style",
+        law = TimeLaw.from_jerk(np.linspace(0.0, t_end, n_m + 1), jerk, source="thesis-style",
                                 status=status, diagnostics={"iterations": int(stats.get("iter_count", -1))})
     return {
         "t_end_s": t_end,
@@ -210,5 +223,7 @@ def solve_thesis_style(path: GeometricPath, tray: TrayLayout, constants: slosh.S
         "law": law,
         "model": mdl.name,
         "n_intervals": n,
+        "motion_intervals": n_m,
+        "residual": residual,
         "constrained": idx,
     }
