@@ -13,10 +13,10 @@ import logging
 import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from types import MappingProxyType
 from typing import Any, Callable, Mapping
 
 from sloshplan.errors import SloshplanError, VerificationError
+from sloshplan.stages.artifacts import _frozen_mapping
 
 logger = logging.getLogger(__name__)
 
@@ -38,7 +38,7 @@ class StageRecord:
     diagnostics: Mapping[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "diagnostics", MappingProxyType(dict(self.diagnostics)))
+        object.__setattr__(self, "diagnostics", _frozen_mapping(self.diagnostics))
 
     def as_dict(self) -> dict[str, Any]:
         return {"name": self.name, "wall_s": self.wall_s, "status": self.status,

@@ -21,7 +21,6 @@ import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from types import MappingProxyType
 from typing import Any, Iterator, Mapping, Sequence
 
 import numpy as np
@@ -589,6 +588,5 @@ def export_plan(outdir: Path, plan: Plan) -> ExportManifest:
         write_json(tmp / REPORT_MARKER, report)
         files.append(REPORT_MARKER)
     logger.info("exported %s into %s (%d files)", plan.scene_name, outdir, len(files))
-    return ExportManifest(outdir=outdir, files=tuple(sorted(files)), rows=MappingProxyType(rows),
-                          mcap_messages=MappingProxyType(mcap_counts),
-                          joint_peaks=MappingProxyType(peaks or {}))
+    return ExportManifest(outdir=outdir, files=tuple(sorted(files)), rows=_frozen_mapping(rows),
+                          mcap_messages=_frozen_mapping(mcap_counts), joint_peaks=_frozen_mapping(peaks))
