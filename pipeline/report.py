@@ -68,6 +68,11 @@ def summary_rows(result: Any) -> list[tuple[str, str]]:
             rows.append((f"container {c.index} peak / residual",
                          f"{c.eta_max_m * 1e3:.2f} / {c.eta_residual_max_m * 1e3:.2f} mm "
                          f"(limits {ver.eta_limit_m * 1e3:.1f} / {res_lim:.1f}) {mark}"))
+    if result.refinement is not None:
+        for name, b in ((result.refinement.baselines or {}).get("baselines") or {}).items():
+            lo, hi = b.get("gamma_min_percent"), b.get("gamma_max_percent")
+            if isinstance(lo, (int, float)) and isinstance(hi, (int, float)):
+                rows.append((f"peak cut vs {name}", f"{lo:.0f} to {hi:.0f} % (same duration, eq. 5.9)"))
     total = sum(r.wall_s for r in result.records)
     rows.append(("pipeline wall time", f"{total:.2f} s"))
     if result.error is not None:

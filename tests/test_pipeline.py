@@ -101,7 +101,7 @@ class _Stages:
 
         def baseline_comparison(p, tray, constants, limits, ver, laws, *, model, rest_s):
             return {"model": model, "baselines": {"modified_trapezoid": {
-                "eta_max_m": [0.02] * tray.count, "gamma_min_percent": 30.0}}}
+                "eta_max_m": [0.02] * tray.count, "gamma_min_percent": 30.0, "gamma_max_percent": 40.0}}}
 
         mods = {"sloshplan.stages.path": {"build_path": build_path},
                 "sloshplan.robot": {"load_robot": load_robot},
@@ -134,10 +134,16 @@ def test_stages_run_in_order_with_records(monkeypatch, robot):
 
 
 def test_baselines_stage_runs_when_refine_has_none(monkeypatch, tmp_path):
+    from sloshplan.pipeline.report import summary_rows
+
     fake = _Stages(monkeypatch, baselines={})
     res = run(_fake_scene())
     assert fake.calls[-1] == "baselines" and res.record("baselines").status == "ok"
     assert res.refinement.baselines["baselines"]["modified_trapezoid"]["gamma_min_percent"] == 30.0
+    rows = dict(summary_rows(res))
+    assert rows["t_end"] == "1.5000 s" and rows["kinematic bound (toppra)"] == "1.0000 s"
+    assert "limits 15.0 / 3.0" in rows["container 2 peak / residual"]
+    assert rows["peak cut vs modified_trapezoid"].startswith("30 to 40 %")
     # A failing baseline is recorded but does not cost the plan.
     _Stages(monkeypatch, baselines={}, fail="baselines", exc=SolverError("x", solver="ruckig", status="bad"))
     res = run(_fake_scene())
