@@ -32,3 +32,16 @@ def strictly_increasing(values: np.ndarray, name: str) -> None:
     """Raise ValueError unless `values` is strictly increasing."""
     if values.size > 1 and not np.all(np.diff(values) > 0):
         raise ValueError(f"{name}: must be strictly increasing")
+
+
+class FrozenDict(dict):
+    """A read-only dict (diagnostics of artifacts): JSON-serializable and picklable."""
+
+    def _read_only(self, *args: object, **kwargs: object) -> None:
+        raise TypeError("artifact diagnostics are read-only")
+
+    __setitem__ = __delitem__ = clear = pop = popitem = setdefault = update = _read_only  # type: ignore[assignment]
+    __ior__ = _read_only  # type: ignore[assignment]
+
+    def __reduce__(self) -> tuple:
+        return (FrozenDict, (dict(self),))

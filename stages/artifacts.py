@@ -10,17 +10,16 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 from functools import cached_property
-from types import MappingProxyType
 from typing import Any, Mapping, Protocol
 
 import numpy as np
 from scipy.interpolate import BSpline, PPoly
 
-from sloshplan.arrays import freeze_fields, frozen, strictly_increasing
+from sloshplan.arrays import FrozenDict, freeze_fields, frozen, strictly_increasing
 
 
 def _frozen_mapping(values: Mapping[str, Any] | None) -> Mapping[str, Any]:
-    return MappingProxyType(dict(values or {}))
+    return FrozenDict(values or {})
 
 
 # ---------------------------------------------------------------------------------------------

@@ -25,6 +25,8 @@ from __future__ import annotations
 
 import logging
 import math
+import os
+import sys
 import time
 from dataclasses import dataclass, field, replace
 from types import MappingProxyType
@@ -44,6 +46,9 @@ OCP_MODELS = ("NL", "Lp", "L", "NLp")
 SOLVERS = ("ipopt", "fatrop")
 GUESS_MARGIN = 0.9
 """The time-scaled warm start is stretched until its peak is this fraction of the OCP limit."""
+ROLLOUT_SUBSTEPS = 4
+MULTI_START_DURATION_S = 5.0
+"""The thesis' initial laws all last 5 s (sec. 3.3.1); each is stretched further if needed."""
 TIGHTEN_SAFETY = 0.995
 """Each tightening round scales the OCP limit by (limit / NL peak) times this factor."""
 
@@ -140,10 +145,9 @@ def _ppoly_expr(pp: Any, s: Any) -> list[Any]:
     for d in range(dims):
         polys = [Polynomial(c[::-1, j, d]) for j in range(pieces)]
         ds0 = s - x[0]
-        expr = 0
-        for m, coef in enumerate(polys[0].coef):
-            if coef != 0.0:
-                expr = expr + coef * ds0**m
+        expr = 0.0
+        for coef in polys[0].coef[::-1]:  # Horner
+            expr = expr * ds0 + coef
         for j in range(1, pieces):
             if x[j + 1] <= x[j]:
                 continue
@@ -152,10 +156,13 @@ def _ppoly_expr(pp: Any, s: Any) -> list[Any]:
             delta[: len(polys[j].coef)] += polys[j].coef
             delta[: len(shifted.coef)] -= shifted.coef
             ramp = ca.fmax(s - x[j], 0.0)
+            power = 1.0
             for m, dm in enumerate(delta):
+                if m > 0:
+                    power = power * ramp  # ramp**m by products (no pow: its AD needs log(ramp))
                 if abs(dm) <= 1e-12 * scale:
                     continue
-                expr = expr + (ca.if_else(s >= x[j], dm, 0.0) if m == 0 else dm * ramp**m)
+                expr = expr + (ca.if_else(s >= x[j], dm, 0.0) if m == 0 else dm * power)
         out.append(expr)
     return out
 
@@ -375,19 +382,24 @@ def build_refinement(path: GeometricPath, robot_path: RobotPath | None, tray: Tr
         return (s0 + sd0 * tau + sdd0 * tau**2 / 2 + u * tau**3 / 6,
                 sd0 + sdd0 * tau + u * tau**2 / 2, sdd0 + u * tau)
 
-    zs = z[3:]
-    m = options.rk4_substeps
-    hs = h / m
-    for j in range(m):
-        ta = j * hs
-        e0, e1, e2 = (excitation(*chain(ta)), excitation(*chain(ta + hs / 2)), excitation(*chain(ta + hs)))
-        k1 = slosh_rhs(zs, e0)
-        k2 = slosh_rhs(zs + hs / 2 * k1, e1)
-        k3 = slosh_rhs(zs + hs / 2 * k2, e1)
-        k4 = slosh_rhs(zs + hs * k3, e2)
-        zs = zs + hs / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+    def rk4(substeps: int) -> Any:
+        zs = z[3:]
+        hs = h / substeps
+        for j in range(substeps):
+            ta = j * hs
+            e0, e1, e2 = (excitation(*chain(ta)), excitation(*chain(ta + hs / 2)), excitation(*chain(ta + hs)))
+            k1 = slosh_rhs(zs, e0)
+            k2 = slosh_rhs(zs + hs / 2 * k1, e1)
+            k3 = slosh_rhs(zs + hs / 2 * k2, e1)
+            k4 = slosh_rhs(zs + hs * k3, e2)
+            zs = zs + hs / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+        return zs
+
     s1, sd1, sdd1 = chain(h)
-    step = ca.Function("step", [z, uh, h], [ca.vertcat(s1, sd1, sdd1, zs)])
+    step = ca.Function("step", [z, uh, h], [ca.vertcat(s1, sd1, sdd1, rk4(options.rk4_substeps))])
+    # The warm-start rollout takes ROLLOUT_SUBSTEPS RK4 steps per interval: stable up to
+    # omega h ~ 2.8 * ROLLOUT_SUBSTEPS, i.e. long guesses on coarse grids.
+    rollout_step = ca.Function("rollout_step", [z, uh, h], [ca.vertcat(s1, sd1, sdd1, rk4(ROLLOUT_SUBSTEPS))])
 
     # Hermite-Simpson collocation of the sloshing states on one interval (separated form: the
     # midpoint states are variables), the s-chain exact as above.
@@ -406,7 +418,7 @@ def build_refinement(path: GeometricPath, robot_path: RobotPath | None, tray: Tr
     # Sloshing response to a prescribed law (for the warm start): only the sloshing part.
     zs_in = ca.SX.sym("zs", 4 * nc)
     law_k = ca.SX.sym("law_k", 3)
-    nxt = step(ca.vertcat(law_k, zs_in), uh, h)
+    nxt = rollout_step(ca.vertcat(law_k, zs_in), uh, h)
     rollout = ca.Function("rollout_step", [zs_in, ca.vertcat(law_k, uh, h)], [nxt[3:]]).mapaccum("rollout", N)
 
     # Per-node constraints g_node(z, eta_scale) (same bounds at every node).
@@ -682,6 +694,7 @@ class RefinementResult:
     build_time_s: float
     history: tuple[Mapping[str, Any], ...]
     baselines: Mapping[str, Any] = field(default_factory=dict)
+    starts: tuple[Mapping[str, Any], ...] = ()  # multi-start: every start's outcome
 
 
 def _verify(problem: RefinementProblem, law: TimeLaw) -> Verification:
@@ -709,27 +722,48 @@ def refine(path: GeometricPath, robot_path: RobotPath | None, tray: TrayLayout,
     continuous-time verifier on every container, and while the check fails scales the OCP's limit
     by limit/peak and re-solves from the previous optimum (at most options.max_rounds rounds).
     """
-    problem = build_refinement(path, robot_path, tray, constants, limits, options)
     starts: list[tuple[str, TimeLaw]] = [("guess", guess)]
     if options.multi_start:
         from sloshplan.stages.laws import INITIAL_LAWS, initial_law
 
-        starts += [(name, initial_law(name, 5.0)) for name in INITIAL_LAWS]
+        starts += [(name, initial_law(name, MULTI_START_DURATION_S)) for name in INITIAL_LAWS]
+    args = [(path, robot_path, tray, constants, limits, options, name, law) for name, law in starts]
+    if len(args) > 1 and (os.cpu_count() or 1) > 1:
+        import multiprocessing
+        from concurrent.futures import ProcessPoolExecutor
+
+        ctx = multiprocessing.get_context("fork" if sys.platform.startswith("linux") else "spawn")
+        with ProcessPoolExecutor(max_workers=min(len(args), os.cpu_count() or 1), mp_context=ctx) as pool:
+            outcomes = list(pool.map(_solve_start, args))
+    else:
+        outcomes = [_solve_start(a) for a in args]
     best: RefinementResult | None = None
-    errors: list[str] = []
-    for start_name, start_law in starts:
-        try:
-            res = _refine_from(problem, start_law, start_name)
-        except (SolverError, VerificationError, InfeasibleError) as exc:
-            errors.append(f"{start_name}: {exc}")
-            logger.info("start %s failed: %s", start_name, exc)
-            continue
-        if best is None or res.law.t_end_s < best.law.t_end_s:
+    errors = [o for o in outcomes if isinstance(o, str)]
+    for res in outcomes:
+        if isinstance(res, RefinementResult) and (best is None or res.law.t_end_s < best.law.t_end_s):
             best = res
     if best is None:
         raise SolverError("no start of the sloshing OCP gave a verified plan: " + "; ".join(errors),
                           solver=options.solver, status=errors[-1] if errors else "unknown")
+    if len(outcomes) > 1:
+        starts_summary = tuple({"start": name, "t_end_s": (o.law.t_end_s if isinstance(o, RefinementResult) else None),
+                                "error": (o if isinstance(o, str) else None)}
+                               for (name, _), o in zip(starts, outcomes))
+        best = replace(best, starts=starts_summary)
     return best
+
+
+def _solve_start(args: tuple) -> "RefinementResult | str":
+    """One start of the multi-start (a process-pool job): the result, or the error's line."""
+    path, robot_path, tray, constants, limits, options, name, law = args
+    try:
+        problem = build_refinement(path, robot_path, tray, constants, limits, options)
+        return _refine_from(problem, law, name)
+    except (SolverError, VerificationError, InfeasibleError) as exc:
+        logger.info("start %s failed: %s", name, exc)
+        if not options.multi_start:  # a single start: keep the specific error for the report
+            raise
+        return f"{name}: {exc.one_line()}"
 
 
 def _refine_from(problem: RefinementProblem, guess: TimeLaw, start_name: str) -> RefinementResult:

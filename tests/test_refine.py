@@ -1,0 +1,156 @@
+"""The sloshing OCP stage: bounds, monotonicity, verification, failures, and its internals."""
+
+from __future__ import annotations
+
+import casadi as ca
+import numpy as np
+import pytest
+
+from sloshplan.errors import SolverError
+from sloshplan.stages import slosh
+from sloshplan.stages.artifacts import GeometricPath, PathMotion, SloshLimits, TrayLayout
+from sloshplan.stages.laws import initial_law
+from sloshplan.stages.path import clamped_uniform_knots
+from sloshplan.stages.refine import (RefineOptions, _ppoly_expr, build_refinement, feasible_guess,
+                                     refine, solve_refinement)
+from sloshplan.stages.timing import TimingLimits, time_optimal
+from sloshplan.stages.verify import simulate
+
+# The thesis' Path 1 (MATRIX 'arc'), control points of a clamped degree-4 B-spline (m).
+ARC_CONTROL_POINTS_M = np.array([
+    [0.150800, 0.309971, 0.455164, 0.570504, 0.644680, 0.670415, 0.645185, 0.571466, 0.456487, 0.311525, 0.150800],
+    [-0.600000, -0.571156, -0.486296, -0.353739, -0.186487, -0.000943, 0.184692, 0.352213, 0.485188, 0.570576, 0.600000],
+    [1.217600, 1.309497, 1.393324, 1.459916, 1.502742, 1.517600, 1.503033, 1.460471, 1.394088, 1.310395, 1.217600],
+]).T
+
+PPOLY_TOL = 1e-12
+DERIVATIVE_TOL = 1e-6  # relative, structured vs automatic second derivatives
+TOPPRA_CLOSE_REL = 0.03  # issue 4: within 3 % of the kinematic bound when sloshing does not bind
+DISCRETIZATION_REL = 1e-3  # node-only enforcement may sit this little below the continuous bound
+OCP_VS_CONTINUOUS_REL = 0.02  # Hermite-Simpson node heights vs the dense simulation
+TOPPRA_FINE_GRID = 2000  # toppra within ~0.2 % of its grid limit on this path (1.5 % at 200)
+RELAXED_JERK_WEIGHT_S6 = 1e-8
+RELAXED_JERK_MAX = 1e5
+
+
+def arc_path(theta_end_rad: float = np.pi) -> GeometricPath:
+    return GeometricPath(clamped_uniform_knots(11, 4), ARC_CONTROL_POINTS_M, 4, 0.0, theta_end_rad)
+
+
+@pytest.fixture(scope="module")
+def row8():
+    return TrayLayout.row(8, 0.09), slosh.container_constants(0.035, 0.040)
+
+
+@pytest.fixture(scope="module")
+def arc_result(row8):
+    tray, c = row8
+    limits = SloshLimits(0.015, 0.2)
+    guess = initial_law("poly5", 3.0)
+    return refine(arc_path(), None, tray, c, limits, RefineOptions(model="NL"), guess=guess)
+
+
+def test_ppoly_expression_is_exact():
+    path = arc_path()
+    s = ca.SX.sym("s")
+    for order in (1, 2):
+        pp = path.ppoly(order)
+        f = ca.Function("f", [s], [ca.vertcat(*_ppoly_expr(pp, s))])
+        for sv in np.linspace(0.0, 1.0, 37):
+            np.testing.assert_allclose(np.asarray(f(sv)).ravel(), path.derivative(sv, order), atol=PPOLY_TOL)
+
+
+def test_structured_derivatives_match_automatic(row8):
+    """The block-assembled Jacobian and Hessian equal CasADi's own on the whole NLP."""
+    tray, c = row8
+    opts = RefineOptions(model="NL", n_intervals=40)
+    prob = build_refinement(arc_path(), None, tray, c, SloshLimits(0.015), opts)
+    w0, _ = feasible_guess(prob, initial_law("poly5", 3.0))
+    rng = np.random.default_rng(1)
+    w = w0 + 1e-2 * rng.standard_normal(w0.size)
+    lam_g = rng.standard_normal(prob.lbg.size)
+    jac_fun = prob.solver.get_function("nlp_jac_g")
+    hess_fun = prob.solver.get_function("nlp_hess_l")
+    J = np.asarray(ca.densify(jac_fun(w, 1.0)[1]))
+    H = np.asarray(ca.densify(hess_fun(w, 1.0, 1.0, lam_g)))
+    x = ca.MX.sym("x", w.size)
+    nlp_g = prob.solver.get_function("nlp_g")
+    nlp_f = prob.solver.get_function("nlp_f")
+    g = nlp_g(x, 1.0)
+    f = nlp_f(x, 1.0)
+    J_auto = np.asarray(ca.Function("J", [x], [ca.jacobian(g, x)])(w))
+    H_auto = np.asarray(ca.Function("H", [x], [ca.triu(ca.hessian(f + ca.dot(lam_g, g), x)[0])])(w))
+    np.testing.assert_allclose(J, J_auto, rtol=DERIVATIVE_TOL, atol=DERIVATIVE_TOL * np.max(np.abs(J_auto)))
+    np.testing.assert_allclose(H, H_auto, rtol=DERIVATIVE_TOL, atol=DERIVATIVE_TOL * np.max(np.abs(H_auto)))
+
+
+def test_plan_passes_nl_on_every_container(arc_result):
+    ver = arc_result.verification
+    assert ver.passed
+    assert len(ver.containers) == 8  # all of the row, not only IC and EC
+    for cc in ver.containers:
+        assert cc.eta_max_m <= ver.eta_limit_m
+        assert cc.eta_residual_max_m <= ver.residual_limit_m
+    # The outermost containers are the active ones: within 2 % of the limit.
+    assert max(ver.containers[0].eta_max_m, ver.containers[-1].eta_max_m) > 0.98 * ver.eta_limit_m
+    law = arc_result.law
+    assert law.evaluate(0.0) == pytest.approx(0.0, abs=1e-9)
+    assert law.evaluate(law.t_end_s) == pytest.approx(1.0, abs=1e-6)
+    assert abs(law.evaluate(law.t_end_s, 1)) < 1e-6
+    assert arc_result.rounds == len(arc_result.history)
+
+
+def test_ocp_node_heights_agree_with_dense_simulation(row8):
+    """The OCP's discrete model (Hermite-Simpson) against the checker's RK4 at the nodes."""
+    tray, c = row8
+    prob = build_refinement(arc_path(), None, tray, c, SloshLimits(0.015), RefineOptions(model="NL"))
+    law = solve_refinement(prob, initial_law("poly5", 3.0))
+    w = np.asarray(law.diagnostics["w_opt"])
+    N, nx = prob.options.n_intervals, prob.n_states
+    X = w[1:1 + nx * (N + 1)].reshape((nx, N + 1), order="F")
+    t_nodes = np.linspace(0.0, law.t_end_s, N + 1)
+    sim = simulate(PathMotion(prob.path, law), tray, c, model="NL", rest_s=0.5)
+    gain = c.gain_nl
+    for j, idx in enumerate(prob.constrained):
+        eta_ocp = gain * prob.rho_ref_m * np.hypot(X[3 + 4 * j], X[4 + 4 * j])
+        eta_sim = np.interp(t_nodes, sim.t_s, sim.eta_m[:, idx])
+        assert np.max(np.abs(eta_ocp - eta_sim)) <= OCP_VS_CONTINUOUS_REL * 0.015
+
+
+def test_tighter_limit_never_shortens_the_plan(row8):
+    tray, c = row8
+    path = arc_path()
+    opts = RefineOptions(model="NL")
+    guess = initial_law("poly5", 3.0)
+    t_end = [refine(path, None, tray, c, SloshLimits(eta), opts, guess=guess).law.t_end_s
+             for eta in (0.020, 0.015, 0.010)]
+    assert t_end[0] <= t_end[1] <= t_end[2]
+
+
+def test_not_below_toppra_and_close_when_sloshing_does_not_bind(row8):
+    """toppra's law converges from above as its grid is refined; the converged bound is the test."""
+    tray, c = row8
+    path = arc_path()
+    tl = TimingLimits(tray_velocity_m_s=0.8, tray_acceleration_m_s2=1.0)
+    kin = time_optimal(path, None, tl, n_gridpoints=TOPPRA_FINE_GRID)
+    opts = RefineOptions(model="NL", jerk_weight_s6=RELAXED_JERK_WEIGHT_S6, jerk_max=RELAXED_JERK_MAX,
+                         tray_velocity_m_s=0.8, tray_acceleration_m_s2=1.0)
+    res = refine(path, None, tray, c, SloshLimits(0.5), opts, guess=kin)  # 0.5 m: never binds
+    assert res.law.t_end_s >= kin.t_end_s * (1 - DISCRETIZATION_REL)
+    assert res.law.t_end_s <= kin.t_end_s * (1 + TOPPRA_CLOSE_REL)
+
+
+def test_solver_failure_is_an_error_with_status(row8):
+    tray, c = row8
+    prob = build_refinement(arc_path(), None, tray, c, SloshLimits(0.015), RefineOptions(max_iterations=2))
+    with pytest.raises(SolverError) as err:
+        solve_refinement(prob, initial_law("poly5", 3.0))
+    assert err.value.status == "Maximum_Iterations_Exceeded"
+    assert "Maximum_Iterations_Exceeded" in str(err.value)
+
+
+def test_options_name_valid_choices():
+    with pytest.raises(ValueError, match="NL, Lp"):
+        RefineOptions(model="bogus")
+    with pytest.raises(ValueError, match="ipopt, fatrop"):
+        RefineOptions(solver="bogus")
