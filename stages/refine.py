@@ -46,7 +46,11 @@ OCP_MODELS = ("NL", "Lp", "L", "NLp")
 SOLVERS = ("ipopt", "fatrop")
 GUESS_MARGIN = 0.9
 """The time-scaled warm start is stretched until its peak is this fraction of the OCP limit."""
+MUMPS_PIVOT_ORDER = 0
+"""MUMPS ordering: AMD halves the factorization time of these banded KKT systems (auto picks METIS)."""
 ROLLOUT_SUBSTEPS = 4
+SMOOTH_WARM_STARTS = ("poly7", "modified_trapezoid")
+"""Smooth laws tried besides the given one when warm-starting (see `warm_start`)."""
 MULTI_START_DURATION_S = 5.0
 """The thesis' initial laws all last 5 s (sec. 3.3.1); each is stretched further if needed."""
 TIGHTEN_SAFETY = 0.995
@@ -533,6 +537,7 @@ def build_refinement(path: GeometricPath, robot_path: RobotPath | None, tray: Tr
             "ipopt.print_level": 0, "ipopt.sb": "yes", "ipopt.max_iter": options.max_iterations,
             "ipopt.tol": options.tolerance, "ipopt.mu_strategy": "adaptive",
             "ipopt.linear_solver": "mumps",
+            "ipopt.mumps_pivot_order": MUMPS_PIVOT_ORDER,
         })
         solver = ca.nlpsol("refine", "ipopt", nlp, solver_opts)
     else:
@@ -595,34 +600,58 @@ def _guess_peak(problem: RefinementProblem, nodes: np.ndarray, jerk: np.ndarray,
     return worst, zs
 
 
+def _kinematic_stretch(problem: RefinementProblem, law: TimeLaw) -> float:
+    """Smallest factor by which `law` must be slowed to meet the joint and tray bounds at nodes."""
+    opts = problem.options
+    t = np.linspace(0.0, law.t_end_s, 4 * opts.n_intervals + 1)
+    s = np.clip(law.evaluate(t, 0), 0.0, 1.0)
+    sd, sdd = law.evaluate(t, 1), law.evaluate(t, 2)
+    d1, d2 = problem.path.derivative(s, 1), problem.path.derivative(s, 2)
+    vel, acc = [0.0], [0.0]  # ratios to the bounds: velocity ~ 1/lambda, acceleration ~ 1/lambda^2
+    rp = problem.robot_path
+    if rp is not None:
+        vel.append(float(np.max(np.abs(rp.dq_ds_at(s) * sd[:, None]) / np.asarray(rp.qd_max_rad_s))))
+        if rp.qdd_max_rad_s2 is not None:
+            qdd = rp.d2q_ds2_at(s) * (sd**2)[:, None] + rp.dq_ds_at(s) * sdd[:, None]
+            acc.append(float(np.max(np.abs(qdd) / np.asarray(rp.qdd_max_rad_s2))))
+    if opts.tray_velocity_m_s:
+        vel.append(float(np.max(np.linalg.norm(d1, axis=1) * sd)) / opts.tray_velocity_m_s)
+    if opts.tray_acceleration_m_s2:
+        a = d2 * (sd**2)[:, None] + d1 * sdd[:, None]
+        acc.append(float(np.max(np.linalg.norm(a, axis=1))) / opts.tray_acceleration_m_s2)
+    dth = abs(problem.path.dtheta_ds_rad)
+    if opts.yaw_rate_rad_s and dth:
+        vel.append(dth * float(np.max(np.abs(sd))) / opts.yaw_rate_rad_s)
+    if opts.yaw_acceleration_rad_s2 and dth:
+        acc.append(dth * float(np.max(np.abs(sdd))) / opts.yaw_acceleration_rad_s2)
+    return max(max(vel), math.sqrt(max(acc)), 1e-3)
+
+
 def feasible_guess(problem: RefinementProblem, law: TimeLaw, *, eta_scale: float = 1.0
                    ) -> tuple[np.ndarray, float]:
-    """Stretch `law` in time until the model's node sloshing is within GUESS_MARGIN of the limit.
+    """`law` stretched (or shrunk) in time to the shortest duration that meets the kinematic
+    bounds and keeps the model's node sloshing within GUESS_MARGIN of the OCP limit.
 
-    Returns the initial NLP vector and the stretched duration (s).
+    Returns the initial NLP vector and that duration (s).
     """
     N = problem.options.n_intervals
     target = GUESS_MARGIN * eta_scale
-    lo, hi = law.t_end_s, law.t_end_s
-    peak, _ = _guess_peak(problem, *_law_on_grid(law, hi, N), hi)
+
+    def fits(duration: float) -> bool:
+        return _guess_peak(problem, *_law_on_grid(law, duration, N), duration)[0] <= target
+
+    lo = hi = law.t_end_s * _kinematic_stretch(problem, law)
     grow = 0
-    while peak > target:
+    while not fits(hi):
         lo, hi = hi, hi * 1.5
-        peak, _ = _guess_peak(problem, *_law_on_grid(law, hi, N), hi)
         grow += 1
         if grow > 30:
             raise InfeasibleError("no time scaling of the initial law meets the sloshing limit",
                                   constraint="slosh.eta_limit_m")
     if grow:
-        for _ in range(25):  # bisection on the duration
+        while hi - lo > 1e-3 * hi:  # bisection on the duration
             mid = 0.5 * (lo + hi)
-            pk, _ = _guess_peak(problem, *_law_on_grid(law, mid, N), mid)
-            if pk > target:
-                lo = mid
-            else:
-                hi = mid
-            if hi - lo < 1e-3 * hi:
-                break
+            lo, hi = (lo, mid) if fits(mid) else (mid, hi)
     nodes, jerk = _law_on_grid(law, hi, N)
     _, zs = _guess_peak(problem, nodes, jerk, hi)
     X = np.vstack([nodes, zs])
@@ -630,6 +659,30 @@ def feasible_guess(problem: RefinementProblem, law: TimeLaw, *, eta_scale: float
     mids = 0.5 * (zs[:, :-1] + zs[:, 1:]) if problem.options.transcription == "hermite-simpson" else zs[:, :0]
     w0 = np.concatenate([[hi], X.ravel(order="F"), u, mids.ravel(order="F")])
     return w0, hi
+
+
+def _guess_cost(problem: RefinementProblem, w0: np.ndarray) -> float:
+    """The OCP's cost T + k h sum(u^2) at an initial vector."""
+    T, _, U = _unpack(problem, w0)
+    return T + problem.options.jerk_weight_s6 * T / problem.options.n_intervals * float(np.sum(U**2))
+
+
+def warm_start(problem: RefinementProblem, law: TimeLaw, *, eta_scale: float = 1.0
+               ) -> tuple[np.ndarray, str]:
+    """The cheapest feasible stretch of `law` or of the smooth thesis laws (poly-7, modified
+    trapezoid): a kinematic (toppra) law jumps in acceleration, which a jerk-penalized OCP pays for.
+    """
+    from sloshplan.stages.laws import initial_law
+
+    candidates = [(law.source, law)] + [(name, initial_law(name, law.t_end_s)) for name in SMOOTH_WARM_STARTS]
+    best: tuple[float, np.ndarray, str] | None = None
+    for name, cand in candidates:
+        w0, _ = feasible_guess(problem, cand, eta_scale=eta_scale)
+        cost = _guess_cost(problem, w0)
+        if best is None or cost < best[0]:
+            best = (cost, w0, name)
+    assert best is not None
+    return best[1], best[2]
 
 
 # ---------------------------------------------------------------------------------------------
@@ -646,14 +699,17 @@ def _unpack(problem: RefinementProblem, w: np.ndarray) -> tuple[float, np.ndarra
 
 
 def solve_refinement(problem: RefinementProblem, guess: TimeLaw | np.ndarray, *,
-                     eta_scale: float = 1.0) -> TimeLaw:
+                     eta_scale: float = 1.0, smooth_alternatives: bool = True) -> TimeLaw:
     """Solve the built OCP from `guess` (a law, stretched to be feasible, or an NLP vector).
 
     `eta_scale` (<= 1) tightens the OCP's sloshing limits. Raises SolverError with the solver's
     status when it does not succeed.
     """
-    if isinstance(guess, TimeLaw):
-        w0, _ = feasible_guess(problem, guess, eta_scale=eta_scale)
+    start = "vector"
+    if isinstance(guess, TimeLaw) and smooth_alternatives:
+        w0, start = warm_start(problem, guess, eta_scale=eta_scale)
+    elif isinstance(guess, TimeLaw):
+        w0, start = feasible_guess(problem, guess, eta_scale=eta_scale)[0], guess.source
     else:
         w0 = np.asarray(guess, float)
     t0 = time.perf_counter()
@@ -673,7 +729,7 @@ def solve_refinement(problem: RefinementProblem, guess: TimeLaw | np.ndarray, *,
         "solver": problem.options.solver, "status": status, "iterations": iters, "solve_time_s": wall,
         "t_end_s": T, "cost": float(sol["f"]), "eta_scale": eta_scale, "model": problem.options.model,
         "n_intervals": problem.options.n_intervals, "constrained": list(problem.constrained),
-        "w_opt": w,
+        "warm_start": start, "w_opt": w,
     })
     return law
 
@@ -773,7 +829,7 @@ def _refine_from(problem: RefinementProblem, guess: TimeLaw, start_name: str) ->
     w_start: TimeLaw | np.ndarray = guess
     solve_total = 0.0
     for rnd in range(1, options.max_rounds + 1):
-        law = solve_refinement(problem, w_start, eta_scale=scale)
+        law = solve_refinement(problem, w_start, eta_scale=scale, smooth_alternatives=start_name == "guess")
         solve_total += law.diagnostics["solve_time_s"]
         ver = _verify(problem, law)
         history.append({
