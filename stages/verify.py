@@ -185,8 +185,9 @@ def rk4_step_function(model_name: str, constants: SloshConstants, n: int, jit: b
     args = (f"rk4_{f.name()}", [x, uu, h], [x_next], ["x", "uu", "h"], ["x_next"])
     if jit:
         try:
-            return ca.Function(*args, {"cse": True, "jit": True, "compiler": "shell",
-                                       "jit_options": {"compiler": JIT_COMPILER, "flags": JIT_FLAGS}})
+            from sloshplan.jit import casadi_jit_options
+
+            return ca.Function(*args, {"cse": True, **casadi_jit_options(JIT_COMPILER, JIT_FLAGS)})
         except RuntimeError as exc:  # no working compiler: the virtual machine is only slower
             logger.warning("CasADi JIT compilation failed, using the virtual machine: %s",
                            str(exc).splitlines()[0] if str(exc) else exc.__class__.__name__)
