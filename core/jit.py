@@ -26,3 +26,60 @@ def casadi_jit_options(compiler: str = "gcc", flags: list[str] | tuple[str, ...]
     return {"jit": True, "compiler": "shell", "jit_cleanup": False, "jit_temp_suffix": True,
             "jit_options": {"compiler": compiler, "flags": list(flags), "directory": jit_directory(),
                             "cleanup": False}}
+
+
+def cache_directory() -> "Path":
+    """Where compiled OCP derivative libraries are kept across runs (SLOSHPLAN_CACHE_DIR,
+    else $XDG_CACHE_HOME/sloshplan/jit, else ~/.cache/sloshplan/jit)."""
+    import os
+    from pathlib import Path
+
+    root = os.environ.get("SLOSHPLAN_CACHE_DIR")
+    if root:
+        return Path(root)
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return Path(base) / "sloshplan" / "jit"
+
+
+def compile_functions(functions: list[Any], tag: str, *, compiler: str = "gcc",
+                      flags: tuple[str, ...] = ("-O1",)) -> tuple[list[Any], dict[str, Any]]:
+    """Generate C for CasADi `functions`, compile it once into the disk cache, load it back.
+
+    The library's name is a hash of the source, the flags and the CasADi version, so an unchanged
+    problem is compiled only once across runs. Returns the loaded functions and diagnostics
+    (cache hit, compile time). Raises RuntimeError when no compiler works.
+    """
+    import hashlib
+    import os
+    import subprocess
+    import time
+
+    import casadi as ca
+
+    t0 = time.perf_counter()
+    cg = ca.CodeGenerator(tag, {"with_header": False})
+    for f in functions:
+        cg.add(f)
+    source = cg.dump()
+    digest = hashlib.sha256("\n".join([source, compiler, *flags, ca.__version__]).encode()).hexdigest()[:20]
+    directory = cache_directory()
+    library = directory / f"{tag}_{digest}.so"
+    hit = library.exists()
+    if not hit:
+        if shutil.which(compiler) is None:
+            raise RuntimeError(f"no C compiler {compiler!r} on PATH")
+        directory.mkdir(parents=True, exist_ok=True)
+        work = tempfile.mkdtemp(prefix="build-", dir=directory)
+        try:
+            c_file, so_file = os.path.join(work, f"{tag}.c"), os.path.join(work, f"{tag}.so")
+            with open(c_file, "w") as fh:
+                fh.write(source)
+            proc = subprocess.run([compiler, *flags, "-shared", "-fPIC", "-o", so_file, c_file, "-lm"],
+                                  capture_output=True, text=True)
+            if proc.returncode != 0:
+                raise RuntimeError(f"{compiler} failed: {proc.stderr.strip().splitlines()[:1]}")
+            os.replace(so_file, library)  # atomic: concurrent runs never load a partial library
+        finally:
+            shutil.rmtree(work, ignore_errors=True)
+    loaded = [ca.external(f.name(), str(library)) for f in functions]
+    return loaded, {"jit_cache_hit": hit, "jit_wall_s": time.perf_counter() - t0, "jit_library": str(library)}

@@ -261,6 +261,7 @@ class Optimizer(_Model):
     solver: Literal["ipopt", "fatrop"] = "ipopt"
     multi_start: bool = False
     max_rounds: Annotated[int, Field(strict=True, ge=1, le=100)] = 6
+    jit: Literal["auto", "on", "off"] = "auto"  # compile the OCP derivatives to C, cached on disk
 
 
 class Export(_Model):

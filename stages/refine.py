@@ -48,6 +48,7 @@ GUESS_MARGIN = 0.9
 """The time-scaled warm start is stretched until its peak is this fraction of the OCP limit."""
 MUMPS_PIVOT_ORDER = 0
 """MUMPS ordering: AMD halves the factorization time of these banded KKT systems (auto picks METIS)."""
+JIT_ENV = "SLOSHPLAN_OCP_JIT"
 ROLLOUT_SUBSTEPS = 4
 SMOOTH_WARM_STARTS = ("poly7", "modified_trapezoid")
 """Smooth laws tried besides the given one when warm-starting (see `warm_start`)."""
@@ -91,12 +92,15 @@ class RefineOptions:
     expand: bool = False  # expand the NLP to SX (slower to build, a little faster to solve)
     transcription: str = "hermite-simpson"  # or "rk4" (multiple shooting)
     structured_derivatives: bool = True  # assemble Jacobian/Hessian from per-interval blocks
+    jit: str = "auto"  # compile the derivatives to C (cached on disk): auto | on | off
 
     def __post_init__(self) -> None:
         if self.model not in OCP_MODELS:
             raise ValueError(f"optimizer.model: {self.model!r} is not one of {', '.join(OCP_MODELS)}")
         if self.solver not in SOLVERS:
             raise ValueError(f"optimizer.solver: {self.solver!r} is not one of {', '.join(SOLVERS)}")
+        if self.jit not in ("auto", "on", "off"):
+            raise ValueError(f"optimizer.jit: {self.jit!r} is not one of auto, on, off")
         if self.n_intervals < 10:
             raise ValueError("optimizer.n_intervals: at least 10")
         if self.jerk_weight_s6 < 0:
@@ -116,6 +120,7 @@ class RefineOptions:
             model=opt.model, n_intervals=opt.n_intervals, jerk_weight_s6=opt.jerk_weight_s6,
             jerk_max=opt.jerk_max, solver=opt.solver, multi_start=opt.multi_start,
             max_rounds=opt.max_rounds, verify_model=scene.slosh.verify_model, rest_s=scene.slosh.rest_s,
+            jit=getattr(opt, "jit", "auto"),
             tray_velocity_m_s=getattr(lim, "tray_velocity_m_s", None),
             tray_acceleration_m_s2=getattr(lim, "tray_acceleration_m_s2", None),
             yaw_rate_rad_s=getattr(lim, "yaw_rate_rad_s", None),
@@ -217,6 +222,13 @@ def _local_derivatives(fun_out: Any, v: Any, lam: Any, sigma_cost: Any = None) -
             ca.vertcat(*H.nonzeros()) if H.nnz() else ca.SX(0, 1), np.array(hr, int), np.array(hc, int))
 
 
+def _jit_enabled(options: RefineOptions) -> bool:
+    """Compile? options.jit on/off, or auto: on unless SLOSHPLAN_OCP_JIT=0 (tests use the VM)."""
+    if options.jit != "auto":
+        return options.jit == "on"
+    return os.environ.get(JIT_ENV, "1").strip().lower() not in ("0", "off", "false", "no")
+
+
 def _structured_derivatives(N: int, nx: int, nc: int, collocation: Any, node_fun: Any, residual_fun: Any,
                             w: Any, p: Any, g_all: Any, T: Any, X: Any, U: Any, M: Any,
                             jerk_cost: float) -> tuple[Any, Any]:
@@ -314,6 +326,7 @@ class RefinementProblem:
     build_wall_s: float
     n_constraints: int
     n_variables: int
+    build_diagnostics: Mapping[str, Any] = field(default_factory=dict)
 
     @property
     def n_states(self) -> int:
@@ -525,11 +538,20 @@ def build_refinement(path: GeometricPath, robot_path: RobotPath | None, tray: Tr
     ubx = np.concatenate([[1e3], ubX.ravel(order="F"), u_bound * np.ones(N), inf * np.ones(n_mid)])
 
     solver_opts: dict[str, Any] = {"print_time": False, "expand": options.expand}
+    jit_diag: dict[str, Any] = {}
     if n_mid and options.structured_derivatives:
         jac_g_fun, hess_fun = _structured_derivatives(
             N, nx, nc, collocation, node_fun, residual_fun, w, p, g_all, T, X, U, M,
             options.jerk_weight_s6 * u_ref**2)
-        if options.expand:
+        if _jit_enabled(options):
+            from sloshplan.jit import compile_functions
+
+            try:
+                (jac_g_fun, hess_fun), jit_diag = compile_functions([jac_g_fun, hess_fun], "sloshplan_ocp")
+            except RuntimeError as exc:
+                logger.warning("OCP derivatives not compiled (%s); using the CasADi virtual machine", exc)
+                jit_diag = {"jit_error": str(exc)}
+        elif options.expand:
             jac_g_fun, hess_fun = jac_g_fun.expand(), hess_fun.expand()
         solver_opts.update({"jac_g": jac_g_fun, "hess_lag": hess_fun})
     if options.solver == "ipopt":
@@ -552,6 +574,7 @@ def build_refinement(path: GeometricPath, robot_path: RobotPath | None, tray: Tr
         constrained=constrained, solver=solver, rollout=rollout, lbx=lbx, ubx=ubx,
         lbg=lbg, ubg=ubg, rho_ref_m=rho_ref, u_ref=u_ref,
         build_wall_s=wall, n_constraints=int(lbg.size), n_variables=int(w.numel()),
+        build_diagnostics={"build_wall_s": wall, **jit_diag},
     )
 
 

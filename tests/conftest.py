@@ -5,3 +5,7 @@ import os
 # Small LAPACK calls are far slower with several OpenBLAS threads on a loaded 2-core machine.
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+# Each test builds new OCPs: compiling their derivatives would cost more than it saves. One test
+# (test_refine.py::test_compiled_derivatives_match_the_virtual_machine) turns compilation on.
+os.environ.setdefault("SLOSHPLAN_OCP_JIT", "0")

@@ -154,3 +154,23 @@ def test_options_name_valid_choices():
         RefineOptions(model="bogus")
     with pytest.raises(ValueError, match="ipopt, fatrop"):
         RefineOptions(solver="bogus")
+
+
+def test_compiled_derivatives_match_the_virtual_machine(tmp_path, monkeypatch):
+    """optimizer.jit: the C-compiled derivatives give the same optimum, and are cached on disk."""
+    import shutil
+
+    if shutil.which("gcc") is None:
+        pytest.skip("no C compiler")
+    monkeypatch.setenv("SLOSHPLAN_CACHE_DIR", str(tmp_path))
+    tray, c = TrayLayout.row(2, 0.09), slosh.container_constants(0.035, 0.040)
+    args = (arc_path(), None, tray, c, SloshLimits(0.015))
+    guess = initial_law("poly5", 3.0)
+    vm = solve_refinement(build_refinement(*args, RefineOptions(n_intervals=40, jit="off")), guess)
+    first = build_refinement(*args, RefineOptions(n_intervals=40, jit="on"))
+    assert first.build_diagnostics["jit_cache_hit"] is False
+    jit = solve_refinement(first, guess)
+    again = build_refinement(*args, RefineOptions(n_intervals=40, jit="on"))
+    assert again.build_diagnostics["jit_cache_hit"] is True
+    assert jit.t_end_s == pytest.approx(vm.t_end_s, rel=1e-9)
+    assert len(list(tmp_path.glob("*.so"))) == 1
