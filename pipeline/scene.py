@@ -258,7 +258,7 @@ class Optimizer(_Model):
     n_intervals: Annotated[int, Field(strict=True, ge=10, le=5000)] = 150
     jerk_weight_s6: NonNegNum = 1.0e-3
     jerk_max: PosNum = 1000.0
-    solver: Literal["ipopt", "fatrop"] = "ipopt"
+    solver: Literal["ipopt"] = "ipopt"
     multi_start: bool = False
     max_rounds: Annotated[int, Field(strict=True, ge=1, le=100)] = 6
     jit: Literal["auto", "on", "off"] = "auto"  # compile the OCP derivatives to C, cached on disk

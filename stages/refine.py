@@ -43,7 +43,8 @@ logger = logging.getLogger(__name__)
 
 G_M_S2 = slosh.G_M_S2
 OCP_MODELS = ("NL", "Lp", "L", "NLp")
-SOLVERS = ("ipopt", "fatrop")
+SOLVERS = ("ipopt",)
+"""FATROP (casadi 3.8) needs explicit stage-wise dynamics; the Hermite-Simpson form here is implicit."""
 GUESS_MARGIN = 0.9
 """The time-scaled warm start is stretched until its peak is this fraction of the OCP limit."""
 MUMPS_PIVOT_ORDER = 0
@@ -554,18 +555,13 @@ def build_refinement(path: GeometricPath, robot_path: RobotPath | None, tray: Tr
         elif options.expand:
             jac_g_fun, hess_fun = jac_g_fun.expand(), hess_fun.expand()
         solver_opts.update({"jac_g": jac_g_fun, "hess_lag": hess_fun})
-    if options.solver == "ipopt":
-        solver_opts.update({
-            "ipopt.print_level": 0, "ipopt.sb": "yes", "ipopt.max_iter": options.max_iterations,
-            "ipopt.tol": options.tolerance, "ipopt.mu_strategy": "adaptive",
-            "ipopt.linear_solver": "mumps",
-            "ipopt.mumps_pivot_order": MUMPS_PIVOT_ORDER,
-        })
-        solver = ca.nlpsol("refine", "ipopt", nlp, solver_opts)
-    else:
-        solver_opts.update({"structure_detection": "auto", "fatrop.print_level": 0,
-                            "fatrop.max_iter": options.max_iterations, "fatrop.tol": options.tolerance})
-        solver = ca.nlpsol("refine", "fatrop", nlp, solver_opts)
+    solver_opts.update({
+        "ipopt.print_level": 0, "ipopt.sb": "yes", "ipopt.max_iter": options.max_iterations,
+        "ipopt.tol": options.tolerance, "ipopt.mu_strategy": "adaptive",
+        "ipopt.linear_solver": "mumps",
+        "ipopt.mumps_pivot_order": MUMPS_PIVOT_ORDER,
+    })
+    solver = ca.nlpsol("refine", "ipopt", nlp, solver_opts)
 
     wall = time.perf_counter() - t0
     logger.debug("built sloshing OCP: %d variables, %d constraints in %.3f s", w.numel(), lbg.size, wall)

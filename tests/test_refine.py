@@ -152,7 +152,7 @@ def test_solver_failure_is_an_error_with_status(row8):
 def test_options_name_valid_choices():
     with pytest.raises(ValueError, match="NL, Lp"):
         RefineOptions(model="bogus")
-    with pytest.raises(ValueError, match="ipopt, fatrop"):
+    with pytest.raises(ValueError, match="not one of ipopt"):
         RefineOptions(solver="bogus")
 
 
