@@ -174,3 +174,17 @@ def test_compiled_derivatives_match_the_virtual_machine(tmp_path, monkeypatch):
     assert again.build_diagnostics["jit_cache_hit"] is True
     assert jit.t_end_s == pytest.approx(vm.t_end_s, rel=1e-9)
     assert len(list(tmp_path.glob("*.so"))) == 1
+
+
+def test_multi_start_keeps_the_shortest_verified_plan():
+    """optimizer.multi_start: the six thesis laws plus the given guess, in parallel; best wins."""
+    tray, c = TrayLayout.row(1, 0.0), slosh.container_constants(0.049, 0.080)
+    args = (arc_path(0.0), None, tray, c, SloshLimits(0.030))
+    guess = initial_law("poly5", 3.0)
+    single = refine(*args, RefineOptions(n_intervals=60), guess=guess)
+    multi = refine(*args, RefineOptions(n_intervals=60, multi_start=True), guess=guess)
+    assert len(multi.starts) == 7
+    ok = [st["t_end_s"] for st in multi.starts if st["t_end_s"] is not None]
+    assert ok and multi.law.t_end_s == pytest.approx(min(ok))
+    assert multi.law.t_end_s <= single.law.t_end_s + 1e-9
+    assert multi.verification.passed
