@@ -257,6 +257,7 @@ class Optimizer(_Model):
     model: Literal["NL", "Lp", "L", "NLp"] = "NL"
     n_intervals: Annotated[int, Field(strict=True, ge=10, le=5000)] = 150
     jerk_weight_s6: NonNegNum = 1.0e-3
+    jerk_cost: Literal["integral", "mean"] = "integral"  # k*integral(u^2)dt (thesis) | k*mean(u^2) (MATRIX)
     jerk_max: PosNum = 1000.0
     solver: Literal["ipopt"] = "ipopt"
     multi_start: bool = False

@@ -43,6 +43,7 @@ logger = logging.getLogger(__name__)
 
 G_M_S2 = slosh.G_M_S2
 OCP_MODELS = ("NL", "Lp", "L", "NLp")
+JERK_COSTS = ("integral", "mean")
 SOLVERS = ("ipopt",)
 """FATROP (casadi 3.8) needs explicit stage-wise dynamics; the Hermite-Simpson form here is implicit."""
 GUESS_MARGIN = 0.9
@@ -75,6 +76,7 @@ class RefineOptions:
     model: str = "NL"
     n_intervals: int = 150
     jerk_weight_s6: float = 1.0e-3
+    jerk_cost: str = "integral"  # k * integral(u^2) dt (thesis 3.13a) | "mean": k * mean(u^2) (MATRIX)
     jerk_max: float | None = 1000.0
     solver: str = "ipopt"
     multi_start: bool = False
@@ -104,6 +106,8 @@ class RefineOptions:
             raise ValueError(f"optimizer.jit: {self.jit!r} is not one of auto, on, off")
         if self.n_intervals < 10:
             raise ValueError("optimizer.n_intervals: at least 10")
+        if self.jerk_cost not in JERK_COSTS:
+            raise ValueError(f"optimizer.jerk_cost: {self.jerk_cost!r} is not one of {', '.join(JERK_COSTS)}")
         if self.jerk_weight_s6 < 0:
             raise ValueError("optimizer.jerk_weight_s6: must be >= 0")
         if self.jerk_max is not None and self.jerk_max <= 0:
@@ -119,6 +123,7 @@ class RefineOptions:
                                                         mass_kg=getattr(fr, "mass_kg", None))
         return cls(
             model=opt.model, n_intervals=opt.n_intervals, jerk_weight_s6=opt.jerk_weight_s6,
+            jerk_cost=getattr(opt, "jerk_cost", "integral"),
             jerk_max=opt.jerk_max, solver=opt.solver, multi_start=opt.multi_start,
             max_rounds=opt.max_rounds, verify_model=scene.slosh.verify_model, rest_s=scene.slosh.rest_s,
             jit=getattr(opt, "jit", "auto"),
@@ -232,7 +237,7 @@ def _jit_enabled(options: RefineOptions) -> bool:
 
 def _structured_derivatives(N: int, nx: int, nc: int, collocation: Any, node_fun: Any, residual_fun: Any,
                             w: Any, p: Any, g_all: Any, T: Any, X: Any, U: Any, M: Any,
-                            jerk_cost: float) -> tuple[Any, Any]:
+                            jerk_cost: float, jerk_integral: bool = True) -> tuple[Any, Any]:
     """Constraint Jacobian and Lagrangian Hessian assembled from per-interval and per-node blocks.
 
     The NLP is a chain of small identical pieces; differentiating each piece once (SX) and
@@ -248,7 +253,7 @@ def _structured_derivatives(N: int, nx: int, nc: int, collocation: Any, node_fun
     nd = d.numel()
     lam_d = ca.SX.sym("lam_d", nd)
     sig = ca.SX.sym("sigma")
-    cost_k = vT / N * (1.0 + jerk_cost * vu**2)
+    cost_k = vT / N * (1.0 + jerk_cost * vu**2) if jerk_integral else vT / N + jerk_cost / N * vu**2
     jd, jdr, jdc, hd, hdr, hdc = _local_derivatives(d, v, lam_d, sig * cost_k)
     zp = ca.SX.sym("z", nx)
     ps = ca.SX.sym("p")
@@ -522,7 +527,8 @@ def build_refinement(path: GeometricPath, robot_path: RobotPath | None, tray: Tr
     lbg = np.concatenate([np.zeros(n_def), np.tile(lbn, N + 1), -np.inf * np.ones(nc)])
     ubg = np.concatenate([np.zeros(n_def), np.tile(ubn, N + 1), np.zeros(nc)])
     w = ca.vertcat(T, Xv, Uv, Mv)
-    cost = T + options.jerk_weight_s6 * hT * u_ref**2 * ca.sumsqr(Uv)
+    jerk_interval = hT if options.jerk_cost == "integral" else 1.0 / N
+    cost = T + options.jerk_weight_s6 * jerk_interval * u_ref**2 * ca.sumsqr(Uv)
     nlp = {"x": w, "f": cost, "g": g_all, "p": p}
 
     # Bounds on the variables.
@@ -543,7 +549,7 @@ def build_refinement(path: GeometricPath, robot_path: RobotPath | None, tray: Tr
     if n_mid and options.structured_derivatives:
         jac_g_fun, hess_fun = _structured_derivatives(
             N, nx, nc, collocation, node_fun, residual_fun, w, p, g_all, T, X, U, M,
-            options.jerk_weight_s6 * u_ref**2)
+            options.jerk_weight_s6 * u_ref**2, options.jerk_cost == "integral")
         if _jit_enabled(options):
             from sloshplan.jit import compile_functions
 
@@ -683,7 +689,8 @@ def feasible_guess(problem: RefinementProblem, law: TimeLaw, *, eta_scale: float
 def _guess_cost(problem: RefinementProblem, w0: np.ndarray) -> float:
     """The OCP's cost T + k h sum(u^2) at an initial vector."""
     T, _, U = _unpack(problem, w0)
-    return T + problem.options.jerk_weight_s6 * T / problem.options.n_intervals * float(np.sum(U**2))
+    per = T if problem.options.jerk_cost == "integral" else 1.0
+    return T + problem.options.jerk_weight_s6 * per / problem.options.n_intervals * float(np.sum(U**2))
 
 
 def warm_start(problem: RefinementProblem, law: TimeLaw, *, eta_scale: float = 1.0

@@ -60,10 +60,11 @@ def test_ppoly_expression_is_exact():
             np.testing.assert_allclose(np.asarray(f(sv)).ravel(), path.derivative(sv, order), atol=PPOLY_TOL)
 
 
-def test_structured_derivatives_match_automatic(row8):
+@pytest.mark.parametrize("jerk_cost", ["integral", "mean"])
+def test_structured_derivatives_match_automatic(row8, jerk_cost):
     """The block-assembled Jacobian and Hessian equal CasADi's own on the whole NLP."""
     tray, c = row8
-    opts = RefineOptions(model="NL", n_intervals=40)
+    opts = RefineOptions(model="NL", n_intervals=40, jerk_cost=jerk_cost)
     prob = build_refinement(arc_path(), None, tray, c, SloshLimits(0.015), opts)
     w0, _ = feasible_guess(prob, initial_law("poly5", 3.0))
     rng = np.random.default_rng(1)
