@@ -329,6 +329,10 @@ def summarize_sweep(results: Sequence[Mapping[str, Any]], laws: Sequence[str]) -
     }
 
 
+def _pct(v: float | None) -> str:
+    return "-" if v is None else f"{v:.3g} %"
+
+
 def sweep_markdown(summary: Mapping[str, Any], wall_s: float, workers: int, executor: str) -> str:
     """Table 3.2 next to ours, as Markdown."""
     from sloshplan.stages.laws import THESIS_LABELS
@@ -344,6 +348,11 @@ def sweep_markdown(summary: Mapping[str, Any], wall_s: float, workers: int, exec
         "| thesis t_TOT (s) | " + " | ".join(f"{summary['thesis_totals_s'][k]:.2f}" for k in laws) + " | - |",
         "| ours t_TOT (s) | " + " | ".join(f"{summary['totals_s'][k]:.2f}" for k in laws)
         + f" | {summary['best_of_laws_total_s']:.2f} |",
+        "",
+        f"Largest spread of t_end across the initial laws in one set: "
+        f"{_pct(summary.get('max_spread_percent'))}; sets where the laws differ by more than 1 %: "
+        f"{summary.get('sets_where_laws_differ_over_1pct')}. The totals are over our 77 sets, not the "
+        "thesis' (which it does not list): compare the spread between laws, not the sums.",
     ]
     return "\n".join(lines) + "\n"
 
