@@ -5,7 +5,8 @@ What the thesis (sec. 3.2.2, 5.2.1) and MATRIX do, in CasADi Opti with MX and IP
   u = jerk of s, N = 150 equal intervals of a free final time T (dt = T / N) (3.13a);
 - direct multiple shooting with one classical RK4 step per interval, the right-hand side taken
   from ``stages.slosh`` (ops=CASADI; no equation is re-typed here);
-- cost int_0^T (1 + k u^2) dt = T + k dt sum(u_j^2);
+- cost int_0^T (1 + k u^2) dt = T + k dt sum(u_j^2) (or MATRIX's T + k mean(u_j^2) with
+  ``jerk_cost="mean"``);
 - x(0) = 0, s(T) = 1, sd(T) = sdd(T) = 0, x_i(T) = y_i(T) = 0 (3.13c-d);
 - eta_i <= eta_lim at every node (3.13e), written squared, gain^2 (x^2 + y^2) <= (eta_lim -
   vortex)^2 with eta_lim - vortex >= 0, because the sqrt of (2.39)/(2.46) has no derivative at
@@ -113,7 +114,8 @@ def solve_thesis_style(path: GeometricPath, tray: TrayLayout, constants: slosh.S
                        robot_path: RobotPath | None = None, jerk_weight_s6: float = 1e-3,
                        jerk_max: float = 1000.0, n_intervals: int = N_INTERVALS,
                        constrained: tuple[int, ...] | None = None,
-                       max_wall_time_s: float | None = None, residual: str = "bound") -> dict[str, Any]:
+                       max_wall_time_s: float | None = None, residual: str = "bound",
+                       jerk_cost: str = "integral") -> dict[str, Any]:
     """Solve the thesis-style OCP; returns dict(t_end_s, solve_time_s, status, iterations, law, ...).
 
     ``solve_time_s`` is IPOPT's wall time (the NLP solve only); ``build_time_s`` the construction.
@@ -132,6 +134,8 @@ def solve_thesis_style(path: GeometricPath, tray: TrayLayout, constants: slosh.S
     nc = len(idx)
     nz = 3 + 4 * nc
     n = int(n_intervals)
+    if jerk_cost not in ("integral", "mean"):
+        raise ValueError(f"jerk_cost must be 'integral' or 'mean', got {jerk_cost!r}")
     if residual not in RESIDUAL_MODES:
         raise ValueError(f"residual must be one of {RESIDUAL_MODES}, got {residual!r}")
     # 'settle' (MATRIX): the motion ends at node n_m, the remaining intervals are a free settle phase.
@@ -143,7 +147,10 @@ def solve_thesis_style(path: GeometricPath, tray: TrayLayout, constants: slosh.S
     U = opti.variable(1, n_m)
     T = opti.variable()  # the motion time t_end
     dt = T / n_m
-    opti.minimize(T + jerk_weight_s6 * dt * ca.sumsqr(U))
+    if jerk_cost == "mean":  # MATRIX: T + k mean(u^2)
+        opti.minimize(T + jerk_weight_s6 * ca.sumsqr(U) / n_m)
+    else:  # thesis (3.13a): int (1 + k u^2) dt
+        opti.minimize(T + jerk_weight_s6 * dt * ca.sumsqr(U))
     for j in range(n):
         opti.subject_to(Z[:, j + 1] == _rk4(f, Z[:, j], U[:, j] if j < n_m else 0.0, dt))
     opti.subject_to(Z[:, 0] == 0)

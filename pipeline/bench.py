@@ -176,7 +176,8 @@ def bench_scene(name: str, *, runner: Callable[[Any], Any] | None = None,
         kwargs = dict(path=result.path, tray=tray, constants=_constants(scene), limits=scene.slosh_limits(),
                       model=scene.optimizer.model, robot_path=result.robot_path,
                       jerk_weight_s6=scene.optimizer.jerk_weight_s6, jerk_max=scene.optimizer.jerk_max,
-                      max_wall_time_s=max_wall_time_s)
+                      max_wall_time_s=max_wall_time_s,
+                      jerk_cost=getattr(scene.optimizer, "jerk_cost", "integral"))
         t1 = time.perf_counter()
         try:
             ts = thesis_solver(**kwargs)

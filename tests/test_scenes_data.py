@@ -82,6 +82,7 @@ def test_matrix_arc_facts():
     assert raw["container"]["liquid"]["density_kg_m3"] == 998.2071
     assert raw["slosh"]["eta_limit_m"] * raw["slosh"]["residual_ratio"] == pytest.approx(0.003)
     assert raw["optimizer"]["jerk_max"] == 1000.0
+    assert raw["optimizer"]["jerk_weight_s6"] == 0.01 and raw["optimizer"]["jerk_cost"] == "mean"
     assert raw["container"]["friction"] == {"mu": 0.419677, "mass_kg": 0.197, "com_height_m": 0.0281}
     assert raw["robot"]["tool_xyz_m"] == [0.0, 0.0, 0.108]
     path = _clamped_path(raw["motion"]["control_points_m"], raw["motion"]["theta_rad"])

@@ -1,7 +1,7 @@
 # The MATRIX 'arc' scene exactly as shared/reference/README.md sec. 1 gives it (the thesis' Path 1, yaw 0 -> pi):
 # Comau SMART-SiX at the origin, tray 0.108 m along the flange z, 4 containers on the tray diagonals
 # 0.115 m from O', R 35 mm, h 49 mm, water 998.2071 kg/m^3 / 0.001 Pa s, eta <= 15 mm, residual <= 3 mm,
-# |jerk of s| <= 1000. Plain clamped degree-4 spline (MATRIX shifts its end knots by 1e-3; we do not):
+# |jerk of s| <= 1000, cost T + 1e-2 mean(u^2) (MATRIX's). Plain clamped degree-4 spline (MATRIX shifts its end knots by 1e-3; we do not):
 # length 1.8456 m (MATRIX's, 3.9 mm shorter at each end: 1.8379 m). MATRIX's answer: t_end 1.8413 s (solve ~185 s in MATLAB).
 # Loose containers: friction mu 0.419677, mass 0.197 kg, centre of mass 0.0281 m above the tray.
 name: matrix-arc
@@ -49,5 +49,6 @@ slosh:
 optimizer:
   model: NL
   n_intervals: 150
-  jerk_weight_s6: 0.001
+  jerk_weight_s6: 0.01
+  jerk_cost: mean
   jerk_max: 1000.0
