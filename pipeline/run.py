@@ -1,4 +1,4 @@
-"""The runner: scene -> path -> joints (robot only) -> timing -> refine -> export. Sequencing only.
+"""The runner: scene -> path -> joints (robot only) -> timing -> refine -> baselines -> export.
 
 `run(scene)` calls each stage, records a `StageRecord` (wall time, status, diagnostics) per stage,
 and stops at the first stage that raises a `SloshplanError`, keeping the error in the result.
