@@ -58,6 +58,9 @@ MULTI_START_DURATION_S = 5.0
 """The thesis' initial laws all last 5 s (sec. 3.3.1); each is stretched further if needed."""
 TIGHTEN_SAFETY = 0.995
 """Each tightening round scales the OCP limit by (limit / NL peak) times this factor."""
+OCP_LIMIT_MARGIN = 0.998
+"""The first round plans to this fraction of the limits: node and midpoint constraints leave a
+~0.1 % overshoot between samples, which would otherwise cost a second round almost every time."""
 
 
 @dataclass(frozen=True)
@@ -249,14 +252,14 @@ def _structured_derivatives(N: int, nx: int, nc: int, collocation: Any, node_fun
     nv = 1 + 2 * nx + 1 + nm
     v = ca.SX.sym("v", nv)
     vT, vz, vz1, vu, vm = v[0], v[1:1 + nx], v[1 + nx:1 + 2 * nx], v[1 + 2 * nx], v[2 + 2 * nx:]
-    d = collocation(vz, vz1, vu, vT / N, vm)
+    ps = ca.SX.sym("p")
+    d = collocation(vz, vz1, vu, vT / N, vm, ps)
     nd = d.numel()
     lam_d = ca.SX.sym("lam_d", nd)
     sig = ca.SX.sym("sigma")
     cost_k = vT / N * (1.0 + jerk_cost * vu**2) if jerk_integral else vT / N + jerk_cost / N * vu**2
     jd, jdr, jdc, hd, hdr, hdc = _local_derivatives(d, v, lam_d, sig * cost_k)
     zp = ca.SX.sym("z", nx)
-    ps = ca.SX.sym("p")
     gn = node_fun(zp, ps)
     nn = gn.numel()
     lam_n = ca.SX.sym("lam_n", nn)
@@ -265,8 +268,8 @@ def _structured_derivatives(N: int, nx: int, nc: int, collocation: Any, node_fun
     nr = gr.numel()
     lam_r = ca.SX.sym("lam_r", nr)
     jr, jrr, jrc, hr, hrr, hrc = _local_derivatives(gr, zp, lam_r)
-    fj_int = ca.Function("interval_jac", [v], [jd])
-    fh_int = ca.Function("interval_hess", [v, lam_d, sig], [hd])
+    fj_int = ca.Function("interval_jac", [v, ps], [jd])
+    fh_int = ca.Function("interval_hess", [v, ps, lam_d, sig], [hd])
     fj_node = ca.Function("node_jac", [zp, ps], [jn])
     fh_node = ca.Function("node_hess", [zp, ps, lam_n], [hn])
     fj_res = ca.Function("residual_jac", [zp, ps], [jr])
@@ -294,7 +297,8 @@ def _structured_derivatives(N: int, nx: int, nc: int, collocation: Any, node_fun
     LN = ca.reshape(lam_g[N * nd:N * nd + (N + 1) * nn], nn, N + 1)
     LR = lam_g[N * nd + (N + 1) * nn:]
     P = ca.repmat(p, 1, N + 1)
-    JD, HD = fj_int.map(N)(V), fh_int.map(N)(V, LD, ca.repmat(lam_f, 1, N))
+    PN = ca.repmat(p, 1, N)
+    JD, HD = fj_int.map(N)(V, PN), fh_int.map(N)(V, PN, LD, ca.repmat(lam_f, 1, N))
     JN, HN = fj_node.map(N + 1)(X, P), fh_node.map(N + 1)(X, P, LN)
     JR, HR = fj_res(X[:, N], p), fh_res(X[:, N], p, LR)
     jac = _assemble(n_g, n_w, J_rows, J_cols, ca.vertcat(ca.vec(JD), ca.vec(JN), JR))
@@ -327,7 +331,8 @@ class RefinementProblem:
     ubx: np.ndarray
     lbg: np.ndarray
     ubg: np.ndarray
-    rho_ref_m: float  # radial displacement at eta = eta_limit (scale of x, y)
+    rho_ref_m: float  # radial displacement at eta = eta_ref_m (scale of x, y)
+    limit_over_ref: float  # eta_limit / eta_ref (1 unless the limit exceeds the container radius)
     u_ref: float
     build_wall_s: float
     n_constraints: int
@@ -360,7 +365,11 @@ def build_refinement(path: GeometricPath, robot_path: RobotPath | None, tray: Tr
     nc = len(constrained)
     nx = 3 + 4 * nc
     gain = slosh.height_gain(model, c)
-    rho_ref = limits.eta_limit_m / gain
+    # State scale: the limit, but never more than the container radius (a generous limit of
+    # metres would leave the sloshing states ~1e-3 and the KKT system badly conditioned).
+    eta_ref = min(limits.eta_limit_m, c.radius_m)
+    k_lim = limits.eta_limit_m / eta_ref
+    rho_ref = eta_ref / gain
     xd_ref = rho_ref * c.omega_rad_s
     u_ref = float(options.jerk_max) if options.jerk_max else 100.0
     dth = path.dtheta_ds_rad
@@ -436,7 +445,21 @@ def build_refinement(path: GeometricPath, robot_path: RobotPath | None, tray: Tr
         z1[3:] - z[3:] - h / 6 * (f0 + 4 * fm + f1),
         zm - (z[3:] + z1[3:]) / 2 - h / 8 * (f0 - f1),
     )
-    collocation = ca.Function("hermite_simpson", [z, z1, uh, h, zm], [hs_defect])
+    # The sloshing-height bound also at the interval midpoint (halves the between-node overshoot).
+    p_mid = ca.SX.sym("eta_scale_mid")
+    sd_mid = chain(h / 2)[1]
+    mid_rows = []
+    for i in range(nc):
+        r2 = zm[4 * i] ** 2 + zm[4 * i + 1] ** 2
+        if model.vortex:
+            vort = slosh.vortex_height(c, dth * sd_mid) / eta_ref
+            mid_rows.append(r2 - (k_lim * p_mid - vort) ** 2)
+        else:
+            mid_rows.append(r2 - (k_lim * p_mid) ** 2)
+    n_mid_rows = len(mid_rows)
+    collocation = ca.Function("hermite_simpson", [z, z1, uh, h, zm, p_mid],
+                              [ca.vertcat(hs_defect, *mid_rows)])
+    n_eq_rows = int(hs_defect.numel())
 
     # Sloshing response to a prescribed law (for the warm start): only the sloshing part.
     zs_in = ca.SX.sym("zs", 4 * nc)
@@ -461,11 +484,11 @@ def build_refinement(path: GeometricPath, robot_path: RobotPath | None, tray: Tr
         xs, ys = zn[3 + 4 * i], zn[4 + 4 * i]
         r2 = xs**2 + ys**2
         if model.vortex:
-            vort = slosh.vortex_height(c, dth * sd_k) / limits.eta_limit_m
-            add(r2 - (p_scale - vort) ** 2, -ca.inf, 0.0)
-            add(vort - p_scale, -ca.inf, 0.0)
+            vort = slosh.vortex_height(c, dth * sd_k) / eta_ref
+            add(r2 - (k_lim * p_scale - vort) ** 2, -ca.inf, 0.0)
+            add(vort - k_lim * p_scale, -ca.inf, 0.0)
         else:
-            add(r2 - p_scale**2, -ca.inf, 0.0)
+            add(r2 - (k_lim * p_scale) ** 2, -ca.inf, 0.0)
     r1, r2v = path_derivs(s_k)
     if options.tray_velocity_m_s is not None:
         add(ca.sumsqr(r1) * sd_k**2 / options.tray_velocity_m_s**2, -ca.inf, 1.0)
@@ -502,7 +525,7 @@ def build_refinement(path: GeometricPath, robot_path: RobotPath | None, tray: Tr
         xs, ys, xds, yds = (zn[3 + 4 * i] * rho_ref, zn[4 + 4 * i] * rho_ref,
                             zn[5 + 4 * i] * xd_ref, zn[6 + 4 * i] * xd_ref)
         bound = slosh.residual_radius_bound_sq(model, c, xs, ys, xds, yds) / rho_ref**2
-        gres.append(bound - (p_scale * res_ref) ** 2)
+        gres.append(bound - (k_lim * p_scale * res_ref) ** 2)
     residual_fun = ca.Function("residual_bound", [zn, p_scale], [ca.vertcat(*gres)])
 
     # The NLP, structured: maps over intervals and nodes (no full expansion: fast to build).
@@ -517,15 +540,20 @@ def build_refinement(path: GeometricPath, robot_path: RobotPath | None, tray: Tr
     Mv = ca.MX.sym("M", n_mid)
     if n_mid:
         M = ca.reshape(Mv, 4 * nc, N)
-        defects = collocation.map(N)(X[:, :N], X[:, 1:], U, ca.repmat(hT, 1, N), M)
+        defects = collocation.map(N)(X[:, :N], X[:, 1:], U, ca.repmat(hT, 1, N), M, ca.repmat(p, 1, N))
     else:
         defects = step.map(N)(X[:, :N], U, ca.repmat(hT, 1, N)) - X[:, 1:]
     n_def = int(defects.numel())
     g_nodes = node_fun.map(N + 1)(X, ca.repmat(p, 1, N + 1))
     g_res = residual_fun(X[:, N], p)
     g_all = ca.vertcat(ca.vec(defects), ca.vec(g_nodes), g_res)
-    lbg = np.concatenate([np.zeros(n_def), np.tile(lbn, N + 1), -np.inf * np.ones(nc)])
-    ubg = np.concatenate([np.zeros(n_def), np.tile(ubn, N + 1), np.zeros(nc)])
+    if n_mid:
+        lb_int = np.tile(np.concatenate([np.zeros(n_eq_rows), -np.inf * np.ones(n_mid_rows)]), N)
+        ub_int = np.zeros(n_def)
+    else:
+        lb_int = ub_int = np.zeros(n_def)
+    lbg = np.concatenate([lb_int, np.tile(lbn, N + 1), -np.inf * np.ones(nc)])
+    ubg = np.concatenate([ub_int, np.tile(ubn, N + 1), np.zeros(nc)])
     w = ca.vertcat(T, Xv, Uv, Mv)
     jerk_interval = hT if options.jerk_cost == "integral" else 1.0 / N
     cost = T + options.jerk_weight_s6 * jerk_interval * u_ref**2 * ca.sumsqr(Uv)
@@ -574,7 +602,7 @@ def build_refinement(path: GeometricPath, robot_path: RobotPath | None, tray: Tr
     return RefinementProblem(
         path=path, robot_path=robot_path, tray=tray, constants=c, limits=limits, options=options,
         constrained=constrained, solver=solver, rollout=rollout, lbx=lbx, ubx=ubx,
-        lbg=lbg, ubg=ubg, rho_ref_m=rho_ref, u_ref=u_ref,
+        lbg=lbg, ubg=ubg, rho_ref_m=rho_ref, limit_over_ref=k_lim, u_ref=u_ref,
         build_wall_s=wall, n_constraints=int(lbg.size), n_variables=int(w.numel()),
         build_diagnostics={"build_wall_s": wall, **jit_diag},
     )
@@ -600,7 +628,7 @@ def _law_on_grid(law: TimeLaw, duration_s: float, n: int) -> tuple[np.ndarray, n
 
 def _guess_peak(problem: RefinementProblem, nodes: np.ndarray, jerk: np.ndarray, duration_s: float
                 ) -> tuple[float, np.ndarray]:
-    """Largest node value of (r/rho_ref) or residual-bound ratio for a prescribed law; states."""
+    """Largest node value of eta / eta_limit or residual-bound ratio for a prescribed law; states."""
     N = problem.options.n_intervals
     nc = len(problem.constrained)
     h = duration_s / N
@@ -613,15 +641,15 @@ def _guess_peak(problem: RefinementProblem, nodes: np.ndarray, jerk: np.ndarray,
     for i in range(nc):
         r = np.hypot(zs[4 * i], zs[4 * i + 1])
         if model.vortex:
-            vort = slosh.vortex_height(c, problem.path.dtheta_ds_rad * nodes[1]) / problem.limits.eta_limit_m
-            r = r + vort
-        worst = max(worst, float(np.max(r)))
+            eta_ref = problem.limits.eta_limit_m / problem.limit_over_ref
+            r = r + slosh.vortex_height(c, problem.path.dtheta_ds_rad * nodes[1]) / eta_ref
+        worst = max(worst, float(np.max(r)) / problem.limit_over_ref)
         xd_ref = problem.rho_ref_m * c.omega_rad_s
         bound = slosh.residual_radius_bound_sq(model, c, zs[4 * i, -1] * problem.rho_ref_m,
                                                zs[4 * i + 1, -1] * problem.rho_ref_m,
                                                zs[4 * i + 2, -1] * xd_ref, zs[4 * i + 3, -1] * xd_ref)
         res_ratio = problem.limits.residual_limit_m / problem.limits.eta_limit_m
-        worst = max(worst, math.sqrt(bound) / problem.rho_ref_m / res_ratio)
+        worst = max(worst, math.sqrt(bound) / problem.rho_ref_m / problem.limit_over_ref / res_ratio)
     return worst, zs
 
 
@@ -851,7 +879,7 @@ def _solve_start(args: tuple) -> "RefinementResult | str":
 def _refine_from(problem: RefinementProblem, guess: TimeLaw, start_name: str) -> RefinementResult:
     options = problem.options
     history: list[dict[str, Any]] = []
-    scale = 1.0
+    scale = OCP_LIMIT_MARGIN
     w_start: TimeLaw | np.ndarray = guess
     solve_total = 0.0
     for rnd in range(1, options.max_rounds + 1):
