@@ -61,6 +61,9 @@ TIGHTEN_SAFETY = 0.995
 OCP_LIMIT_MARGIN = 0.998
 """The first round plans to this fraction of the limits: node and midpoint constraints leave a
 ~0.1 % overshoot between samples, which would otherwise cost a second round almost every time."""
+KINEMATIC_MARGIN = 0.998
+"""Joint and tray velocity/acceleration bounds hold at the nodes; the OCP plans to this fraction of
+them so the law stays within the full limits between nodes (the export re-checks at 500 Hz)."""
 
 
 @dataclass(frozen=True)
@@ -491,13 +494,14 @@ def build_refinement(path: GeometricPath, robot_path: RobotPath | None, tray: Tr
             add(r2 - (k_lim * p_scale) ** 2, -ca.inf, 0.0)
     r1, r2v = path_derivs(s_k)
     if options.tray_velocity_m_s is not None:
-        add(ca.sumsqr(r1) * sd_k**2 / options.tray_velocity_m_s**2, -ca.inf, 1.0)
+        add(ca.sumsqr(r1) * sd_k**2 / (KINEMATIC_MARGIN * options.tray_velocity_m_s) ** 2, -ca.inf, 1.0)
     if options.tray_acceleration_m_s2 is not None:
-        add(ca.sumsqr(r2v * sd_k**2 + r1 * sdd_k) / options.tray_acceleration_m_s2**2, -ca.inf, 1.0)
+        add(ca.sumsqr(r2v * sd_k**2 + r1 * sdd_k) / (KINEMATIC_MARGIN * options.tray_acceleration_m_s2) ** 2,
+            -ca.inf, 1.0)
     if options.yaw_rate_rad_s is not None and dth != 0:
-        add(dth * sd_k / options.yaw_rate_rad_s, -1.0, 1.0)
+        add(dth * sd_k / (KINEMATIC_MARGIN * options.yaw_rate_rad_s), -1.0, 1.0)
     if options.yaw_acceleration_rad_s2 is not None and dth != 0:
-        add(dth * sdd_k / options.yaw_acceleration_rad_s2, -1.0, 1.0)
+        add(dth * sdd_k / (KINEMATIC_MARGIN * options.yaw_acceleration_rad_s2), -1.0, 1.0)
     if options.friction is not None:
         fr = options.friction
         mu_eff = min(fr.mu, c.radius_m / fr.com_height_m)
@@ -512,10 +516,11 @@ def build_refinement(path: GeometricPath, robot_path: RobotPath | None, tray: Tr
         # Joint limits through q'(s), q''(s) (B-spline interpolants of the exact IK samples).
         sg = np.asarray(robot_path.s)
         jd1 = ca.vertcat(*_interp_expr(sg, np.asarray(robot_path.dq_ds_rad), s_k, "dq_ds"))
-        add(jd1 * sd_k / np.asarray(robot_path.qd_max_rad_s), -1.0, 1.0)
+        add(jd1 * sd_k / (KINEMATIC_MARGIN * np.asarray(robot_path.qd_max_rad_s)), -1.0, 1.0)
         if robot_path.qdd_max_rad_s2 is not None:
             jd2 = ca.vertcat(*_interp_expr(sg, np.asarray(robot_path.d2q_ds2_rad), s_k, "d2q_ds2"))
-            add((jd2 * sd_k**2 + jd1 * sdd_k) / np.asarray(robot_path.qdd_max_rad_s2), -1.0, 1.0)
+            add((jd2 * sd_k**2 + jd1 * sdd_k) / (KINEMATIC_MARGIN * np.asarray(robot_path.qdd_max_rad_s2)),
+                -1.0, 1.0)
     node_fun = ca.Function("node_constraints", [zn, p_scale], [ca.vertcat(*gn)])
 
     # Residual sloshing after the stop: the free-energy bound at T, per constrained container.
@@ -654,7 +659,7 @@ def _guess_peak(problem: RefinementProblem, nodes: np.ndarray, jerk: np.ndarray,
 
 
 def _kinematic_stretch(problem: RefinementProblem, law: TimeLaw) -> float:
-    """Smallest factor by which `law` must be slowed to meet the joint and tray bounds at nodes."""
+    """Smallest factor by which `law` must be slowed to meet the OCP's (margined) kinematic bounds."""
     opts = problem.options
     t = np.linspace(0.0, law.t_end_s, 4 * opts.n_intervals + 1)
     s = np.clip(law.evaluate(t, 0), 0.0, 1.0)
@@ -677,7 +682,7 @@ def _kinematic_stretch(problem: RefinementProblem, law: TimeLaw) -> float:
         vel.append(dth * float(np.max(np.abs(sd))) / opts.yaw_rate_rad_s)
     if opts.yaw_acceleration_rad_s2 and dth:
         acc.append(dth * float(np.max(np.abs(sdd))) / opts.yaw_acceleration_rad_s2)
-    return max(max(vel), math.sqrt(max(acc)), 1e-3)
+    return max(max(vel), math.sqrt(max(acc)), 1e-3) / KINEMATIC_MARGIN
 
 
 def feasible_guess(problem: RefinementProblem, law: TimeLaw, *, eta_scale: float = 1.0
@@ -848,23 +853,32 @@ def refine(path: GeometricPath, robot_path: RobotPath | None, tray: TrayLayout,
     else:
         outcomes = [_solve_start(a) for a in args]
     best: RefinementResult | None = None
-    errors = [o for o in outcomes if isinstance(o, str)]
+    failures = [o for o in outcomes if isinstance(o, _StartFailure)]
     for res in outcomes:
         if isinstance(res, RefinementResult) and (best is None or res.law.t_end_s < best.law.t_end_s):
             best = res
     if best is None:
-        raise SolverError("no start of the sloshing OCP gave a verified plan: " + "; ".join(errors),
-                          solver=options.solver, status=errors[-1] if errors else "unknown")
+        raise SolverError("no start of the sloshing OCP gave a verified plan: "
+                          + "; ".join(f.message for f in failures),
+                          solver=options.solver, status=failures[-1].status if failures else "unknown")
     if len(outcomes) > 1:
         starts_summary = tuple({"start": name, "t_end_s": (o.law.t_end_s if isinstance(o, RefinementResult) else None),
-                                "error": (o if isinstance(o, str) else None)}
+                                "error": (o.message if isinstance(o, _StartFailure) else None)}
                                for (name, _), o in zip(starts, outcomes))
         best = replace(best, starts=starts_summary)
     return best
 
 
-def _solve_start(args: tuple) -> "RefinementResult | str":
-    """One start of the multi-start (a process-pool job): the result, or the error's line."""
+@dataclass(frozen=True)
+class _StartFailure:
+    """A multi-start job that gave no verified plan: its one-line error and solver status."""
+
+    message: str
+    status: str
+
+
+def _solve_start(args: tuple) -> "RefinementResult | _StartFailure":
+    """One start of the multi-start (a process-pool job): the result, or why it failed."""
     path, robot_path, tray, constants, limits, options, name, law = args
     try:
         problem = build_refinement(path, robot_path, tray, constants, limits, options)
@@ -873,7 +887,7 @@ def _solve_start(args: tuple) -> "RefinementResult | str":
         logger.info("start %s failed: %s", name, exc)
         if not options.multi_start:  # a single start: keep the specific error for the report
             raise
-        return f"{name}: {exc.one_line()}"
+        return _StartFailure(f"{name}: {exc.one_line()}", getattr(exc, "status", type(exc).__name__))
 
 
 def _refine_from(problem: RefinementProblem, guess: TimeLaw, start_name: str) -> RefinementResult:
