@@ -58,9 +58,9 @@ MULTI_START_DURATION_S = 5.0
 """The thesis' initial laws all last 5 s (sec. 3.3.1); each is stretched further if needed."""
 TIGHTEN_SAFETY = 0.995
 """Each tightening round scales the OCP limit by (limit / NL peak) times this factor."""
-OCP_LIMIT_MARGIN = 0.998
-"""The first round plans to this fraction of the limits: node and midpoint constraints leave a
-~0.1 % overshoot between samples, which would otherwise cost a second round almost every time."""
+OCP_LIMIT_MARGIN = 0.995
+"""The first round plans to this fraction of the limits: node constraints leave a ~0.1-0.3 %
+overshoot between nodes, which would otherwise cost a second round almost every time."""
 KINEMATIC_MARGIN = 0.998
 """Joint and tray velocity/acceleration bounds hold at the nodes; the OCP plans to this fraction of
 them so the law stays within the full limits between nodes (the export re-checks at 500 Hz)."""
@@ -101,6 +101,8 @@ class RefineOptions:
     expand: bool = False  # expand the NLP to SX (slower to build, a little faster to solve)
     transcription: str = "hermite-simpson"  # or "rk4" (multiple shooting)
     structured_derivatives: bool = True  # assemble Jacobian/Hessian from per-interval blocks
+    midpoint_constraints: bool = False  # sloshing bound also at the Hermite-Simpson midpoints
+    switch_to_verify_model: bool = True  # a failed NL check re-plans with the checker's model
     jit: str = "auto"  # compile the derivatives to C (cached on disk): auto | on | off
 
     def __post_init__(self) -> None:
@@ -452,7 +454,7 @@ def build_refinement(path: GeometricPath, robot_path: RobotPath | None, tray: Tr
     p_mid = ca.SX.sym("eta_scale_mid")
     sd_mid = chain(h / 2)[1]
     mid_rows = []
-    for i in range(nc):
+    for i in range(nc if options.midpoint_constraints else 0):
         r2 = zm[4 * i] ** 2 + zm[4 * i + 1] ** 2
         if model.vortex:
             vort = slosh.vortex_height(c, dth * sd_mid) / eta_ref
@@ -896,12 +898,14 @@ def _refine_from(problem: RefinementProblem, guess: TimeLaw, start_name: str) ->
     scale = OCP_LIMIT_MARGIN
     w_start: TimeLaw | np.ndarray = guess
     solve_total = 0.0
+    build_total = problem.build_wall_s
     for rnd in range(1, options.max_rounds + 1):
         law = solve_refinement(problem, w_start, eta_scale=scale, smooth_alternatives=start_name == "guess")
         solve_total += law.diagnostics["solve_time_s"]
         ver = _verify(problem, law)
         history.append({
-            "round": rnd, "start": start_name, "eta_scale": scale, "t_end_s": law.t_end_s,
+            "round": rnd, "start": start_name, "model": options.model, "eta_scale": scale,
+            "t_end_s": law.t_end_s,
             "status": law.status, "iterations": law.diagnostics["iterations"],
             "solve_time_s": law.diagnostics["solve_time_s"], "eta_max_m": ver.eta_max_m,
             "eta_residual_max_m": ver.eta_residual_max_m, "passed": ver.passed,
@@ -914,7 +918,21 @@ def _refine_from(problem: RefinementProblem, guess: TimeLaw, start_name: str) ->
             diag.update({"rounds": rnd, "start": start_name})
             final = TimeLaw(law.breaks_s, law.coeffs, source="ocp", status=law.status, diagnostics=diag)
             return RefinementResult(law=final, verification=ver, rounds=rnd, solve_time_s=solve_total,
-                                    build_time_s=problem.build_wall_s, history=tuple(history))
+                                    build_time_s=build_total, history=tuple(history))
+        switch = (options.switch_to_verify_model and options.model != options.verify_model
+                  and options.verify_model in OCP_MODELS)
+        if switch:
+            # The OCP's model and the checker disagree (L_p vs NL at large amplitude, or after the
+            # stop): re-plan with the checker's model, warm-started from this law, instead of
+            # shrinking a limit the OCP model does not see.
+            logger.info("round %d: %s plan fails the %s check; re-planning with %s", rnd, options.model,
+                        options.verify_model, options.verify_model)
+            options = replace(options, model=options.verify_model)
+            problem = build_refinement(problem.path, problem.robot_path, problem.tray, problem.constants,
+                                       problem.limits, options)
+            build_total += problem.build_wall_s
+            w_start = law
+            continue
         scale *= _tightening(ver) * TIGHTEN_SAFETY
         w_start = np.asarray(law.diagnostics["w_opt"])
     raise VerificationError(

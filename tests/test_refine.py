@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import casadi as ca
 import numpy as np
 import pytest
@@ -189,3 +191,26 @@ def test_multi_start_keeps_the_shortest_verified_plan():
     assert ok and multi.law.t_end_s == pytest.approx(min(ok))
     assert multi.law.t_end_s <= single.law.t_end_s + 1e-9
     assert multi.verification.passed
+
+
+def test_a_plan_failing_the_nl_check_is_replanned_with_the_checker_model():
+    """Semicircle (thesis sec. 3.3.1): the L_p optimum leaves ~7 mm of NL residual (limit 6 mm)."""
+    from pathlib import Path
+
+    from sloshplan.pipeline.run import _container_constants, run
+    from sloshplan.pipeline.scene import load_scene
+
+    scene_path = Path(__file__).resolve().parents[1] / "data" / "scenes" / "semicircle.yaml"
+    scene = load_scene(scene_path)
+    upto = run(scene, until="timing", base_dir=scene_path.parent)
+    args = (upto.path, upto.robot_path, scene.tray_layout(), _container_constants(scene), scene.slosh_limits())
+    opts = RefineOptions.from_scene(scene)
+    assert opts.model == "Lp" and opts.verify_model == "NL"
+    res = refine(*args, opts, guess=upto.timing)
+    models = [h["model"] for h in res.history]
+    assert not res.history[0]["passed"] and models[0] == "Lp"
+    assert models[1:] == ["NL"] * (len(models) - 1)
+    assert res.verification.passed
+    shrink = refine(*args, replace(opts, switch_to_verify_model=False), guess=upto.timing)
+    assert all(h["model"] == "Lp" for h in shrink.history) and shrink.verification.passed
+    assert res.law.t_end_s <= shrink.law.t_end_s  # shrinking the L_p limit costs time
