@@ -163,7 +163,8 @@ def run_job(job: SweepJob) -> dict[str, Any]:
         tray = TrayLayout(np.zeros((1, 2)))
         constants = slosh.container_constants(p.radius_m, p.fill_height_m)
         options = RefineOptions(model=job.model, verify_model=job.verify_model, n_intervals=job.n_intervals,
-                                jerk_weight_s6=job.jerk_weight_s6, jerk_max=job.jerk_max)
+                                jerk_weight_s6=job.jerk_weight_s6, jerk_max=job.jerk_max,
+                                jit="off")  # one problem per job: compiling to C costs more than it saves
         res = refine(path, None, tray, constants, SloshLimits(p.eta_limit_m), options,
                      guess=initial_law(job.law, job.guess_duration_s))
         out.update(ok=True, t_end_s=res.law.t_end_s, rounds=res.rounds, solve_time_s=res.solve_time_s,
