@@ -162,6 +162,7 @@ def bench_scene(name: str, *, runner: Callable[[Any], Any] | None = None,
         rec["ours"] = {
             "t_end_s": ref.law.t_end_s, "solve_time_s": ref.solve_time_s,
             "build_time_s": getattr(ref, "build_time_s", None), "rounds": ref.rounds,
+            "round_models": [h.get("model") for h in (getattr(ref, "history", None) or ())],
             "passed": bool(ver.passed), "verify_model": ver.model,
             "eta_max_mm": [1e3 * c.eta_max_m for c in ver.containers],
             "eta_residual_max_mm": [1e3 * c.eta_residual_max_m for c in ver.containers],
@@ -203,6 +204,14 @@ def bench_scene(name: str, *, runner: Callable[[Any], Any] | None = None,
     return rec
 
 
+def _rounds(ours: Mapping[str, Any]) -> str:
+    """'2' or '3 (Lp>NL)' when the rounds changed the OCP's model."""
+    models = [m for m in ours.get("round_models") or [] if m]
+    changes = [m for i, m in enumerate(models) if i == 0 or m != models[i - 1]]
+    n = ours.get("rounds", "-")
+    return f"{n} ({'>'.join(changes)})" if len(changes) > 1 else str(n)
+
+
 def _fmt(v: Any, spec: str = ".3f", none: str = "-") -> str:
     if v is None or (isinstance(v, float) and not math.isfinite(v)):
         return none
@@ -219,7 +228,8 @@ def results_markdown(records: Sequence[Mapping[str, Any]], machine: Mapping[str,
            f"{machine['python']}, CasADi {machine['casadi']}; load average at start "
            f"{machine.get('load_avg_1min_at_start', '-')} (the machine is shared: times are wall times).", "",
            "Ours: the whole pipeline (`sloshplan.pipeline.run.run`); 'OCP' is the sloshing OCP's solve time "
-           "summed over its NL-check rounds. Thesis-style: `bench/thesis_style.py` (N = 150, RK4 multiple "
+           "summed over its NL-check rounds (a round planned with L_p that fails the NL check is re-planned "
+           "with NL: 'Lp>NL'). Thesis-style: `bench/thesis_style.py` (N = 150, RK4 multiple "
            "shooting, free T, linear 5 s guess, IPOPT defaults), same path, tray, limits and model, run in "
            "the same process. Peaks: NL-verified, every container, mm. Ratio = thesis-style solve / our OCP "
            "solve (>= when the thesis-style solve hit the bench's cap of "
@@ -234,7 +244,7 @@ def results_markdown(records: Sequence[Mapping[str, Any]], machine: Mapping[str,
         ts_peak = _fmt(max(t["eta_max_mm"]), ".2f") if t.get("eta_max_mm") else "-"
         pub = f"{_fmt(p.get('t_end_s'), '.4g')} / {_fmt(p.get('solve_s'), '.4g')}" if p else "-"
         out.append(f"| {r['scene']} | {r['containers']} | {r['model']} | {_fmt(o.get('t_end_s'), '.4f')} | "
-                   f"{_fmt(o.get('solve_time_s'))} | {o.get('rounds', '-')} | {_fmt(r.get('pipeline_wall_s'), '.2f')} | "
+                   f"{_fmt(o.get('solve_time_s'))} | {_rounds(o)} | {_fmt(r.get('pipeline_wall_s'), '.2f')} | "
                    f"{peaks} | {o.get('passed', '-')} | {_fmt(t.get('t_end_s'), '.4f')} | "
                    f"{_fmt(t.get('solve_time_s'), '.2f')} | {t.get('status', '-')} | {ts_peak} | "
                    f"{'>= ' if r.get('speed_ratio_is_lower_bound') else ''}{_fmt(r.get('speed_ratio'), '.1f')} | {pub} |")
