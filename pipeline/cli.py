@@ -17,9 +17,13 @@ import tempfile
 from pathlib import Path
 from typing import Any, Callable, Optional
 
-import typer
+# The OCP's and the verifier's linear algebra is small; threaded BLAS only contends with the
+# multi-start / sweep worker processes on a 2-core machine. Set before numpy loads.
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
-from sloshplan.errors import SceneError, SloshplanError
+import typer  # noqa: E402
+
+from sloshplan.errors import SceneError, SloshplanError  # noqa: E402
 
 logger = logging.getLogger(__name__)
 
@@ -219,7 +223,7 @@ def simulate(motion: Path = typer.Argument(..., help="Tray motion CSV: t_s,x_m,y
              fill_height_m: float = typer.Option(..., "--fill-height-m", help="Liquid fill height (m)."),
              offsets_m: Optional[str] = typer.Option(None, "--offsets-m",
                                                      help="Container offsets on the tray 'X1,Y1;X2,Y2' (m)."),
-             model: str = typer.Option("NL", "--model", help="NL | L | Lp | NLp | Lvd | NLvd."),
+             model: str = typer.Option("NL", "--model", help="NL | L | Lp | NLp | Lvd | NLvd | envelope (max of NL, Lp)."),
              out: Path = typer.Option(..., "-o", "--out", help="Output CSV: t_s,eta_0_m,...")) -> None:
     """Run a sloshing model on a given tray motion."""
     from sloshplan.pipeline.simulate import parse_offsets, simulate_file
