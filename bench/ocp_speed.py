@@ -3,7 +3,8 @@
 Scene: the thesis' chapter-5 set-up (8 containers in a row at 90 mm, R 35 mm, h 40 mm, NL model,
 IC and EC constrained, N = 150, Comau SMART-SiX joint limits) on Trajectory 1A. Measured:
 (a) this stage: build once (derivatives compiled to C, cached on disk), then `REPEATS` solves from
-the toppra law, median; (b) the thesis-style formulation (bench/thesis_style.py: RK4 multiple
+the toppra law at the first round's limit margin, median, and one full `refine` (its NL-check rounds);
+(b) the thesis-style formulation (bench/thesis_style.py: RK4 multiple
 shooting, free T, linear 5 s guess, IPOPT defaults) on the same problem. Both laws are checked by
 the same continuous NL verifier on every container. Run: `python -m bench.ocp_speed`.
 """
@@ -30,7 +31,8 @@ def bench_ocp(scene_path: Path = SCENE, *, repeats: int = REPEATS, thesis_style:
     from sloshplan.pipeline.run import _container_constants, run
     from sloshplan.pipeline.scene import load_scene
     from sloshplan.stages.artifacts import PathMotion
-    from sloshplan.stages.refine import RefineOptions, build_refinement, solve_refinement
+    from sloshplan.stages.refine import (OCP_LIMIT_MARGIN, RefineOptions, build_refinement, refine,
+                                         solve_refinement)
     from sloshplan.stages.verify import verify
 
     scene = load_scene(scene_path)
@@ -43,9 +45,10 @@ def bench_ocp(scene_path: Path = SCENE, *, repeats: int = REPEATS, thesis_style:
     build_s = time.perf_counter() - t0
     solves, law = [], None
     for _ in range(repeats):
-        law = solve_refinement(problem, kin)
+        law = solve_refinement(problem, kin, eta_scale=OCP_LIMIT_MARGIN)  # as the first round plans
         solves.append(float(law.diagnostics["solve_time_s"]))
     assert law is not None
+    full = refine(path, robot_path, tray, consts, limits, options, guess=kin)  # with its NL-check rounds
     ours_ver = verify(PathMotion(path, law), tray, consts, limits, model="NL", rest_s=scene.slosh.rest_s)
     out: dict[str, Any] = {
         "scene": scene.name, "model": options.model, "n_intervals": options.n_intervals,
@@ -53,7 +56,9 @@ def bench_ocp(scene_path: Path = SCENE, *, repeats: int = REPEATS, thesis_style:
         "ours": {"t_end_s": law.t_end_s, "solve_median_s": statistics.median(solves), "solves_s": solves,
                  "iterations": law.diagnostics["iterations"], "build_s": build_s,
                  "jit": dict(problem.build_diagnostics), "nl_peak_mm": ours_ver.eta_max_m * 1e3,
-                 "nl_passed": ours_ver.passed, "toppra_t_end_s": kin.t_end_s},
+                 "nl_passed": ours_ver.passed, "toppra_t_end_s": kin.t_end_s,
+                 "refine": {"rounds": full.rounds, "solve_s": full.solve_time_s, "t_end_s": full.law.t_end_s,
+                            "nl_passed": full.verification.passed}},
     }
     if thesis_style:
         sys.path.insert(0, str(REPO_ROOT))

@@ -76,8 +76,11 @@ CLAIMS = (
     ("matrix_arc_nofriction", "planned and NL-verified", lambda r: bool(_ours(r, "passed"))),
     ("semicircle", "t_end <= 1.5319 s (thesis' best of six)",
      lambda r: _ours(r, "t_end_s") is not None and r["ours"]["t_end_s"] <= 1.5319),
-    ("semicircle", ">= 30x faster than the thesis-style formulation (OCP solve)",
+    ("semicircle", ">= 30x faster than the thesis-style formulation (OCP solve, all rounds to an NL-verified plan)",
      lambda r: r.get("speed_ratio") is not None and r["speed_ratio"] >= 30.0),
+    ("semicircle", ">= 30x faster than the thesis-style formulation on the same problem (our first round: "
+     "same model, limits and constraints)",
+     lambda r: r.get("speed_ratio_first_round") is not None and r["speed_ratio_first_round"] >= 30.0),
 )
 
 
@@ -163,6 +166,8 @@ def bench_scene(name: str, *, runner: Callable[[Any], Any] | None = None,
             "t_end_s": ref.law.t_end_s, "solve_time_s": ref.solve_time_s,
             "build_time_s": getattr(ref, "build_time_s", None), "rounds": ref.rounds,
             "round_models": [h.get("model") for h in (getattr(ref, "history", None) or ())],
+            "first_round_solve_s": next((h.get("solve_time_s") for h in (getattr(ref, "history", None) or ())),
+                                        None),
             "passed": bool(ver.passed), "verify_model": ver.model,
             "eta_max_mm": [1e3 * c.eta_max_m for c in ver.containers],
             "eta_residual_max_mm": [1e3 * c.eta_residual_max_m for c in ver.containers],
@@ -200,6 +205,9 @@ def bench_scene(name: str, *, runner: Callable[[Any], Any] | None = None,
         if ours_solve and tsr["solve_time_s"]:
             rec["speed_ratio"] = tsr["solve_time_s"] / ours_solve
             rec["speed_ratio_pipeline"] = tsr["solve_time_s"] / rec["pipeline_wall_s"]
+            first = _ours(rec, "first_round_solve_s")
+            if first:  # the same problem as the thesis-style one: our first round, the scene's model
+                rec["speed_ratio_first_round"] = tsr["solve_time_s"] / first
             rec["speed_ratio_is_lower_bound"] = tsr["status"] == CAPPED
     return rec
 
@@ -232,12 +240,14 @@ def results_markdown(records: Sequence[Mapping[str, Any]], machine: Mapping[str,
            "with NL: 'Lp>NL'). Thesis-style: `bench/thesis_style.py` (N = 150, RK4 multiple "
            "shooting, free T, linear 5 s guess, IPOPT defaults), same path, tray, limits and model, run in "
            "the same process. Peaks: NL-verified, every container, mm. Ratio = thesis-style solve / our OCP "
-           "solve (>= when the thesis-style solve hit the bench's cap of "
+           "solve, all rounds; 'ratio, 1st round' = the same over our first round alone, which solves the "
+           "thesis-style problem (same model, limits, residual bound) (>= when the thesis-style solve hit the bench's cap of "
            f"{THESIS_STYLE_MAX_WALL_S:.0f} s, IPOPT max_wall_time). The thesis-style formulation has no "
            "friction constraints (MODEL.md sec. 5); on matrix_arc ours has them.", "",
            "| scene | n | model | ours t_end (s) | OCP (s) | rounds | pipeline (s) | NL peaks (mm) | passed "
-           "| thesis-style t_end (s) | solve (s) | status | its NL peak (mm) | ratio | published t_end / solve (s) |",
-           "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+           "| thesis-style t_end (s) | solve (s) | status | its NL peak (mm) | ratio | ratio, 1st round | "
+           "published t_end / solve (s) |",
+           "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in records:
         o, t, p = r.get("ours") or {}, r.get("thesis_style") or {}, r.get("published") or {}
         peaks = ", ".join(f"{v:.2f}" for v in o.get("eta_max_mm", [])) or "-"
@@ -247,7 +257,9 @@ def results_markdown(records: Sequence[Mapping[str, Any]], machine: Mapping[str,
                    f"{_fmt(o.get('solve_time_s'))} | {_rounds(o)} | {_fmt(r.get('pipeline_wall_s'), '.2f')} | "
                    f"{peaks} | {o.get('passed', '-')} | {_fmt(t.get('t_end_s'), '.4f')} | "
                    f"{_fmt(t.get('solve_time_s'), '.2f')} | {t.get('status', '-')} | {ts_peak} | "
-                   f"{'>= ' if r.get('speed_ratio_is_lower_bound') else ''}{_fmt(r.get('speed_ratio'), '.1f')} | {pub} |")
+                   f"{'>= ' if r.get('speed_ratio_is_lower_bound') else ''}{_fmt(r.get('speed_ratio'), '.1f')} | "
+                   f"{'>= ' if r.get('speed_ratio_is_lower_bound') else ''}"
+                   f"{_fmt(r.get('speed_ratio_first_round'), '.1f')} | {pub} |")
     errors = [r for r in records if r.get("error")]
     if errors:
         out += ["", "Failures:", ""] + [f"- {r['scene']}: {r['error']}" for r in errors]

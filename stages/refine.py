@@ -923,7 +923,7 @@ def _refine_from(problem: RefinementProblem, guess: TimeLaw, start_name: str) ->
                   and options.verify_model in OCP_MODELS)
         if switch:
             # The OCP's model and the checker disagree (L_p vs NL at large amplitude, or after the
-            # stop): re-plan with the checker's model, warm-started from this law, instead of
+            # stop): re-plan with the checker's model, warm-started from this optimum, instead of
             # shrinking a limit the OCP model does not see.
             logger.info("round %d: %s plan fails the %s check; re-planning with %s", rnd, options.model,
                         options.verify_model, options.verify_model)
@@ -931,7 +931,8 @@ def _refine_from(problem: RefinementProblem, guess: TimeLaw, start_name: str) ->
             problem = build_refinement(problem.path, problem.robot_path, problem.tray, problem.constants,
                                        problem.limits, options)
             build_total += problem.build_wall_s
-            w_start = law
+            # Same variables (T, states, jerk, midpoints) in both models: start from the optimum.
+            w_start = np.asarray(law.diagnostics["w_opt"])
             continue
         scale *= _tightening(ver) * TIGHTEN_SAFETY
         w_start = np.asarray(law.diagnostics["w_opt"])

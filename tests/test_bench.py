@@ -60,7 +60,7 @@ def test_bench_with_stand_ins_writes_json_markdown_and_results(tmp_path):
     assert (tmp_path / "b" / "bench.md").read_text() == md
     claims = {c["claim"]: c["holds"] for c in summary["claims"] if c["scene"] == "semicircle"}
     assert claims["t_end <= 1.5319 s (thesis' best of six)"] is False  # 3.0 s is longer
-    assert claims[">= 30x faster than the thesis-style formulation (OCP solve)"] is True
+    assert claims[">= 30x faster than the thesis-style formulation (OCP solve, all rounds to an NL-verified plan)"] is True
 
 
 def test_bench_reports_a_failing_scene_and_goes_on(tmp_path):
