@@ -51,6 +51,8 @@ GUESS_MARGIN = 0.9
 MUMPS_PIVOT_ORDER = 0
 """MUMPS ordering: AMD halves the factorization time of these banded KKT systems (auto picks METIS)."""
 JIT_ENV = "SLOSHPLAN_OCP_JIT"
+IPOPT_WARM_MU_INIT = 1.0e-4
+IPOPT_WARM_MULT_PUSH = 0.1
 ROLLOUT_SUBSTEPS = 4
 SMOOTH_WARM_STARTS = ("poly7", "modified_trapezoid")
 """Smooth laws tried besides the given one when warm-starting (see `warm_start`)."""
@@ -104,6 +106,7 @@ class RefineOptions:
     midpoint_constraints: bool = False  # sloshing bound also at the Hermite-Simpson midpoints
     switch_to_verify_model: bool = True  # a failed NL check re-plans with the checker's model
     jit: str = "auto"  # compile the derivatives to C (cached on disk): auto | on | off
+    ipopt_warm_start: bool = True  # start IPOPT near the boundary (the start is a feasible law)
 
     def __post_init__(self) -> None:
         if self.model not in OCP_MODELS:
@@ -602,6 +605,13 @@ def build_refinement(path: GeometricPath, robot_path: RobotPath | None, tray: Tr
         "ipopt.linear_solver": "mumps",
         "ipopt.mumps_pivot_order": MUMPS_PIVOT_ORDER,
     })
+    if options.ipopt_warm_start:
+        # Every start is a stretched, sloshing-feasible law or a previous optimum: begin with a
+        # small barrier parameter. Measured iterations, default -> these: matrix_arc 42 -> 29,
+        # trajectory_2_4 75 -> 45, experiment_2 60 -> 33, semicircle 13 -> 10 (trajectory_1a_8
+        # 29 -> 47). A multiplier push of 1e-3 (IPOPT's default) stalled MUMPS on a non-binding case.
+        solver_opts.update({"ipopt.warm_start_init_point": "yes", "ipopt.mu_init": IPOPT_WARM_MU_INIT,
+                            "ipopt.warm_start_mult_bound_push": IPOPT_WARM_MULT_PUSH})
     solver = ca.nlpsol("refine", "ipopt", nlp, solver_opts)
 
     wall = time.perf_counter() - t0
