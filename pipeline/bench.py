@@ -319,6 +319,16 @@ def run_bench(*, full: bool = False, out_dir: Path, scenes: Sequence[str] | None
     machine = machine_info()
     records = []
     t0 = time.perf_counter()
+    if runner is None and names:
+        # One untimed run first: imports, solver libraries and the on-disk JIT cache are loaded
+        # once per process and would otherwise be charged to whichever scene comes first.
+        from sloshplan.pipeline.scene import load_scene
+
+        echo(f"bench: warm-up on {names[0]} (not recorded)")
+        try:
+            _real_runner(load_scene(SCENES_DIR / f"{names[0]}.yaml"))
+        except Exception as exc:  # noqa: BLE001 - the timed run reports the failure
+            logger.warning("warm-up on %s failed: %s", names[0], exc)
     for name in names:
         echo(f"bench: {name} ...")
         try:
