@@ -265,3 +265,17 @@ def test_usage_errors_are_one_line_exit_2(tmp_path, args, word):
     assert proc.returncode == 2
     assert word in _one_line(proc.stderr)
     assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("scene", [HERE.parent / "data" / "scenes" / "experiment_2.yaml",
+                                   HERE / "scenes" / "volumes.yaml"], ids=lambda p: p.stem)
+def test_joint_velocity_bound_holds_between_ocp_nodes_at_export(tmp_path, scene):
+    """These scenes ride joint_1's velocity limit; the 500 Hz re-check once found 1.0003x."""
+    out = tmp_path / "out"
+    proc = sloshplan("run", scene, "-o", out, cwd=tmp_path, timeout=900)
+    assert proc.returncode == 0, proc.stderr
+    rep = json.loads((out / "report.json").read_text())
+    peaks = rep["export"]["joint_peaks"]["qd_ratio_max"]
+    assert max(peaks) <= 1.0
+    assert any((out / "controller").iterdir())
