@@ -263,6 +263,8 @@ class Optimizer(_Model):
     multi_start: bool = False
     max_rounds: Annotated[int, Field(strict=True, ge=1, le=100)] = 6
     jit: Literal["auto", "on", "off"] = "auto"  # compile the OCP derivatives to C, cached on disk
+    switch_to_verify_model: bool = True  # an OCP-model plan that fails the NL check is re-planned with NL
+    midpoint_constraints: bool = False  # sloshing bound also between nodes (about 0.1 % shorter, slower)
 
 
 class Export(_Model):

@@ -138,6 +138,8 @@ class RefineOptions:
             jerk_max=opt.jerk_max, solver=opt.solver, multi_start=opt.multi_start,
             max_rounds=opt.max_rounds, verify_model=scene.slosh.verify_model, rest_s=scene.slosh.rest_s,
             jit=getattr(opt, "jit", "auto"),
+            switch_to_verify_model=getattr(opt, "switch_to_verify_model", True),
+            midpoint_constraints=getattr(opt, "midpoint_constraints", False),
             tray_velocity_m_s=getattr(lim, "tray_velocity_m_s", None),
             tray_acceleration_m_s2=getattr(lim, "tray_acceleration_m_s2", None),
             yaw_rate_rad_s=getattr(lim, "yaw_rate_rad_s", None),
