@@ -514,11 +514,13 @@ def build_refinement(path: GeometricPath, robot_path: RobotPath | None, tray: Tr
         mu_eff = min(fr.mu, c.radius_m / fr.com_height_m)
         rdd = [r2v[j] * sd_k**2 + r1[j] * sdd_k for j in range(3)]
         th = path.theta_start_rad + dth * s_k
+        # Non-lift: the tray only yaws, so every container has the tray's vertical acceleration
+        # (one row per node, not one per container: duplicates would make the rows dependent).
+        add(-(G_M_S2 + rdd[2]) / G_M_S2, -ca.inf, 0.0)
         for i in range(nc):
             ax, ay, az = slosh.container_acceleration(offsets[i, 0], offsets[i, 1], rdd, th, dth * sd_k,
                                                       dth * sdd_k, ops=slosh.CASADI)
-            add(-(G_M_S2 + az) / G_M_S2, -ca.inf, 0.0)  # non-lift
-            add((ax**2 + ay**2 - mu_eff**2 * (G_M_S2 + az) ** 2) / G_M_S2**2, -ca.inf, 0.0)
+            add((ax**2 + ay**2 - mu_eff**2 * (G_M_S2 + az) ** 2) / G_M_S2**2, -ca.inf, 0.0)  # non-slip
     if robot_path is not None:
         # Joint limits through q'(s), q''(s) (B-spline interpolants of the exact IK samples).
         sg = np.asarray(robot_path.s)
