@@ -162,12 +162,12 @@ def bench_scene(name: str, *, runner: Callable[[Any], Any] | None = None,
         rec["error"] = f"{type(result.error).__name__} in {result.failed_stage}: {result.error.one_line()}"
     if ref is not None:
         ver = ref.verification
+        history = tuple(getattr(ref, "history", None) or ())
         rec["ours"] = {
             "t_end_s": ref.law.t_end_s, "solve_time_s": ref.solve_time_s,
             "build_time_s": getattr(ref, "build_time_s", None), "rounds": ref.rounds,
-            "round_models": [h.get("model") for h in (getattr(ref, "history", None) or ())],
-            "first_round_solve_s": next((h.get("solve_time_s") for h in (getattr(ref, "history", None) or ())),
-                                        None),
+            "round_models": [h.get("model") for h in history],
+            "first_round_solve_s": history[0].get("solve_time_s") if history else None,
             "passed": bool(ver.passed), "verify_model": ver.model,
             "eta_max_mm": [1e3 * c.eta_max_m for c in ver.containers],
             "eta_residual_max_mm": [1e3 * c.eta_residual_max_m for c in ver.containers],

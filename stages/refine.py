@@ -443,6 +443,19 @@ def build_refinement(path: GeometricPath, robot_path: RobotPath | None, tray: Tr
     # omega h ~ 2.8 * ROLLOUT_SUBSTEPS, i.e. long guesses on coarse grids.
     rollout_step = ca.Function("rollout_step", [z, uh, h], [ca.vertcat(s1, sd1, sdd1, rk4(ROLLOUT_SUBSTEPS))])
 
+    def height_bound_rows(zs: Any, sd: Any, scale: Any) -> list[tuple[Any, float, float]]:
+        """Sloshing height <= scale * eta_limit for each constrained container, as (row, lo, hi):
+        r^2 <= (limit - vortex)^2 in state units, plus vortex <= limit for the *_p models."""
+        rows = []
+        for i in range(nc):
+            r2 = zs[4 * i] ** 2 + zs[4 * i + 1] ** 2
+            if model.vortex:
+                vort = slosh.vortex_height(c, dth * sd) / eta_ref
+                rows += [(r2 - (k_lim * scale - vort) ** 2, -ca.inf, 0.0), (vort - k_lim * scale, -ca.inf, 0.0)]
+            else:
+                rows.append((r2 - (k_lim * scale) ** 2, -ca.inf, 0.0))
+        return rows
+
     # Hermite-Simpson collocation of the sloshing states on one interval (separated form: the
     # midpoint states are variables), the s-chain exact as above.
     z1 = ca.SX.sym("z1", nx)
@@ -457,15 +470,8 @@ def build_refinement(path: GeometricPath, robot_path: RobotPath | None, tray: Tr
     )
     # The sloshing-height bound also at the interval midpoint (halves the between-node overshoot).
     p_mid = ca.SX.sym("eta_scale_mid")
-    sd_mid = chain(h / 2)[1]
-    mid_rows = []
-    for i in range(nc if options.midpoint_constraints else 0):
-        r2 = zm[4 * i] ** 2 + zm[4 * i + 1] ** 2
-        if model.vortex:
-            vort = slosh.vortex_height(c, dth * sd_mid) / eta_ref
-            mid_rows.append(r2 - (k_lim * p_mid - vort) ** 2)
-        else:
-            mid_rows.append(r2 - (k_lim * p_mid) ** 2)
+    mid_rows = ([row for row, _, _ in height_bound_rows(zm, chain(h / 2)[1], p_mid)]
+                if options.midpoint_constraints else [])
     n_mid_rows = len(mid_rows)
     collocation = ca.Function("hermite_simpson", [z, z1, uh, h, zm, p_mid],
                               [ca.vertcat(hs_defect, *mid_rows)])
@@ -490,15 +496,8 @@ def build_refinement(path: GeometricPath, robot_path: RobotPath | None, tray: Tr
         ubn.extend([hi] * expr.numel())
 
     s_k, sd_k, sdd_k = zn[0], zn[1], zn[2]
-    for i in range(nc):
-        xs, ys = zn[3 + 4 * i], zn[4 + 4 * i]
-        r2 = xs**2 + ys**2
-        if model.vortex:
-            vort = slosh.vortex_height(c, dth * sd_k) / eta_ref
-            add(r2 - (k_lim * p_scale - vort) ** 2, -ca.inf, 0.0)
-            add(vort - k_lim * p_scale, -ca.inf, 0.0)
-        else:
-            add(r2 - (k_lim * p_scale) ** 2, -ca.inf, 0.0)
+    for row, lo, hi in height_bound_rows(zn[3:], sd_k, p_scale):
+        add(row, lo, hi)
     r1, r2v = path_derivs(s_k)
     if options.tray_velocity_m_s is not None:
         add(ca.sumsqr(r1) * sd_k**2 / (KINEMATIC_MARGIN * options.tray_velocity_m_s) ** 2, -ca.inf, 1.0)
@@ -906,6 +905,19 @@ def _solve_start(args: tuple) -> "RefinementResult | _StartFailure":
         return _StartFailure(f"{name}: {exc.one_line()}", getattr(exc, "status", type(exc).__name__))
 
 
+def _rescaled_start(old: RefinementProblem, new: RefinementProblem, w: np.ndarray) -> np.ndarray:
+    """An optimum of `old` as a start for `new` (same layout: T, states, jerk, midpoints); the
+    sloshing states are rescaled, since each model scales them by its own height gain."""
+    N, nx = old.options.n_intervals, old.n_states
+    out = w.copy()
+    ratio = old.rho_ref_m / new.rho_ref_m
+    X = out[1:1 + nx * (N + 1)].reshape((nx, N + 1), order="F")
+    X[3:] *= ratio
+    out[1:1 + nx * (N + 1)] = X.ravel(order="F")
+    out[1 + nx * (N + 1) + N:] *= ratio  # Hermite-Simpson midpoint states (empty for RK4)
+    return out
+
+
 def _refine_from(problem: RefinementProblem, guess: TimeLaw, start_name: str) -> RefinementResult:
     options = problem.options
     history: list[dict[str, Any]] = []
@@ -942,11 +954,11 @@ def _refine_from(problem: RefinementProblem, guess: TimeLaw, start_name: str) ->
             logger.info("round %d: %s plan fails the %s check; re-planning with %s", rnd, options.model,
                         options.verify_model, options.verify_model)
             options = replace(options, model=options.verify_model)
+            previous = problem
             problem = build_refinement(problem.path, problem.robot_path, problem.tray, problem.constants,
                                        problem.limits, options)
             build_total += problem.build_wall_s
-            # Same variables (T, states, jerk, midpoints) in both models: start from the optimum.
-            w_start = np.asarray(law.diagnostics["w_opt"])
+            w_start = _rescaled_start(previous, problem, np.asarray(law.diagnostics["w_opt"]))
             continue
         scale *= _tightening(ver) * TIGHTEN_SAFETY
         w_start = np.asarray(law.diagnostics["w_opt"])

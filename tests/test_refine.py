@@ -214,3 +214,21 @@ def test_a_plan_failing_the_nl_check_is_replanned_with_the_checker_model():
     shrink = refine(*args, replace(opts, switch_to_verify_model=False), guess=upto.timing)
     assert all(h["model"] == "Lp" for h in shrink.history) and shrink.verification.passed
     assert res.law.t_end_s <= shrink.law.t_end_s  # shrinking the L_p limit costs time
+
+
+def test_model_switch_start_keeps_the_physical_sloshing_states(row8):
+    """L_p and NL scale their states by different height gains; the carried-over start must not."""
+    from sloshplan.stages.refine import _rescaled_start
+
+    tray, c = row8
+    lp = build_refinement(arc_path(), None, tray, c, SloshLimits(0.015), RefineOptions(model="Lp", jit="off"))
+    nl = build_refinement(arc_path(), None, tray, c, SloshLimits(0.015), RefineOptions(model="NL", jit="off"))
+    assert lp.rho_ref_m != pytest.approx(nl.rho_ref_m)
+    w, _ = feasible_guess(lp, initial_law("poly5", 3.0))
+    w_nl = _rescaled_start(lp, nl, w)
+    N, nx = lp.options.n_intervals, lp.n_states
+    X_lp = w[1:1 + nx * (N + 1)].reshape((nx, N + 1), order="F")
+    X_nl = w_nl[1:1 + nx * (N + 1)].reshape((nx, N + 1), order="F")
+    np.testing.assert_allclose(X_nl[3:] * nl.rho_ref_m, X_lp[3:] * lp.rho_ref_m, rtol=1e-12)
+    np.testing.assert_array_equal(X_nl[:3], X_lp[:3])  # s, sd, sdd and T unchanged
+    assert w_nl[0] == w[0]
