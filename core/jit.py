@@ -45,13 +45,9 @@ def compile_functions(functions: list[Any], tag: str, *, compiler: str = "gcc",
                       flags: tuple[str, ...] = ("-O1",)) -> tuple[list[Any], dict[str, Any]]:
     """Generate C for CasADi `functions`, compile it once into the disk cache, load it back.
 
-    The library's name is a hash of the source, the flags and the CasADi version, so an unchanged
-    problem is compiled only once across runs. Returns the loaded functions and diagnostics
-    (cache hit, compile time). Raises RuntimeError when no compiler works.
+    Returns the loaded functions and diagnostics (cache hit, compile time). Raises RuntimeError
+    when no compiler works.
     """
-    import hashlib
-    import os
-    import subprocess
     import time
 
     import casadi as ca
@@ -60,26 +56,40 @@ def compile_functions(functions: list[Any], tag: str, *, compiler: str = "gcc",
     cg = ca.CodeGenerator(tag, {"with_header": False})
     for f in functions:
         cg.add(f)
-    source = cg.dump()
+    library, hit = compiled_library(cg.dump(), tag, compiler=compiler, flags=flags)
+    loaded = [ca.external(f.name(), str(library)) for f in functions]
+    return loaded, {"jit_cache_hit": hit, "jit_wall_s": time.perf_counter() - t0, "jit_library": str(library)}
+
+
+def compiled_library(source: str, tag: str, *, compiler: str = "gcc",
+                     flags: tuple[str, ...] = ("-O1",)) -> tuple["Path", bool]:
+    """Compile C `source` into a shared library in `cache_directory()`, once: its name is a hash
+    of the source, the flags and the CasADi version. Returns the library's path and whether it
+    was already there. Raises RuntimeError when no compiler works."""
+    import hashlib
+    import os
+    import subprocess
+
+    import casadi as ca
+
     digest = hashlib.sha256("\n".join([source, compiler, *flags, ca.__version__]).encode()).hexdigest()[:20]
     directory = cache_directory()
     library = directory / f"{tag}_{digest}.so"
-    hit = library.exists()
-    if not hit:
-        if shutil.which(compiler) is None:
-            raise RuntimeError(f"no C compiler {compiler!r} on PATH")
-        directory.mkdir(parents=True, exist_ok=True)
-        work = tempfile.mkdtemp(prefix="build-", dir=directory)
-        try:
-            c_file, so_file = os.path.join(work, f"{tag}.c"), os.path.join(work, f"{tag}.so")
-            with open(c_file, "w") as fh:
-                fh.write(source)
-            proc = subprocess.run([compiler, *flags, "-shared", "-fPIC", "-o", so_file, c_file, "-lm"],
-                                  capture_output=True, text=True)
-            if proc.returncode != 0:
-                raise RuntimeError(f"{compiler} failed: {proc.stderr.strip().splitlines()[:1]}")
-            os.replace(so_file, library)  # atomic: concurrent runs never load a partial library
-        finally:
-            shutil.rmtree(work, ignore_errors=True)
-    loaded = [ca.external(f.name(), str(library)) for f in functions]
-    return loaded, {"jit_cache_hit": hit, "jit_wall_s": time.perf_counter() - t0, "jit_library": str(library)}
+    if library.exists():
+        return library, True
+    if shutil.which(compiler) is None:
+        raise RuntimeError(f"no C compiler {compiler!r} on PATH")
+    directory.mkdir(parents=True, exist_ok=True)
+    work = tempfile.mkdtemp(prefix="build-", dir=directory)
+    try:
+        c_file, so_file = os.path.join(work, f"{tag}.c"), os.path.join(work, f"{tag}.so")
+        with open(c_file, "w") as fh:
+            fh.write(source)
+        proc = subprocess.run([compiler, *flags, "-shared", "-fPIC", "-o", so_file, c_file, "-lm"],
+                              capture_output=True, text=True)
+        if proc.returncode != 0:
+            raise RuntimeError(f"{compiler} failed: {proc.stderr.strip().splitlines()[:1]}")
+        os.replace(so_file, library)  # atomic: concurrent runs never load a partial library
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+    return library, False
