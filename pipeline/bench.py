@@ -167,6 +167,8 @@ def bench_scene(name: str, *, runner: Callable[[Any], Any] | None = None,
             "t_end_s": ref.law.t_end_s, "solve_time_s": ref.solve_time_s,
             "build_time_s": getattr(ref, "build_time_s", None), "rounds": ref.rounds,
             "round_models": [h.get("model") for h in history],
+            "round_solvers": [h.get("solver") for h in history],
+            "transcription": (ref.law.diagnostics or {}).get("transcription"),
             "first_round_solve_s": history[0].get("solve_time_s") if history else None,
             "passed": bool(ver.passed), "verify_model": ver.model,
             "eta_max_mm": [1e3 * c.eta_max_m for c in ver.containers],
@@ -220,6 +222,13 @@ def _rounds(ours: Mapping[str, Any]) -> str:
     return f"{n} ({'>'.join(changes)})" if len(changes) > 1 else str(n)
 
 
+def _solvers(ours: Mapping[str, Any]) -> str:
+    """'fatrop / rk4', or 'fatrop>ipopt / ...' when a round fell back to IPOPT."""
+    names = [n for n in ours.get("round_solvers") or [] if n]
+    changes = [n for i, n in enumerate(names) if i == 0 or n != names[i - 1]]
+    return f"{'>'.join(changes) or '-'} / {ours.get('transcription') or '-'}"
+
+
 def _fmt(v: Any, spec: str = ".3f", none: str = "-") -> str:
     if v is None or (isinstance(v, float) and not math.isfinite(v)):
         return none
@@ -244,17 +253,18 @@ def results_markdown(records: Sequence[Mapping[str, Any]], machine: Mapping[str,
            "thesis-style problem (same model, limits, residual bound) (>= when the thesis-style solve hit the bench's cap of "
            f"{THESIS_STYLE_MAX_WALL_S:.0f} s, IPOPT max_wall_time). The thesis-style formulation has no "
            "friction constraints (MODEL.md sec. 5); on matrix_arc ours has them.", "",
-           "| scene | n | model | ours t_end (s) | OCP (s) | rounds | pipeline (s) | NL peaks (mm) | passed "
-           "| thesis-style t_end (s) | solve (s) | status | its NL peak (mm) | ratio | ratio, 1st round | "
-           "published t_end / solve (s) |",
-           "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+           "| scene | n | model | ours t_end (s) | OCP (s) | rounds | solver / transcription | pipeline (s) "
+           "| NL peaks (mm) | passed | thesis-style t_end (s) | solve (s) | status | its NL peak (mm) | ratio "
+           "| ratio, 1st round | published t_end / solve (s) |",
+           "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in records:
         o, t, p = r.get("ours") or {}, r.get("thesis_style") or {}, r.get("published") or {}
         peaks = ", ".join(f"{v:.2f}" for v in o.get("eta_max_mm", [])) or "-"
         ts_peak = _fmt(max(t["eta_max_mm"]), ".2f") if t.get("eta_max_mm") else "-"
         pub = f"{_fmt(p.get('t_end_s'), '.4g')} / {_fmt(p.get('solve_s'), '.4g')}" if p else "-"
         out.append(f"| {r['scene']} | {r['containers']} | {r['model']} | {_fmt(o.get('t_end_s'), '.4f')} | "
-                   f"{_fmt(o.get('solve_time_s'))} | {_rounds(o)} | {_fmt(r.get('pipeline_wall_s'), '.2f')} | "
+                   f"{_fmt(o.get('solve_time_s'))} | {_rounds(o)} | {_solvers(o)} | "
+                   f"{_fmt(r.get('pipeline_wall_s'), '.2f')} | "
                    f"{peaks} | {o.get('passed', '-')} | {_fmt(t.get('t_end_s'), '.4f')} | "
                    f"{_fmt(t.get('solve_time_s'), '.2f')} | {t.get('status', '-')} | {ts_peak} | "
                    f"{'>= ' if r.get('speed_ratio_is_lower_bound') else ''}{_fmt(r.get('speed_ratio'), '.1f')} | "

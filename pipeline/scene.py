@@ -259,7 +259,8 @@ class Optimizer(_Model):
     jerk_weight_s6: NonNegNum = 1.0e-3
     jerk_cost: Literal["integral", "mean"] = "integral"  # k*integral(u^2)dt (thesis) | k*mean(u^2) (MATRIX)
     jerk_max: PosNum = 1000.0
-    solver: Literal["ipopt"] = "ipopt"
+    solver: Literal["ipopt", "fatrop"] = "ipopt"  # fatrop: compiled, stage-structured; IPOPT takes a failed round
+    transcription: Literal["hermite-simpson", "rk4"] = "hermite-simpson"  # rk4: multiple shooting (thesis)
     multi_start: bool = False
     max_rounds: Annotated[int, Field(strict=True, ge=1, le=100)] = 6
     jit: Literal["auto", "on", "off"] = "auto"  # compile the OCP derivatives to C, cached on disk

@@ -44,8 +44,16 @@ logger = logging.getLogger(__name__)
 G_M_S2 = slosh.G_M_S2
 OCP_MODELS = ("NL", "Lp", "L", "NLp")
 JERK_COSTS = ("integral", "mean")
-SOLVERS = ("ipopt",)
-"""FATROP (casadi 3.8) needs explicit stage-wise dynamics; the Hermite-Simpson form here is implicit."""
+SOLVERS = ("ipopt", "fatrop")
+"""ipopt: IPOPT with MUMPS (the default). fatrop: the same NLP laid out stage by stage, compiled to
+C and solved by FATROP's Riccati-structured interior point; IPOPT takes over (and the report says
+so) when the OCP cannot be compiled or for a round FATROP does not solve."""
+TRANSCRIPTIONS = ("hermite-simpson", "rk4")
+"""hermite-simpson: collocation, midpoint states as variables (the default); rk4: direct multiple
+shooting, one classical RK4 step per interval (the thesis' transcription; FATROP's fastest)."""
+FATROP_MU_INIT = 1.0e-4
+"""FATROP's initial barrier parameter: the start is a feasible, stretched law (as for IPOPT).
+Iterations, FATROP's default (1e2) -> 1e-4: semicircle 22 + 21 -> 14 + 13."""
 GUESS_MARGIN = 0.9
 """The time-scaled warm start is stretched until its peak is this fraction of the OCP limit."""
 MUMPS_PIVOT_ORDER = 0
@@ -101,18 +109,21 @@ class RefineOptions:
     max_iterations: int = 1000
     tolerance: float = 1.0e-8
     expand: bool = False  # expand the NLP to SX (slower to build, a little faster to solve)
-    transcription: str = "hermite-simpson"  # or "rk4" (multiple shooting)
+    transcription: str = "hermite-simpson"  # or rk4 (multiple shooting)
     structured_derivatives: bool = True  # assemble Jacobian/Hessian from per-interval blocks
     midpoint_constraints: bool = False  # sloshing bound also at the Hermite-Simpson midpoints
     switch_to_verify_model: bool = True  # a failed NL check re-plans with the checker's model
     jit: str = "auto"  # compile the derivatives to C (cached on disk): auto | on | off
-    ipopt_warm_start: bool = True  # start IPOPT near the boundary (the start is a feasible law)
+    warm_barrier: bool = True  # start the interior point near the boundary (the start is a feasible law)
 
     def __post_init__(self) -> None:
         if self.model not in OCP_MODELS:
             raise ValueError(f"optimizer.model: {self.model!r} is not one of {', '.join(OCP_MODELS)}")
         if self.solver not in SOLVERS:
             raise ValueError(f"optimizer.solver: {self.solver!r} is not one of {', '.join(SOLVERS)}")
+        if self.transcription not in TRANSCRIPTIONS:
+            raise ValueError(f"optimizer.transcription: {self.transcription!r} is not one of "
+                             f"{', '.join(TRANSCRIPTIONS)}")
         if self.jit not in ("auto", "on", "off"):
             raise ValueError(f"optimizer.jit: {self.jit!r} is not one of auto, on, off")
         if self.n_intervals < 10:
@@ -137,7 +148,7 @@ class RefineOptions:
             jerk_cost=getattr(opt, "jerk_cost", "integral"),
             jerk_max=opt.jerk_max, solver=opt.solver, multi_start=opt.multi_start,
             max_rounds=opt.max_rounds, verify_model=scene.slosh.verify_model, rest_s=scene.slosh.rest_s,
-            jit=getattr(opt, "jit", "auto"),
+            jit=getattr(opt, "jit", "auto"), transcription=getattr(opt, "transcription", "hermite-simpson"),
             switch_to_verify_model=getattr(opt, "switch_to_verify_model", True),
             midpoint_constraints=getattr(opt, "midpoint_constraints", False),
             tray_velocity_m_s=getattr(lim, "tray_velocity_m_s", None),
@@ -241,6 +252,17 @@ def _local_derivatives(fun_out: Any, v: Any, lam: Any, sigma_cost: Any = None) -
             ca.vertcat(*H.nonzeros()) if H.nnz() else ca.SX(0, 1), np.array(hr, int), np.array(hc, int))
 
 
+def resolve_solver(options: RefineOptions) -> str:
+    """The solver that will run: FATROP if asked for and the OCP may be compiled (options.jit,
+    SLOSHPLAN_OCP_JIT) with a C compiler on PATH, else IPOPT."""
+    import shutil
+
+    if options.solver == "fatrop" and not (_jit_enabled(options) and shutil.which("gcc") is not None):
+        logger.warning("optimizer.solver fatrop needs the OCP compiled (jit on and gcc); solving with IPOPT")
+        return "ipopt"
+    return options.solver
+
+
 def _jit_enabled(options: RefineOptions) -> bool:
     """Compile? options.jit on/off, or auto: on unless SLOSHPLAN_OCP_JIT=0 (tests use the VM)."""
     if options.jit != "auto":
@@ -248,7 +270,7 @@ def _jit_enabled(options: RefineOptions) -> bool:
     return os.environ.get(JIT_ENV, "1").strip().lower() not in ("0", "off", "false", "no")
 
 
-def _structured_derivatives(N: int, nx: int, nc: int, collocation: Any, node_fun: Any, residual_fun: Any,
+def _structured_derivatives(N: int, nx: int, nm: int, collocation: Any, node_fun: Any, residual_fun: Any,
                             w: Any, p: Any, g_all: Any, T: Any, X: Any, U: Any, M: Any,
                             jerk_cost: float, jerk_integral: bool = True) -> tuple[Any, Any]:
     """Constraint Jacobian and Lagrangian Hessian assembled from per-interval and per-node blocks.
@@ -258,7 +280,6 @@ def _structured_derivatives(N: int, nx: int, nc: int, collocation: Any, node_fun
     """
     import casadi as ca
 
-    nm = 4 * nc
     nv = 1 + 2 * nx + 1 + nm
     v = ca.SX.sym("v", nv)
     vT, vz, vz1, vu, vm = v[0], v[1:1 + nx], v[1 + nx:1 + 2 * nx], v[1 + 2 * nx], v[2 + 2 * nx:]
@@ -348,10 +369,19 @@ class RefinementProblem:
     n_constraints: int
     n_variables: int
     build_diagnostics: Mapping[str, Any] = field(default_factory=dict)
+    stage_index: np.ndarray | None = None  # solver vector = canonical[stage_index] (FATROP layout)
+    solver_name: str = "ipopt"  # the solver actually used (options.solver may say auto)
+    stage_bounds: tuple[np.ndarray, np.ndarray] | None = None  # variable bounds in the FATROP layout
+    transcription: str = "hermite-simpson"
 
     @property
     def n_states(self) -> int:
         return 3 + 4 * len(self.constrained)
+
+    @property
+    def n_midpoints(self) -> int:
+        """Hermite-Simpson midpoint states in the NLP vector (0 for RK4 shooting)."""
+        return self.lbx.size - 1 - self.n_states * (self.options.n_intervals + 1) - self.options.n_intervals
 
     @property
     def model(self) -> slosh.SloshModel:
@@ -366,6 +396,7 @@ def build_refinement(path: GeometricPath, robot_path: RobotPath | None, tray: Tr
 
     t0 = time.perf_counter()
     model = slosh.get_model(options.model)
+    solver_name, transcription = resolve_solver(options), options.transcription
     c = constants
     N = options.n_intervals
     constrained = tuple(options.constrained) if options.constrained is not None else tray.outermost_indices()
@@ -541,6 +572,15 @@ def build_refinement(path: GeometricPath, robot_path: RobotPath | None, tray: Tr
         gres.append(bound - (k_lim * p_scale * res_ref) ** 2)
     residual_fun = ca.Function("residual_bound", [zn, p_scale], [ca.vertcat(*gres)])
 
+    if solver_name == "fatrop":
+        try:
+            return _build_stagewise(options, path, robot_path, tray, c, limits, constrained, step, collocation,
+                                    n_eq_rows, n_mid_rows, node_fun, residual_fun, rollout, lbn, ubn, nx, nc,
+                                    rho_ref, k_lim, u_ref, t0, transcription)
+        except SolverError as exc:
+            logger.warning("%s; solving with IPOPT instead", exc.one_line())
+            solver_name = "ipopt"
+
     # The NLP, structured: maps over intervals and nodes (no full expansion: fast to build).
     T = ca.MX.sym("T")
     Xv = ca.MX.sym("X", nx * (N + 1))
@@ -549,12 +589,15 @@ def build_refinement(path: GeometricPath, robot_path: RobotPath | None, tray: Tr
     X = ca.reshape(Xv, nx, N + 1)
     U = ca.reshape(Uv, 1, N)
     hT = T / N
-    n_mid = 4 * nc * N if options.transcription == "hermite-simpson" else 0
+    n_mid = 4 * nc * N if transcription == "hermite-simpson" else 0
     Mv = ca.MX.sym("M", n_mid)
     if n_mid:
         M = ca.reshape(Mv, 4 * nc, N)
         defects = collocation.map(N)(X[:, :N], X[:, 1:], U, ca.repmat(hT, 1, N), M, ca.repmat(p, 1, N))
     else:
+        M = ca.MX(0, N)
+        collocation = ca.Function("shooting", [z, z1, uh, h, ca.SX.sym("zm0", 0), p_mid],
+                                  [step(z, uh, h) - z1])
         defects = step.map(N)(X[:, :N], U, ca.repmat(hT, 1, N)) - X[:, 1:]
     n_def = int(defects.numel())
     g_nodes = node_fun.map(N + 1)(X, ca.repmat(p, 1, N + 1))
@@ -587,9 +630,9 @@ def build_refinement(path: GeometricPath, robot_path: RobotPath | None, tray: Tr
 
     solver_opts: dict[str, Any] = {"print_time": False, "expand": options.expand}
     jit_diag: dict[str, Any] = {}
-    if n_mid and options.structured_derivatives:
+    if options.structured_derivatives:
         jac_g_fun, hess_fun = _structured_derivatives(
-            N, nx, nc, collocation, node_fun, residual_fun, w, p, g_all, T, X, U, M,
+            N, nx, n_mid // N, collocation, node_fun, residual_fun, w, p, g_all, T, X, U, M,
             options.jerk_weight_s6 * u_ref**2, options.jerk_cost == "integral")
         if _jit_enabled(options):
             from sloshplan.jit import compile_functions
@@ -608,7 +651,7 @@ def build_refinement(path: GeometricPath, robot_path: RobotPath | None, tray: Tr
         "ipopt.linear_solver": "mumps",
         "ipopt.mumps_pivot_order": MUMPS_PIVOT_ORDER,
     })
-    if options.ipopt_warm_start:
+    if options.warm_barrier:
         # Every start is a stretched, sloshing-feasible law or a previous optimum: begin with a
         # small barrier parameter. Measured iterations, default -> these: matrix_arc 42 -> 29,
         # trajectory_2_4 75 -> 45, experiment_2 60 -> 33, semicircle 13 -> 10 (trajectory_1a_8
@@ -624,7 +667,174 @@ def build_refinement(path: GeometricPath, robot_path: RobotPath | None, tray: Tr
         constrained=constrained, solver=solver, rollout=rollout, lbx=lbx, ubx=ubx,
         lbg=lbg, ubg=ubg, rho_ref_m=rho_ref, limit_over_ref=k_lim, u_ref=u_ref,
         build_wall_s=wall, n_constraints=int(lbg.size), n_variables=int(w.numel()),
-        build_diagnostics={"build_wall_s": wall, **jit_diag},
+        build_diagnostics={"build_wall_s": wall, **jit_diag}, solver_name="ipopt", transcription=transcription,
+    )
+
+
+def _build_stagewise(options: RefineOptions, path: GeometricPath, robot_path: RobotPath | None,
+                     tray: TrayLayout, c: slosh.SloshConstants, limits: SloshLimits,
+                     constrained: tuple[int, ...], step: Any, collocation: Any, n_eq_rows: int,
+                     n_mid_rows: int, node_fun: Any, residual_fun: Any, rollout: Any, lbn: list[float],
+                     ubn: list[float], nx: int, nc: int, rho_ref: float, k_lim: float, u_ref: float,
+                     t0: float, transcription: str) -> RefinementProblem:
+    """The same OCP laid out stage by stage for FATROP.
+
+    Stage k holds the state x_k = [T_k, z_k] (T is carried as a constant state) and the control
+    u_k: the jerk for RK4 shooting, whose dynamics x_{k+1} = [T_k, step(z_k, u_k)] are explicit;
+    for Hermite-Simpson [jerk, midpoint states, next node states z1], with x_{k+1} = [T_k, z1]
+    and the collocation defects as equality path constraints of the stage, so FATROP solves the
+    very NLP that IPOPT does. Constraints come as [gap_k, path_k] per stage, then [path_N,
+    residual]. The NLP vector re-indexes the canonical one [T, X, U, M] (`stage_index`). The
+    NLP's functions (value, gradient, Jacobian, Lagrangian Hessian) are assembled from per-stage
+    SX derivatives and compiled once into the disk cache.
+    """
+    import casadi as ca
+
+    N = options.n_intervals
+    hermite = transcription == "hermite-simpson"
+    nm = 4 * nc if hermite else 0
+    nxs = 1 + nx  # stage state [T, z]
+    nb = nxs + 1 + (nm + nx if hermite else 0)  # stage block [T, z, u (, zm, z1)]
+    jerk_cost = options.jerk_weight_s6 * u_ref**2
+    integral = options.jerk_cost == "integral"
+
+    # One stage, symbolic: v = [T, z, u (, zm, z1)], the next stage state xn, the parameter.
+    v = ca.SX.sym("v", nb)
+    xn = ca.SX.sym("xn", nxs)
+    ps = ca.SX.sym("p")
+    vT, vz, vu = v[0], v[1:nxs], v[nxs]
+    if hermite:
+        vm, vz1 = v[nxs + 1:nxs + 1 + nm], v[nxs + 1 + nm:]
+        g_stage = ca.vertcat(xn - ca.vertcat(vT, vz1), collocation(vz, vz1, vu, vT / N, vm, ps),
+                             node_fun(vz, ps))
+        path_lb = np.concatenate([np.zeros(n_eq_rows), -np.inf * np.ones(n_mid_rows), lbn])
+        path_ub = np.concatenate([np.zeros(n_eq_rows + n_mid_rows), ubn])
+    else:
+        g_stage = ca.vertcat(xn - ca.vertcat(vT, step(vz, vu, vT / N)), node_fun(vz, ps))
+        path_lb, path_ub = np.asarray(lbn, float), np.asarray(ubn, float)
+    c_stage = jerk_cost * (vT / N if integral else 1.0 / N) * vu**2
+    ng_s = int(g_stage.numel())
+    lam_s = ca.SX.sym("lam_s", ng_s)
+    sig = ca.SX.sym("sigma")
+    vv = ca.vertcat(v, xn)
+    J_s = ca.jacobian(g_stage, vv)
+    H_s = ca.hessian(sig * c_stage + ca.dot(lam_s, g_stage), v)[0]
+    zN = ca.SX.sym("zN", nxs)
+    g_last = ca.vertcat(node_fun(zN[1:], ps), residual_fun(zN[1:], ps))
+    ng_l = int(g_last.numel())
+    lam_l = ca.SX.sym("lam_l", ng_l)
+    J_l = ca.jacobian(g_last, zN)
+    H_l = ca.hessian(ca.dot(lam_l, g_last), zN)[0]
+    f_stage = ca.Function("stage", [v, xn, ps], [g_stage])
+    f_cost = ca.Function("stage_cost", [v], [c_stage, ca.gradient(c_stage, v)])
+    f_jac = ca.Function("stage_jac", [v, xn, ps], [ca.vertcat(*J_s.nonzeros())])
+    f_hess = ca.Function("stage_hess", [v, ps, lam_s, sig], [ca.vertcat(*H_s.nonzeros())])
+    f_last = ca.Function("last", [zN, ps], [g_last])
+    f_ljac = ca.Function("last_jac", [zN, ps], [ca.vertcat(*J_l.nonzeros())])
+    f_lhess = ca.Function("last_hess", [zN, ps, lam_l], [ca.vertcat(*H_l.nonzeros())])
+
+    # The whole NLP over w = [x_0, u_0, ..., x_{N-1}, u_{N-1}, x_N].
+    n_w = N * nb + nxs
+    n_g = N * ng_s + ng_l
+    w = ca.MX.sym("x", n_w)
+    p = ca.MX.sym("p")
+    lam_f = ca.MX.sym("lam_f")
+    lam_g = ca.MX.sym("lam_g", n_g)
+    W = ca.reshape(w[:N * nb], nb, N)
+    x_last = w[N * nb:]
+    X_next = ca.horzcat(W[:nxs, 1:], x_last)
+    P = ca.repmat(p, 1, N)
+    G = f_stage.map(N)(W, X_next, P)
+    C, GC = f_cost.map(N)(W)
+    g_all = ca.vertcat(ca.vec(G), f_last(x_last, p))
+    f_all = W[0, 0] + ca.sum2(C)
+    grad_f = ca.vertcat(ca.vec(GC), ca.MX.zeros(nxs, 1)) + ca.DM(np.eye(n_w, 1))
+    jr, jc = (np.array(a, int) for a in J_s.sparsity().get_triplet())
+    lr, lc = (np.array(a, int) for a in J_l.sparsity().get_triplet())
+    J_rows = np.concatenate([k * ng_s + jr for k in range(N)] + [N * ng_s + lr])
+    J_cols = np.concatenate([k * nb + jc for k in range(N)] + [N * nb + lc])
+    jac = _assemble(n_g, n_w, J_rows, J_cols,
+                    ca.vertcat(ca.vec(f_jac.map(N)(W, X_next, P)), f_ljac(x_last, p)))
+    hr, hc = (np.array(a, int) for a in H_s.sparsity().get_triplet())
+    qr, qc = (np.array(a, int) for a in H_l.sparsity().get_triplet())
+    H_rows = np.concatenate([k * nb + hr for k in range(N)] + [N * nb + qr])
+    H_cols = np.concatenate([k * nb + hc for k in range(N)] + [N * nb + qc])
+    LS = ca.reshape(lam_g[:N * ng_s], ng_s, N)
+    hess = _assemble(n_w, n_w, H_rows, H_cols,
+                     ca.vertcat(ca.vec(f_hess.map(N)(W, P, LS, ca.repmat(lam_f, 1, N))),
+                                f_lhess(x_last, p, lam_g[N * ng_s:])))
+    grad_lag = lam_f * grad_f + ca.mtimes(jac.T, lam_g)
+    grad_p = ca.gradient(lam_f * f_all + ca.dot(lam_g, g_all), p)
+    functions = [
+        ca.Function("nlp", [w, p], [f_all, g_all], ["x", "p"], ["f", "g"]),
+        ca.Function("nlp_f", [w, p], [f_all], ["x", "p"], ["f"]),
+        ca.Function("nlp_g", [w, p], [g_all], ["x", "p"], ["g"]),
+        ca.Function("nlp_grad_f", [w, p], [grad_f], ["x", "p"], ["grad_f_x"]),
+        ca.Function("nlp_grad", [w, p, lam_f, lam_g], [f_all, g_all, grad_lag, grad_p],
+                    ["x", "p", "lam_f", "lam_g"], ["f", "g", "grad_gamma_x", "grad_gamma_p"]),
+        ca.Function("nlp_jac_g", [w, p], [g_all, jac], ["x", "p"], ["g", "jac_g_x"]),
+        ca.Function("nlp_hess_l", [w, p, lam_f, lam_g], [grad_lag, hess], ["x", "p", "lam_f", "lam_g"],
+                    ["grad_gamma_x", "hess_gamma_x_x"]),
+    ]
+
+    lbg = np.concatenate([np.tile(np.concatenate([np.zeros(nxs), path_lb]), N), lbn, -np.inf * np.ones(nc)])
+    ubg = np.concatenate([np.tile(np.concatenate([np.zeros(nxs), path_ub]), N), ubn, np.zeros(nc)])
+    equality = [bool(lo == hi) for lo, hi in zip(lbg, ubg)]
+    ucol, mcol = 1 + nx * (N + 1), 1 + nx * (N + 1) + N
+    xcol = lambda k: 1 + nx * k + np.arange(nx)  # noqa: E731  (canonical indices of node k)
+    stage_cols = [np.concatenate([[0], xcol(k), [ucol + k]]
+                                 + ([mcol + nm * k + np.arange(nm), xcol(k + 1)] if hermite else []))
+                  for k in range(N)]
+    index = np.concatenate(stage_cols + [np.concatenate([[0], xcol(N)])])
+
+    inf = np.inf
+    lbX = -inf * np.ones((nx, N + 1))
+    ubX = inf * np.ones((nx, N + 1))
+    lbX[0, :], ubX[0, :] = 0.0, 1.0
+    lbX[1, :] = 0.0
+    lbX[:, 0] = ubX[:, 0] = 0.0
+    lbX[0, N] = ubX[0, N] = 1.0
+    lbX[1:3, N] = ubX[1:3, N] = 0.0
+    u_bound = 1.0 if options.jerk_max else inf
+    lbx = np.concatenate([[1e-3], lbX.ravel(order="F"), -u_bound * np.ones(N), -inf * np.ones(nm * N)])
+    ubx = np.concatenate([[1e3], ubX.ravel(order="F"), u_bound * np.ones(N), inf * np.ones(nm * N)])
+    if hermite:  # the copy z1 of the next node carries no bound of its own (the node has them)
+        lbx_f, ubx_f = lbx[index], ubx[index]
+        for k in range(N):
+            cols = k * nb + nxs + 1 + nm + np.arange(nx)
+            lbx_f[cols], ubx_f[cols] = -inf, inf
+    else:
+        lbx_f, ubx_f = lbx[index], ubx[index]
+    solver_opts: dict[str, Any] = {
+        "print_time": False, "structure_detection": "auto", "equality": equality,
+        "fatrop.print_level": 0, "fatrop.max_iter": options.max_iterations, "fatrop.tol": options.tolerance}
+    if options.warm_barrier:
+        solver_opts["fatrop.mu_init"] = FATROP_MU_INIT
+    t_jit = time.perf_counter()
+    cg = ca.CodeGenerator("sloshplan_fatrop", {"with_header": False})
+    for fn in functions:
+        cg.add(fn)
+    from sloshplan.jit import compiled_library
+
+    try:
+        library, hit = compiled_library(cg.dump(), "sloshplan_fatrop")
+    except RuntimeError as exc:
+        raise SolverError(f"FATROP needs the OCP compiled to C ({exc})", solver="fatrop",
+                          status="not compiled") from exc
+    try:
+        solver = ca.nlpsol("refine", "fatrop", str(library), solver_opts)
+    except RuntimeError as exc:
+        raise SolverError(f"FATROP could not take the OCP ({str(exc).strip().splitlines()[-1][:200]})",
+                          solver="fatrop", status="setup failed") from exc
+    jit_diag = {"jit_cache_hit": hit, "jit_wall_s": time.perf_counter() - t_jit, "jit_library": str(library)}
+    wall = time.perf_counter() - t0
+    return RefinementProblem(
+        path=path, robot_path=robot_path, tray=tray, constants=c, limits=limits, options=options,
+        constrained=constrained, solver=solver, rollout=rollout, lbx=lbx, ubx=ubx,
+        lbg=lbg, ubg=ubg, rho_ref_m=rho_ref, limit_over_ref=k_lim, u_ref=u_ref,
+        build_wall_s=wall, n_constraints=int(lbg.size), n_variables=int(lbx.size),
+        build_diagnostics={"build_wall_s": wall, **jit_diag}, stage_index=index.astype(np.int64),
+        solver_name="fatrop", transcription=transcription, stage_bounds=(lbx_f, ubx_f),
     )
 
 
@@ -729,7 +939,7 @@ def feasible_guess(problem: RefinementProblem, law: TimeLaw, *, eta_scale: float
     _, zs = _guess_peak(problem, nodes, jerk, hi)
     X = np.vstack([nodes, zs])
     u = np.clip(jerk / problem.u_ref, -1.0, 1.0) if problem.options.jerk_max else jerk / problem.u_ref
-    mids = 0.5 * (zs[:, :-1] + zs[:, 1:]) if problem.options.transcription == "hermite-simpson" else zs[:, :0]
+    mids = 0.5 * (zs[:, :-1] + zs[:, 1:]) if problem.n_midpoints else zs[:, :0]
     w0 = np.concatenate([[hi], X.ravel(order="F"), u, mids.ravel(order="F")])
     return w0, hi
 
@@ -772,6 +982,14 @@ def _unpack(problem: RefinementProblem, w: np.ndarray) -> tuple[float, np.ndarra
     return T, X, U
 
 
+def _status_text(solver_name: str, stats: Mapping[str, Any]) -> str:
+    """The solver's return status as text (FATROP reports an integer code, 0 on success)."""
+    status = stats.get("return_status", stats.get("success"))
+    if solver_name == "fatrop":
+        return "Solve_Succeeded" if stats.get("success", False) else f"fatrop_code_{status}"
+    return str(status)
+
+
 def solve_refinement(problem: RefinementProblem, guess: TimeLaw | np.ndarray, *,
                      eta_scale: float = 1.0, smooth_alternatives: bool = True) -> TimeLaw:
     """Solve the built OCP from `guess` (a law, stretched to be feasible, or an NLP vector).
@@ -786,21 +1004,32 @@ def solve_refinement(problem: RefinementProblem, guess: TimeLaw | np.ndarray, *,
         w0, start = feasible_guess(problem, guess, eta_scale=eta_scale)[0], guess.source
     else:
         w0 = np.asarray(guess, float)
+    idx = problem.stage_index
     t0 = time.perf_counter()
-    sol = problem.solver(x0=w0, lbx=problem.lbx, ubx=problem.ubx, lbg=problem.lbg, ubg=problem.ubg,
-                         p=eta_scale)
+    if idx is None:
+        sol = problem.solver(x0=w0, lbx=problem.lbx, ubx=problem.ubx, lbg=problem.lbg, ubg=problem.ubg,
+                             p=eta_scale)
+    else:
+        lbx_f, ubx_f = problem.stage_bounds if problem.stage_bounds is not None else (problem.lbx[idx],
+                                                                                      problem.ubx[idx])
+        sol = problem.solver(x0=w0[idx], lbx=lbx_f, ubx=ubx_f, lbg=problem.lbg, ubg=problem.ubg, p=eta_scale)
     wall = time.perf_counter() - t0
     stats = problem.solver.stats()
-    status = str(stats.get("return_status", stats.get("success")))
+    status = _status_text(problem.solver_name, stats)
     w = np.asarray(sol["x"]).ravel()
+    if idx is not None:
+        w_c = np.empty(problem.lbx.size)
+        w_c[idx] = w
+        w = w_c
     T, X, U = _unpack(problem, w)
     iters = int(stats.get("iter_count", -1))
     if not stats.get("success", False):
-        raise SolverError("the sloshing OCP did not converge", solver=problem.options.solver, status=status,
+        raise SolverError("the sloshing OCP did not converge", solver=problem.solver_name, status=status,
                           iterations=iters, t_end_s=T)
     t_nodes = np.linspace(0.0, T, problem.options.n_intervals + 1)
     law = TimeLaw.from_jerk(t_nodes, U, source="ocp", status=status, diagnostics={
-        "solver": problem.options.solver, "status": status, "iterations": iters, "solve_time_s": wall,
+        "solver": problem.solver_name, "transcription": problem.transcription, "status": status,
+        "iterations": iters, "solve_time_s": wall,
         "t_end_s": T, "cost": float(sol["f"]), "eta_scale": eta_scale, "model": problem.options.model,
         "n_intervals": problem.options.n_intervals, "constrained": list(problem.constrained),
         "warm_start": start, "w_opt": w,
@@ -906,16 +1135,23 @@ def _solve_start(args: tuple) -> "RefinementResult | _StartFailure":
 
 
 def _rescaled_start(old: RefinementProblem, new: RefinementProblem, w: np.ndarray) -> np.ndarray:
-    """An optimum of `old` as a start for `new` (same layout: T, states, jerk, midpoints); the
-    sloshing states are rescaled, since each model scales them by its own height gain."""
+    """An optimum of `old` as a start for `new` (same T, node states and jerk; Hermite-Simpson
+    midpoints kept, dropped or made the node average as `new` needs); the sloshing states are
+    rescaled, since each model scales them by its own height gain."""
     N, nx = old.options.n_intervals, old.n_states
-    out = w.copy()
     ratio = old.rho_ref_m / new.rho_ref_m
-    X = out[1:1 + nx * (N + 1)].reshape((nx, N + 1), order="F")
+    n_head = 1 + nx * (N + 1) + N
+    head = w[:n_head].copy()
+    X = head[1:1 + nx * (N + 1)].reshape((nx, N + 1), order="F")
     X[3:] *= ratio
-    out[1:1 + nx * (N + 1)] = X.ravel(order="F")
-    out[1 + nx * (N + 1) + N:] *= ratio  # Hermite-Simpson midpoint states (empty for RK4)
-    return out
+    head[1:1 + nx * (N + 1)] = X.ravel(order="F")
+    if new.n_midpoints == old.n_midpoints:
+        mids = w[n_head:] * ratio
+    elif new.n_midpoints:
+        mids = (0.5 * (X[3:, :-1] + X[3:, 1:])).ravel(order="F")
+    else:
+        mids = w[:0]
+    return np.concatenate([head, mids])
 
 
 def _refine_from(problem: RefinementProblem, guess: TimeLaw, start_name: str) -> RefinementResult:
@@ -926,12 +1162,28 @@ def _refine_from(problem: RefinementProblem, guess: TimeLaw, start_name: str) ->
     solve_total = 0.0
     build_total = problem.build_wall_s
     for rnd in range(1, options.max_rounds + 1):
-        law = solve_refinement(problem, w_start, eta_scale=scale, smooth_alternatives=start_name == "guess")
+        fallback = None
+        try:
+            law = solve_refinement(problem, w_start, eta_scale=scale, smooth_alternatives=start_name == "guess")
+        except SolverError as exc:
+            if problem.solver_name != "fatrop":
+                raise
+            # FATROP has no feasibility restoration phase: let IPOPT have this round (and the rest).
+            logger.warning("round %d: %s; solving it with IPOPT", rnd, exc.one_line())
+            fallback = f"fatrop: {exc.status}"
+            options = replace(options, solver="ipopt")
+            previous = problem
+            problem = build_refinement(problem.path, problem.robot_path, problem.tray, problem.constants,
+                                       problem.limits, options)
+            build_total += problem.build_wall_s
+            if isinstance(w_start, np.ndarray):
+                w_start = _rescaled_start(previous, problem, w_start)
+            law = solve_refinement(problem, w_start, eta_scale=scale, smooth_alternatives=start_name == "guess")
         solve_total += law.diagnostics["solve_time_s"]
         ver = _verify(problem, law)
         history.append({
             "round": rnd, "start": start_name, "model": options.model, "eta_scale": scale,
-            "t_end_s": law.t_end_s,
+            "t_end_s": law.t_end_s, "solver": law.diagnostics["solver"], "fallback_from": fallback,
             "status": law.status, "iterations": law.diagnostics["iterations"],
             "solve_time_s": law.diagnostics["solve_time_s"], "eta_max_m": ver.eta_max_m,
             "eta_residual_max_m": ver.eta_residual_max_m, "passed": ver.passed,

@@ -38,3 +38,7 @@ optimizer:
   model: Lp
   n_intervals: 150
   jerk_weight_s6: 0.001
+  # The thesis' transcription (RK4 multiple shooting, as the thesis-style baseline of the bench),
+  # solved stage by stage by FATROP: the same t_end as Hermite-Simpson + IPOPT here (1.41580 s).
+  transcription: rk4
+  solver: fatrop

@@ -1,0 +1,160 @@
+"""The FATROP route of the sloshing OCP: stage-wise layout, compiled derivatives, agreement with
+IPOPT, and the fall-back to IPOPT."""
+
+from __future__ import annotations
+
+import shutil
+from dataclasses import replace
+
+import casadi as ca
+import numpy as np
+import pytest
+
+from sloshplan.errors import SolverError
+from sloshplan.stages import refine as refine_mod
+from sloshplan.stages import slosh
+from sloshplan.stages.artifacts import GeometricPath, SloshLimits, TrayLayout
+from sloshplan.stages.laws import initial_law
+from sloshplan.stages.path import clamped_uniform_knots
+from sloshplan.stages.refine import (RefineOptions, build_refinement, feasible_guess, refine,
+                                     resolve_solver, solve_refinement)
+
+pytestmark = pytest.mark.skipif(shutil.which("gcc") is None, reason="FATROP needs the OCP compiled (gcc)")
+
+FD_STEP = 1e-6
+FD_REL = 1e-5  # central differences of the compiled functions vs their own derivatives
+SAME_NLP_REL = 1e-6  # FATROP and IPOPT on the very same NLP: same optimum
+N_SMALL = 12
+
+# A small arch in the y-z plane with a quarter turn of yaw: every excitation term is non-zero.
+ARCH_CONTROL_POINTS_M = np.array([[0.0, 0.0, 0.0], [0.0, 0.05, 0.12], [0.05, 0.2, 0.2], [0.1, 0.35, 0.12],
+                                  [0.1, 0.4, 0.0]])
+
+
+@pytest.fixture()
+def compiled(tmp_path, monkeypatch):
+    """FATROP enabled: compile into a private cache (the test suite runs with SLOSHPLAN_OCP_JIT=0)."""
+    monkeypatch.setenv("SLOSHPLAN_CACHE_DIR", str(tmp_path / "jit"))
+    return RefineOptions(model="NL", n_intervals=N_SMALL, jit="on")
+
+
+def arch_path() -> GeometricPath:
+    return GeometricPath(clamped_uniform_knots(5, 3), ARCH_CONTROL_POINTS_M, 3, 0.0, np.pi / 2)
+
+
+def two_containers():
+    return TrayLayout.row(2, 0.09), slosh.container_constants(0.035, 0.040)
+
+
+def _external(problem, name):
+    return ca.external(name, problem.build_diagnostics["jit_library"])
+
+
+def _central_jacobian(fun, w, n_out):
+    J = np.zeros((n_out, w.size))
+    for i in range(w.size):
+        e = np.zeros(w.size)
+        e[i] = FD_STEP * max(1.0, abs(w[i]))
+        J[:, i] = (fun(w + e) - fun(w - e)) / (2 * e[i])
+    return J
+
+
+@pytest.mark.parametrize("transcription", ["rk4", "hermite-simpson"])
+def test_compiled_derivatives_match_finite_differences(compiled, transcription):
+    """The stage-assembled Jacobian and (symmetric) Lagrangian Hessian FATROP is given."""
+    tray, c = two_containers()
+    prob = build_refinement(arch_path(), None, tray, c, SloshLimits(0.015),
+                            replace(compiled, transcription=transcription, solver="fatrop"))
+    assert prob.solver_name == "fatrop" and prob.transcription == transcription
+    w_c, _ = feasible_guess(prob, initial_law("poly5", 2.0))
+    rng = np.random.default_rng(3)
+    w = w_c[prob.stage_index] + 1e-2 * rng.standard_normal(prob.stage_index.size)
+    lam_f, lam_g = 0.7, rng.standard_normal(prob.lbg.size)
+    g_fun, f_fun = _external(prob, "nlp_g"), _external(prob, "nlp_f")
+    jac_fun, hess_fun = _external(prob, "nlp_jac_g"), _external(prob, "nlp_hess_l")
+    grad_f_fun = _external(prob, "nlp_grad_f")
+
+    J = np.asarray(ca.densify(jac_fun(w, 1.0)[1]))
+    J_fd = _central_jacobian(lambda x: np.asarray(g_fun(x, 1.0)).ravel(), w, prob.lbg.size)
+    np.testing.assert_allclose(J, J_fd, rtol=FD_REL, atol=FD_REL * np.max(np.abs(J_fd)))
+
+    grad_f = np.asarray(grad_f_fun(w, 1.0)).ravel()
+    grad_f_fd = _central_jacobian(lambda x: np.asarray(f_fun(x, 1.0)).ravel(), w, 1).ravel()
+    np.testing.assert_allclose(grad_f, grad_f_fd, rtol=FD_REL, atol=FD_REL)
+
+    def grad_lag(x):
+        Jx = np.asarray(ca.densify(jac_fun(x, 1.0)[1]))
+        return lam_f * np.asarray(grad_f_fun(x, 1.0)).ravel() + Jx.T @ lam_g
+
+    grad_out, H = hess_fun(w, 1.0, lam_f, lam_g)
+    H = np.asarray(ca.densify(H))
+    np.testing.assert_allclose(np.asarray(grad_out).ravel(), grad_lag(w), rtol=1e-12, atol=1e-12)
+    H_fd = _central_jacobian(grad_lag, w, w.size)
+    np.testing.assert_allclose(H, H.T, atol=0.0)  # FATROP takes the full symmetric Hessian
+    np.testing.assert_allclose(H, H_fd, rtol=FD_REL, atol=FD_REL * np.max(np.abs(H_fd)))
+
+
+@pytest.mark.parametrize("transcription", ["rk4", "hermite-simpson"])
+def test_fatrop_and_ipopt_reach_the_same_optimum(compiled, transcription):
+    """Same NLP, two solvers: the same shortest duration (and the same law at the nodes)."""
+    tray, c = two_containers()
+    limits = SloshLimits(0.015)
+    guess = initial_law("poly5", 2.0)
+    laws = {}
+    for solver, jit in (("fatrop", "on"), ("ipopt", "off")):  # the VM evaluates the same NLP
+        prob = build_refinement(arch_path(), None, tray, c, limits,
+                                replace(compiled, transcription=transcription, solver=solver, jit=jit))
+        laws[solver] = solve_refinement(prob, guess)
+        assert laws[solver].diagnostics["solver"] == solver
+    assert laws["fatrop"].t_end_s == pytest.approx(laws["ipopt"].t_end_s, rel=SAME_NLP_REL)
+    t = np.linspace(0.0, laws["ipopt"].t_end_s, 7)
+    np.testing.assert_allclose(laws["fatrop"].evaluate(t * laws["fatrop"].t_end_s / laws["ipopt"].t_end_s),
+                               laws["ipopt"].evaluate(t), atol=1e-4)
+
+
+def test_ipopt_takes_a_round_fatrop_fails_and_the_history_says_so(compiled, monkeypatch):
+    tray, c = two_containers()
+    real_solve = refine_mod.solve_refinement
+
+    def fatrop_fails(problem, guess, **kwargs):
+        if problem.solver_name == "fatrop":
+            raise SolverError("the sloshing OCP did not converge", solver="fatrop", status="fatrop_code_1")
+        return real_solve(problem, guess, **kwargs)
+
+    monkeypatch.setattr(refine_mod, "solve_refinement", fatrop_fails)
+    res = refine(arch_path(), None, tray, c, SloshLimits(0.015), replace(compiled, solver="fatrop"),
+                 guess=initial_law("poly5", 2.0))
+    assert res.verification.passed
+    first = res.history[0]
+    assert first["solver"] == "ipopt" and first["fallback_from"] == "fatrop: fatrop_code_1"
+    assert res.law.diagnostics["solver"] == "ipopt"
+
+
+def test_an_ipopt_failure_is_not_hidden(compiled, monkeypatch):
+    """Nobody takes over from IPOPT: its failure is the answer, with its status."""
+    tray, c = two_containers()
+
+    def ipopt_fails(problem, guess, **kwargs):
+        raise SolverError("the sloshing OCP did not converge", solver=problem.solver_name,
+                          status="Maximum_Iterations_Exceeded")
+
+    monkeypatch.setattr(refine_mod, "solve_refinement", ipopt_fails)
+    with pytest.raises(SolverError) as info:
+        refine(arch_path(), None, tray, c, SloshLimits(0.015), compiled, guess=initial_law("poly5", 2.0))
+    assert info.value.status == "Maximum_Iterations_Exceeded"
+
+
+def test_fatrop_needs_compilation_else_ipopt_solves(monkeypatch):
+    opts = RefineOptions(jit="on", solver="fatrop")
+    assert resolve_solver(opts) == "fatrop"
+    assert resolve_solver(replace(opts, jit="off")) == "ipopt"
+    assert resolve_solver(RefineOptions(jit="on")) == "ipopt"  # the default
+    monkeypatch.setattr(shutil, "which", lambda name: None)
+    assert resolve_solver(opts) == "ipopt"
+
+
+def test_unknown_solver_or_transcription_names_the_choices():
+    with pytest.raises(ValueError, match="ipopt, fatrop"):
+        RefineOptions(solver="snopt")
+    with pytest.raises(ValueError, match="hermite-simpson, rk4"):
+        RefineOptions(transcription="euler")
