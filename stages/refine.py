@@ -5,10 +5,11 @@ tray and the limits into a `RefinementProblem` (a CasADi NLP, built once); `solv
 solves it from a guess and returns a `TimeLaw`. `refine` sequences the two with the
 continuous-time NL check (the authority) and tightens the OCP's limit until the check passes.
 
-Formulation (direct multiple shooting, free final time T, N equal intervals h = T/N):
+Formulation (free final time T, N equal intervals h = T/N):
 - state z = [s, sd, sdd, (x, y, xd, yd) of each constrained container], control u = d3s/dt3,
   piecewise constant; s, sd, sdd follow the exact cubic of constant jerk on each interval, the
-  sloshing states a classical RK4 step (sub-steps optional) of the model in `stages.slosh`;
+  sloshing states the model in `stages.slosh` through Hermite-Simpson collocation (midpoint states
+  as variables; the default) or direct multiple shooting with a classical RK4 step;
 - cost T + k h sum(u^2) (3.13a); s(0) = sd = sdd = 0, s(T) = 1, sd(T) = sdd(T) = 0, sloshing at
   rest at t = 0;
 - eta_i <= eta_lim at every node (squared and normalized), residual after the stop bounded by the
@@ -18,7 +19,8 @@ Formulation (direct multiple shooting, free final time T, N equal intervals h = 
   RobotPath, optional tray speed/acceleration bounds and the friction (non-slip, non-tip) bounds
   of loosely placed containers.
 Variables are scaled (sloshing coordinates by the radial limit, their rates by omega times it,
-jerk by u_max) so that IPOPT sees O(1) numbers.
+jerk by u_max) so that the solver sees O(1) numbers. IPOPT gets the NLP with block-assembled
+derivatives; FATROP gets the same NLP laid out stage by stage (`_build_stagewise`).
 """
 
 from __future__ import annotations
@@ -53,7 +55,7 @@ TRANSCRIPTIONS = ("hermite-simpson", "rk4")
 shooting, one classical RK4 step per interval (the thesis' transcription; FATROP's fastest)."""
 FATROP_MU_INIT = 1.0e-4
 """FATROP's initial barrier parameter: the start is a feasible, stretched law (as for IPOPT).
-Iterations, FATROP's default (1e2) -> 1e-4: semicircle 22 + 21 -> 14 + 13."""
+Iterations, FATROP's default -> 1e-4: semicircle (RK4) 22 + 21 -> 14 + 13."""
 GUESS_MARGIN = 0.9
 """The time-scaled warm start is stretched until its peak is this fraction of the OCP limit."""
 MUMPS_PIVOT_ORDER = 0

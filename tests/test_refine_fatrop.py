@@ -59,12 +59,12 @@ def _central_jacobian(fun, w, n_out):
     return J
 
 
-@pytest.mark.parametrize("transcription", ["rk4", "hermite-simpson"])
-def test_compiled_derivatives_match_finite_differences(compiled, transcription):
+@pytest.mark.parametrize("transcription,jerk_cost", [("rk4", "mean"), ("hermite-simpson", "integral")])
+def test_compiled_derivatives_match_finite_differences(compiled, transcription, jerk_cost):
     """The stage-assembled Jacobian and (symmetric) Lagrangian Hessian FATROP is given."""
     tray, c = two_containers()
     prob = build_refinement(arch_path(), None, tray, c, SloshLimits(0.015),
-                            replace(compiled, transcription=transcription, solver="fatrop"))
+                            replace(compiled, transcription=transcription, solver="fatrop", jerk_cost=jerk_cost))
     assert prob.solver_name == "fatrop" and prob.transcription == transcription
     w_c, _ = feasible_guess(prob, initial_law("poly5", 2.0))
     rng = np.random.default_rng(3)

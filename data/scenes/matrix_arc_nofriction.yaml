@@ -48,3 +48,7 @@ optimizer:
   jerk_weight_s6: 0.01
   jerk_cost: mean
   jerk_max: 1000.0
+  # RK4 multiple shooting solved stage by stage by FATROP: the same t_end as Hermite-Simpson +
+  # IPOPT on this scene (to 1e-5 s), in about half the solve time (docs/RESULTS.md).
+  transcription: rk4
+  solver: fatrop
