@@ -7,10 +7,13 @@ otherwise; here they go into one private temporary folder per process, removed a
 from __future__ import annotations
 
 import atexit
+import logging
 import shutil
 import tempfile
 from functools import lru_cache
 from typing import Any
+
+logger = logging.getLogger(__name__)
 
 
 @lru_cache(maxsize=1)
@@ -79,6 +82,8 @@ def compiled_library(source: str, tag: str, *, compiler: str = "gcc",
         return library, True
     if shutil.which(compiler) is None:
         raise RuntimeError(f"no C compiler {compiler!r} on PATH")
+    logger.info("compiling %s (%d kB of C) into %s; later runs of the same problem reuse it", tag,
+                len(source) // 1024, directory)
     directory.mkdir(parents=True, exist_ok=True)
     work = tempfile.mkdtemp(prefix="build-", dir=directory)
     try:

@@ -254,6 +254,23 @@ def _local_derivatives(fun_out: Any, v: Any, lam: Any, sigma_cost: Any = None) -
             ca.vertcat(*H.nonzeros()) if H.nnz() else ca.SX(0, 1), np.array(hr, int), np.array(hc, int))
 
 
+def _variable_bounds(options: RefineOptions, nx: int, n_mid: int) -> tuple[np.ndarray, np.ndarray]:
+    """Bounds of the canonical NLP vector [T, X, U, M]: 0 <= s <= 1, sd >= 0, rest (and sloshing
+    at rest) at t = 0, s = 1 at rest at T, |u| <= 1 (scaled jerk), free midpoint states."""
+    N, inf = options.n_intervals, np.inf
+    lbX = -inf * np.ones((nx, N + 1))
+    ubX = inf * np.ones((nx, N + 1))
+    lbX[0, :], ubX[0, :] = 0.0, 1.0
+    lbX[1, :] = 0.0
+    lbX[:, 0] = ubX[:, 0] = 0.0
+    lbX[0, N] = ubX[0, N] = 1.0
+    lbX[1:3, N] = ubX[1:3, N] = 0.0
+    u_bound = 1.0 if options.jerk_max else inf
+    lbx = np.concatenate([[1e-3], lbX.ravel(order="F"), -u_bound * np.ones(N), -inf * np.ones(n_mid)])
+    ubx = np.concatenate([[1e3], ubX.ravel(order="F"), u_bound * np.ones(N), inf * np.ones(n_mid)])
+    return lbx, ubx
+
+
 def resolve_solver(options: RefineOptions) -> str:
     """The solver that will run: FATROP if asked for and the OCP may be compiled (options.jit,
     SLOSHPLAN_OCP_JIT) with a C compiler on PATH, else IPOPT."""
@@ -617,18 +634,7 @@ def build_refinement(path: GeometricPath, robot_path: RobotPath | None, tray: Tr
     cost = T + options.jerk_weight_s6 * jerk_interval * u_ref**2 * ca.sumsqr(Uv)
     nlp = {"x": w, "f": cost, "g": g_all, "p": p}
 
-    # Bounds on the variables.
-    inf = np.inf
-    lbX = -inf * np.ones((nx, N + 1))
-    ubX = inf * np.ones((nx, N + 1))
-    lbX[0, :], ubX[0, :] = 0.0, 1.0
-    lbX[1, :] = 0.0
-    lbX[:, 0] = ubX[:, 0] = 0.0  # rest at t = 0, sloshing at rest
-    lbX[0, N] = ubX[0, N] = 1.0
-    lbX[1:3, N] = ubX[1:3, N] = 0.0
-    u_bound = 1.0 if options.jerk_max else inf
-    lbx = np.concatenate([[1e-3], lbX.ravel(order="F"), -u_bound * np.ones(N), -inf * np.ones(n_mid)])
-    ubx = np.concatenate([[1e3], ubX.ravel(order="F"), u_bound * np.ones(N), inf * np.ones(n_mid)])
+    lbx, ubx = _variable_bounds(options, nx, n_mid)
 
     solver_opts: dict[str, Any] = {"print_time": False, "expand": options.expand}
     jit_diag: dict[str, Any] = {}
@@ -789,17 +795,8 @@ def _build_stagewise(options: RefineOptions, path: GeometricPath, robot_path: Ro
                   for k in range(N)]
     index = np.concatenate(stage_cols + [np.concatenate([[0], xcol(N)])])
 
+    lbx, ubx = _variable_bounds(options, nx, nm * N)
     inf = np.inf
-    lbX = -inf * np.ones((nx, N + 1))
-    ubX = inf * np.ones((nx, N + 1))
-    lbX[0, :], ubX[0, :] = 0.0, 1.0
-    lbX[1, :] = 0.0
-    lbX[:, 0] = ubX[:, 0] = 0.0
-    lbX[0, N] = ubX[0, N] = 1.0
-    lbX[1:3, N] = ubX[1:3, N] = 0.0
-    u_bound = 1.0 if options.jerk_max else inf
-    lbx = np.concatenate([[1e-3], lbX.ravel(order="F"), -u_bound * np.ones(N), -inf * np.ones(nm * N)])
-    ubx = np.concatenate([[1e3], ubX.ravel(order="F"), u_bound * np.ones(N), inf * np.ones(nm * N)])
     if hermite:  # the copy z1 of the next node carries no bound of its own (the node has them)
         lbx_f, ubx_f = lbx[index], ubx[index]
         for k in range(N):
