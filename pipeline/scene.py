@@ -156,11 +156,15 @@ class Liquid(_Model):
 
 
 class Friction(_Model):
-    """Loosely placed containers: Coulomb friction on the tray (non-slip / non-tip constraints)."""
+    """Loosely placed containers: Coulomb friction on the tray (non-lift, non-slip, non-tip and
+    non-twist constraints)."""
 
     mu: PosNum
     mass_kg: PosNum
     com_height_m: PosNum
+    # Polar moment of inertia about the container's axis over m R^2 (0.5: a solid cylinder, an upper
+    # bound, since the liquid does not turn with the walls); the non-twist row needs it.
+    twist_inertia_ratio: PosNum = 0.5
 
 
 class Container(_Model):

@@ -16,8 +16,8 @@ Formulation (free final time T, N equal intervals h = T/N):
   model's free energy at T (exact for the free response: energy never increases at rest), so no
   settle window is needed;
 - |u| <= u_max, sd >= 0, joint velocity (and acceleration) limits through q'(s), q''(s) from the
-  RobotPath, optional tray speed/acceleration bounds and the friction (non-slip, non-tip) bounds
-  of loosely placed containers.
+  RobotPath, optional tray speed/acceleration bounds and the friction (non-lift, non-slip, non-tip,
+  non-twist) bounds of loosely placed containers.
 Variables are scaled (sloshing coordinates by the radial limit, their rates by omega times it,
 jerk by u_max) so that the solver sees O(1) numbers. IPOPT gets the NLP with block-assembled
 derivatives; FATROP gets the same NLP laid out stage by stage (`_build_stagewise`).
@@ -80,11 +80,13 @@ them so the law stays within the full limits between nodes (the export re-checks
 
 @dataclass(frozen=True)
 class FrictionSpec:
-    """Loosely placed containers: non-lift, non-slip (mu) and non-tip (R / h_G) at every node."""
+    """Loosely placed containers: non-lift, non-slip (mu), non-tip (R / h_G) and non-twist
+    (J theta_dd <= 2/3 mu N R, J = twist_inertia_ratio m R^2) at every node."""
 
     mu: float
     com_height_m: float
     mass_kg: float | None = None
+    twist_inertia_ratio: float = 0.5
 
 
 @dataclass(frozen=True)
@@ -143,8 +145,9 @@ class RefineOptions:
         opt = scene.optimizer
         lim = getattr(scene, "limits", None)
         fr = getattr(scene.container, "friction", None)
-        friction = None if fr is None else FrictionSpec(mu=fr.mu, com_height_m=fr.com_height_m,
-                                                        mass_kg=getattr(fr, "mass_kg", None))
+        friction = None if fr is None else FrictionSpec(
+            mu=fr.mu, com_height_m=fr.com_height_m, mass_kg=getattr(fr, "mass_kg", None),
+            twist_inertia_ratio=getattr(fr, "twist_inertia_ratio", 0.5))
         return cls(
             model=opt.model, n_intervals=opt.n_intervals, jerk_weight_s6=opt.jerk_weight_s6,
             jerk_cost=getattr(opt, "jerk_cost", "integral"),
@@ -566,6 +569,12 @@ def build_refinement(path: GeometricPath, robot_path: RobotPath | None, tray: Tr
         # Non-lift: the tray only yaws, so every container has the tray's vertical acceleration
         # (one row per node, not one per container: duplicates would make the rows dependent).
         add(-(G_M_S2 + rdd[2]) / G_M_S2, -ca.inf, 0.0)
+        if dth != 0:
+            # Non-twist: the contact turns the container with the tray, |J thdd| <= 2/3 mu N R with
+            # J = ratio m R^2 and N = m (g + az): the same for every container (same R, az, thdd).
+            twist = fr.twist_inertia_ratio * c.radius_m * dth * sdd_k
+            grip = 2.0 / 3.0 * fr.mu * (G_M_S2 + rdd[2])
+            add(ca.vertcat(twist - grip, -twist - grip) / G_M_S2, -ca.inf, 0.0)
         for i in range(nc):
             ax, ay, az = slosh.container_acceleration(offsets[i, 0], offsets[i, 1], rdd, th, dth * sd_k,
                                                       dth * sdd_k, ops=slosh.CASADI)

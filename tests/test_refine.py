@@ -232,3 +232,44 @@ def test_model_switch_start_keeps_the_physical_sloshing_states(row8):
     np.testing.assert_allclose(X_nl[3:] * nl.rho_ref_m, X_lp[3:] * lp.rho_ref_m, rtol=1e-12)
     np.testing.assert_array_equal(X_nl[:3], X_lp[:3])  # s, sd, sdd and T unchanged
     assert w_nl[0] == w[0]
+
+
+FRICTION_TOL = 1e-6  # node constraints hold to the solver's tolerance
+ACTIVE_FRACTION = 0.98  # a binding row sits within 2 % of its bound somewhere
+
+
+def _node_kinematics(path: GeometricPath, law, n: int = 151):
+    t = np.linspace(0.0, law.t_end_s, n)
+    s, sd, sdd = (np.clip(law.evaluate(t, 0), 0, 1), law.evaluate(t, 1), law.evaluate(t, 2))
+    rdd = path.derivative(s, 2) * sd[:, None] ** 2 + path.derivative(s, 1) * sdd[:, None]
+    dth = path.dtheta_ds_rad
+    return rdd, path.theta_start_rad + dth * s, dth * sd, dth * sdd
+
+
+@pytest.mark.parametrize("count,binding", [(1, "non-twist"), (2, "non-slip")])
+def test_friction_rows_hold_and_bind_on_a_fast_turn(count, binding):
+    """A 2 cm move with a full turn of the tray. One container at O': the contact torque
+    (non-twist) is the limit; two containers 9 cm apart: their sliding (non-slip) is. Non-lift,
+    non-slip/non-tip and non-twist hold at the nodes of the plan either way."""
+    from sloshplan.stages.refine import FrictionSpec
+
+    cps = np.array([[0.0, 0.0, 0.0], [0.01, 0.0, 0.0], [0.02, 0.0, 0.0]])
+    path = GeometricPath(clamped_uniform_knots(3, 2), cps, 2, 0.0, 2 * np.pi)
+    tray, c = TrayLayout.row(count, 0.09), slosh.container_constants(0.035, 0.040)
+    fr = FrictionSpec(mu=0.05, com_height_m=0.03)
+    opts = RefineOptions(model="NL", n_intervals=60, friction=fr, jit="off")
+    law = solve_refinement(build_refinement(path, None, tray, c, SloshLimits(0.05), opts), initial_law("poly5", 3.0))
+    rdd, th, thd, thdd = _node_kinematics(path, law, opts.n_intervals + 1)
+    g_az = slosh.G_M_S2 + rdd[:, 2]
+    assert np.all(g_az >= -FRICTION_TOL)  # non-lift
+    ratios = {"non-twist": np.max(fr.twist_inertia_ratio * c.radius_m * np.abs(thdd) / (2.0 / 3.0 * fr.mu * g_az))}
+    mu_eff = min(fr.mu, c.radius_m / fr.com_height_m)
+    ratios["non-slip"] = max(float(np.max(np.hypot(*slosh.container_acceleration(ox, oy, rdd.T, th, thd, thdd)[:2])
+                                          / (mu_eff * g_az))) for ox, oy in np.asarray(tray.offsets_m))
+    assert max(ratios.values()) <= 1.0 + 1e-4
+    assert ratios[binding] >= ACTIVE_FRACTION
+    if binding == "non-twist":  # without the contact torque (no polar inertia) the turn is faster
+        free = replace(opts, friction=replace(fr, twist_inertia_ratio=1e-9))
+        law_free = solve_refinement(build_refinement(path, None, tray, c, SloshLimits(0.05), free),
+                                    initial_law("poly5", 3.0))
+        assert law_free.t_end_s < 0.95 * law.t_end_s
