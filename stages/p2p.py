@@ -1,0 +1,422 @@
+"""Point-to-point planning through assigned waypoints (thesis ch. 4, sec. 4.2; eqs. 4.1-4.4).
+
+No path is given: the optimizer shapes the tray's path r(t), theta(t) and its timing together,
+through the waypoints r_j, from rest at r_0 to rest at r_end. A first stage of chapter 4: the
+free tray only (no robot kinematics, as in the thesis' chapter 4), waypoints (not yet
+way-volumes), and no command-line entry yet.
+
+Formulation (one phase per leg between waypoints, each with its own free duration T_k and
+n_per_phase equal intervals; IPOPT, CasADi's virtual machine):
+- state z = [r, rd, rdd (3 each), theta, thd, thdd, (x, y, xd, yd) of each constrained container],
+  control u = [d3r/dt3 (3), d3theta/dt3], piecewise constant; the kinematic chain is the exact
+  cubic of constant jerk, the sloshing states one classical RK4 step of the model in
+  `stages.slosh` per interval (the physics is the same code the path-constrained OCP uses);
+- cost sum(T_k) + k_r h sum |u_r|^2 + k_theta h sum u_theta^2 (4.3a);
+- rest at both ends (4.3c, 4.3d), r = r_j at the end of leg j (4.3h), |u| <= u_max (4.3g),
+  optional height band (4.3i) and tray speed, acceleration, yaw rate and yaw acceleration bounds;
+- sloshing height <= limit at every node (4.3e); after the stop, the model's free-energy bound on
+  the residual (4.3f), as in `stages.refine`.
+`plan_point_to_point` sequences build, solve and the continuous-time check of every container
+(`stages.verify`), tightening the OCP's limit by limit / peak until the check passes.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field, replace
+from typing import Any, Mapping
+
+import numpy as np
+
+from sloshplan.arrays import freeze_fields
+from sloshplan.errors import SolverError, VerificationError
+from sloshplan.stages import slosh
+from sloshplan.stages.artifacts import SloshLimits, TrayLayout, TrayMotion, TrayState, Verification
+
+logger = logging.getLogger(__name__)
+
+OCP_MODELS = ("NL", "Lp", "L", "NLp")
+OCP_LIMIT_MARGIN = 0.995
+"""The first round plans to this fraction of the limits (node-only constraints overshoot a little)."""
+TIGHTEN_SAFETY = 0.995
+ROLLOUT_SUBSTEPS = 4
+"""RK4 sub-steps per interval when the start's sloshing states are simulated."""
+N_KIN = 12  # r, rd, rdd, theta, thd, thdd
+
+
+@dataclass(frozen=True)
+class PointToPointOptions:
+    """Options of the point-to-point OCP (defaults: thesis ch. 4 scale, N = 150 in all)."""
+
+    model: str = "NL"
+    verify_model: str = "NL"
+    n_per_phase: int = 50
+    jerk_weight_r: float = 1.0e-6  # k_r (s^5 / m^2 per unit of cost)
+    jerk_weight_theta: float = 1.0e-6  # k_theta
+    jerk_max_m_s3: float = 200.0  # |d3r/dt3| per component
+    jerk_max_rad_s3: float = 500.0  # |d3theta/dt3|
+    z_min_m: float | None = None
+    z_max_m: float | None = None
+    tray_velocity_m_s: float | None = None  # |rd| bound at the nodes
+    tray_acceleration_m_s2: float | None = None  # |rdd| bound at the nodes
+    yaw_rate_rad_s: float | None = None
+    yaw_acceleration_rad_s2: float | None = None
+    constrained: tuple[int, ...] | None = None  # default: the tray layout's hull (IC and EC)
+    rest_s: float = 3.0
+    max_rounds: int = 6
+    max_iterations: int = 2000
+    tolerance: float = 1.0e-8
+
+    def __post_init__(self) -> None:
+        if self.model not in OCP_MODELS:
+            raise ValueError(f"p2p model: {self.model!r} is not one of {', '.join(OCP_MODELS)}")
+        if self.n_per_phase < 4:
+            raise ValueError("p2p n_per_phase: at least 4")
+        if self.jerk_max_m_s3 <= 0 or self.jerk_max_rad_s3 <= 0:
+            raise ValueError("p2p jerk bounds must be > 0")
+
+
+@dataclass(frozen=True)
+class JerkMotion:
+    """Tray motion of piecewise-constant jerk: node states at `t_nodes_s` and the jerk between.
+
+    Implements `TrayMotion` (the checker and the exports take it): rest at the first node before
+    t = 0 and at the last node after t_end.
+    """
+
+    t_nodes_s: np.ndarray  # (m + 1,)
+    kin_nodes: np.ndarray  # (m + 1, 12): r, rd, rdd (m, m/s, m/s^2), theta, thd, thdd (rad...)
+    jerk: np.ndarray  # (m, 4): d3r/dt3 (m/s^3), d3theta/dt3 (rad/s^3)
+    diagnostics: Mapping[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        freeze_fields(self, t_nodes_s=(None,), kin_nodes=(None, N_KIN), jerk=(None, 4))
+        if self.kin_nodes.shape[0] != self.t_nodes_s.size or self.jerk.shape[0] != self.t_nodes_s.size - 1:
+            raise ValueError("JerkMotion: t_nodes_s, kin_nodes and jerk disagree in length")
+        if not np.all(np.diff(self.t_nodes_s) > 0):
+            raise ValueError("JerkMotion: t_nodes_s must increase")
+
+    @property
+    def t_end_s(self) -> float:
+        return float(self.t_nodes_s[-1])
+
+    def waypoint_times_s(self) -> np.ndarray:
+        """Times at the end of each leg (the waypoints, then the goal)."""
+        return np.asarray(self.diagnostics.get("leg_end_times_s", [self.t_end_s]))
+
+    def state(self, t_s: np.ndarray) -> TrayState:
+        t = np.clip(np.asarray(t_s, dtype=float), self.t_nodes_s[0], self.t_nodes_s[-1])
+        i = np.clip(np.searchsorted(self.t_nodes_s, t, side="right") - 1, 0, self.jerk.shape[0] - 1)
+        tau = (t - self.t_nodes_s[i])[:, None]
+        z, u = self.kin_nodes[i], self.jerk[i]
+        at_rest = (np.asarray(t_s) < self.t_nodes_s[0]) | (np.asarray(t_s) > self.t_nodes_s[-1])
+
+        def chain(p, v, a, j):
+            pos = p + v * tau + a * tau**2 / 2 + j * tau**3 / 6
+            vel = v + a * tau + j * tau**2 / 2
+            acc = a + j * tau
+            return pos, np.where(at_rest[:, None], 0.0, vel), np.where(at_rest[:, None], 0.0, acc)
+
+        r, rd, rdd = chain(z[:, 0:3], z[:, 3:6], z[:, 6:9], u[:, 0:3])
+        th, thd, thdd = chain(z[:, 9:10], z[:, 10:11], z[:, 11:12], u[:, 3:4])
+        return TrayState(t_s=np.asarray(t_s, float), r_m=r, rd_m_s=rd, rdd_m_s2=rdd, theta_rad=th[:, 0],
+                         thd_rad_s=thd[:, 0], thdd_rad_s2=thdd[:, 0])
+
+
+@dataclass(frozen=True)
+class PointToPointProblem:
+    """A built point-to-point OCP: the solver, its bounds, the layout and the scaling."""
+
+    waypoints_m: np.ndarray  # (n_p + 2, 3): start, waypoints, goal
+    theta_rad: tuple[float, float]
+    tray: TrayLayout
+    constants: slosh.SloshConstants
+    limits: SloshLimits
+    options: PointToPointOptions
+    constrained: tuple[int, ...]
+    solver: Any
+    rollout: Any
+    lbx: np.ndarray
+    ubx: np.ndarray
+    lbg: np.ndarray
+    ubg: np.ndarray
+    rho_ref_m: float
+    build_wall_s: float
+
+    @property
+    def n_legs(self) -> int:
+        return self.waypoints_m.shape[0] - 1
+
+    @property
+    def n_states(self) -> int:
+        return N_KIN + 4 * len(self.constrained)
+
+    @property
+    def n_intervals(self) -> int:
+        return self.n_legs * self.options.n_per_phase
+
+
+def build_point_to_point(waypoints_m: np.ndarray, theta_rad: tuple[float, float], tray: TrayLayout,
+                         constants: slosh.SloshConstants, limits: SloshLimits,
+                         options: PointToPointOptions) -> PointToPointProblem:
+    """Build the CasADi NLP (no solving) through `waypoints_m` = [start, r_1 .. r_np, goal] (m)."""
+    import casadi as ca
+
+    t0 = time.perf_counter()
+    pts = np.asarray(waypoints_m, dtype=float)
+    if pts.ndim != 2 or pts.shape[1] != 3 or pts.shape[0] < 2:
+        raise ValueError("waypoints_m: (n, 3) with n >= 2 (start, ..., goal)")
+    model, c = slosh.get_model(options.model), constants
+    constrained = tuple(options.constrained) if options.constrained is not None else tray.outermost_indices()
+    offsets = np.asarray(tray.offsets_m)[list(constrained)]
+    nc = len(constrained)
+    nx = N_KIN + 4 * nc
+    n_legs, M = pts.shape[0] - 1, options.n_per_phase
+    N = n_legs * M
+    eta_ref = min(limits.eta_limit_m, c.radius_m)
+    k_lim = limits.eta_limit_m / eta_ref
+    rho_ref = eta_ref / slosh.height_gain(model, c)
+    xd_ref = rho_ref * c.omega_rad_s
+    u_ref = np.array([options.jerk_max_m_s3] * 3 + [options.jerk_max_rad_s3])
+
+    z = ca.SX.sym("z", nx)
+    uh = ca.SX.sym("u", 4)
+    h = ca.SX.sym("h")
+    u = uh * u_ref
+
+    def chain(tau: Any) -> tuple[Any, Any, Any, Any, Any, Any]:
+        r = [z[k] + z[3 + k] * tau + z[6 + k] * tau**2 / 2 + u[k] * tau**3 / 6 for k in range(3)]
+        rd = [z[3 + k] + z[6 + k] * tau + u[k] * tau**2 / 2 for k in range(3)]
+        rdd = [z[6 + k] + u[k] * tau for k in range(3)]
+        th = z[9] + z[10] * tau + z[11] * tau**2 / 2 + u[3] * tau**3 / 6
+        thd = z[10] + z[11] * tau + u[3] * tau**2 / 2
+        thdd = z[11] + u[3] * tau
+        return r, rd, rdd, th, thd, thdd
+
+    def slosh_rhs(zs: Any, tau: Any) -> Any:
+        _, _, rdd, th, thd, thdd = chain(tau)
+        out = []
+        for i in range(nc):
+            ax, ay, az = slosh.container_acceleration(offsets[i, 0], offsets[i, 1], rdd, th, thd, thdd,
+                                                      ops=slosh.CASADI)
+            x, y = zs[4 * i] * rho_ref, zs[4 * i + 1] * rho_ref
+            xd, yd = zs[4 * i + 2] * xd_ref, zs[4 * i + 3] * xd_ref
+            xdd, ydd = slosh.slosh_acceleration(model, c, x, y, xd, yd, ax, ay, az, th, thd, thdd,
+                                                ops=slosh.CASADI)
+            out += [zs[4 * i + 2] * xd_ref / rho_ref, zs[4 * i + 3] * xd_ref / rho_ref, xdd / xd_ref, ydd / xd_ref]
+        return ca.vertcat(*out)
+
+    def rk4(substeps: int) -> Any:
+        zs, hs = z[N_KIN:], h / substeps
+        for j in range(substeps):
+            ta = j * hs
+            k1 = slosh_rhs(zs, ta)
+            k2 = slosh_rhs(zs + hs / 2 * k1, ta + hs / 2)
+            k3 = slosh_rhs(zs + hs / 2 * k2, ta + hs / 2)
+            k4 = slosh_rhs(zs + hs * k3, ta + hs)
+            zs = zs + hs / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+        return zs
+
+    r1, rd1, rdd1, th1, thd1, thdd1 = chain(h)
+    kin1 = ca.vertcat(*r1, *rd1, *rdd1, th1, thd1, thdd1)
+    step = ca.Function("p2p_step", [z, uh, h], [ca.vertcat(kin1, rk4(1))])
+    zs_in = ca.SX.sym("zs", 4 * nc)
+    kin_in = ca.SX.sym("kin", N_KIN)
+    roll = ca.Function("p2p_roll", [z, uh, h], [rk4(ROLLOUT_SUBSTEPS)])
+    rollout = ca.Function("p2p_rollout_step", [zs_in, ca.vertcat(kin_in, uh, h)],
+                          [roll(ca.vertcat(kin_in, zs_in), uh, h)]).mapaccum("p2p_rollout", N)
+
+    # Node constraints: sloshing height (and vortex for the *_p models), height band of r_z.
+    zn = ca.SX.sym("zn", nx)
+    p_scale = ca.SX.sym("eta_scale")
+    rows, lbn, ubn = [], [], []
+    for i in range(nc):
+        r2 = zn[N_KIN + 4 * i] ** 2 + zn[N_KIN + 4 * i + 1] ** 2
+        if model.vortex:
+            vort = slosh.vortex_height(c, zn[10]) / eta_ref
+            rows += [r2 - (k_lim * p_scale - vort) ** 2, vort - k_lim * p_scale]
+            lbn += [-ca.inf, -ca.inf]
+            ubn += [0.0, 0.0]
+        else:
+            rows.append(r2 - (k_lim * p_scale) ** 2)
+            lbn.append(-ca.inf)
+            ubn.append(0.0)
+    for value, expr in ((options.tray_velocity_m_s, ca.sumsqr(zn[3:6])),
+                        (options.tray_acceleration_m_s2, ca.sumsqr(zn[6:9])),
+                        (options.yaw_rate_rad_s, zn[10] ** 2), (options.yaw_acceleration_rad_s2, zn[11] ** 2)):
+        if value is not None:  # squared magnitude over the squared bound <= 1
+            rows.append(expr / value**2)
+            lbn.append(-ca.inf)
+            ubn.append(1.0)
+    node_fun = ca.Function("p2p_nodes", [zn, p_scale], [ca.vertcat(*rows)])
+    res_ref = limits.residual_limit_m / limits.eta_limit_m
+    gres = []
+    for i in range(nc):
+        b = N_KIN + 4 * i
+        bound = slosh.residual_radius_bound_sq(model, c, zn[b] * rho_ref, zn[b + 1] * rho_ref,
+                                               zn[b + 2] * xd_ref, zn[b + 3] * xd_ref) / rho_ref**2
+        gres.append(bound - (k_lim * p_scale * res_ref) ** 2)
+    residual_fun = ca.Function("p2p_residual", [zn, p_scale], [ca.vertcat(*gres)])
+
+    # The NLP: T per leg, states at the N + 1 nodes, jerk per interval.
+    Tl = ca.MX.sym("T", n_legs)
+    Xv = ca.MX.sym("X", nx * (N + 1))
+    Uv = ca.MX.sym("U", 4 * N)
+    p = ca.MX.sym("p")
+    X = ca.reshape(Xv, nx, N + 1)
+    U = ca.reshape(Uv, 4, N)
+    H = ca.reshape(ca.repmat(ca.reshape(Tl / M, 1, n_legs), M, 1), 1, N)  # h of every interval
+    defects = step.map(N)(X[:, :N], U, H) - X[:, 1:]
+    g_nodes = node_fun.map(N + 1)(X, ca.repmat(p, 1, N + 1))
+    g_all = ca.vertcat(ca.vec(defects), ca.vec(g_nodes), residual_fun(X[:, N], p))
+    weights = np.array([options.jerk_weight_r] * 3 + [options.jerk_weight_theta]) * u_ref**2
+    cost = ca.sum1(Tl) + ca.sum2(H * ca.mtimes(ca.DM(weights).T, U**2))
+    w = ca.vertcat(Tl, Xv, Uv)
+    nlp = {"x": w, "f": cost, "g": g_all, "p": p}
+    lbg = np.concatenate([np.zeros(nx * N), np.tile(lbn, N + 1), -np.inf * np.ones(nc)])
+    ubg = np.concatenate([np.zeros(nx * N), np.tile(ubn, N + 1), np.zeros(nc)])
+
+    inf = np.inf
+    lbX, ubX = -inf * np.ones((nx, N + 1)), inf * np.ones((nx, N + 1))
+    if options.z_min_m is not None:
+        lbX[2, :] = options.z_min_m
+    if options.z_max_m is not None:
+        ubX[2, :] = options.z_max_m
+    for k in (0, N):  # rest at both ends: pose given, derivatives 0 (sloshing at rest at t = 0)
+        lbX[3:9, k] = ubX[3:9, k] = 0.0
+        lbX[10:12, k] = ubX[10:12, k] = 0.0
+    lbX[0:3, 0] = ubX[0:3, 0] = pts[0]
+    lbX[9, 0] = ubX[9, 0] = theta_rad[0]
+    lbX[9, N] = ubX[9, N] = theta_rad[1]
+    lbX[N_KIN:, 0] = ubX[N_KIN:, 0] = 0.0
+    for j in range(1, n_legs + 1):  # the end of leg j is waypoint j (the goal for the last)
+        lbX[0:3, j * M] = ubX[0:3, j * M] = pts[j]
+    lbx = np.concatenate([1e-3 * np.ones(n_legs), lbX.ravel(order="F"), -np.ones(4 * N)])
+    ubx = np.concatenate([1e3 * np.ones(n_legs), ubX.ravel(order="F"), np.ones(4 * N)])
+    solver = ca.nlpsol("p2p", "ipopt", nlp, {
+        "print_time": False, "ipopt.print_level": 0, "ipopt.sb": "yes", "ipopt.max_iter": options.max_iterations,
+        "ipopt.tol": options.tolerance, "ipopt.mu_strategy": "adaptive", "ipopt.linear_solver": "mumps"})
+    wall = time.perf_counter() - t0
+    logger.debug("built point-to-point OCP: %d variables, %d constraints in %.3f s", w.numel(), lbg.size, wall)
+    return PointToPointProblem(
+        waypoints_m=pts, theta_rad=(float(theta_rad[0]), float(theta_rad[1])), tray=tray, constants=c,
+        limits=limits, options=options, constrained=constrained, solver=solver, rollout=rollout,
+        lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg, rho_ref_m=rho_ref, build_wall_s=wall)
+
+
+def _leg_end_times(problem: PointToPointProblem, motion: TrayMotion, n_dense: int = 4001) -> np.ndarray:
+    """When `motion` comes closest to each waypoint (in order), then its end: the legs' ends (s)."""
+    t = np.linspace(0.0, motion.t_end_s, n_dense)
+    r = motion.state(t).r_m
+    ends, start = [], 0
+    for j in range(1, problem.n_legs):
+        d = np.linalg.norm(r[start:] - problem.waypoints_m[j], axis=1)
+        start += int(np.argmin(d))
+        ends.append(t[start])
+    ends.append(motion.t_end_s)
+    return np.maximum.accumulate(np.asarray(ends) + 1e-6 * np.arange(len(ends)))
+
+
+def initial_vector(problem: PointToPointProblem, motion: TrayMotion) -> np.ndarray:
+    """An NLP start from any tray motion through (near) the waypoints: its node states on each
+    leg's grid, its jerk, and the model's sloshing response to it."""
+    M, N, nc = problem.options.n_per_phase, problem.n_intervals, len(problem.constrained)
+    ends = _leg_end_times(problem, motion)
+    starts = np.concatenate([[0.0], ends[:-1]])
+    t_nodes = np.concatenate([np.linspace(a, b, M + 1)[:-1] for a, b in zip(starts, ends)] + [[ends[-1]]])
+    st = motion.state(t_nodes)
+    kin = np.column_stack([st.r_m, st.rd_m_s, st.rdd_m_s2, st.theta_rad, st.thd_rad_s, st.thdd_rad_s2])
+    h = np.diff(t_nodes)
+    u_ref = np.array([problem.options.jerk_max_m_s3] * 3 + [problem.options.jerk_max_rad_s3])
+    jerk = np.column_stack([np.diff(kin[:, 6:9], axis=0), np.diff(kin[:, 11])]) / h[:, None]
+    uh = np.clip(jerk / u_ref, -1.0, 1.0)
+    zs = np.asarray(problem.rollout(np.zeros(4 * nc), np.vstack([kin[:-1].T, uh.T, h[None, :]])))
+    X = np.vstack([kin.T, np.hstack([np.zeros((4 * nc, 1)), zs])])
+    return np.concatenate([ends - starts, X.ravel(order="F"), uh.T.ravel(order="F")])
+
+
+def _unpack(problem: PointToPointProblem, w: np.ndarray) -> JerkMotion:
+    n_legs, M, N, nx = problem.n_legs, problem.options.n_per_phase, problem.n_intervals, problem.n_states
+    T = w[:n_legs]
+    X = w[n_legs:n_legs + nx * (N + 1)].reshape((nx, N + 1), order="F")
+    U = w[n_legs + nx * (N + 1):].reshape((4, N), order="F")
+    u_ref = np.array([problem.options.jerk_max_m_s3] * 3 + [problem.options.jerk_max_rad_s3])
+    h = np.repeat(T / M, M)
+    t_nodes = np.concatenate([[0.0], np.cumsum(h)])
+    return JerkMotion(t_nodes, X[:N_KIN].T, (U * u_ref[:, None]).T,
+                      diagnostics={"leg_durations_s": T.tolist(), "leg_end_times_s": np.cumsum(T).tolist()})
+
+
+def solve_point_to_point(problem: PointToPointProblem, start: TrayMotion | np.ndarray, *,
+                         eta_scale: float = 1.0) -> tuple[JerkMotion, np.ndarray]:
+    """Solve from a tray motion (or an NLP vector); the motion and the optimal vector.
+
+    Raises SolverError with IPOPT's status when it does not succeed.
+    """
+    w0 = start if isinstance(start, np.ndarray) else initial_vector(problem, start)
+    t0 = time.perf_counter()
+    sol = problem.solver(x0=w0, lbx=problem.lbx, ubx=problem.ubx, lbg=problem.lbg, ubg=problem.ubg,
+                         p=eta_scale)
+    wall = time.perf_counter() - t0
+    stats = problem.solver.stats()
+    status = str(stats.get("return_status"))
+    if not stats.get("success", False):
+        raise SolverError("the point-to-point OCP did not converge", solver="ipopt", status=status,
+                          iterations=int(stats.get("iter_count", -1)))
+    w = np.asarray(sol["x"]).ravel()
+    motion = _unpack(problem, w)
+    diag = dict(motion.diagnostics, status=status, iterations=int(stats.get("iter_count", -1)),
+                solve_time_s=wall, eta_scale=eta_scale, model=problem.options.model)
+    return replace(motion, diagnostics=diag), w
+
+
+@dataclass(frozen=True)
+class PointToPointResult:
+    """The verified point-to-point motion, its NL check, and how it was reached."""
+
+    motion: JerkMotion
+    verification: Verification
+    rounds: int
+    solve_time_s: float
+    history: tuple[Mapping[str, Any], ...]
+
+
+def plan_point_to_point(waypoints_m: np.ndarray, theta_rad: tuple[float, float], tray: TrayLayout,
+                        constants: slosh.SloshConstants, limits: SloshLimits, options: PointToPointOptions,
+                        *, start: TrayMotion) -> PointToPointResult:
+    """Shortest motion through the waypoints whose checked sloshing meets the limits (all
+    containers), from `start` (any tray motion through the waypoints, e.g. a path plan)."""
+    from sloshplan.stages.verify import verify
+
+    problem = build_point_to_point(waypoints_m, theta_rad, tray, constants, limits, options)
+    scale, w_start, total = OCP_LIMIT_MARGIN, start, 0.0
+    history: list[dict[str, Any]] = []
+    for rnd in range(1, options.max_rounds + 1):
+        motion, w = solve_point_to_point(problem, w_start, eta_scale=scale)
+        total += motion.diagnostics["solve_time_s"]
+        ver = verify(motion, tray, constants, limits, model=options.verify_model, rest_s=options.rest_s)
+        history.append({"round": rnd, "eta_scale": scale, "t_end_s": motion.t_end_s,
+                        "iterations": motion.diagnostics["iterations"], "eta_max_m": ver.eta_max_m,
+                        "eta_residual_max_m": ver.eta_residual_max_m, "passed": ver.passed})
+        logger.info("p2p round %d: T = %.4f s, peak %.3f mm, passed %s", rnd, motion.t_end_s,
+                    ver.eta_max_m * 1e3, ver.passed)
+        if ver.passed:
+            return PointToPointResult(motion, ver, rnd, total, tuple(history))
+        worst = min(min(ver.eta_limit_m / max(cc.eta_max_m, 1e-300),
+                        ver.residual_limit_m / max(cc.eta_residual_max_m, 1e-300)) for cc in ver.containers)
+        scale *= min(worst, 1.0) * TIGHTEN_SAFETY
+        w_start = w
+    raise VerificationError(f"the point-to-point plan still fails the check after {options.max_rounds} rounds "
+                            f"(peak {ver.eta_max_m * 1e3:.2f} mm, limit {ver.eta_limit_m * 1e3:.2f} mm)",
+                            verification=ver, history=history)
+
+
+def bang_bang_time_s(distance_m: float, jerk_max_m_s3: float) -> float:
+    """Rest-to-rest time of a straight move under a jerk bound alone: (32 d / J)^(1/3) (s)."""
+    return (32.0 * distance_m / jerk_max_m_s3) ** (1.0 / 3.0)
+
+
+__all__ = ["PointToPointOptions", "PointToPointProblem", "PointToPointResult", "JerkMotion",
+           "build_point_to_point", "solve_point_to_point", "plan_point_to_point", "initial_vector",
+           "bang_bang_time_s"]
