@@ -64,6 +64,7 @@ class PointToPointOptions:
     yaw_acceleration_rad_s2: float | None = None
     constrained: tuple[int, ...] | None = None  # default: the tray layout's hull (IC and EC)
     rest_s: float = 3.0
+    switch_to_verify_model: bool = True  # a plan failing the check is re-planned with its model
     max_rounds: int = 6
     max_iterations: int = 2000
     tolerance: float = 1.0e-8
@@ -391,18 +392,28 @@ def plan_point_to_point(waypoints_m: np.ndarray, theta_rad: tuple[float, float],
 
     problem = build_point_to_point(waypoints_m, theta_rad, tray, constants, limits, options)
     scale, w_start, total = OCP_LIMIT_MARGIN, start, 0.0
+    model = options.model
     history: list[dict[str, Any]] = []
     for rnd in range(1, options.max_rounds + 1):
         motion, w = solve_point_to_point(problem, w_start, eta_scale=scale)
         total += motion.diagnostics["solve_time_s"]
         ver = verify(motion, tray, constants, limits, model=options.verify_model, rest_s=options.rest_s)
-        history.append({"round": rnd, "eta_scale": scale, "t_end_s": motion.t_end_s,
+        history.append({"round": rnd, "model": model, "eta_scale": scale, "t_end_s": motion.t_end_s,
                         "iterations": motion.diagnostics["iterations"], "eta_max_m": ver.eta_max_m,
                         "eta_residual_max_m": ver.eta_residual_max_m, "passed": ver.passed})
         logger.info("p2p round %d: T = %.4f s, peak %.3f mm, passed %s", rnd, motion.t_end_s,
                     ver.eta_max_m * 1e3, ver.passed)
         if ver.passed:
             return PointToPointResult(motion, ver, rnd, total, tuple(history))
+        if options.switch_to_verify_model and model != options.verify_model and options.verify_model in OCP_MODELS:
+            # As in stages.refine: the OCP's model and the checker disagree (an L_p plan may spin
+            # the tray, which L_p does not feel); re-plan with the checker's model from here.
+            model = options.verify_model
+            previous = problem
+            problem = build_point_to_point(waypoints_m, theta_rad, tray, constants, limits,
+                                           replace(options, model=model))
+            w_start = _rescaled(previous, problem, w)
+            continue
         worst = min(min(ver.eta_limit_m / max(cc.eta_max_m, 1e-300),
                         ver.residual_limit_m / max(cc.eta_residual_max_m, 1e-300)) for cc in ver.containers)
         scale *= min(worst, 1.0) * TIGHTEN_SAFETY
@@ -410,6 +421,17 @@ def plan_point_to_point(waypoints_m: np.ndarray, theta_rad: tuple[float, float],
     raise VerificationError(f"the point-to-point plan still fails the check after {options.max_rounds} rounds "
                             f"(peak {ver.eta_max_m * 1e3:.2f} mm, limit {ver.eta_limit_m * 1e3:.2f} mm)",
                             verification=ver, history=history)
+
+
+def _rescaled(old: PointToPointProblem, new: PointToPointProblem, w: np.ndarray) -> np.ndarray:
+    """An optimum of `old` as a start for `new` (same layout), the sloshing states rescaled to the
+    new model's height gain."""
+    n_legs, N, nx = old.n_legs, old.n_intervals, old.n_states
+    out = w.copy()
+    X = out[n_legs:n_legs + nx * (N + 1)].reshape((nx, N + 1), order="F")
+    X[N_KIN:] *= old.rho_ref_m / new.rho_ref_m
+    out[n_legs:n_legs + nx * (N + 1)] = X.ravel(order="F")
+    return out
 
 
 def bang_bang_time_s(distance_m: float, jerk_max_m_s3: float) -> float:

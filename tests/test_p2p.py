@@ -3,6 +3,7 @@ the OCP against the continuous check, and the gain over the assigned path."""
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -149,3 +150,27 @@ def test_bad_waypoints_and_options_are_refused():
         build_point_to_point(np.zeros((1, 3)), (0.0, 0.0), tray, c, SloshLimits(0.015), PointToPointOptions())
     with pytest.raises(ValueError, match="NL, Lp, L, NLp"):
         PointToPointOptions(model="Lvd")
+
+
+def test_an_lp_plan_failing_the_nl_check_is_replanned_with_nl():
+    """Trajectory 1A, 6 containers: the L_p plan breaks the NL limit (the tray turns faster than
+    L_p can feel); the next round plans with NL from it and passes, shorter than tightening L_p."""
+    from sloshplan.pipeline.run import _container_constants, run
+    from sloshplan.pipeline.scene import load_scene
+
+    scene = load_scene(SCENES / "trajectory_1a_6.yaml")
+    res = run(scene, until="refine")
+    path = res.path
+    points = path.position_m(np.array([0.0, 0.5, 1.0]))
+    theta = (path.theta_start_rad, path.theta_start_rad + path.dtheta_ds_rad)
+    start = PathMotion(path, res.refinement.law)
+    lim = scene.limits
+    opts = PointToPointOptions(model="Lp", verify_model="NL", n_per_phase=75, tray_velocity_m_s=lim.tray_velocity_m_s,
+                               tray_acceleration_m_s2=lim.tray_acceleration_m_s2)
+    args = (points, theta, scene.tray_layout(), _container_constants(scene), scene.slosh_limits())
+    switched = plan_point_to_point(*args, opts, start=start)
+    assert [h["model"] for h in switched.history][:2] == ["Lp", "NL"] and not switched.history[0]["passed"]
+    assert switched.verification.passed
+    tightened = plan_point_to_point(*args, replace(opts, switch_to_verify_model=False), start=start)
+    assert all(h["model"] == "Lp" for h in tightened.history) and tightened.verification.passed
+    assert switched.motion.t_end_s < tightened.motion.t_end_s
