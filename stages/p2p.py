@@ -67,6 +67,7 @@ class PointToPointOptions:
     switch_to_verify_model: bool = True  # a plan failing the check is re-planned with its model
     max_rounds: int = 6
     max_iterations: int = 2000
+    max_wall_time_s: float | None = None  # per solve (IPOPT's max_wall_time)
     tolerance: float = 1.0e-8
 
     def __post_init__(self) -> None:
@@ -295,9 +296,11 @@ def build_point_to_point(waypoints_m: np.ndarray, theta_rad: tuple[float, float]
         lbX[0:3, j * M] = ubX[0:3, j * M] = pts[j]
     lbx = np.concatenate([1e-3 * np.ones(n_legs), lbX.ravel(order="F"), -np.ones(4 * N)])
     ubx = np.concatenate([1e3 * np.ones(n_legs), ubX.ravel(order="F"), np.ones(4 * N)])
-    solver = ca.nlpsol("p2p", "ipopt", nlp, {
-        "print_time": False, "ipopt.print_level": 0, "ipopt.sb": "yes", "ipopt.max_iter": options.max_iterations,
-        "ipopt.tol": options.tolerance, "ipopt.mu_strategy": "adaptive", "ipopt.linear_solver": "mumps"})
+    ipopt = {"print_time": False, "ipopt.print_level": 0, "ipopt.sb": "yes", "ipopt.max_iter": options.max_iterations,
+             "ipopt.tol": options.tolerance, "ipopt.mu_strategy": "adaptive", "ipopt.linear_solver": "mumps"}
+    if options.max_wall_time_s is not None:
+        ipopt["ipopt.max_wall_time"] = float(options.max_wall_time_s)
+    solver = ca.nlpsol("p2p", "ipopt", nlp, ipopt)
     wall = time.perf_counter() - t0
     logger.debug("built point-to-point OCP: %d variables, %d constraints in %.3f s", w.numel(), lbg.size, wall)
     return PointToPointProblem(
