@@ -1,9 +1,10 @@
-"""Point-to-point planning through assigned waypoints (thesis ch. 4, sec. 4.2; eqs. 4.1-4.4).
+"""Point-to-point planning through assigned waypoints or way-volumes (thesis ch. 4, secs. 4.2,
+4.3; eqs. 4.1-4.4).
 
 No path is given: the optimizer shapes the tray's path r(t), theta(t) and its timing together,
-through the waypoints r_j, from rest at r_0 to rest at r_end. A first stage of chapter 4: the
-free tray only (no robot kinematics, as in the thesis' chapter 4), waypoints (not yet
-way-volumes), and no command-line entry yet.
+through the waypoints r_j (or anywhere within a radius of each, the way-volumes), from rest at
+r_0 to rest at r_end. A first stage of chapter 4: the free tray only (no robot kinematics, as in
+the thesis' chapter 4) and no command-line entry yet.
 
 Formulation (one phase per leg between waypoints, each with its own free duration T_k and
 n_per_phase equal intervals; IPOPT, CasADi's virtual machine):
@@ -12,7 +13,8 @@ n_per_phase equal intervals; IPOPT, CasADi's virtual machine):
   cubic of constant jerk, the sloshing states one classical RK4 step of the model in
   `stages.slosh` per interval (the physics is the same code the path-constrained OCP uses);
 - cost sum(T_k) + k_r h sum |u_r|^2 + k_theta h sum u_theta^2 (4.3a);
-- rest at both ends (4.3c, 4.3d), r = r_j at the end of leg j (4.3h), |u| <= u_max (4.3g),
+- rest at both ends (4.3c, 4.3d), r = r_j at the end of leg j (4.3h; for a way-volume
+  |r - r_j| <= rho_j), |u| <= u_max (4.3g),
   optional height band (4.3i) and tray speed, acceleration, yaw rate and yaw acceleration bounds;
 - sloshing height <= limit at every node (4.3e); after the stop, the model's free-energy bound on
   the residual (4.3f), as in `stages.refine`.
@@ -25,7 +27,7 @@ from __future__ import annotations
 import logging
 import time
 from dataclasses import dataclass, field, replace
-from typing import Any, Mapping
+from typing import Any, Mapping, Sequence
 
 import numpy as np
 
@@ -161,14 +163,22 @@ class PointToPointProblem:
 
 def build_point_to_point(waypoints_m: np.ndarray, theta_rad: tuple[float, float], tray: TrayLayout,
                          constants: slosh.SloshConstants, limits: SloshLimits,
-                         options: PointToPointOptions) -> PointToPointProblem:
-    """Build the CasADi NLP (no solving) through `waypoints_m` = [start, r_1 .. r_np, goal] (m)."""
+                         options: PointToPointOptions,
+                         volume_radii_m: Sequence[float] | None = None) -> PointToPointProblem:
+    """Build the CasADi NLP (no solving) through `waypoints_m` = [start, r_1 .. r_np, goal] (m).
+
+    `volume_radii_m` (one per inner waypoint, m): way-volumes (thesis sec. 4.3), the leg ends
+    anywhere within that distance of its waypoint (0: exactly through it).
+    """
     import casadi as ca
 
     t0 = time.perf_counter()
     pts = np.asarray(waypoints_m, dtype=float)
     if pts.ndim != 2 or pts.shape[1] != 3 or pts.shape[0] < 2:
         raise ValueError("waypoints_m: (n, 3) with n >= 2 (start, ..., goal)")
+    radii = np.zeros(pts.shape[0] - 2) if volume_radii_m is None else np.asarray(volume_radii_m, dtype=float)
+    if radii.shape != (pts.shape[0] - 2,) or np.any(radii < 0) or not np.all(np.isfinite(radii)):
+        raise ValueError(f"volume_radii_m: {pts.shape[0] - 2} radii >= 0 (one per inner waypoint)")
     model, c = slosh.get_model(options.model), constants
     constrained = tuple(options.constrained) if options.constrained is not None else tray.outermost_indices()
     offsets = np.asarray(tray.offsets_m)[list(constrained)]
@@ -271,13 +281,15 @@ def build_point_to_point(waypoints_m: np.ndarray, theta_rad: tuple[float, float]
     H = ca.reshape(ca.repmat(ca.reshape(Tl / M, 1, n_legs), M, 1), 1, N)  # h of every interval
     defects = step.map(N)(X[:, :N], U, H) - X[:, 1:]
     g_nodes = node_fun.map(N + 1)(X, ca.repmat(p, 1, N + 1))
-    g_all = ca.vertcat(ca.vec(defects), ca.vec(g_nodes), residual_fun(X[:, N], p))
+    volumes = [j for j in range(1, n_legs) if radii[j - 1] > 0]  # leg ends inside a sphere
+    g_vol = [ca.sumsqr(X[0:3, j * M] - ca.DM(pts[j])) / radii[j - 1] ** 2 for j in volumes]
+    g_all = ca.vertcat(ca.vec(defects), ca.vec(g_nodes), residual_fun(X[:, N], p), *g_vol)
     weights = np.array([options.jerk_weight_r] * 3 + [options.jerk_weight_theta]) * u_ref**2
     cost = ca.sum1(Tl) + ca.sum2(H * ca.mtimes(ca.DM(weights).T, U**2))
     w = ca.vertcat(Tl, Xv, Uv)
     nlp = {"x": w, "f": cost, "g": g_all, "p": p}
-    lbg = np.concatenate([np.zeros(nx * N), np.tile(lbn, N + 1), -np.inf * np.ones(nc)])
-    ubg = np.concatenate([np.zeros(nx * N), np.tile(ubn, N + 1), np.zeros(nc)])
+    lbg = np.concatenate([np.zeros(nx * N), np.tile(lbn, N + 1), -np.inf * np.ones(nc), -np.inf * np.ones(len(volumes))])
+    ubg = np.concatenate([np.zeros(nx * N), np.tile(ubn, N + 1), np.zeros(nc), np.ones(len(volumes))])
 
     inf = np.inf
     lbX, ubX = -inf * np.ones((nx, N + 1)), inf * np.ones((nx, N + 1))
@@ -293,7 +305,8 @@ def build_point_to_point(waypoints_m: np.ndarray, theta_rad: tuple[float, float]
     lbX[9, N] = ubX[9, N] = theta_rad[1]
     lbX[N_KIN:, 0] = ubX[N_KIN:, 0] = 0.0
     for j in range(1, n_legs + 1):  # the end of leg j is waypoint j (the goal for the last)
-        lbX[0:3, j * M] = ubX[0:3, j * M] = pts[j]
+        if j not in volumes:
+            lbX[0:3, j * M] = ubX[0:3, j * M] = pts[j]
     lbx = np.concatenate([1e-3 * np.ones(n_legs), lbX.ravel(order="F"), -np.ones(4 * N)])
     ubx = np.concatenate([1e3 * np.ones(n_legs), ubX.ravel(order="F"), np.ones(4 * N)])
     ipopt = {"print_time": False, "ipopt.print_level": 0, "ipopt.sb": "yes", "ipopt.max_iter": options.max_iterations,
@@ -388,12 +401,13 @@ class PointToPointResult:
 
 def plan_point_to_point(waypoints_m: np.ndarray, theta_rad: tuple[float, float], tray: TrayLayout,
                         constants: slosh.SloshConstants, limits: SloshLimits, options: PointToPointOptions,
-                        *, start: TrayMotion) -> PointToPointResult:
-    """Shortest motion through the waypoints whose checked sloshing meets the limits (all
-    containers), from `start` (any tray motion through the waypoints, e.g. a path plan)."""
+                        *, start: TrayMotion, volume_radii_m: Sequence[float] | None = None) -> PointToPointResult:
+    """Shortest motion through the waypoints (or their way-volumes, `volume_radii_m`) whose checked
+    sloshing meets the limits (all containers), from `start` (any tray motion through the
+    waypoints, e.g. a path plan)."""
     from sloshplan.stages.verify import verify
 
-    problem = build_point_to_point(waypoints_m, theta_rad, tray, constants, limits, options)
+    problem = build_point_to_point(waypoints_m, theta_rad, tray, constants, limits, options, volume_radii_m)
     scale, w_start, total = OCP_LIMIT_MARGIN, start, 0.0
     model = options.model
     history: list[dict[str, Any]] = []
@@ -414,7 +428,7 @@ def plan_point_to_point(waypoints_m: np.ndarray, theta_rad: tuple[float, float],
             model = options.verify_model
             previous = problem
             problem = build_point_to_point(waypoints_m, theta_rad, tray, constants, limits,
-                                           replace(options, model=model))
+                                           replace(options, model=model), volume_radii_m)
             w_start = _rescaled(previous, problem, w)
             continue
         worst = min(min(ver.eta_limit_m / max(cc.eta_max_m, 1e-300),

@@ -174,3 +174,23 @@ def test_an_lp_plan_failing_the_nl_check_is_replanned_with_nl():
     tightened = plan_point_to_point(*args, replace(opts, switch_to_verify_model=False), start=start)
     assert all(h["model"] == "Lp" for h in tightened.history) and tightened.verification.passed
     assert switched.motion.t_end_s < tightened.motion.t_end_s
+
+
+def test_way_volumes_are_no_slower_and_are_kept(trajectory_1a):
+    """A 5 cm way-volume around the waypoint (thesis sec. 4.3): the leg ends inside it, the plan
+    is no longer than through the exact point, and a vanishing volume gives the waypoint's plan."""
+    scene, start, points, theta, c = trajectory_1a
+    lim = scene.limits
+    opts = PointToPointOptions(model="NL", verify_model="NL", n_per_phase=75, tray_velocity_m_s=lim.tray_velocity_m_s,
+                               tray_acceleration_m_s2=lim.tray_acceleration_m_s2)
+    args = (points, theta, scene.tray_layout(), c, scene.slosh_limits(), opts)
+    exact = plan_point_to_point(*args, start=start)
+    volume = plan_point_to_point(*args, start=start, volume_radii_m=[0.05])
+    tiny = plan_point_to_point(*args, start=start, volume_radii_m=[1e-5])
+    assert volume.verification.passed and exact.verification.passed
+    assert volume.motion.t_end_s <= exact.motion.t_end_s * (1 + 1e-6)
+    passed_at = volume.motion.state(volume.motion.waypoint_times_s()[:1]).r_m[0]
+    assert np.linalg.norm(passed_at - points[1]) <= 0.05 * (1 + 1e-6)
+    assert tiny.motion.t_end_s == pytest.approx(exact.motion.t_end_s, rel=1e-3)
+    with pytest.raises(ValueError, match="volume_radii_m"):
+        build_point_to_point(*args, volume_radii_m=[0.05, 0.1])
