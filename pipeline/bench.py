@@ -214,19 +214,22 @@ def bench_scene(name: str, *, runner: Callable[[Any], Any] | None = None,
     return rec
 
 
+def _changes(values: Sequence[Any] | None) -> list[Any]:
+    """The values with consecutive repeats dropped: what the rounds went through, in order."""
+    kept = [v for v in values or [] if v]
+    return [v for i, v in enumerate(kept) if i == 0 or v != kept[i - 1]]
+
+
 def _rounds(ours: Mapping[str, Any]) -> str:
     """'2' or '3 (Lp>NL)' when the rounds changed the OCP's model."""
-    models = [m for m in ours.get("round_models") or [] if m]
-    changes = [m for i, m in enumerate(models) if i == 0 or m != models[i - 1]]
+    changes = _changes(ours.get("round_models"))
     n = ours.get("rounds", "-")
     return f"{n} ({'>'.join(changes)})" if len(changes) > 1 else str(n)
 
 
 def _solvers(ours: Mapping[str, Any]) -> str:
     """'fatrop / rk4', or 'fatrop>ipopt / ...' when a round fell back to IPOPT."""
-    names = [n for n in ours.get("round_solvers") or [] if n]
-    changes = [n for i, n in enumerate(names) if i == 0 or n != names[i - 1]]
-    return f"{'>'.join(changes) or '-'} / {ours.get('transcription') or '-'}"
+    return f"{'>'.join(_changes(ours.get('round_solvers'))) or '-'} / {ours.get('transcription') or '-'}"
 
 
 def _fmt(v: Any, spec: str = ".3f", none: str = "-") -> str:

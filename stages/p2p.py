@@ -35,13 +35,11 @@ from sloshplan.arrays import freeze_fields
 from sloshplan.errors import SolverError, VerificationError
 from sloshplan.stages import slosh
 from sloshplan.stages.artifacts import SloshLimits, TrayLayout, TrayMotion, TrayState, Verification
+from sloshplan.stages.slosh_ocp import (OCP_LIMIT_MARGIN, OCP_MODELS, TIGHTEN_SAFETY, SloshScaling, height_rows,
+                                        residual_rows, scaled_rhs, tightening)
 
 logger = logging.getLogger(__name__)
 
-OCP_MODELS = ("NL", "Lp", "L", "NLp")
-OCP_LIMIT_MARGIN = 0.995
-"""The first round plans to this fraction of the limits (node-only constraints overshoot a little)."""
-TIGHTEN_SAFETY = 0.995
 ROLLOUT_SUBSTEPS = 4
 """RK4 sub-steps per interval when the start's sloshing states are simulated."""
 N_KIN = 12  # r, rd, rdd, theta, thd, thdd
@@ -186,10 +184,7 @@ def build_point_to_point(waypoints_m: np.ndarray, theta_rad: tuple[float, float]
     nx = N_KIN + 4 * nc
     n_legs, M = pts.shape[0] - 1, options.n_per_phase
     N = n_legs * M
-    eta_ref = min(limits.eta_limit_m, c.radius_m)
-    k_lim = limits.eta_limit_m / eta_ref
-    rho_ref = eta_ref / slosh.height_gain(model, c)
-    xd_ref = rho_ref * c.omega_rad_s
+    scaling = SloshScaling.of(model, c, limits)
     u_ref = np.array([options.jerk_max_m_s3] * 3 + [options.jerk_max_rad_s3])
 
     z = ca.SX.sym("z", nx)
@@ -208,16 +203,9 @@ def build_point_to_point(waypoints_m: np.ndarray, theta_rad: tuple[float, float]
 
     def slosh_rhs(zs: Any, tau: Any) -> Any:
         _, _, rdd, th, thd, thdd = chain(tau)
-        out = []
-        for i in range(nc):
-            ax, ay, az = slosh.container_acceleration(offsets[i, 0], offsets[i, 1], rdd, th, thd, thdd,
-                                                      ops=slosh.CASADI)
-            x, y = zs[4 * i] * rho_ref, zs[4 * i + 1] * rho_ref
-            xd, yd = zs[4 * i + 2] * xd_ref, zs[4 * i + 3] * xd_ref
-            xdd, ydd = slosh.slosh_acceleration(model, c, x, y, xd, yd, ax, ay, az, th, thd, thdd,
-                                                ops=slosh.CASADI)
-            out += [zs[4 * i + 2] * xd_ref / rho_ref, zs[4 * i + 3] * xd_ref / rho_ref, xdd / xd_ref, ydd / xd_ref]
-        return ca.vertcat(*out)
+        exc = [slosh.container_acceleration(offsets[i, 0], offsets[i, 1], rdd, th, thd, thdd, ops=slosh.CASADI)
+               + (th, thd, thdd) for i in range(nc)]
+        return ca.vertcat(*scaled_rhs(model, c, scaling, zs, exc))
 
     def rk4(substeps: int) -> Any:
         zs, hs = z[N_KIN:], h / substeps
@@ -242,18 +230,8 @@ def build_point_to_point(waypoints_m: np.ndarray, theta_rad: tuple[float, float]
     # Node constraints: sloshing height (and vortex for the *_p models), height band of r_z.
     zn = ca.SX.sym("zn", nx)
     p_scale = ca.SX.sym("eta_scale")
-    rows, lbn, ubn = [], [], []
-    for i in range(nc):
-        r2 = zn[N_KIN + 4 * i] ** 2 + zn[N_KIN + 4 * i + 1] ** 2
-        if model.vortex:
-            vort = slosh.vortex_height(c, zn[10]) / eta_ref
-            rows += [r2 - (k_lim * p_scale - vort) ** 2, vort - k_lim * p_scale]
-            lbn += [-ca.inf, -ca.inf]
-            ubn += [0.0, 0.0]
-        else:
-            rows.append(r2 - (k_lim * p_scale) ** 2)
-            lbn.append(-ca.inf)
-            ubn.append(0.0)
+    rows = [row for _, row in height_rows(model, c, scaling, zn[N_KIN:], zn[10], p_scale, nc)]
+    lbn, ubn = [-ca.inf] * len(rows), [0.0] * len(rows)
     for value, expr in ((options.tray_velocity_m_s, ca.sumsqr(zn[3:6])),
                         (options.tray_acceleration_m_s2, ca.sumsqr(zn[6:9])),
                         (options.yaw_rate_rad_s, zn[10] ** 2), (options.yaw_acceleration_rad_s2, zn[11] ** 2)):
@@ -262,14 +240,8 @@ def build_point_to_point(waypoints_m: np.ndarray, theta_rad: tuple[float, float]
             lbn.append(-ca.inf)
             ubn.append(1.0)
     node_fun = ca.Function("p2p_nodes", [zn, p_scale], [ca.vertcat(*rows)])
-    res_ref = limits.residual_limit_m / limits.eta_limit_m
-    gres = []
-    for i in range(nc):
-        b = N_KIN + 4 * i
-        bound = slosh.residual_radius_bound_sq(model, c, zn[b] * rho_ref, zn[b + 1] * rho_ref,
-                                               zn[b + 2] * xd_ref, zn[b + 3] * xd_ref) / rho_ref**2
-        gres.append(bound - (k_lim * p_scale * res_ref) ** 2)
-    residual_fun = ca.Function("p2p_residual", [zn, p_scale], [ca.vertcat(*gres)])
+    residual_fun = ca.Function("p2p_residual", [zn, p_scale],
+                               [ca.vertcat(*residual_rows(model, c, scaling, zn[N_KIN:], p_scale, nc))])
 
     # The NLP: T per leg, states at the N + 1 nodes, jerk per interval.
     Tl = ca.MX.sym("T", n_legs)
@@ -319,7 +291,7 @@ def build_point_to_point(waypoints_m: np.ndarray, theta_rad: tuple[float, float]
     return PointToPointProblem(
         waypoints_m=pts, theta_rad=(float(theta_rad[0]), float(theta_rad[1])), tray=tray, constants=c,
         limits=limits, options=options, constrained=constrained, solver=solver, rollout=rollout,
-        lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg, rho_ref_m=rho_ref, build_wall_s=wall)
+        lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg, rho_ref_m=scaling.rho_ref_m, build_wall_s=wall)
 
 
 def _leg_end_times(problem: PointToPointProblem, motion: TrayMotion, n_dense: int = 4001) -> np.ndarray:
@@ -431,9 +403,7 @@ def plan_point_to_point(waypoints_m: np.ndarray, theta_rad: tuple[float, float],
                                            replace(options, model=model), volume_radii_m)
             w_start = _rescaled(previous, problem, w)
             continue
-        worst = min(min(ver.eta_limit_m / max(cc.eta_max_m, 1e-300),
-                        ver.residual_limit_m / max(cc.eta_residual_max_m, 1e-300)) for cc in ver.containers)
-        scale *= min(worst, 1.0) * TIGHTEN_SAFETY
+        scale *= tightening(ver) * TIGHTEN_SAFETY
         w_start = w
     raise VerificationError(f"the point-to-point plan still fails the check after {options.max_rounds} rounds "
                             f"(peak {ver.eta_max_m * 1e3:.2f} mm, limit {ver.eta_limit_m * 1e3:.2f} mm)",

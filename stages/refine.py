@@ -38,13 +38,14 @@ import numpy as np
 
 from sloshplan.errors import InfeasibleError, SolverError, VerificationError
 from sloshplan.stages import slosh
+from sloshplan.stages.slosh_ocp import (OCP_LIMIT_MARGIN, OCP_MODELS, TIGHTEN_SAFETY, SloshScaling, height_rows,
+                                        residual_rows, scaled_rhs, tightening)
 from sloshplan.stages.artifacts import (GeometricPath, PathMotion, RobotPath, SloshLimits, TimeLaw,
                                         TrayLayout, Verification)
 
 logger = logging.getLogger(__name__)
 
 G_M_S2 = slosh.G_M_S2
-OCP_MODELS = ("NL", "Lp", "L", "NLp")
 JERK_COSTS = ("integral", "mean")
 SOLVERS = ("ipopt", "fatrop")
 """ipopt: IPOPT with MUMPS (the default). fatrop: the same NLP laid out stage by stage, compiled to
@@ -68,11 +69,6 @@ SMOOTH_WARM_STARTS = ("poly7", "modified_trapezoid")
 """Smooth laws tried besides the given one when warm-starting (see `warm_start`)."""
 MULTI_START_DURATION_S = 5.0
 """The thesis' initial laws all last 5 s (sec. 3.3.1); each is stretched further if needed."""
-TIGHTEN_SAFETY = 0.995
-"""Each tightening round scales the OCP limit by (limit / NL peak) times this factor."""
-OCP_LIMIT_MARGIN = 0.995
-"""The first round plans to this fraction of the limits: node constraints leave a ~0.1-0.3 %
-overshoot between nodes, which would otherwise cost a second round almost every time."""
 KINEMATIC_MARGIN = 0.998
 """Joint and tray velocity/acceleration bounds hold at the nodes; the OCP plans to this fraction of
 them so the law stays within the full limits between nodes (the export re-checks at 500 Hz)."""
@@ -392,7 +388,7 @@ class RefinementProblem:
     n_variables: int
     build_diagnostics: Mapping[str, Any] = field(default_factory=dict)
     stage_index: np.ndarray | None = None  # solver vector = canonical[stage_index] (FATROP layout)
-    solver_name: str = "ipopt"  # the solver actually used (options.solver may say auto)
+    solver_name: str = "ipopt"  # the solver actually used (IPOPT when FATROP could not be set up)
     stage_bounds: tuple[np.ndarray, np.ndarray] | None = None  # variable bounds in the FATROP layout
     transcription: str = "hermite-simpson"
 
@@ -427,13 +423,8 @@ def build_refinement(path: GeometricPath, robot_path: RobotPath | None, tray: Tr
     offsets = np.asarray(tray.offsets_m)[list(constrained)]
     nc = len(constrained)
     nx = 3 + 4 * nc
-    gain = slosh.height_gain(model, c)
-    # State scale: the limit, but never more than the container radius (a generous limit of
-    # metres would leave the sloshing states ~1e-3 and the KKT system badly conditioned).
-    eta_ref = min(limits.eta_limit_m, c.radius_m)
-    k_lim = limits.eta_limit_m / eta_ref
-    rho_ref = eta_ref / gain
-    xd_ref = rho_ref * c.omega_rad_s
+    scaling = SloshScaling.of(model, c, limits)
+    k_lim, rho_ref = scaling.limit_over_ref, scaling.rho_ref_m
     u_ref = float(options.jerk_max) if options.jerk_max else 100.0
     dth = path.dtheta_ds_rad
 
@@ -455,16 +446,7 @@ def build_refinement(path: GeometricPath, robot_path: RobotPath | None, tray: Tr
 
     def slosh_rhs(zs: Any, exc: list[tuple[Any, ...]]) -> Any:
         """d/dt of the scaled sloshing states of every constrained container."""
-        out = []
-        for i in range(nc):
-            x, y = zs[4 * i] * rho_ref, zs[4 * i + 1] * rho_ref
-            xd, yd = zs[4 * i + 2] * xd_ref, zs[4 * i + 3] * xd_ref
-            ax, ay, az, th, thd, thdd = exc[i]
-            xdd, ydd = slosh.slosh_acceleration(model, c, x, y, xd, yd, ax, ay, az, th, thd, thdd,
-                                                ops=slosh.CASADI)
-            out += [zs[4 * i + 2] * xd_ref / rho_ref, zs[4 * i + 3] * xd_ref / rho_ref,
-                    xdd / xd_ref, ydd / xd_ref]
-        return ca.vertcat(*out)
+        return ca.vertcat(*scaled_rhs(model, c, scaling, zs, exc))
 
     # One interval: exact cubic for s, RK4 (with sub-steps) for the sloshing states.
     z = ca.SX.sym("z", nx)
@@ -496,19 +478,6 @@ def build_refinement(path: GeometricPath, robot_path: RobotPath | None, tray: Tr
     # omega h ~ 2.8 * ROLLOUT_SUBSTEPS, i.e. long guesses on coarse grids.
     rollout_step = ca.Function("rollout_step", [z, uh, h], [ca.vertcat(s1, sd1, sdd1, rk4(ROLLOUT_SUBSTEPS))])
 
-    def height_bound_rows(zs: Any, sd: Any, scale: Any) -> list[tuple[Any, float, float]]:
-        """Sloshing height <= scale * eta_limit for each constrained container, as (row, lo, hi):
-        r^2 <= (limit - vortex)^2 in state units, plus vortex <= limit for the *_p models."""
-        rows = []
-        for i in range(nc):
-            r2 = zs[4 * i] ** 2 + zs[4 * i + 1] ** 2
-            if model.vortex:
-                vort = slosh.vortex_height(c, dth * sd) / eta_ref
-                rows += [(r2 - (k_lim * scale - vort) ** 2, -ca.inf, 0.0), (vort - k_lim * scale, -ca.inf, 0.0)]
-            else:
-                rows.append((r2 - (k_lim * scale) ** 2, -ca.inf, 0.0))
-        return rows
-
     # Hermite-Simpson collocation of the sloshing states on one interval (separated form: the
     # midpoint states are variables), the s-chain exact as above.
     z1 = ca.SX.sym("z1", nx)
@@ -523,7 +492,7 @@ def build_refinement(path: GeometricPath, robot_path: RobotPath | None, tray: Tr
     )
     # The sloshing-height bound also at the interval midpoint (halves the between-node overshoot).
     p_mid = ca.SX.sym("eta_scale_mid")
-    mid_rows = ([row for row, _, _ in height_bound_rows(zm, chain(h / 2)[1], p_mid)]
+    mid_rows = ([row for _, row in height_rows(model, c, scaling, zm, dth * chain(h / 2)[1], p_mid, nc)]
                 if options.midpoint_constraints else [])
     n_mid_rows = len(mid_rows)
     collocation = ca.Function("hermite_simpson", [z, z1, uh, h, zm, p_mid],
@@ -549,8 +518,8 @@ def build_refinement(path: GeometricPath, robot_path: RobotPath | None, tray: Tr
         ubn.extend([hi] * expr.numel())
 
     s_k, sd_k, sdd_k = zn[0], zn[1], zn[2]
-    for row, lo, hi in height_bound_rows(zn[3:], sd_k, p_scale):
-        add(row, lo, hi)
+    for _, row in height_rows(model, c, scaling, zn[3:], dth * sd_k, p_scale, nc):
+        add(row, -ca.inf, 0.0)
     r1, r2v = path_derivs(s_k)
     if options.tray_velocity_m_s is not None:
         add(ca.sumsqr(r1) * sd_k**2 / (KINEMATIC_MARGIN * options.tray_velocity_m_s) ** 2, -ca.inf, 1.0)
@@ -591,14 +560,8 @@ def build_refinement(path: GeometricPath, robot_path: RobotPath | None, tray: Tr
     node_fun = ca.Function("node_constraints", [zn, p_scale], [ca.vertcat(*gn)])
 
     # Residual sloshing after the stop: the free-energy bound at T, per constrained container.
-    res_ref = limits.residual_limit_m / limits.eta_limit_m
-    gres = []
-    for i in range(nc):
-        xs, ys, xds, yds = (zn[3 + 4 * i] * rho_ref, zn[4 + 4 * i] * rho_ref,
-                            zn[5 + 4 * i] * xd_ref, zn[6 + 4 * i] * xd_ref)
-        bound = slosh.residual_radius_bound_sq(model, c, xs, ys, xds, yds) / rho_ref**2
-        gres.append(bound - (k_lim * p_scale * res_ref) ** 2)
-    residual_fun = ca.Function("residual_bound", [zn, p_scale], [ca.vertcat(*gres)])
+    residual_fun = ca.Function("residual_bound", [zn, p_scale],
+                               [ca.vertcat(*residual_rows(model, c, scaling, zn[3:], p_scale, nc))])
 
     if solver_name == "fatrop":
         try:
@@ -621,12 +584,11 @@ def build_refinement(path: GeometricPath, robot_path: RobotPath | None, tray: Tr
     Mv = ca.MX.sym("M", n_mid)
     if n_mid:
         M = ca.reshape(Mv, 4 * nc, N)
-        defects = collocation.map(N)(X[:, :N], X[:, 1:], U, ca.repmat(hT, 1, N), M, ca.repmat(p, 1, N))
-    else:
+    else:  # RK4 shooting in the same interval form: defect = step(z_k) - z_{k+1}
         M = ca.MX(0, N)
         collocation = ca.Function("shooting", [z, z1, uh, h, ca.SX.sym("zm0", 0), p_mid],
                                   [step(z, uh, h) - z1])
-        defects = step.map(N)(X[:, :N], U, ca.repmat(hT, 1, N)) - X[:, 1:]
+    defects = collocation.map(N)(X[:, :N], X[:, 1:], U, ca.repmat(hT, 1, N), M, ca.repmat(p, 1, N))
     n_def = int(defects.numel())
     g_nodes = node_fun.map(N + 1)(X, ca.repmat(p, 1, N + 1))
     g_res = residual_fun(X[:, N], p)
@@ -805,14 +767,11 @@ def _build_stagewise(options: RefineOptions, path: GeometricPath, robot_path: Ro
     index = np.concatenate(stage_cols + [np.concatenate([[0], xcol(N)])])
 
     lbx, ubx = _variable_bounds(options, nx, nm * N)
-    inf = np.inf
+    lbx_f, ubx_f = lbx[index], ubx[index]
     if hermite:  # the copy z1 of the next node carries no bound of its own (the node has them)
-        lbx_f, ubx_f = lbx[index], ubx[index]
         for k in range(N):
             cols = k * nb + nxs + 1 + nm + np.arange(nx)
-            lbx_f[cols], ubx_f[cols] = -inf, inf
-    else:
-        lbx_f, ubx_f = lbx[index], ubx[index]
+            lbx_f[cols], ubx_f[cols] = -np.inf, np.inf
     solver_opts: dict[str, Any] = {
         "print_time": False, "structure_detection": "auto", "equality": equality,
         "fatrop.print_level": 0, "fatrop.max_iter": options.max_iterations, "fatrop.tol": options.tolerance}
@@ -1018,8 +977,7 @@ def solve_refinement(problem: RefinementProblem, guess: TimeLaw | np.ndarray, *,
         sol = problem.solver(x0=w0, lbx=problem.lbx, ubx=problem.ubx, lbg=problem.lbg, ubg=problem.ubg,
                              p=eta_scale)
     else:
-        lbx_f, ubx_f = problem.stage_bounds if problem.stage_bounds is not None else (problem.lbx[idx],
-                                                                                      problem.ubx[idx])
+        lbx_f, ubx_f = problem.stage_bounds
         sol = problem.solver(x0=w0[idx], lbx=lbx_f, ubx=ubx_f, lbg=problem.lbg, ubg=problem.ubg, p=eta_scale)
     wall = time.perf_counter() - t0
     stats = problem.solver.stats()
@@ -1069,15 +1027,6 @@ def _verify(problem: RefinementProblem, law: TimeLaw) -> Verification:
 
     return verify(PathMotion(problem.path, law), problem.tray, problem.constants, problem.limits,
                   model=problem.options.verify_model, rest_s=problem.options.rest_s)
-
-
-def _tightening(ver: Verification) -> float:
-    """Factor (< 1) by which the OCP limit must shrink for the NL check to pass."""
-    worst = 1.0
-    for cc in ver.containers:
-        worst = min(worst, ver.eta_limit_m / max(cc.eta_max_m, 1e-300),
-                    ver.residual_limit_m / max(cc.eta_residual_max_m, 1e-300))
-    return worst
 
 
 def refine(path: GeometricPath, robot_path: RobotPath | None, tray: TrayLayout,
@@ -1220,7 +1169,7 @@ def _refine_from(problem: RefinementProblem, guess: TimeLaw, start_name: str) ->
             build_total += problem.build_wall_s
             w_start = _rescaled_start(previous, problem, np.asarray(law.diagnostics["w_opt"]))
             continue
-        scale *= _tightening(ver) * TIGHTEN_SAFETY
+        scale *= tightening(ver) * TIGHTEN_SAFETY
         w_start = np.asarray(law.diagnostics["w_opt"])
     raise VerificationError(
         f"the NL check still fails after {options.max_rounds} tightening rounds "

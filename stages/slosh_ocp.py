@@ -1,0 +1,95 @@
+"""The sloshing part of an optimal-control problem, in scaled state units, shared by the
+path-constrained s(t) OCP (`stages.refine`) and point-to-point planning (`stages.p2p`).
+
+Each constrained container carries four scaled states (x, y, xd, yd) / (rho_ref, rho_ref,
+omega rho_ref, omega rho_ref); `SloshScaling` fixes the scale. The rows below are the thesis'
+height limit (eta <= eta_lim at the nodes) and the residual bound after the stop (the model's
+free energy at T); the physics itself is `stages.slosh`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, Sequence
+
+from sloshplan.stages import slosh
+from sloshplan.stages.artifacts import SloshLimits, Verification
+
+OCP_MODELS = ("NL", "Lp", "L", "NLp")
+"""Models an OCP can carry (four states per container)."""
+OCP_LIMIT_MARGIN = 0.995
+"""The first round plans to this fraction of the limits: node constraints leave a ~0.1-0.3 %
+overshoot between nodes, which would otherwise cost a second round almost every time."""
+TIGHTEN_SAFETY = 0.995
+"""Each tightening round scales the OCP limit by (limit / checked peak) times this factor."""
+
+
+@dataclass(frozen=True)
+class SloshScaling:
+    """State scale of one model: heights by eta_ref = min(limit, R) (a generous limit of metres
+    would leave the states ~1e-3 and the KKT system badly conditioned), displacements by
+    rho_ref = eta_ref / gain, rates by omega rho_ref."""
+
+    eta_ref_m: float
+    limit_over_ref: float  # eta_limit / eta_ref
+    rho_ref_m: float
+    xd_ref_m_s: float
+    residual_over_limit: float
+
+    @classmethod
+    def of(cls, model: slosh.SloshModel, c: slosh.SloshConstants, limits: SloshLimits) -> "SloshScaling":
+        eta_ref = min(limits.eta_limit_m, c.radius_m)
+        rho_ref = eta_ref / slosh.height_gain(model, c)
+        return cls(eta_ref, limits.eta_limit_m / eta_ref, rho_ref, rho_ref * c.omega_rad_s,
+                   limits.residual_limit_m / limits.eta_limit_m)
+
+
+def scaled_rhs(model: slosh.SloshModel, c: slosh.SloshConstants, sc: SloshScaling, zs: Any,
+               excitation: Sequence[tuple[Any, ...]]) -> list[Any]:
+    """d/dt of the scaled states of every container; excitation[i] = (ax, ay, az, th, thd, thdd)."""
+    out = []
+    for i, (ax, ay, az, th, thd, thdd) in enumerate(excitation):
+        x, y = zs[4 * i] * sc.rho_ref_m, zs[4 * i + 1] * sc.rho_ref_m
+        xd, yd = zs[4 * i + 2] * sc.xd_ref_m_s, zs[4 * i + 3] * sc.xd_ref_m_s
+        xdd, ydd = slosh.slosh_acceleration(model, c, x, y, xd, yd, ax, ay, az, th, thd, thdd, ops=slosh.CASADI)
+        out += [zs[4 * i + 2] * sc.xd_ref_m_s / sc.rho_ref_m, zs[4 * i + 3] * sc.xd_ref_m_s / sc.rho_ref_m,
+                xdd / sc.xd_ref_m_s, ydd / sc.xd_ref_m_s]
+    return out
+
+
+def height_rows(model: slosh.SloshModel, c: slosh.SloshConstants, sc: SloshScaling, zs: Any, thd: Any,
+                scale: Any, n: int) -> list[tuple[str, Any]]:
+    """Sloshing height <= scale * eta_limit for n containers as (label, row <= 0): r^2 <= (limit -
+    vortex)^2 in state units, plus vortex <= limit for the *_p models (thd: the tray's yaw rate)."""
+    limit = sc.limit_over_ref * scale
+    rows = []
+    for i in range(n):
+        r2 = zs[4 * i] ** 2 + zs[4 * i + 1] ** 2
+        if model.vortex:
+            vort = slosh.vortex_height(c, thd) / sc.eta_ref_m
+            rows += [(f"height_{i}", r2 - (limit - vort) ** 2), (f"vortex_{i}", vort - limit)]
+        else:
+            rows.append((f"height_{i}", r2 - limit**2))
+    return rows
+
+
+def residual_rows(model: slosh.SloshModel, c: slosh.SloshConstants, sc: SloshScaling, zs: Any, scale: Any,
+                  n: int) -> list[Any]:
+    """Residual after the stop <= scale * residual limit for n containers (rows <= 0): the model's
+    free-energy bound on the radius at T, in state units squared."""
+    rows = []
+    for i in range(n):
+        x, y = zs[4 * i] * sc.rho_ref_m, zs[4 * i + 1] * sc.rho_ref_m
+        xd, yd = zs[4 * i + 2] * sc.xd_ref_m_s, zs[4 * i + 3] * sc.xd_ref_m_s
+        bound = slosh.residual_radius_bound_sq(model, c, x, y, xd, yd) / sc.rho_ref_m**2
+        rows.append(bound - (sc.limit_over_ref * scale * sc.residual_over_limit) ** 2)
+    return rows
+
+
+def tightening(ver: Verification) -> float:
+    """Factor (<= 1) by which an OCP's limit must shrink for the continuous check to pass."""
+    worst = 1.0
+    for cc in ver.containers:
+        worst = min(worst, ver.eta_limit_m / max(cc.eta_max_m, 1e-300),
+                    ver.residual_limit_m / max(cc.eta_residual_max_m, 1e-300))
+    return worst
