@@ -108,6 +108,15 @@ def _baseline_diagnostics(comparison: Mapping[str, Any]) -> dict[str, Any]:
             for name, b in (comparison.get("baselines") or {}).items()}
 
 
+def _with_motion_summary(record: StageRecord, robot_path: Any, law: Any) -> StageRecord:
+    """The joints record with what the timed plan asks of the joints (stages.joints.motion_summary)."""
+    if record.name != "joints":
+        return record
+    from sloshplan.stages.joints import motion_summary
+
+    return replace(record, diagnostics={**record.diagnostics, "motion": motion_summary(robot_path, law)})
+
+
 def _container_constants(scene: Any) -> Any:
     from sloshplan.stages.slosh import container_constants
 
@@ -195,6 +204,8 @@ def run(scene: Any, *, until: str | None = None, progress: Progress | None = Non
             return res
 
         art["refinement"] = stage("refine", refine_stage, _refine_diagnostics)
+        if art.get("robot_path") is not None:
+            records[:] = [_with_motion_summary(r, art["robot_path"], art["refinement"].law) for r in records]
         if until == "refine":
             return finish()
 

@@ -17,6 +17,7 @@ import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from sloshplan.errors import SceneError
+from sloshplan.robot.urdf import ERD_PREFIX
 from sloshplan.stages.artifacts import ContainerSpec, SloshLimits, TrayLayout
 from sloshplan.stages.path import MotionSpec
 from sloshplan.stages.timing import TimingLimits
@@ -90,7 +91,8 @@ class JointLimit(_Model):
 class RobotModel(_Model):
     """The manipulator carrying the tray; without it the tray moves free (thesis ch. 3-4)."""
 
-    model: str = Field(min_length=1, description="'comau-smartsix' or a path to a serial URDF")
+    model: str = Field(min_length=1, description="'comau-smartsix', 'example-robot-data:<name>' (ur3, ur5, "
+                                                 "ur10, panda, kinova) or a path to a URDF")
     base_xyz_m: Point3 = Field(default_factory=lambda: [0.0, 0.0, 0.0])
     tool_xyz_m: Point3 = Field(default_factory=lambda: [0.0, 0.0, 0.0],
                                description="tray frame O' in the flange frame")
@@ -98,6 +100,12 @@ class RobotModel(_Model):
     q_seed_rad: Annotated[list[Num], Field(min_length=1)] | None = None
     joint_limits: dict[str, JointLimit] | None = None
     velocity_scale: Annotated[float, Field(strict=True, gt=0, le=1)] = 1.0
+    tip_frame: Annotated[str, Field(min_length=1)] | None = Field(
+        None, description="URDF link the tool transform starts from (needed with several leaf links)")
+    base_frame: Annotated[str, Field(min_length=1)] | None = Field(
+        None, description="URDF link of the robot base (default: the URDF root)")
+    locked_joints_rad: dict[str, Num] | None = Field(
+        None, description="joints on the chain held at a fixed value (rad, m for prismatic)")
 
     @model_validator(mode="after")
     def _check(self) -> "RobotModel":
@@ -109,7 +117,8 @@ class RobotModel(_Model):
     def load_kwargs(self, *, base_dir: Path | None = None) -> dict[str, Any]:
         """Keyword arguments for :func:`sloshplan.robot.load_robot` (model path made absolute)."""
         model = self.model
-        if model not in SHIPPED_ROBOT_JOINTS and base_dir is not None and not Path(model).is_absolute():
+        if (model not in SHIPPED_ROBOT_JOINTS and not model.startswith(ERD_PREFIX) and base_dir is not None
+                and not Path(model).is_absolute()):
             model = str((base_dir / model).resolve())
         return {
             "model": model,
@@ -119,6 +128,10 @@ class RobotModel(_Model):
             "joint_limits": ({k: v.as_dict() for k, v in self.joint_limits.items()}
                              if self.joint_limits else None),
             "velocity_scale": float(self.velocity_scale),
+            "tip_frame": self.tip_frame,
+            "base_frame": self.base_frame,
+            "locked_joints_rad": dict(self.locked_joints_rad) if self.locked_joints_rad else None,
+            "q_rest_rad": None if self.q_seed_rad is None else tuple(self.q_seed_rad),
         }
 
 

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import logging
 import math
-import xml.etree.ElementTree as ET
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
@@ -19,7 +18,10 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 
 from sloshplan.errors import InputFileError, SceneError, UnreachableError
+from sloshplan.robot import redundancy
 from sloshplan.robot.dh import COMAU_SMARTSIX, DHChain, rpy_to_rotation
+from sloshplan.robot.redundancy import RestPosture
+from sloshplan.robot.urdf import ERD_PREFIX, Chain, extract_chain, resolve_model_path
 
 logger = logging.getLogger(__name__)
 
@@ -55,25 +57,32 @@ class IKResult:
 
 
 class Robot:
-    """A serial arm (pinocchio model) carrying the tray at the flange via a tool transform."""
+    """A serial arm (pinocchio model) carrying the tray at the flange via a tool transform.
+
+    With more than 6 joints, IK and joint rates follow the nearest-posture resolution of
+    :mod:`sloshplan.robot.redundancy` towards ``rest`` (default: the middle of the ranges).
+    """
 
     def __init__(self, model: Any, tip_frame: str, *, name: str, urdf_path: str,
                  base_xyz_m: Sequence[float] = (0.0, 0.0, 0.0), tool_xyz_m: Sequence[float] = (0.0, 0.0, 0.0),
                  tool_rpy_rad: Sequence[float] = (0.0, 0.0, 0.0), dh: DHChain | None = None,
                  q_min_rad: np.ndarray, q_max_rad: np.ndarray, qd_max_rad_s: np.ndarray,
-                 qdd_max_rad_s2: np.ndarray | None = None):
+                 qdd_max_rad_s2: np.ndarray | None = None, chain: Chain | None = None,
+                 rest: RestPosture | None = None):
         import pinocchio as pin
 
         self._pin = pin
         self.name = name
         self.urdf_path = urdf_path
         self.dh = dh
+        self.chain = chain
         self.base_xyz_m = np.array(base_xyz_m, dtype=float)
         self.tool_xyz_m = np.array(tool_xyz_m, dtype=float)
         self.tool_rpy_rad = np.array(tool_rpy_rad, dtype=float)
         self.tool_rotation = rpy_to_rotation(tuple(self.tool_rpy_rad))
         self.model = model
-        self.flange_frame_id = model.getFrameId(tip_frame)
+        self.tip_frame = tip_frame
+        self.flange_frame_id = model.getFrameId(tip_frame, pin.FrameType.BODY)
         flange = model.frames[self.flange_frame_id]
         tool = pin.SE3(self.tool_rotation, self.tool_xyz_m)
         tray = pin.Frame("sloshplan_tray", flange.parentJoint, self.flange_frame_id,
@@ -87,6 +96,9 @@ class Robot:
         if qdd_max_rad_s2 is not None:
             qdd_max_rad_s2.setflags(write=False)
         self.qdd_max_rad_s2 = qdd_max_rad_s2
+        self.rest = None
+        if self.n_joints > 6:
+            self.rest = rest or RestPosture(self.q_mid_rad, redundancy.range_weights(q_min_rad, q_max_rad))
 
     # --- basic properties ------------------------------------------------------------------
 
@@ -191,9 +203,8 @@ class Robot:
 
     # --- inverse kinematics ----------------------------------------------------------------
 
-    def ik_solve(self, position_m, yaw_rad: float, q_seed_rad, *, tol: float = IK_TOL,
-                 max_iter: int = IK_MAX_ITER) -> IKResult:
-        """Damped Newton on the 6-D pose error, tray upright (R = Rz(yaw)). Never raises."""
+    def _ik_pose(self, position_m, yaw_rad: float, q_seed_rad, tol: float, max_iter: int) -> IKResult:
+        """Damped Newton on the 6-D pose error (minimum-norm steps)."""
         pin = self._pin
         q = self._q(q_seed_rad).copy()
         target_p = np.asarray(position_m, dtype=float) - self.base_xyz_m
@@ -217,6 +228,53 @@ class Robot:
                 dq *= IK_MAX_STEP_RAD / step
             q = q + dq
         return IKResult(q, False, err_norm, max_iter)
+
+    def ik_solve(self, position_m, yaw_rad: float, q_seed_rad, *, tol: float = IK_TOL,
+                 max_iter: int = IK_MAX_ITER) -> IKResult:
+        """IK for the upright tray (R = Rz(yaw)) from a seed. Never raises.
+
+        Up to 6 joints: damped Newton on the pose error. More joints: the same, then Newton on the
+        nearest-posture conditions (robot.redundancy), so the answer does not depend on the seed
+        within its basin.
+        """
+        res = self._ik_pose(position_m, yaw_rad, q_seed_rad, tol, max_iter)
+        if self.rest is None or not res.converged:
+            return res
+        target = np.asarray(position_m, dtype=float)
+        q, ok, err, _ = redundancy.polish(self.rest, self.tray_jacobian,
+                                          lambda qq: self.pose_error(qq, target, rot_z(float(yaw_rad))),
+                                          res.q_rad, pose_tol=tol)
+        return IKResult(q, ok, err, res.iterations)
+
+    def joint_velocity(self, q_rad, twist) -> np.ndarray:
+        """qd (rad/s or rad per unit s) giving the tray twist [v; omega] (world axes) at q."""
+        q = self._q(q_rad)
+        twist = np.asarray(twist, dtype=float)
+        if self.rest is not None:
+            return redundancy.joint_velocity(self.rest, self.tray_jacobian, q, twist)
+        J = self.tray_jacobian(q)
+        return np.linalg.solve(J, twist) if J.shape[1] == 6 else np.linalg.lstsq(J, twist, rcond=None)[0]
+
+    def joint_acceleration(self, q_rad, qd_rad_s, accel) -> np.ndarray:
+        """qdd giving the tray's classical acceleration [a; alpha] (world axes) at (q, qd)."""
+        q = self._q(q_rad)
+        qd = np.asarray(qd_rad_s, dtype=float)
+        accel = np.asarray(accel, dtype=float)
+        if self.rest is not None:
+            return redundancy.joint_acceleration(self.rest, self.tray_jacobian, self.tray_bias_acceleration,
+                                                 q, qd, accel)
+        J = self.tray_jacobian(q)
+        rhs = accel - self.tray_bias_acceleration(q, qd)
+        return np.linalg.solve(J, rhs) if J.shape[1] == 6 else np.linalg.lstsq(J, rhs, rcond=None)[0]
+
+    def null_curvature(self, q_rad) -> float:
+        """Redundant arms: curvature of the posture objective along the self-motion (inf otherwise)."""
+        if self.rest is None:
+            return math.inf
+        q = self._q(q_rad)
+        J = self.tray_jacobian(q)
+        return redundancy.null_curvature(self.rest, J, redundancy.jacobian_gradient(self.tray_jacobian, q),
+                                         redundancy.multipliers(self.rest, J, q))
 
     def ik(self, position_m, yaw_rad: float, q_seed_rad, *, tol: float = IK_TOL,
            max_iter: int = IK_MAX_ITER) -> np.ndarray:
@@ -250,23 +308,6 @@ class Robot:
 # ---------------------------------------------------------------------------------------------
 
 
-def _urdf_tip_link(path: Path) -> str:
-    """The single leaf link of a serial URDF (InputFileError if branched or empty)."""
-    try:
-        root = ET.parse(path).getroot()
-    except ET.ParseError as exc:
-        raise InputFileError(f"{path}: not valid XML ({exc})", file=str(path)) from None
-    if root.tag != "robot":
-        raise InputFileError(f"{path}: not a URDF (root element <{root.tag}>, expected <robot>)", file=str(path))
-    links = [ln.get("name") for ln in root.findall("link")]
-    parents = {j.find("parent").get("link") for j in root.findall("joint") if j.find("parent") is not None}
-    leaves = [ln for ln in links if ln not in parents]
-    if len(leaves) != 1:
-        raise InputFileError(f"{path}: not a serial chain ({len(leaves)} leaf links: {leaves[:5]})",
-                             file=str(path))
-    return leaves[0]
-
-
 def _apply_limit_overrides(names: tuple[str, ...], q_min, q_max, qd_max, qdd_max,
                            overrides: Mapping[str, Mapping[str, Any]]) -> None:
     for name, lim in overrides.items():
@@ -289,21 +330,8 @@ def _apply_limit_overrides(names: tuple[str, ...], q_min, q_max, qd_max, qdd_max
             qdd_max[j] = float(lim["max_acceleration"])
 
 
-def load_robot(model: str, *, base_xyz_m: Sequence[float] = (0.0, 0.0, 0.0),
-               tool_xyz_m: Sequence[float] = (0.0, 0.0, 0.0), tool_rpy_rad: Sequence[float] = (0.0, 0.0, 0.0),
-               joint_limits: Mapping[str, Mapping[str, Any]] | None = None,
-               velocity_scale: float = 1.0) -> Robot:
-    """Load a shipped robot ('comau-smartsix') or any serial URDF by path.
-
-    ``joint_limits`` (MoveIt joint_limits.yaml style, rad, rad/s, rad/s^2) override the URDF;
-    ``velocity_scale`` in (0, 1] scales every velocity limit. Missing / invalid file ->
-    InputFileError.
-    """
-    import pinocchio as pin
-
-    if not 0 < velocity_scale <= 1:
-        raise SceneError(f"robot.velocity_scale: must be in (0, 1] (got {velocity_scale})", key="robot.velocity_scale")
-    dh = None
+def _resolve(model: str) -> tuple[Path, str | None, DHChain | None, str]:
+    """(URDF path, default tip frame, DH chain, robot name) of a scene's robot.model."""
     if model in SHIPPED:
         filename, tip, dh = SHIPPED[model]
         ref = resources.files("sloshplan.data").joinpath("robots", filename)
@@ -311,37 +339,75 @@ def load_robot(model: str, *, base_xyz_m: Sequence[float] = (0.0, 0.0, 0.0),
             path = Path(p)
         if not path.is_file():
             raise InputFileError(f"{model}: shipped URDF {filename} is missing from the installation", file=filename)
-        name = model
-    else:
-        path = Path(model)
-        if not path.is_file():
-            shipped = ", ".join(SHIPPED)
-            raise InputFileError(f"{model}: no such URDF file (shipped robots: {shipped})", file=model)
-        tip = None
-        name = path.stem
-    leaf = _urdf_tip_link(path)
-    tip = tip or leaf
+        return path, tip, dh, model
+    if model.startswith(ERD_PREFIX):
+        path = resolve_model_path(model)
+        return path, None, None, model[len(ERD_PREFIX):].replace("/", "_")
+    path = Path(model)
+    if not path.is_file():
+        shipped = ", ".join(SHIPPED)
+        raise InputFileError(f"{model}: no such URDF file (shipped robots: {shipped}; or "
+                             f"{ERD_PREFIX}<name>)", file=model)
+    return path, None, None, path.stem
+
+
+def _build(path: Path, chain: Chain) -> Any:
+    import pinocchio as pin
+
     try:
-        pmodel = pin.buildModelFromUrdf(str(path))
+        pmodel = pin.buildModelFromXML(chain.xml)
     except Exception as exc:  # pinocchio raises ValueError/RuntimeError with long text
         raise InputFileError(f"{path}: cannot build a kinematic model ({' '.join(str(exc).split())[:200]})",
                              file=str(path)) from None
     if pmodel.nq != pmodel.nv or pmodel.nq != pmodel.njoints - 1 or pmodel.nq == 0:
-        raise InputFileError(f"{path}: only serial chains of revolute/prismatic joints are supported "
+        raise InputFileError(f"{path}: only chains of revolute/prismatic joints are supported "
                              f"(nq={pmodel.nq}, nv={pmodel.nv}, joints={pmodel.njoints - 1})", file=str(path))
-    if not pmodel.existFrame(tip):
-        raise InputFileError(f"{path}: tip link {tip!r} not found", file=str(path))
+    return pmodel
+
+
+def load_robot(model: str, *, base_xyz_m: Sequence[float] = (0.0, 0.0, 0.0),
+               tool_xyz_m: Sequence[float] = (0.0, 0.0, 0.0), tool_rpy_rad: Sequence[float] = (0.0, 0.0, 0.0),
+               joint_limits: Mapping[str, Mapping[str, Any]] | None = None,
+               velocity_scale: float = 1.0, tip_frame: str | None = None, base_frame: str | None = None,
+               locked_joints_rad: Mapping[str, float] | None = None,
+               q_rest_rad: Sequence[float] | None = None) -> Robot:
+    """Load a shipped robot ('comau-smartsix'), ``example-robot-data:<name>`` or a URDF by path.
+
+    The chain from ``base_frame`` (default: the URDF root) to ``tip_frame`` (needed when the URDF
+    has several leaf links) is kept, with ``locked_joints_rad`` held fixed (robot.urdf).
+    ``joint_limits`` (MoveIt joint_limits.yaml style, rad, rad/s, rad/s^2) override the URDF;
+    ``velocity_scale`` in (0, 1] scales every velocity limit; ``q_rest_rad`` is the rest posture
+    of a redundant arm (default: the middle of the ranges). Bad file or key -> SceneError.
+    """
+    if not 0 < velocity_scale <= 1:
+        raise SceneError(f"robot.velocity_scale: must be in (0, 1] (got {velocity_scale})", key="robot.velocity_scale")
+    path, default_tip, dh, name = _resolve(model)
+    chain = extract_chain(path, tip_frame=tip_frame or default_tip, base_frame=base_frame,
+                          locked=locked_joints_rad)
+    if chain.locked or chain.base_frame != chain.root_frame:
+        dh = None  # the DH reference describes the whole, unlocked arm
+    pmodel = _build(path, chain)
     names = tuple(pmodel.names[1:])
     q_min = np.array(pmodel.lowerPositionLimit, dtype=float)
     q_max = np.array(pmodel.upperPositionLimit, dtype=float)
+    for j, jn in enumerate(names):
+        if jn in chain.unbounded:
+            q_min[j], q_max[j] = -np.inf, np.inf
     qd_max = np.array(pmodel.velocityLimit, dtype=float)
     qd_max = np.where(qd_max > 0, qd_max, np.inf)  # URDF velocity 0 / missing = unknown
     qdd_max = np.full(len(names), np.inf)
     if joint_limits:
         _apply_limit_overrides(names, q_min, q_max, qd_max, qdd_max, joint_limits)
     qd_max = qd_max * float(velocity_scale)
-    robot = Robot(pmodel, tip, name=name, urdf_path=str(path), base_xyz_m=base_xyz_m, tool_xyz_m=tool_xyz_m,
-                  tool_rpy_rad=tool_rpy_rad, dh=dh, q_min_rad=q_min, q_max_rad=q_max, qd_max_rad_s=qd_max,
-                  qdd_max_rad_s2=qdd_max if np.any(np.isfinite(qdd_max)) else None)
-    logger.debug("loaded robot %s (%d joints) from %s", name, robot.n_joints, path)
+    rest = None
+    if q_rest_rad is not None and len(names) > 6:
+        if len(q_rest_rad) != len(names):
+            raise SceneError(f"robot.q_seed_rad: {len(q_rest_rad)} values, the chain has {len(names)} joints "
+                             f"({', '.join(names)})", key="robot.q_seed_rad")
+        rest = RestPosture(np.asarray(q_rest_rad, float), redundancy.range_weights(q_min, q_max))
+    robot = Robot(pmodel, chain.tip_frame, name=name, urdf_path=str(path), base_xyz_m=base_xyz_m,
+                  tool_xyz_m=tool_xyz_m, tool_rpy_rad=tool_rpy_rad, dh=dh, q_min_rad=q_min, q_max_rad=q_max,
+                  qd_max_rad_s=qd_max, qdd_max_rad_s2=qdd_max if np.any(np.isfinite(qdd_max)) else None,
+                  chain=chain, rest=rest)
+    logger.debug("loaded robot %s (%d joints, tip %s) from %s", name, robot.n_joints, chain.tip_frame, path)
     return robot

@@ -356,10 +356,14 @@ def _robot_kinematics(robot: Any, plan: Plan, s: np.ndarray, sd: np.ndarray, sdd
             raise VerificationError(f"IK on the export grid did not converge at t-sample {k} (s = {s[k]:.6f}, "
                                     f"pose error {res.error_norm:.3g})", check="ik", s=float(s[k]))
         q[k] = res.q_rad
-    jac = np.stack([robot.tray_jacobian(qk) for qk in q])
-    qd = _solve_jacobian(jac, twist)
-    bias = np.stack([robot.tray_bias_acceleration(q[k], qd[k]) for k in range(s.size)])
-    qdd = _solve_jacobian(jac, accel - bias)
+    if hasattr(robot, "joint_velocity"):  # the robot's own resolution (redundant arms: nearest posture)
+        qd = np.array([robot.joint_velocity(q[k], twist[k]) for k in range(s.size)]).reshape(q.shape)
+        qdd = np.array([robot.joint_acceleration(q[k], qd[k], accel[k]) for k in range(s.size)]).reshape(q.shape)
+    else:
+        jac = np.stack([robot.tray_jacobian(qk) for qk in q])
+        qd = _solve_jacobian(jac, twist)
+        bias = np.stack([robot.tray_bias_acceleration(q[k], qd[k]) for k in range(s.size)])
+        qdd = _solve_jacobian(jac, accel - bias)
     jump = np.max(np.abs(q - q_guess), axis=1) if q.size else np.zeros(0)
     if jump.size and jump.max() > IK_BRANCH_TOL_RAD:
         k = int(np.argmax(jump))

@@ -24,7 +24,7 @@ import numpy as np
 
 from sloshplan.errors import SceneError, UnreachableError
 from sloshplan.robot.model import Robot
-from sloshplan.stages.artifacts import GeometricPath, RobotPath
+from sloshplan.stages.artifacts import GeometricPath, RobotPath, TimeLaw
 
 logger = logging.getLogger(__name__)
 
@@ -40,6 +40,15 @@ CONT_MAX_ITER = 30
 SEED_MAX_ITER = 300
 #: Stand-in for an unknown / absent limit in RobotPath (whose arrays must be finite).
 UNLIMITED = 1e30
+#: Redundant arms: smallest allowed curvature of the posture objective along the self-motion
+#: (robot.null_curvature, relative to the largest weight); below it the nearest posture is not unique.
+NULL_CURVATURE_LIMIT = 1e-3
+#: A limit "binds" when the motion uses at least this fraction of it (velocity, acceleration) ...
+BIND_RATIO = 0.98
+#: ... or comes within this fraction of the joint's range of a position limit.
+BIND_POSITION_FRACTION = 1e-3
+#: Samples of the time grid of motion_summary.
+SUMMARY_SAMPLES = 2001
 #: Middle-of-range seeds move joint 5 (if there is one) off the wrist singularity by this (rad).
 WRIST_OFFSETS_RAD = (0.8, -0.8, 1.6, -1.6)
 
@@ -47,21 +56,13 @@ WRIST_OFFSETS_RAD = (0.8, -0.8, 1.6, -1.6)
 def _tangent(robot: Robot, q: np.ndarray, dr: np.ndarray, dtheta: float) -> tuple[np.ndarray, float, np.ndarray]:
     """(dq/ds, sigma_min, right singular vector of sigma_min) at q."""
     J = robot.tray_jacobian(q)
-    twist = np.concatenate([dr, [0.0, 0.0, dtheta]])
-    u, sv, vt = np.linalg.svd(J, full_matrices=False)
-    if J.shape[0] == J.shape[1] and sv[-1] > 0:
-        dq = np.linalg.solve(J, twist)
-    else:
-        dq = np.linalg.lstsq(J, twist, rcond=None)[0]
+    _, sv, vt = np.linalg.svd(J, full_matrices=False)
+    dq = robot.joint_velocity(q, np.concatenate([dr, [0.0, 0.0, dtheta]]))
     return dq, float(sv[-1]), vt[-1]
 
 
 def _second(robot: Robot, q: np.ndarray, dq: np.ndarray, d2r: np.ndarray) -> np.ndarray:
-    J = robot.tray_jacobian(q)
-    rhs = np.concatenate([d2r, np.zeros(3)]) - robot.tray_bias_acceleration(q, dq)
-    if J.shape[0] == J.shape[1]:
-        return np.linalg.solve(J, rhs)
-    return np.linalg.lstsq(J, rhs, rcond=None)[0]
+    return robot.joint_acceleration(q, dq, np.concatenate([d2r, np.zeros(3)]))
 
 
 def _seeds(robot: Robot, q_seed_rad) -> list[np.ndarray]:
@@ -75,6 +76,18 @@ def _seeds(robot: Robot, q_seed_rad) -> list[np.ndarray]:
             q[4] += off
             seeds.append(q)
     return seeds
+
+
+def _chain_diagnostics(robot: Robot, stats: dict) -> dict:
+    chain = getattr(robot, "chain", None)
+    out: dict = {}
+    if chain is not None:
+        out.update(tip_frame=chain.tip_frame, base_frame=chain.base_frame, dropped_joints=list(chain.dropped),
+                   locked_joints_rad=dict(chain.locked), unbounded_joints=list(chain.unbounded))
+    if robot.rest is not None:
+        out.update(redundancy="nearest posture to q_rest (W = 1/range^2)", q_rest_rad=robot.rest.q_rest_rad.tolist(),
+                   null_curvature_min=float(stats["null_curvature_min"]))
+    return out
 
 
 def _fail(message: str, *, s: float, joint: str | None, sigma_min: float | None) -> UnreachableError:
@@ -132,7 +145,7 @@ def follow_path(path: GeometricPath, robot: Robot, *, q_seed_rad=None, n_samples
     sig = np.zeros(n_samples)
     q[0] = q0
     dq[0], sig[0], _ = _tangent(robot, q0, path.derivative(0.0, 1), dth)
-    stats = {"halvings": 0, "max_jump_rad": 0.0, "max_ik_error": 0.0}
+    stats = {"halvings": 0, "max_jump_rad": 0.0, "max_ik_error": 0.0, "null_curvature_min": np.inf}
 
     def check(s: float, qs: np.ndarray, sg: float, v: np.ndarray) -> None:
         bad = robot.limit_violation(qs)
@@ -144,6 +157,13 @@ def follow_path(path: GeometricPath, robot: Robot, *, q_seed_rad=None, n_samples
             j = int(np.argmax(np.abs(v)))
             raise _fail(f"near-singular pose (sigma_min < {sigma_min_limit:g}; weakest direction mostly "
                         f"{names[j]}, q = {np.round(qs, 4).tolist()} rad)", s=s, joint=names[j], sigma_min=sg)
+        if robot.rest is not None:
+            curv = robot.null_curvature(qs)
+            stats["null_curvature_min"] = min(stats["null_curvature_min"], curv)
+            if curv < NULL_CURVATURE_LIMIT:
+                raise _fail(f"the posture nearest the rest posture stops being unique (self-motion curvature "
+                            f"{curv:.3g} < {NULL_CURVATURE_LIMIT:g}; q = {np.round(qs, 4).tolist()} rad)",
+                            s=s, joint=None, sigma_min=sg)
 
     _, _, v0 = _tangent(robot, q0, path.derivative(0.0, 1), dth)
     check(0.0, q0, sig[0], v0)
@@ -188,6 +208,9 @@ def follow_path(path: GeometricPath, robot: Robot, *, q_seed_rad=None, n_samples
         "max_jump_rad": stats["max_jump_rad"], "max_ik_error": stats["max_ik_error"],
         "min_limit_margin_rad": float(np.min(margin)),
         "min_limit_margin_joint": names[int(np.unravel_index(np.argmin(margin), margin.shape)[1])],
+        "joint_names": list(names), "limit_margin_rad": {n: (float(m) if np.isfinite(m) else None)
+                             for n, m in zip(names, np.min(margin, axis=0))},
+        **_chain_diagnostics(robot, stats),
     }
     logger.debug("follow_path: %s", diag)
     def fin(a):
@@ -197,3 +220,47 @@ def follow_path(path: GeometricPath, robot: Robot, *, q_seed_rad=None, n_samples
                      q_min_rad=fin(robot.q_min_rad), q_max_rad=fin(robot.q_max_rad),
                      qd_max_rad_s=fin(robot.qd_max_rad_s), qdd_max_rad_s2=fin(robot.qdd_max_rad_s2),
                      sigma_min=sig, diagnostics=diag)
+
+
+def motion_summary(robot_path: RobotPath, law: TimeLaw, *, n_samples: int = SUMMARY_SAMPLES) -> dict:
+    """What the timed motion asks of the joints (for the report).
+
+    The smallest Jacobian singular value and where (s, t); the largest joint speed as a fraction
+    of its limit and where; the limits that bind (>= BIND_RATIO of a velocity or acceleration
+    limit, or within BIND_POSITION_FRACTION of the range from a position limit).
+    qd = q'(s) sd and qdd = q''(s) sd^2 + q'(s) sdd on a uniform time grid.
+    """
+    rp = robot_path
+    names = rp.joint_names
+    t = np.linspace(0.0, law.t_end_s, n_samples)
+    s = np.clip(law.evaluate(t, 0), 0.0, 1.0)
+    sd, sdd = law.evaluate(t, 1), law.evaluate(t, 2)
+    q = np.asarray(rp.q_at(s))
+    dq = np.asarray(rp.dq_ds_at(s))
+    qd = dq * sd[:, None]
+    qdd = np.asarray(rp.d2q_ds2_at(s)) * (sd**2)[:, None] + dq * sdd[:, None]
+    vmax = np.asarray(rp.qd_max_rad_s)
+    qd_ratio = np.abs(qd) / vmax
+    k, j = np.unravel_index(int(np.argmax(qd_ratio)), qd_ratio.shape)
+    out: dict = {"qd_ratio_max": float(qd_ratio[k, j]), "qd_ratio_max_joint": names[j],
+                 "qd_ratio_max_t_s": float(t[k]), "qd_ratio_max_s": float(s[k]),
+                 "qd_ratio_max_per_joint": dict(zip(names, np.max(qd_ratio, axis=0).tolist()))}
+    if rp.sigma_min is not None:
+        i = int(np.argmin(rp.sigma_min))
+        s_star = float(rp.s[i])
+        out.update(sigma_min_min=float(rp.sigma_min[i]), sigma_min_s=s_star,
+                   sigma_min_t_s=float(np.interp(s_star, np.maximum.accumulate(s), t)))
+    span = np.asarray(rp.q_max_rad) - np.asarray(rp.q_min_rad)
+    near = BIND_POSITION_FRACTION * span
+    binding = []
+    for jj, name in enumerate(names):
+        if np.max(qd_ratio[:, jj]) >= BIND_RATIO:
+            binding.append(f"{name}: velocity")
+        if rp.qdd_max_rad_s2 is not None and np.max(np.abs(qdd[:, jj]) / rp.qdd_max_rad_s2[jj]) >= BIND_RATIO:
+            binding.append(f"{name}: acceleration")
+        if np.min(q[:, jj] - rp.q_min_rad[jj]) <= near[jj]:
+            binding.append(f"{name}: lower position")
+        if np.min(rp.q_max_rad[jj] - q[:, jj]) <= near[jj]:
+            binding.append(f"{name}: upper position")
+    out["binding_limits"] = binding
+    return out

@@ -121,8 +121,10 @@ def test_load_errors(tmp_path):
         <limit lower="-1" upper="1" velocity="1" effort="0"/></joint>
       <joint name="j2" type="revolute"><parent link="base"/><child link="l2"/><axis xyz="0 0 1"/>
         <limit lower="-1" upper="1" velocity="1" effort="0"/></joint></robot>""")
-    with pytest.raises(InputFileError, match="not a serial chain"):
+    with pytest.raises(SceneError, match="robot.tip_frame: required.*candidates: l1, l2") as info:
         load_robot(str(branched))
+    assert info.value.key == "robot.tip_frame"
+    assert load_robot(str(branched), tip_frame="l2").joint_names == ("j2",)
 
 
 def test_any_serial_urdf_by_path(tmp_path):

@@ -51,8 +51,9 @@ def test_every_reference_scene_is_shipped():
 def test_scene_has_the_contract_keys(path: Path):
     raw = yaml.safe_load(path.read_text())
     assert {"name", "tray", "container", "motion", "slosh"} <= set(raw)
-    assert raw["motion"]["kind"] == "path"
-    assert np.asarray(raw["motion"]["control_points_m"]).shape[1] == 3
+    motion = raw["motion"]
+    assert motion["kind"] in ("path", "waypoints", "volumes")
+    assert np.asarray(motion.get("control_points_m", motion.get("points_m"))).shape[1] == 3
     assert raw["slosh"]["eta_limit_m"] > 0
 
 
