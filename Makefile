@@ -3,7 +3,7 @@ PYTHON ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
-SCENE ?= data/scenes/trajectory_1a_8.yaml
+SCENE ?= data/scenes/experiment_1a.yaml
 
 .PHONY: run test install bench bench-full clean
 
