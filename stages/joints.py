@@ -206,7 +206,7 @@ def follow_path(path: GeometricPath, robot: Robot, *, q_seed_rad=None, n_samples
         "sigma_min_min": float(sig[k]), "s_at_sigma_min": float(s_grid[k]),
         "sigma_min_limit": sigma_min_limit, "halvings": stats["halvings"],
         "max_jump_rad": stats["max_jump_rad"], "max_ik_error": stats["max_ik_error"],
-        "min_limit_margin_rad": float(np.min(margin)),
+        "min_limit_margin_rad": float(np.min(margin)) if np.isfinite(np.min(margin)) else None,
         "min_limit_margin_joint": names[int(np.unravel_index(np.argmin(margin), margin.shape)[1])],
         "joint_names": list(names), "limit_margin_rad": {n: (float(m) if np.isfinite(m) else None)
                              for n, m in zip(names, np.min(margin, axis=0))},

@@ -332,3 +332,51 @@ def test_cli_robot_errors_exit_2(tmp_path, edit, words):
     for w in words:
         assert w in lines[0], lines[0]
     assert not out.exists()
+
+
+# ---------------------------------------------------------------------------------------------
+# The per-run joint summary (report.json stages.joints.diagnostics.motion), closed form
+# ---------------------------------------------------------------------------------------------
+
+
+def test_motion_summary_closed_form():
+    from sloshplan.stages.artifacts import RobotPath, TimeLaw
+    from sloshplan.stages.joints import motion_summary
+
+    T = 2.0  # s(t) = 3 (t/T)^2 - 2 (t/T)^3: peak sd = 1.5 / T at t = T / 2, s = 0.5
+    law = TimeLaw(breaks_s=np.array([0.0, T]), coeffs=np.array([[-2 / T**3], [3 / T**2], [0.0], [0.0]]),
+                  source="test")
+    s = np.linspace(0.0, 1.0, 101)
+    a = np.array([1.0, 2.0])  # q_j(s) = a_j s
+    sigma = 1.0 + (s - 0.25) ** 2
+    rp = RobotPath(s=s, q_rad=np.outer(s, a), dq_ds_rad=np.tile(a, (s.size, 1)), d2q_ds2_rad=np.zeros((s.size, 2)),
+                   joint_names=("a", "b"), q_min_rad=np.array([-1.0, -5.0]), q_max_rad=np.array([1.0, 5.0]),
+                   qd_max_rad_s=np.array([1.5 / T / 0.99, 2 * 1.5 / T / 0.5]), sigma_min=sigma)
+    out = motion_summary(rp, law)
+    assert out["qd_ratio_max"] == pytest.approx(0.99, rel=1e-6) and out["qd_ratio_max_joint"] == "a"
+    assert out["qd_ratio_max_t_s"] == pytest.approx(T / 2, abs=2e-3)
+    assert out["qd_ratio_max_per_joint"]["b"] == pytest.approx(0.5, rel=1e-6)
+    assert out["sigma_min_s"] == pytest.approx(0.25) and out["sigma_min_min"] == pytest.approx(1.0)
+    t_star = out["sigma_min_t_s"]  # s(t*) = 0.25
+    assert 3 * (t_star / T) ** 2 - 2 * (t_star / T) ** 3 == pytest.approx(0.25, abs=1e-4)
+    assert out["binding_limits"] == ["a: velocity", "a: upper position"]
+
+
+def test_panda_follow_path_is_smooth_and_exact(panda):
+    from sloshplan.stages.joints import follow_path
+    from sloshplan.stages.path import MotionSpec, build_path
+
+    p0, _ = panda.tray_pose(PANDA_REST)
+    pts = p0 + np.array([[0.0, 0.0, 0.0], [-0.01, 0.15, 0.05], [-0.11, 0.3, 0.01]])
+    path = build_path(MotionSpec("waypoints", points_m=pts, theta_end_rad=0.5))
+    rp = follow_path(path, panda, q_seed_rad=PANDA_REST, n_samples=201)
+    ds = rp.s[1] - rp.s[0]
+    fd1 = (rp.q_rad[2:] - rp.q_rad[:-2]) / (2 * ds)
+    fd2 = (rp.q_rad[2:] - 2 * rp.q_rad[1:-1] + rp.q_rad[:-2]) / ds**2
+    scale1, scale2 = np.max(np.abs(rp.dq_ds_rad)), np.max(np.abs(rp.d2q_ds2_rad))
+    assert np.max(np.abs(fd1 - rp.dq_ds_rad[1:-1])) <= 1e-3 * scale1
+    assert np.max(np.abs(fd2 - rp.d2q_ds2_rad[1:-1])) <= 1e-2 * scale2
+    assert rp.diagnostics["null_curvature_min"] > 0.01 and rp.diagnostics["halvings"] == 0
+    for k in (0, 100, 200):  # every sample is the nearest posture to the rest posture
+        r, th = path.position_m(rp.s[k]), float(path.theta_rad(rp.s[k]))
+        np.testing.assert_allclose(rp.q_rad[k], panda.ik(r, th, rp.q_rad[k] + 0.03), atol=1e-9)
