@@ -384,7 +384,7 @@ def load_robot(model: str, *, base_xyz_m: Sequence[float] = (0.0, 0.0, 0.0),
     path, default_tip, dh, name = _resolve(model)
     chain = extract_chain(path, tip_frame=tip_frame or default_tip, base_frame=base_frame,
                           locked=locked_joints_rad)
-    if chain.locked or chain.base_frame != chain.root_frame:
+    if chain.locked or chain.base_frame != chain.root_frame or chain.tip_frame != (default_tip or chain.tip_frame):
         dh = None  # the DH reference describes the whole, unlocked arm
     pmodel = _build(path, chain)
     names = tuple(pmodel.names[1:])

@@ -110,6 +110,15 @@ def _fmt(v: float) -> str:
     return repr(float(v))
 
 
+def urdf_rpy(R: np.ndarray) -> tuple[float, float, float]:
+    """URDF roll, pitch, yaw of R, also at pitch = +-pi/2 (where roll and yaw share one axis)."""
+    if math.hypot(R[0, 0], R[1, 0]) > 1e-9:
+        return rotation_to_rpy(R)
+    if R[2, 0] < 0:  # pitch = +pi/2, yaw = 0: R = Ry(pi/2) Rx(roll)
+        return math.atan2(R[0, 1], R[1, 1]), math.pi / 2, 0.0
+    return math.atan2(-R[0, 1], R[1, 1]), -math.pi / 2, 0.0
+
+
 def _locked_origin(joint: ET.Element, value: float) -> tuple[str, str]:
     """(xyz, rpy) of the fixed joint that replaces ``joint`` held at ``value`` (rad or m)."""
     origin = joint.find("origin")
@@ -122,7 +131,7 @@ def _locked_origin(joint: ET.Element, value: float) -> tuple[str, str]:
         xyz = xyz + R @ (axis / np.linalg.norm(axis)) * value
     else:
         R = R @ _axis_rotation(axis, value)
-    return " ".join(map(_fmt, xyz)), " ".join(map(_fmt, rotation_to_rpy(R)))
+    return " ".join(map(_fmt, xyz)), " ".join(map(_fmt, urdf_rpy(R)))
 
 
 def _tree(path: Path, root: ET.Element) -> tuple[list[str], dict[str, ET.Element], str]:

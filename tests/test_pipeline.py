@@ -75,6 +75,10 @@ class _Stages:
             assert p is path and n_samples == 51
             return rp
 
+        def motion_summary(robot_path, law):
+            assert robot_path is rp and law.t_end_s == self.t_end
+            return {"qd_ratio_max": 0.5}
+
         def time_optimal(p, robot_path, limits):
             maybe_fail("timing")
             assert p is path and limits == "limits"
@@ -105,7 +109,7 @@ class _Stages:
 
         mods = {"sloshplan.stages.path": {"build_path": build_path},
                 "sloshplan.robot": {"load_robot": load_robot},
-                "sloshplan.stages.joints": {"follow_path": follow_path},
+                "sloshplan.stages.joints": {"follow_path": follow_path, "motion_summary": motion_summary},
                 "sloshplan.stages.timing": {"time_optimal": time_optimal},
                 "sloshplan.stages.refine": {"RefineOptions": RefineOptions, "refine": refine},
                 "sloshplan.stages.baseline": {"baseline_laws": baseline_laws,
@@ -131,6 +135,8 @@ def test_stages_run_in_order_with_records(monkeypatch, robot):
     ran = [n for n in STAGES if (n != "joints" or robot) and n != "baselines"]
     assert events == [(n, ev) for n in ran for ev in ("start", "done")]
     assert res.law.t_end_s == fake.t_end and res.timing.t_end_s == 1.0
+    if robot:  # what the timed plan asks of the joints, added to the joints record after refine
+        assert res.record("joints").diagnostics["motion"] == {"qd_ratio_max": 0.5}
 
 
 def test_baselines_stage_runs_when_refine_has_none(monkeypatch, tmp_path):

@@ -380,3 +380,14 @@ def test_panda_follow_path_is_smooth_and_exact(panda):
     for k in (0, 100, 200):  # every sample is the nearest posture to the rest posture
         r, th = path.position_m(rp.s[k]), float(path.theta_rad(rp.s[k]))
         np.testing.assert_allclose(rp.q_rad[k], panda.ik(r, th, rp.q_rad[k] + 0.03), atol=1e-9)
+
+
+def test_urdf_rpy_round_trip_including_gimbal_lock():
+    from sloshplan.robot.urdf import urdf_rpy
+
+    rng = np.random.default_rng(4)
+    cases = [tuple(rng.uniform(-3, 3, 3)) for _ in range(50)]
+    cases += [(0.7, math.pi / 2, -0.4), (-1.1, -math.pi / 2, 2.0), (0.0, math.pi / 2, 0.0)]
+    for rpy in cases:
+        R = rpy_to_rotation(rpy)
+        np.testing.assert_allclose(rpy_to_rotation(urdf_rpy(R)), R, atol=1e-12)
