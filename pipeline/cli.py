@@ -201,7 +201,13 @@ def check(scene: Path = typer.Argument(..., help="Scene file (YAML).")) -> None:
         result = run_stages(sc, until="path")
     if result.error is not None:
         raise result.error
-    robot = sc.robot.model if sc.robot is not None else "free tray"
+    robot = "free tray"
+    if sc.robot is not None:  # the URDF, its chain (tip_frame, base_frame, locked joints) and limits
+        from sloshplan.robot import load_robot
+
+        kwargs = sc.robot.load_kwargs(base_dir=scene.resolve().parent)
+        arm = load_robot(kwargs.pop("model"), **kwargs)
+        robot = f"{sc.robot.model} ({arm.n_joints} joints to {arm.tip_frame})"
     n = sc.tray_layout().count
     typer.echo(f"ok: {scene}: scene '{sc.name}', {n} container(s), {robot}, "
                f"path {result.path.length_m:.3f} m")

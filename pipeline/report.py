@@ -51,6 +51,19 @@ def write_report_only(outdir: Path, report: Mapping[str, Any]) -> None:
         write_json(tmp / "report.json", report)
 
 
+def _joint_rows(result: Any) -> list[tuple[str, str]]:
+    """What the plan asks of the arm (the joints record's `motion`, robot scenes after refine)."""
+    rec = result.record("joints") if hasattr(result, "record") else None
+    m = (rec.diagnostics.get("motion") if rec is not None else None) or {}
+    if "qd_ratio_max" not in m or "sigma_min_min" not in m:
+        return []
+    return [("joint speed peak", f"{100 * m['qd_ratio_max']:.0f} % of its limit ({m['qd_ratio_max_joint']}, "
+                                 f"t = {m['qd_ratio_max_t_s']:.2f} s)"),
+            ("Jacobian sigma_min", f"{m['sigma_min_min']:.3g} at s = {m['sigma_min_s']:.2f}, "
+                                   f"t = {m['sigma_min_t_s']:.2f} s"),
+            ("binding joint limits", ", ".join(m.get("binding_limits") or ()) or "none")]
+
+
 def summary_rows(result: Any) -> list[tuple[str, str]]:
     """(label, value) rows for the end-of-run table."""
     rows: list[tuple[str, str]] = [("scene", str(getattr(result.scene, "name", "?")))]
@@ -60,6 +73,7 @@ def summary_rows(result: Any) -> list[tuple[str, str]]:
         ref = result.refinement
         rows.append(("t_end", f"{ref.law.t_end_s:.4f} s"))
         rows.append(("OCP solve time", f"{ref.solve_time_s:.3f} s ({ref.rounds} round(s))"))
+    rows += _joint_rows(result)
     ver = result.verification
     if ver is not None:
         res_lim = ver.residual_limit_m * 1e3

@@ -323,15 +323,23 @@ def test_cli_robot_errors_exit_2(tmp_path, edit, words):
     scene = tmp_path / "scene.yaml"
     scene.write_text(yaml.safe_dump(raw))
     out = tmp_path / "out"
-    proc = subprocess.run([sys.executable, "-m", "sloshplan.pipeline.cli", "run", str(scene), "-o", str(out)],
+    for args in (["run", str(scene), "-o", str(out)], ["check", str(scene)]):
+        proc = subprocess.run([sys.executable, "-m", "sloshplan.pipeline.cli", *args],
+                              cwd=tmp_path, capture_output=True, text=True, timeout=300)
+        assert proc.returncode == 2, proc.stderr
+        assert "Traceback" not in proc.stderr
+        lines = proc.stderr.strip().splitlines()
+        assert len(lines) == 1, proc.stderr
+        for w in words:
+            assert w in lines[0], lines[0]
+        assert not out.exists()
+
+
+def test_cli_check_names_the_chain(tmp_path):
+    proc = subprocess.run([sys.executable, "-m", "sloshplan.pipeline.cli", "check", str(SCENES / "panda_waypoints.yaml")],
                           cwd=tmp_path, capture_output=True, text=True, timeout=300)
-    assert proc.returncode == 2, proc.stderr
-    assert "Traceback" not in proc.stderr
-    lines = proc.stderr.strip().splitlines()
-    assert len(lines) == 1, proc.stderr
-    for w in words:
-        assert w in lines[0], lines[0]
-    assert not out.exists()
+    assert proc.returncode == 0, proc.stderr
+    assert "example-robot-data:panda (7 joints to panda_hand)" in proc.stdout
 
 
 # ---------------------------------------------------------------------------------------------
