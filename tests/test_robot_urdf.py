@@ -399,3 +399,26 @@ def test_urdf_rpy_round_trip_including_gimbal_lock():
     for rpy in cases:
         R = rpy_to_rotation(rpy)
         np.testing.assert_allclose(rpy_to_rotation(urdf_rpy(R)), R, atol=1e-12)
+
+
+def test_a_joint_velocity_bound_plan_names_the_binding_limit():
+    """UR5 at 10 % of its joint speeds: the shoulder's velocity limit sets the pace, and the report says so."""
+    from sloshplan.pipeline.run import run
+    from sloshplan.pipeline.scene import load_scene
+
+    scene = load_scene(SCENES / "ur5_waypoints.yaml")
+    scene = scene.model_copy(update={"robot": scene.robot.model_copy(update={"velocity_scale": 0.1})})
+    res = run(scene, until="refine")
+    assert res.ok, res.error and res.error.one_line()
+    motion = res.record("joints").diagnostics["motion"]
+    assert "shoulder_pan_joint: velocity" in motion["binding_limits"]
+    assert 0.98 <= motion["qd_ratio_max"] <= 1.0 + 1e-3 and motion["qd_ratio_max_joint"] == "shoulder_pan_joint"
+
+
+def test_make_run_plans_a_robot_scene():
+    makefile = (HERE.parent / "Makefile").read_text()
+    line = next(ln for ln in makefile.splitlines() if ln.startswith("SCENE ?="))
+    from sloshplan.pipeline.scene import load_scene
+
+    scene = load_scene(HERE.parent / line.split("=", 1)[1].strip())
+    assert scene.robot is not None and scene.robot.model == "comau-smartsix"
