@@ -109,11 +109,12 @@ def kkt_matrix(rest: RestPosture, J: np.ndarray, dJ: np.ndarray, lam: np.ndarray
 
 def null_curvature(rest: RestPosture, J: np.ndarray, dJ: np.ndarray, lam: np.ndarray) -> float:
     """Smallest eigenvalue of Z^T (W - H) Z over max(w) (> 0: a strict local nearest posture)."""
-    n = J.shape[1]
+    if J.shape[1] <= 6:
+        return math.inf
     Z = np.linalg.svd(J)[2][6:].T
     H = np.einsum("irc,r->ci", dJ, lam)
     M = Z.T @ (np.diag(rest.weights) - H) @ Z
-    return float(np.min(np.linalg.eigvalsh(0.5 * (M + M.T)))) / float(np.max(rest.weights)) if n > 6 else math.inf
+    return float(np.min(np.linalg.eigvalsh(0.5 * (M + M.T)))) / float(np.max(rest.weights))
 
 
 def joint_velocity(rest: RestPosture, jac: Jacobian, q: np.ndarray, twist: np.ndarray) -> np.ndarray:

@@ -78,6 +78,28 @@ def _seeds(robot: Robot, q_seed_rad) -> list[np.ndarray]:
     return seeds
 
 
+def _check_sample(robot: Robot, s: float, qs: np.ndarray, sg: float, v: np.ndarray, sigma_min_limit: float,
+                  stats: dict) -> None:
+    """Joint ranges, sigma_min (v: its right singular vector) and, for 7+ joints, the self-motion curvature."""
+    names = robot.joint_names
+    bad = robot.limit_violation(qs)
+    if bad is not None:
+        j, val = bad
+        raise _fail(f"{names[j]} leaves its range ({val:.4g} rad not in [{robot.q_min_rad[j]:.4g}, "
+                    f"{robot.q_max_rad[j]:.4g}])", s=s, joint=names[j], sigma_min=sg)
+    if sg < sigma_min_limit:
+        j = int(np.argmax(np.abs(v)))
+        raise _fail(f"near-singular pose (sigma_min < {sigma_min_limit:g}; weakest direction mostly "
+                    f"{names[j]}, q = {np.round(qs, 4).tolist()} rad)", s=s, joint=names[j], sigma_min=sg)
+    if robot.rest is not None:
+        curv = robot.null_curvature(qs)
+        stats["null_curvature_min"] = min(stats["null_curvature_min"], curv)
+        if curv < NULL_CURVATURE_LIMIT:
+            raise _fail(f"the posture nearest the rest posture stops being unique (self-motion curvature "
+                        f"{curv:.3g} < {NULL_CURVATURE_LIMIT:g}; q = {np.round(qs, 4).tolist()} rad)",
+                        s=s, joint=None, sigma_min=sg)
+
+
 def _chain_diagnostics(robot: Robot, stats: dict) -> dict:
     chain = getattr(robot, "chain", None)
     out: dict = {}
@@ -148,22 +170,7 @@ def follow_path(path: GeometricPath, robot: Robot, *, q_seed_rad=None, n_samples
     stats = {"halvings": 0, "max_jump_rad": 0.0, "max_ik_error": 0.0, "null_curvature_min": np.inf}
 
     def check(s: float, qs: np.ndarray, sg: float, v: np.ndarray) -> None:
-        bad = robot.limit_violation(qs)
-        if bad is not None:
-            j, val = bad
-            raise _fail(f"{names[j]} leaves its range ({val:.4g} rad not in [{robot.q_min_rad[j]:.4g}, "
-                        f"{robot.q_max_rad[j]:.4g}])", s=s, joint=names[j], sigma_min=sg)
-        if sg < sigma_min_limit:
-            j = int(np.argmax(np.abs(v)))
-            raise _fail(f"near-singular pose (sigma_min < {sigma_min_limit:g}; weakest direction mostly "
-                        f"{names[j]}, q = {np.round(qs, 4).tolist()} rad)", s=s, joint=names[j], sigma_min=sg)
-        if robot.rest is not None:
-            curv = robot.null_curvature(qs)
-            stats["null_curvature_min"] = min(stats["null_curvature_min"], curv)
-            if curv < NULL_CURVATURE_LIMIT:
-                raise _fail(f"the posture nearest the rest posture stops being unique (self-motion curvature "
-                            f"{curv:.3g} < {NULL_CURVATURE_LIMIT:g}; q = {np.round(qs, 4).tolist()} rad)",
-                            s=s, joint=None, sigma_min=sg)
+        _check_sample(robot, s, qs, sg, v, sigma_min_limit, stats)
 
     _, _, v0 = _tangent(robot, q0, path.derivative(0.0, 1), dth)
     check(0.0, q0, sig[0], v0)
