@@ -422,3 +422,16 @@ def test_make_run_plans_a_robot_scene():
 
     scene = load_scene(HERE.parent / line.split("=", 1)[1].strip())
     assert scene.robot is not None and scene.robot.model == "comau-smartsix"
+
+
+def test_example_robot_data_missing_is_a_scene_error(monkeypatch):
+    import importlib.metadata as md
+
+    def missing(name):
+        raise md.PackageNotFoundError(name)
+
+    monkeypatch.setattr(md, "distribution", missing)
+    with pytest.raises(SceneError, match="robot.model: example-robot-data:ur5 needs the example-robot-data package") \
+            as info:
+        load_robot("example-robot-data:ur5", tip_frame="tool0")
+    assert info.value.key == "robot.model"
