@@ -252,8 +252,7 @@ class Robot:
         twist = np.asarray(twist, dtype=float)
         if self.rest is not None:
             return redundancy.joint_velocity(self.rest, self.tray_jacobian, q, twist)
-        J = self.tray_jacobian(q)
-        return np.linalg.solve(J, twist) if J.shape[1] == 6 else np.linalg.lstsq(J, twist, rcond=None)[0]
+        return redundancy.solve(self.tray_jacobian(q), twist)
 
     def joint_acceleration(self, q_rad, qd_rad_s, accel) -> np.ndarray:
         """qdd giving the tray's classical acceleration [a; alpha] (world axes) at (q, qd)."""
@@ -263,9 +262,7 @@ class Robot:
         if self.rest is not None:
             return redundancy.joint_acceleration(self.rest, self.tray_jacobian, self.tray_bias_acceleration,
                                                  q, qd, accel)
-        J = self.tray_jacobian(q)
-        rhs = accel - self.tray_bias_acceleration(q, qd)
-        return np.linalg.solve(J, rhs) if J.shape[1] == 6 else np.linalg.lstsq(J, rhs, rcond=None)[0]
+        return redundancy.solve(self.tray_jacobian(q), accel - self.tray_bias_acceleration(q, qd))
 
     def null_curvature(self, q_rad) -> float:
         """Redundant arms: curvature of the posture objective along the self-motion (inf otherwise)."""

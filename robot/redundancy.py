@@ -68,6 +68,16 @@ class RestPosture:
             raise ValueError("RestPosture: one positive weight per joint")
 
 
+def solve(A: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """A x = b: exact for a regular square A, else least squares / minimum norm (singular poses)."""
+    if A.shape[0] == A.shape[1]:
+        try:
+            return np.linalg.solve(A, b)
+        except np.linalg.LinAlgError:
+            pass
+    return np.linalg.lstsq(A, b, rcond=None)[0]
+
+
 def range_weights(q_min_rad: np.ndarray, q_max_rad: np.ndarray) -> np.ndarray:
     """w_j = 1 / (q_max - q_min)^2, or UNBOUNDED_WEIGHT without limits (1/rad^2)."""
     span = np.asarray(q_max_rad, float) - np.asarray(q_min_rad, float)
@@ -123,7 +133,7 @@ def joint_velocity(rest: RestPosture, jac: Jacobian, q: np.ndarray, twist: np.nd
     dJ = jacobian_gradient(jac, q)
     lam = multipliers(rest, J, q)
     n = q.size
-    return np.linalg.solve(kkt_matrix(rest, J, dJ, lam), np.concatenate([twist, np.zeros(n)]))[:n]
+    return solve(kkt_matrix(rest, J, dJ, lam), np.concatenate([twist, np.zeros(n)]))[:n]
 
 
 def joint_acceleration(rest: RestPosture, jac: Jacobian, bias: Callable[[np.ndarray, np.ndarray], np.ndarray],
@@ -143,7 +153,7 @@ def joint_acceleration(rest: RestPosture, jac: Jacobian, bias: Callable[[np.ndar
     else:
         d2J = np.zeros_like(J)
     rhs = np.concatenate([accel - bias(q, qd), d2J.T @ lam + 2.0 * dJ_qd.T @ lam_d])
-    return np.linalg.solve(K, rhs)[:n]
+    return solve(K, rhs)[:n]
 
 
 def polish(rest: RestPosture, jac: Jacobian, pose_error: Callable[[np.ndarray], np.ndarray], q: np.ndarray,
@@ -161,10 +171,7 @@ def polish(rest: RestPosture, jac: Jacobian, pose_error: Callable[[np.ndarray], 
         if e_norm < pose_tol and g_norm < STATIONARITY_TOL:
             return q, True, e_norm, g_norm
         K = kkt_matrix(rest, J, jacobian_gradient(jac, q), lam)
-        try:
-            step = np.linalg.solve(K, np.concatenate([e, -G]))[:n]
-        except np.linalg.LinAlgError:
-            break
+        step = solve(K, np.concatenate([e, -G]))[:n]
         big = float(np.max(np.abs(step)))
         if big > POLISH_MAX_STEP_RAD:
             step *= POLISH_MAX_STEP_RAD / big
