@@ -265,20 +265,19 @@ def test_plan_exports_every_chain_joint_named_as_in_the_urdf(planned):
     assert 0 <= motion["sigma_min_t_s"] <= result.law.t_end_s
 
 
-def test_exported_joints_through_the_full_urdf(planned, tmp_path):
-    from sloshplan.pipeline.simulate import simulate_file
-
-    result, out = planned
-    robot, scene = result.robot, result.scene
+def fk_of_exported_joints(robot, out: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(t, p, theta) of the tray from joints.csv through the full URDF's FK, checked against
+    tray.csv (upright at every 500 Hz sample) and the URDF's velocity limits."""
     data = np.loadtxt(out / "joints.csv", delimiter=",", skiprows=1)
     tray = np.loadtxt(out / "tray.csv", delimiter=",", skiprows=1)
     t, q = data[:, 0], data[:, 1:]
+    assert np.all(np.diff(t) <= 1 / 500 + 1e-12)
     model, pdata = full_model(robot)
     poses = [full_tray_pose(model, pdata, robot, qk) for qk in q]
     p = np.array([pp for pp, _ in poses])
     theta = np.unwrap([math.atan2(R[1, 0], R[0, 0]) for _, R in poses])
     tilt = max(np.max(np.abs(R - rot_z(th))) for (_, R), th in zip(poses, theta))
-    assert tilt <= UPRIGHT_TOL  # upright: R = Rz(theta) at every 500 Hz sample
+    assert tilt <= UPRIGHT_TOL  # upright: R = Rz(theta)
     assert np.max(np.abs(p - tray[:, 1:4])) <= POSITION_TOL_M
     assert np.max(np.abs(theta - tray[:, 4])) <= POSITION_TOL_M
     # joint speeds (finite differences of the exported positions) within the URDF's limits
@@ -286,6 +285,15 @@ def test_exported_joints_through_the_full_urdf(planned, tmp_path):
     speed = np.max(np.abs(np.diff(q, axis=0)) / np.diff(t)[:, None], axis=0)
     for j, name in enumerate(robot.joint_names):
         assert speed[j] <= vlim[name] * (1 + SPEED_SLACK), name
+    return t, p, theta
+
+
+def test_exported_joints_through_the_full_urdf(planned, tmp_path):
+    from sloshplan.pipeline.simulate import simulate_file
+
+    result, out = planned
+    robot, scene = result.robot, result.scene
+    t, p, theta = fk_of_exported_joints(robot, out)
     # the containers on this FK motion pass the NL check (during the motion and after the stop)
     motion = tmp_path / "fk_motion.csv"
     np.savetxt(motion, np.column_stack([t, p, theta]), delimiter=",", header="t_s,x_m,y_m,z_m,theta_rad",
@@ -435,3 +443,39 @@ def test_example_robot_data_missing_is_a_scene_error(monkeypatch):
             as info:
         load_robot("example-robot-data:ur5", tip_frame="tool0")
     assert info.value.key == "robot.model"
+
+
+SHORT_MOVES = {  # robot -> (tip frame, tool_rpy_rad, IK seed, waypoint offsets from the start (m))
+    "ur10": ("tool0", (0.0, 0.0, 0.0), [0.0, -1.3294013, 1.9084008, -2.1497958, 1.5707963, -1.5707993],
+             [(-0.05, 0.1, 0.03), (-0.1, 0.2, 0.0)]),
+    "kinova": ("j2s6s200_end_effector", (math.pi, 0.0, 0.0),
+               [-0.6082729, 2.4592799, 5.0836657, -3.1237204, 5.2295272, 0.0088366], [(-0.05, 0.05, 0.03), (-0.1, 0.1, 0.0)]),
+}
+
+
+@pytest.mark.parametrize("name", sorted(SHORT_MOVES))
+def test_short_move_ur10_and_kinova(tmp_path, name):
+    """A short waypoint move planned and exported; the joints re-checked through the full URDF's FK
+    (the Kinova's continuous joints as cos/sin there, as one angle in joints.csv)."""
+    import yaml
+
+    from sloshplan.pipeline.run import plan_and_export
+
+    tip, rpy, seed, offsets = SHORT_MOVES[name]
+    robot = load_robot(f"example-robot-data:{name}", tip_frame=tip, tool_xyz_m=(0.0, 0.0, 0.05), tool_rpy_rad=rpy)
+    p0, R0 = robot.tray_pose(np.array(seed))
+    yaw = math.atan2(R0[1, 0], R0[0, 0])
+    raw = {"name": f"{name}-short", "robot": {"model": f"example-robot-data:{name}", "tip_frame": tip,
+                                               "tool_xyz_m": [0.0, 0.0, 0.05], "tool_rpy_rad": list(rpy),
+                                               "q_seed_rad": seed},
+           "tray": {"row": {"count": 2, "pitch_m": 0.09}}, "container": {"radius_m": 0.035, "fill_height_m": 0.04},
+           "motion": {"kind": "waypoints", "points_m": [p0.tolist(), *[(p0 + o).tolist() for o in offsets]],
+                      "theta_rad": [yaw, yaw + 0.3]},
+           "slosh": {"eta_limit_m": 0.015}, "optimizer": {"model": "Lp", "n_intervals": 60},
+           "export": {"plots": False, "mcap": False}}
+    scene = tmp_path / "scene.yaml"
+    scene.write_text(yaml.safe_dump(raw))
+    result = plan_and_export(scene, tmp_path / "out")
+    assert result.ok, result.error and result.error.one_line()
+    assert result.verification.passed
+    fk_of_exported_joints(result.robot, tmp_path / "out")
