@@ -479,3 +479,18 @@ def test_short_move_ur10_and_kinova(tmp_path, name):
     assert result.ok, result.error and result.error.one_line()
     assert result.verification.passed
     fk_of_exported_joints(result.robot, tmp_path / "out")
+
+
+def test_posture_uniqueness_check_stops_the_joints_stage(panda, monkeypatch):
+    """The self-motion curvature check is wired: with a threshold above any curvature it fires at s = 0."""
+    from sloshplan.errors import UnreachableError
+    from sloshplan.stages import joints
+    from sloshplan.stages.path import MotionSpec, build_path
+
+    p0, _ = panda.tray_pose(PANDA_REST)
+    path = build_path(MotionSpec("waypoints", points_m=p0 + np.array([[0, 0, 0], [0.0, 0.1, 0.0]]), theta_end_rad=0.2))
+    assert joints.follow_path(path, panda, q_seed_rad=PANDA_REST, n_samples=21).diagnostics["null_curvature_min"] < 10
+    monkeypatch.setattr(joints, "NULL_CURVATURE_LIMIT", 10.0)
+    with pytest.raises(UnreachableError, match="stops being unique") as info:
+        joints.follow_path(path, panda, q_seed_rad=PANDA_REST, n_samples=21)
+    assert info.value.s == 0.0
