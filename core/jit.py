@@ -7,11 +7,12 @@ otherwise; here they go into one private temporary folder per process, removed a
 from __future__ import annotations
 
 import atexit
+import contextlib
 import logging
 import shutil
 import tempfile
 from functools import lru_cache
-from typing import Any
+from typing import Any, Iterator
 
 logger = logging.getLogger(__name__)
 
@@ -68,10 +69,14 @@ def compiled_library(source: str, tag: str, *, compiler: str = "gcc",
                      flags: tuple[str, ...] = ("-O1",)) -> tuple["Path", bool]:
     """Compile C `source` into a shared library in `cache_directory()`, once: its name is a hash
     of the source, the flags and the CasADi version. Returns the library's path and whether it
-    was already there. Raises RuntimeError when no compiler works."""
+    was already there (False: this call compiled it). Raises RuntimeError when no compiler works.
+
+    Safe with many processes sharing the cache (batch workers): the library is built in a private
+    folder and renamed into place (no process ever loads a partial file), and an exclusive lock
+    per library (`<name>.lock`, released by the OS if its holder dies) makes the processes that
+    ask for the same library at once wait for the first one's build instead of compiling it again.
+    """
     import hashlib
-    import os
-    import subprocess
 
     import casadi as ca
 
@@ -82,10 +87,22 @@ def compiled_library(source: str, tag: str, *, compiler: str = "gcc",
         return library, True
     if shutil.which(compiler) is None:
         raise RuntimeError(f"no C compiler {compiler!r} on PATH")
-    logger.info("compiling %s (%d kB of C) into %s; later runs of the same problem reuse it", tag,
-                len(source) // 1024, directory)
     directory.mkdir(parents=True, exist_ok=True)
-    work = tempfile.mkdtemp(prefix="build-", dir=directory)
+    with _exclusive_lock(directory / f"{tag}_{digest}.lock"):
+        if library.exists():  # built by another process while this one waited for the lock
+            return library, True
+        logger.info("compiling %s (%d kB of C) into %s; later runs of the same problem reuse it", tag,
+                    len(source) // 1024, directory)
+        _build_library(source, tag, library, compiler, flags)
+    return library, False
+
+
+def _build_library(source: str, tag: str, library: "Path", compiler: str, flags: tuple[str, ...]) -> None:
+    """Compile `source` in a private temporary folder, then rename the result to `library`."""
+    import os
+    import subprocess
+
+    work = tempfile.mkdtemp(prefix="build-", dir=library.parent)
     try:
         c_file, so_file = os.path.join(work, f"{tag}.c"), os.path.join(work, f"{tag}.so")
         with open(c_file, "w") as fh:
@@ -97,4 +114,22 @@ def compiled_library(source: str, tag: str, *, compiler: str = "gcc",
         os.replace(so_file, library)  # atomic: concurrent runs never load a partial library
     finally:
         shutil.rmtree(work, ignore_errors=True)
-    return library, False
+
+
+@contextlib.contextmanager
+def _exclusive_lock(path: "Path") -> Iterator[None]:
+    """Hold an exclusive advisory lock on `path` (fcntl.flock; a no-op where there is no fcntl).
+
+    The lock file stays (it is empty); the OS drops the lock when the holder exits or crashes.
+    """
+    try:
+        import fcntl
+    except ImportError:  # not POSIX: write-then-rename alone still keeps the cache consistent
+        yield
+        return
+    with open(path, "a") as fh:
+        fcntl.flock(fh.fileno(), fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(fh.fileno(), fcntl.LOCK_UN)
