@@ -1,4 +1,4 @@
-"""The `sloshplan` command line: run, check, schema, simulate, bench.
+"""The `sloshplan` command line: run, batch, check, schema, simulate, bench.
 
 Exit codes (CONTRACT.md): 0 planned and verified; 2 bad input (one line on stderr naming the key
 or file, nothing written); 3 no plan meets the limits (OUTDIR/report.json says why, no
@@ -187,6 +187,33 @@ def run(scene: Path = typer.Argument(..., help="Scene file (YAML)."),
         stage = f" in stage {result.failed_stage}" if result.failed_stage else ""
         _err(f"sloshplan: no plan{stage}: {_error_line(result.error)}; see {result.outdir / 'report.json'}")
         raise typer.Exit(result.error.exit_code)
+
+
+@app.command()
+@_guarded
+def batch(scenes: list[Path] = typer.Argument(..., help="Scene files and/or folders of *.yaml scenes."),
+          outdir: Path = typer.Option(..., "-o", "--outdir", help="Output folder: OUTDIR/<scene name>/, summary.csv."),
+          workers: int = typer.Option(2, "--workers", help="Worker processes (local pool or LocalCluster)."),
+          scheduler: Optional[str] = typer.Option(None, "--scheduler",
+                                                  help="Dask scheduler tcp://HOST:PORT, or 'local' for a LocalCluster."),
+          force: bool = typer.Option(False, "--force", help="Plan again scenes already planned from the same content.")) -> None:
+    """Plan many scenes into OUTDIR/<scene name>/ and write OUTDIR/summary.csv and summary.md."""
+    from sloshplan.pipeline.batch_progress import PlainProgress, RichProgress
+    from sloshplan.pipeline.scene_batch import run_scene_batch, status_counts
+
+    console = _console()
+    progress = RichProgress(console) if console.is_terminal else PlainProgress(typer.echo)
+    with _native_stderr_captured():
+        result = run_scene_batch(scenes, outdir, workers=workers, scheduler=scheduler, force=force,
+                                 progress=progress)
+    counts = ", ".join(f"{n} {s}" for s, n in status_counts(result.rows).items())
+    typer.echo(f"batch: {len(result.rows)} scene(s): {counts}; wall {result.wall_s:.1f} s; "
+               f"summary in {outdir / 'summary.md'}")
+    if result.exit_code != 0:
+        failed = sum(r["status"] not in ("planned", "skipped") for r in result.rows)
+        _err(f"sloshplan: batch: {failed} of {len(result.rows)} scene(s) not planned; "
+             f"see {outdir / 'summary.csv'}")
+        raise typer.Exit(result.exit_code)
 
 
 @app.command()

@@ -9,6 +9,7 @@ The physics lives in the stages; nothing here computes any.
 
 from __future__ import annotations
 
+import hashlib
 import logging
 import time
 from dataclasses import dataclass, field, replace
@@ -252,15 +253,32 @@ def plan_and_export(scene_path: str | Path, outdir: str | Path | None = None, *,
     the limits) returns a result with `.error` set, having written only OUTDIR/report.json.
     The default OUTDIR is out/<scene name>/.
     """
-    from sloshplan.pipeline.report import failure_report, write_report_only
     from sloshplan.pipeline.scene import load_scene
-    from sloshplan.stages.export import check_outdir, export_plan
 
     scene = load_scene(scene_path)
+    return plan_scene_and_export(scene, outdir, scene_file=str(scene_path),
+                                 scene_sha256=file_sha256(scene_path),
+                                 base_dir=Path(scene_path).resolve().parent, progress=progress)
+
+
+def plan_scene_and_export(scene: Any, outdir: str | Path | None, *, scene_file: str,
+                          scene_sha256: str | None, base_dir: Path | None,
+                          progress: Progress | None = None,
+                          report_outdir: str | None = None) -> PipelineResult:
+    """`plan_and_export` on a loaded scene (the batch workers' entry).
+
+    report.json records `scene_file`, `scene_sha256` (of the file's bytes: `sloshplan batch`
+    skips a scene whose folder holds a plan of the same content) and `outdir` (`report_outdir`
+    when the folder is written elsewhere first and moved there later).
+    """
+    from sloshplan.pipeline.report import failure_report, write_report_only
+    from sloshplan.stages.export import check_outdir, export_plan
+
     out = Path(outdir) if outdir is not None else default_outdir(scene)
     check_outdir(out)
-    meta = {"scene_file": str(scene_path), "outdir": str(out)}
-    result = run(scene, progress=progress, base_dir=Path(scene_path).resolve().parent)
+    meta = {"scene_file": scene_file, "scene_sha256": scene_sha256,
+            "outdir": report_outdir if report_outdir is not None else str(out)}
+    result = run(scene, progress=progress, base_dir=base_dir)
     if result.error is not None and result.error.exit_code == 2:
         raise result.error  # bad input found by a stage (e.g. degenerate control points)
     if result.ok:
@@ -284,6 +302,11 @@ def plan_and_export(scene_path: str | Path, outdir: str | Path | None = None, *,
             return replace(result, records=result.records + (rec,), manifest=manifest, outdir=out)
     write_report_only(out, failure_report(result, extra=meta))
     return replace(result, outdir=out)
+
+
+def file_sha256(path: str | Path) -> str:
+    """SHA-256 (hex) of a file's bytes."""
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
 
 
 def default_outdir(scene: Any) -> Path:

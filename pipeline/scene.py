@@ -483,6 +483,11 @@ def load_scene(path: str | Path) -> Scene:
     except (OSError, UnicodeDecodeError) as exc:
         raise SceneError(f"{file}: cannot read the scene file ({exc.__class__.__name__}: {exc})",
                          file=file) from None
+    return scene_from_text(text, file=file)
+
+
+def scene_from_text(text: str, *, file: str) -> Scene:
+    """Parse and validate a scene file's text (`file` names it in errors); see `load_scene`."""
     try:
         data = yaml.load(text, Loader=_UniqueKeyLoader)  # noqa: S506 (SafeLoader subclass)
     except yaml.YAMLError as exc:

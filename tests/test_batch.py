@@ -1,0 +1,208 @@
+"""`sloshplan batch`: a few scenes (one broken, one infeasible, one duplicate name) on 2 local
+workers and on a real Dask LocalCluster; summary.csv / summary.md, per-scene folders, exit codes,
+resuming and --force."""
+
+from __future__ import annotations
+
+import csv
+import json
+import shutil
+import subprocess
+import sys
+from concurrent.futures import Future
+from pathlib import Path
+
+import pytest
+
+from sloshplan.pipeline import scene_batch
+from sloshplan.pipeline.scene_batch import (BAD_INPUT, ERROR, NO_PLAN, PLANNED, SKIPPED, SUMMARY_COLUMNS,
+                                            SceneJob, batch_exit_code, make_row)
+
+HERE = Path(__file__).resolve().parent
+T_END_TOL_S = 1e-6
+"""Dask and the local pool run the same deterministic solve: t_end agrees to this (s)."""
+
+GOOD = {"tiny-move": HERE / "scenes/tiny_move.yaml",            # robot: joints + controller files
+        "turn-in-place": HERE / "scenes/turn_in_place.yaml"}    # free tray
+BROKEN = HERE / "broken_scenes/yaml_syntax.yaml"
+INFEASIBLE = HERE / "broken_scenes/eta_limit_infeasible.yaml"
+
+
+def sloshplan(*args: object, cwd: Path, timeout: float = 600) -> subprocess.CompletedProcess:
+    """The CLI in a fresh interpreter, stdout not a terminal (plain progress lines)."""
+    return subprocess.run([sys.executable, "-m", "sloshplan.pipeline.cli", *map(str, args)], cwd=cwd,
+                          capture_output=True, text=True, timeout=timeout)
+
+
+def read_summary(outdir: Path) -> dict[str, dict[str, str]]:
+    """summary.csv rows keyed by file name."""
+    with open(outdir / "summary.csv", newline="") as fh:
+        reader = csv.DictReader(fh)
+        assert tuple(reader.fieldnames) == SUMMARY_COLUMNS
+        return {Path(r["file"]).name: r for r in reader}
+
+
+@pytest.fixture(scope="module")
+def scene_dir(tmp_path_factory) -> Path:
+    """The batch's input: a folder with two good scenes, a broken, an infeasible one and a file
+    whose scene name duplicates a good one's."""
+    d = tmp_path_factory.mktemp("scenes")
+    for src in (*GOOD.values(), BROKEN, INFEASIBLE):
+        shutil.copy(src, d / src.name)
+    shutil.copy(GOOD["turn-in-place"], d / "zz_same_name.yaml")
+    return d
+
+
+@pytest.fixture(scope="module")
+def local_batch(scene_dir, tmp_path_factory):
+    out = tmp_path_factory.mktemp("batch") / "out"
+    proc = sloshplan("batch", scene_dir, "-o", out, "--workers", "2", cwd=scene_dir)
+    return proc, out
+
+
+def test_local_batch_summary_folders_and_exit_code(local_batch, scene_dir):
+    proc, out = local_batch
+    assert proc.returncode == 3, proc.stderr  # a scene had no plan (it outranks the bad inputs)
+    assert "Traceback" not in proc.stderr and len(proc.stderr.strip().splitlines()) == 1
+    rows = read_summary(out)
+    assert set(rows) == {"tiny_move.yaml", "turn_in_place.yaml", "yaml_syntax.yaml",
+                         "eta_limit_infeasible.yaml", "zz_same_name.yaml"}
+    for file, name in (("tiny_move.yaml", "tiny-move"), ("turn_in_place.yaml", "turn-in-place")):
+        row = rows[file]
+        assert (row["scene"], row["status"], row["exit_code"]) == (name, PLANNED, "0")
+        report = json.loads((out / name / "report.json").read_text())
+        assert float(row["t_end_s"]) == report["t_end_s"] > 0
+        assert float(row["eta_max_m"]) == pytest.approx(max(c["eta_max_m"] for c in report["verify"]["containers"]))
+        assert float(row["eta_max_m"]) <= report["verify"]["eta_limit_m"]
+        assert float(row["wall_s"]) > 0 and float(row["solve_time_s"]) > 0
+        assert report["verify"]["passed"] and report["outdir"] == str(out / name)
+        assert all((out / name / f).is_file() for f in report["export"]["files"])
+    assert (out / "tiny-move/controller/tiny-move_joints.txt").is_file()  # the robot's files too
+    bad = rows["yaml_syntax.yaml"]
+    assert (bad["status"], bad["exit_code"]) == (BAD_INPUT, "2") and "line" in bad["message"]
+    infeasible = rows["eta_limit_infeasible.yaml"]
+    assert (infeasible["status"], infeasible["exit_code"]) == (NO_PLAN, "3")
+    assert "refine" in infeasible["message"] and infeasible["t_end_s"] == ""
+    assert sorted(p.name for p in (out / "broken-eta-infeasible").iterdir()) == ["report.json"]
+    dup = rows["zz_same_name.yaml"]
+    assert (dup["status"], dup["exit_code"]) == (BAD_INPUT, "2") and "turn_in_place.yaml" in dup["message"]
+    report = json.loads((out / "turn-in-place/report.json").read_text())
+    assert report["scene_file"].endswith("turn_in_place.yaml")  # not overwritten by the duplicate
+    # Nothing else in OUTDIR: no folder for the broken file, no partial folders left behind.
+    assert sorted(p.name for p in out.iterdir()) == sorted(
+        ["summary.csv", "summary.md", "tiny-move", "turn-in-place", "broken-eta-infeasible"])
+    md = (out / "summary.md").read_text()
+    assert "5 scene(s): 2 planned, 1 no plan, 2 bad input. Exit code 3." in md
+    assert md.count("\n| ") == 1 + 5  # header + one line per scene
+    assert proc.stdout.count("] ") >= 5  # plain progress: a line per scene (stdout is no terminal)
+
+
+def test_batch_gives_what_run_gives(local_batch, tmp_path):
+    """Per scene, the same files and the same plan as `sloshplan run`."""
+    _, out = local_batch
+    scene = GOOD["turn-in-place"]
+    proc = sloshplan("run", scene, "-o", tmp_path / "run", cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    ran = json.loads((tmp_path / "run/report.json").read_text())
+    batched = json.loads((out / "turn-in-place/report.json").read_text())
+    assert batched["t_end_s"] == ran["t_end_s"] and batched["scene_sha256"] == ran["scene_sha256"]
+    assert batched["export"]["files"] == ran["export"]["files"]
+    assert (out / "turn-in-place/tray.csv").read_bytes() == (tmp_path / "run/tray.csv").read_bytes()
+
+
+def test_resume_skips_planned_scenes_and_force_plans_again(local_batch, scene_dir, tmp_path):
+    _, first = local_batch
+    out = tmp_path / "out"
+    shutil.copytree(first, out)
+    scenes = tmp_path / "scenes"
+    scenes.mkdir()
+    for name in ("tiny_move.yaml", "turn_in_place.yaml"):
+        shutil.copy(scene_dir / name, scenes / name)
+    stamp = (out / "turn-in-place/report.json").stat().st_mtime_ns
+    proc = sloshplan("batch", scenes, "-o", out, cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    assert {r["status"] for r in read_summary(out).values()} == {SKIPPED}
+    assert (out / "turn-in-place/report.json").stat().st_mtime_ns == stamp  # untouched
+    # Changed content (even a comment): planned again; the other one is still skipped.
+    with open(scenes / "turn_in_place.yaml", "a") as fh:
+        fh.write("# changed\n")
+    proc = sloshplan("batch", scenes, "-o", out, "--workers", "1", cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    rows = read_summary(out)
+    assert (rows["turn_in_place.yaml"]["status"], rows["tiny_move.yaml"]["status"]) == (PLANNED, SKIPPED)
+    # A folder missing one of its files is no complete plan.
+    (out / "tiny-move/tray.csv").unlink()
+    proc = sloshplan("batch", scenes / "tiny_move.yaml", scenes / "turn_in_place.yaml", "-o", out,
+                     "--workers", "1", cwd=tmp_path)
+    rows = read_summary(out)
+    assert (rows["tiny_move.yaml"]["status"], rows["turn_in_place.yaml"]["status"]) == (PLANNED, SKIPPED)
+    assert (out / "tiny-move/tray.csv").is_file()
+    proc = sloshplan("batch", scenes / "turn_in_place.yaml", "-o", out, "--workers", "1", "--force",
+                     cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    assert read_summary(out)["turn_in_place.yaml"]["status"] == PLANNED
+
+
+def test_dask_local_cluster_gives_the_local_pools_plans(local_batch, scene_dir, tmp_path):
+    """A real Dask LocalCluster (2 worker processes): same rows, same t_end to 1e-6 s."""
+    pytest.importorskip("distributed")
+    _, local_out = local_batch
+    out = tmp_path / "dask"
+    proc = sloshplan("batch", scene_dir, "-o", out, "--workers", "2", "--scheduler", "local", cwd=tmp_path)
+    assert proc.returncode == 3, proc.stderr
+    assert "Dask LocalCluster" in proc.stdout
+    local, dask = read_summary(local_out), read_summary(out)
+    assert set(local) == set(dask)
+    for file, row in local.items():
+        assert (dask[file]["scene"], dask[file]["status"], dask[file]["exit_code"]) == (
+            row["scene"], row["status"], row["exit_code"])
+        if row["status"] == PLANNED:
+            assert float(dask[file]["t_end_s"]) == pytest.approx(float(row["t_end_s"]), abs=T_END_TOL_S)
+            rep = json.loads((out / row["scene"] / "report.json").read_text())
+            assert all((out / row["scene"] / f).is_file() for f in rep["export"]["files"])
+    assert sorted(p.name for p in out.iterdir()) == sorted(p.name for p in local_out.iterdir())
+
+
+# ---------------------------------------------------------------------------------------------
+# Pieces, without planning
+# ---------------------------------------------------------------------------------------------
+
+
+def test_exit_code_policy():
+    ok, skipped = make_row("a", "a.yaml", PLANNED, 0), make_row("b", "b.yaml", SKIPPED, 0)
+    bad, none = make_row("c", "c.yaml", BAD_INPUT, 2), make_row("d", "d.yaml", NO_PLAN, 3)
+    bug = make_row("e", "e.yaml", ERROR, 1)
+    assert batch_exit_code([ok, skipped]) == 0
+    assert batch_exit_code([ok, bad]) == 2
+    assert batch_exit_code([ok, bad, none]) == 3
+    assert batch_exit_code([bad, none, bug, ok]) == 1
+    assert batch_exit_code([]) == 0
+
+
+def test_a_lost_worker_is_an_error_row(tmp_path):
+    fut: Future = Future()
+    fut.set_exception(RuntimeError("worker died"))
+    job = SceneJob(index=0, file="x.yaml", name="x", data=b"", sha256="0", base_dir=str(tmp_path),
+                   report_outdir=str(tmp_path / "x"))
+    row = scene_batch._collect(fut, job, tmp_path)
+    assert (row["status"], row["exit_code"]) == (ERROR, 1) and "worker died" in row["message"]
+    assert not (tmp_path / "x").exists()
+
+
+def test_worker_files_cannot_escape_the_scene_folder(tmp_path):
+    for rel in ("../evil.txt", "/etc/evil", "a/../../evil"):
+        with pytest.raises(scene_batch.SceneError):
+            scene_batch.write_scene_output(tmp_path / "x", {rel: b"!"})
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_batch_level_bad_input_is_one_line_exit_2(tmp_path):
+    proc = sloshplan("batch", tmp_path / "missing.yaml", "-o", tmp_path / "out", cwd=tmp_path)
+    assert proc.returncode == 2 and "missing.yaml" in proc.stderr
+    assert len(proc.stderr.strip().splitlines()) == 1 and "Traceback" not in proc.stderr
+    (tmp_path / "empty").mkdir()
+    proc = sloshplan("batch", tmp_path / "empty", "-o", tmp_path / "out", cwd=tmp_path)
+    assert proc.returncode == 2 and "no scene files" in proc.stderr
+    proc = sloshplan("batch", GOOD["tiny-move"], "-o", tmp_path / "out", "--workers", "0", cwd=tmp_path)
+    assert proc.returncode == 2 and "--workers" in proc.stderr
+    assert not (tmp_path / "out").exists()
