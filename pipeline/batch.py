@@ -1,5 +1,9 @@
 """The thesis' initial-guess sweep (sec. 3.3.1, table 3.2) and a pluggable batch runner.
 
+The sweep runs on `pipeline.runner`, the runner of `sloshplan batch` (local processes or Dask:
+`sloshplan bench --sweep [--workers N] [--scheduler local|tcp://host:8786]`). The scene batch
+itself is `pipeline.scene_batch`.
+
 One container at O' on a semicircle of radius r in a plane inclined gamma to the horizontal
 (thesis fig. 3.3), for 77 parameter sets (R, r, gamma, eta_limit) x the six initial laws of
 ``stages.laws``. Every job is a picklable call of `run_job(SweepJob)` on plain numbers, which
@@ -252,44 +256,59 @@ class SloshplanImportError(RuntimeError):
 
 
 def run_batch(jobs: Sequence[Any], job_fn: Callable[[Any], Any] = run_job, *, executor: Any = "process",
-              workers: int = 2, progress: bool = True, description: str = "batch") -> list[Any]:
+              workers: int = 2, progress: bool = True, description: str = "batch",
+              scheduler: str | None = None) -> list[Any]:
     """Run `job_fn(job)` for every job on `executor` (a name of EXECUTORS or an executor object).
 
-    Results come back in job order. A job that raises is reported as {'ok': False, 'error': ...}.
-    Shows a rich progress bar on stderr when `progress` is set.
+    'process' and 'dask' run on `pipeline.runner` (the runner of `sloshplan batch`): spawned local
+    processes, or Dask at `scheduler` ('local' or None: a LocalCluster of `workers` processes;
+    'tcp://host:8786': a running cluster). Results come back in job order. A job that raises is
+    reported as {'ok': False, 'error': ...}. Shows a rich progress bar on stderr when `progress` is set.
     """
-    own = isinstance(executor, str)
-    ex = make_executor(executor, workers) if own else executor
-    results: list[Any] = [None] * len(jobs)
-    try:
-        futures = {ex.submit(job_fn, job): k for k, job in enumerate(jobs)}
-        bar = None
-        if progress:
-            from rich.console import Console
-            from rich.progress import (BarColumn, MofNCompleteColumn, Progress, TextColumn,
-                                       TimeElapsedColumn, TimeRemainingColumn)
+    if executor in ("process", "dask"):
+        from sloshplan.pipeline.runner import LOCAL_DASK, open_runner
 
-            bar = Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
-                           TimeElapsedColumn(), TimeRemainingColumn(), console=Console(stderr=True),
-                           transient=False)
-            bar.start()
-            task = bar.add_task(description, total=len(jobs))
-        try:
-            for fut in as_completed(futures):
-                k = futures[fut]
-                try:
-                    results[k] = fut.result()
-                except Exception as exc:  # noqa: BLE001 - a crashed job must not stop the sweep
-                    logger.warning("job %d failed: %s", k, exc)
-                    results[k] = {"ok": False, "error": f"{type(exc).__name__}: {exc}"}
-                if bar is not None:
-                    bar.advance(task)
-        finally:
-            if bar is not None:
-                bar.stop()
+        where = None if executor == "process" else (scheduler or LOCAL_DASK)
+        with open_runner(workers, where) as runner:
+            return _gather(jobs, job_fn, runner.executor, progress, description)
+    own = isinstance(executor, str)
+    ex = make_executor(executor, workers, address=scheduler) if own else executor
+    try:
+        return _gather(jobs, job_fn, ex, progress, description)
     finally:
         if own:
             ex.shutdown(wait=True)
+
+
+def _gather(jobs: Sequence[Any], job_fn: Callable[[Any], Any], ex: Any, progress: bool,
+            description: str) -> list[Any]:
+    """Submit every job to `ex`, collect the results in job order (a raising job: an error dict)."""
+    results: list[Any] = [None] * len(jobs)
+    futures = {ex.submit(job_fn, job): k for k, job in enumerate(jobs)}
+    bar = None
+    if progress:
+        from rich.console import Console
+        from rich.progress import (BarColumn, MofNCompleteColumn, Progress, TextColumn,
+                                   TimeElapsedColumn, TimeRemainingColumn)
+
+        bar = Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
+                       TimeElapsedColumn(), TimeRemainingColumn(), console=Console(stderr=True),
+                       transient=False)
+        bar.start()
+        task = bar.add_task(description, total=len(jobs))
+    try:
+        for fut in as_completed(futures):
+            k = futures[fut]
+            try:
+                results[k] = fut.result()
+            except Exception as exc:  # noqa: BLE001 - a crashed job must not stop the sweep
+                logger.warning("job %d failed: %s", k, exc)
+                results[k] = {"ok": False, "error": f"{type(exc).__name__}: {exc}"}
+            if bar is not None:
+                bar.advance(task)
+    finally:
+        if bar is not None:
+            bar.stop()
     return results
 
 
@@ -361,18 +380,23 @@ def sweep_markdown(summary: Mapping[str, Any], wall_s: float, workers: int, exec
 def run_sweep(*, n_sets: int = N_PARAMETER_SETS, laws: Sequence[str] | None = None, workers: int = 2,
               executor: str = "process", model: str = "Lp", verify_model: str = "Lp",
               out_dir: Path | None = None, progress: bool = True,
-              job_fn: Callable[[Any], Any] = run_job) -> dict[str, Any]:
-    """Run the sweep, summarize it against table 3.2, optionally write sweep.json / sweep.md."""
+              job_fn: Callable[[Any], Any] = run_job, scheduler: str | None = None) -> dict[str, Any]:
+    """Run the sweep, summarize it against table 3.2, optionally write sweep.json / sweep.md.
+
+    `scheduler` ('local' or a Dask address) runs it on Dask, as `sloshplan batch --scheduler`."""
     from sloshplan.stages.laws import INITIAL_LAWS
 
+    if scheduler is not None:
+        executor = "dask"
     laws = tuple(laws or INITIAL_LAWS)
     jobs = sweep_jobs(n_sets=n_sets, laws=laws, model=model, verify_model=verify_model)
     t0 = time.perf_counter()
     results = run_batch(jobs, job_fn, executor=executor, workers=workers, progress=progress,
-                        description=f"sweep {n_sets}x{len(laws)}")
+                        description=f"sweep {n_sets}x{len(laws)}", scheduler=scheduler)
     wall = time.perf_counter() - t0
     summary = summarize_sweep(results, laws)
-    summary.update(wall_s=wall, workers=workers, executor=executor, model=model, verify_model=verify_model,
+    summary.update(wall_s=wall, workers=workers, executor=executor, scheduler=scheduler, model=model,
+                   verify_model=verify_model,
                    jobs=len(jobs), bounds={k: list(v) for k, v in SWEEP_BOUNDS.items()},
                    fill_height_m=SWEEP_FILL_HEIGHT_M)
     summary["markdown"] = sweep_markdown(summary, wall, workers, executor)
@@ -392,12 +416,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--sets", type=int, default=N_PARAMETER_SETS)
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--executor", default="process", choices=EXECUTORS)
+    ap.add_argument("--scheduler", default=None, help="Dask: 'local' or tcp://host:8786")
     ap.add_argument("--model", default="Lp")
     ap.add_argument("--verify-model", default="Lp")
     ap.add_argument("-o", "--out-dir", type=Path, default=Path("out/sweep"))
     a = ap.parse_args(argv)
     summary = run_sweep(n_sets=a.sets, workers=a.workers, executor=a.executor, model=a.model,
-                        verify_model=a.verify_model, out_dir=a.out_dir)
+                        verify_model=a.verify_model, out_dir=a.out_dir, scheduler=a.scheduler)
     print(summary["markdown"])
     return 0
 

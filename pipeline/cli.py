@@ -267,8 +267,26 @@ def simulate(motion: Path = typer.Argument(..., help="Tray motion CSV: t_s,x_m,y
 @app.command()
 @_guarded
 def bench(full: bool = typer.Option(False, "--full", help="The whole reference set (slow)."),
-          out_dir: Path = typer.Option(Path("bench/out"), "-o", "--out-dir", help="Results folder.")) -> None:
+          out_dir: Path = typer.Option(Path("bench/out"), "-o", "--out-dir", help="Results folder."),
+          sweep: bool = typer.Option(False, "--sweep", help="Only the thesis' initial-guess sweep (sec. 3.3.1)."),
+          sets: int = typer.Option(77, "--sets", help="--sweep: parameter sets (the first N of 77)."),
+          workers: int = typer.Option(2, "--workers", help="--sweep: worker processes."),
+          scheduler: Optional[str] = typer.Option(None, "--scheduler",
+                                                  help="--sweep: Dask scheduler tcp://HOST:PORT, or 'local'.")) -> None:
     """Run the reference benchmarks side by side with the thesis-style formulation."""
+    if sweep:
+        from sloshplan.pipeline.batch import N_PARAMETER_SETS, run_sweep
+        from sloshplan.pipeline.runner import check_workers
+
+        check_workers(workers)
+        if not 1 <= sets <= N_PARAMETER_SETS:
+            raise SceneError(f"--sets must be 1..{N_PARAMETER_SETS} (got {sets})", key="--sets")
+        with _native_stderr_captured():
+            summary = run_sweep(n_sets=sets, workers=workers, scheduler=scheduler, out_dir=out_dir,
+                                progress=_console().is_terminal)
+        typer.echo(summary["markdown"])
+        typer.echo(f"results in {out_dir / 'sweep.md'}")
+        return
     from sloshplan.pipeline.bench import run_bench
 
     run_bench(full=full, out_dir=out_dir)
