@@ -361,12 +361,12 @@ def _run_jobs(runner: Any, jobs: Sequence[SceneJob], rows: dict[int, dict[str, A
     for fut in as_completed(futures):
         job = futures[fut]
         pending -= 1
-        rows[job.index] = _collect(fut, job, outdir)
+        rows[job.index] = collect_result(fut, job, outdir)
         if progress is not None:
             progress.row(rows[job.index], _counts(rows, total, min(runner.slots, pending)))
 
 
-def _collect(fut: Future, job: SceneJob, outdir: Path) -> dict[str, Any]:
+def collect_result(fut: Future, job: SceneJob, outdir: Path) -> dict[str, Any]:
     """The row of a finished job, after writing its files (a failed write turns it into an error row)."""
     try:
         out = fut.result()

@@ -184,7 +184,7 @@ def test_a_lost_worker_is_an_error_row(tmp_path):
     fut.set_exception(RuntimeError("worker died"))
     job = SceneJob(index=0, file="x.yaml", name="x", data=b"", sha256="0", base_dir=str(tmp_path),
                    report_outdir=str(tmp_path / "x"))
-    row = scene_batch._collect(fut, job, tmp_path)
+    row = scene_batch.collect_result(fut, job, tmp_path)
     assert (row["status"], row["exit_code"]) == (ERROR, 1) and "worker died" in row["message"]
     assert not (tmp_path / "x").exists()
 
@@ -206,3 +206,33 @@ def test_batch_level_bad_input_is_one_line_exit_2(tmp_path):
     proc = sloshplan("batch", GOOD["tiny-move"], "-o", tmp_path / "out", "--workers", "0", cwd=tmp_path)
     assert proc.returncode == 2 and "--workers" in proc.stderr
     assert not (tmp_path / "out").exists()
+
+
+def test_progress_bar_and_plain_lines():
+    import io
+
+    from rich.console import Console
+
+    from sloshplan.pipeline.batch_progress import PlainProgress, RichProgress
+
+    rows = [make_row("a", "a.yaml", PLANNED, 0, t_end_s=1.5, wall_s=2.0),
+            make_row("b", "b.yaml", NO_PLAN, 3, "no plan in stage refine: [x] infeasible", wall_s=1.0)]
+    counts = [{"total": 3, "done": 1, "ok": 1, "failed": 0, "running": 2},
+              {"total": 3, "done": 2, "ok": 1, "failed": 1, "running": 1}]
+    buf = io.StringIO()
+    bar = RichProgress(Console(file=buf, force_terminal=True, width=160))
+    bar.start(3, 3, "2 local processes")
+    for row, c in zip(rows, counts):
+        bar.row(row, c)
+    bar.stop()
+    text = buf.getvalue()
+    for word in ("1 ok", "1 failed", "1 running", "2/3", "ETA", "[x] infeasible", "a: planned t_end 1.5000 s"):
+        assert word in text, word
+    lines: list[str] = []
+    plain = PlainProgress(lines.append)
+    plain.start(3, 3, "2 local processes")
+    for row, c in zip(rows, counts):
+        plain.row(row, c)
+    assert lines == ["batch: 3 scene file(s), 3 to plan, on 2 local processes",
+                     "[1/3] a: planned t_end 1.5000 s wall 2.0 s",
+                     "[2/3] b: no plan wall 1.0 s (no plan in stage refine: [x] infeasible)"]

@@ -1,0 +1,180 @@
+"""`sloshplan batch` at scale: 50 scene variants on 1 and on 2 local workers, warm compile cache.
+
+The variants (free tray) cross four paths (thesis Path 1 with yaw pi and 2 pi, Path 2, a short
+lift), five container counts (1, 2, 4, 6, 8), three sloshing limits and three liquids. The
+steps, each in the same process and the same compile cache folder (emptied at the start):
+
+1. first-shape compile cost: one scene planned with an empty cache, then again with the cache
+   warm (each a fresh 1-worker batch); the difference is what compiling that OCP shape cost;
+2. warm-up: the whole batch on 2 workers (compiles every other shape, workers racing for them);
+3. timed: the batch with --force on 1 worker, then on 2 workers (every shape already compiled).
+
+Target (issue 13): wall on 2 workers <= 0.6 x wall on 1 worker. The machine's load average is
+recorded next to the numbers (other jobs on a 2-core machine make the ratio noisy). Writes
+bench/out/batch_scale.{json,md} and, with --doc, docs/BATCH.md.
+
+    .venv/bin/python bench/batch_scale.py [--scenes 50] [-o bench/out] [--doc docs/BATCH.md]
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime as dt
+import json
+import os
+import platform
+import shutil
+import statistics
+import time
+from pathlib import Path
+from typing import Any
+
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+import yaml  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+SCENES_DIR = ROOT / "data" / "scenes"
+TARGET_RATIO = 0.6
+PATHS = ("trajectory_1a_4", "trajectory_1b_4", "trajectory_2_4", "lift")
+LIFT_POINTS_M = [[0.35, -0.35, 1.20], [0.40, -0.15, 1.32], [0.45, 0.10, 1.35], [0.50, 0.35, 1.25]]
+COUNTS = (1, 2, 4, 6, 8)
+LIMITS_M = (0.012, 0.015, 0.020)
+LIQUIDS = ({"density_kg_m3": 1000.0, "viscosity_pa_s": 0.001},   # water
+           {"density_kg_m3": 900.0, "viscosity_pa_s": 0.05},     # a light oil
+           {"density_kg_m3": 1100.0, "viscosity_pa_s": 0.016})   # a glycol mix
+
+
+def variant(k: int) -> dict[str, Any]:
+    """Scene variant k (k < 60 gives distinct (path, count, limit) triples)."""
+    path = PATHS[k % len(PATHS)]
+    base = yaml.safe_load((SCENES_DIR / f"{'trajectory_1a_4' if path == 'lift' else path}.yaml").read_text())
+    if path == "lift":
+        base["motion"] = {"kind": "path", "control_points_m": LIFT_POINTS_M, "theta_rad": [0.0, 1.5707963268]}
+    count, limit = COUNTS[k % len(COUNTS)], LIMITS_M[k % len(LIMITS_M)]
+    liquid = LIQUIDS[(k // 2) % len(LIQUIDS)]
+    base["name"] = f"v{k:02d}-{path.replace('_4', '')}-{count}c-{limit * 1e3:.0f}mm"
+    base["tray"] = {"row": {"count": count, "pitch_m": 0.15}}
+    base["container"]["liquid"] = dict(liquid)
+    base["slosh"]["eta_limit_m"] = limit
+    return base
+
+
+def write_variants(folder: Path, n: int) -> list[Path]:
+    folder.mkdir(parents=True, exist_ok=True)
+    files = []
+    for k in range(n):
+        f = folder / f"variant_{k:02d}.yaml"
+        f.write_text(yaml.safe_dump(variant(k), sort_keys=False))
+        files.append(f)
+    return files
+
+
+def timed_batch(files: list[Path], outdir: Path, workers: int, *, force: bool) -> dict[str, Any]:
+    """One batch through the API `sloshplan batch` uses; wall, per-scene median, statuses."""
+    from sloshplan.pipeline.scene_batch import PLANNED, run_scene_batch, status_counts
+
+    load = os.getloadavg()[0]
+    t0 = time.perf_counter()
+    res = run_scene_batch(files, outdir, workers=workers, force=force)
+    wall = time.perf_counter() - t0
+    walls = [r["wall_s"] for r in res.rows if r["status"] == PLANNED]
+    return {"workers": workers, "wall_s": wall, "scenes": len(res.rows), "statuses": status_counts(res.rows),
+            "median_scene_wall_s": statistics.median(walls) if walls else None,
+            "sum_scene_wall_s": sum(walls), "exit_code": res.exit_code, "load_before": load,
+            "load_after": os.getloadavg()[0],
+            "t_end_s": {r["scene"]: r["t_end_s"] for r in res.rows}}
+
+
+def first_shape_cost(scene: Path, out: Path) -> dict[str, Any]:
+    """Plan one scene with the (empty) cache cold, then warm; both in a fresh 1-worker batch."""
+    cold = timed_batch([scene], out, 1, force=True)
+    warm = timed_batch([scene], out, 1, force=True)
+    c, w = cold["median_scene_wall_s"], warm["median_scene_wall_s"]
+    return {"scene": scene.name, "cold_scene_wall_s": c, "warm_scene_wall_s": w,
+            "compile_cost_s": (c - w) if c is not None and w is not None else None}
+
+
+def run(n: int, out_dir: Path) -> dict[str, Any]:
+    cache = out_dir / "batch_scale_cache"
+    shutil.rmtree(cache, ignore_errors=True)
+    os.environ["SLOSHPLAN_CACHE_DIR"] = str(cache)  # the workers inherit it
+    os.environ["SLOSHPLAN_OCP_JIT"] = "1"
+    work = out_dir / "batch_scale"
+    shutil.rmtree(work, ignore_errors=True)
+    files = write_variants(work / "scenes", n)
+    print(f"batch_scale: {n} variants in {work / 'scenes'}, cache {cache}", flush=True)
+    first = first_shape_cost(files[-1], work / "first")
+    print(f"  first shape: cold {first['cold_scene_wall_s']:.2f} s, warm {first['warm_scene_wall_s']:.2f} s",
+          flush=True)
+    warmup = timed_batch(files, work / "out", 2, force=True)
+    shapes = len(list(cache.glob("*.so")))
+    print(f"  warm-up (cold cache, 2 workers): {warmup['wall_s']:.1f} s, {shapes} compiled shapes", flush=True)
+    one = timed_batch(files, work / "out", 1, force=True)
+    print(f"  1 worker: {one['wall_s']:.1f} s", flush=True)
+    two = timed_batch(files, work / "out", 2, force=True)
+    print(f"  2 workers: {two['wall_s']:.1f} s", flush=True)
+    same = all(two["t_end_s"][k] == one["t_end_s"][k] for k in one["t_end_s"])
+    return {"date_utc": dt.datetime.now(dt.timezone.utc).strftime("%Y-%m-%d %H:%M"),
+            "machine": {"cpus": os.cpu_count(), "platform": platform.platform(), "python": platform.python_version()},
+            "scenes": n, "first_shape": first, "warmup": warmup, "compiled_shapes": shapes,
+            "one_worker": one, "two_workers": two, "ratio": two["wall_s"] / one["wall_s"],
+            "target_ratio": TARGET_RATIO, "same_t_end_on_1_and_2_workers": same}
+
+
+def _f(v: Any, spec: str = ".2f") -> str:
+    return "-" if v is None else format(v, spec)
+
+
+def markdown(r: dict[str, Any]) -> str:
+    one, two, first, warm = r["one_worker"], r["two_workers"], r["first_shape"], r["warmup"]
+    met = "met" if r["ratio"] <= r["target_ratio"] else "MISSED"
+    rows = [(one, "1"), (two, "2")]
+    lines = [
+        "# `sloshplan batch` at scale", "",
+        f"Generated by `bench/batch_scale.py` on {r['date_utc']} UTC ({r['machine']['cpus']} CPUs, "
+        f"{r['machine']['platform']}, Python {r['machine']['python']}). {r['scenes']} free-tray scene variants "
+        "(4 paths x 1-8 containers x 3 limits x 3 liquids), every output written as `sloshplan run` writes it "
+        "(CSV, MCAP, plots).", "",
+        "| workers | batch wall (s) | statuses | median per-scene wall (s) | sum of scene walls (s) | "
+        "load avg before / after | ratio to 1 worker |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for rec, w in rows:
+        lines.append(f"| {w} | {rec['wall_s']:.1f} | {', '.join(f'{v} {k}' for k, v in rec['statuses'].items())} | "
+                     f"{_f(rec['median_scene_wall_s'])} | {rec['sum_scene_wall_s']:.1f} | "
+                     f"{rec['load_before']:.2f} / {rec['load_after']:.2f} | {rec['wall_s'] / one['wall_s']:.2f} |")
+    lines += [
+        "",
+        f"Target: 2 workers <= {r['target_ratio']} x 1 worker (warm cache): **{r['ratio']:.2f}, {met}**. "
+        f"Same t_end per scene on 1 and 2 workers: {r['same_t_end_on_1_and_2_workers']}.", "",
+        f"First-shape compile cost ({first['scene']}, a fresh 1-worker batch each): "
+        f"{_f(first['cold_scene_wall_s'])} s with an empty cache, {_f(first['warm_scene_wall_s'])} s warm: "
+        f"**{_f(first['compile_cost_s'])} s** to compile one OCP shape. The warm-up batch (empty cache "
+        f"but that shape, 2 workers) took {warm['wall_s']:.1f} s and left {r['compiled_shapes']} compiled "
+        "shapes in the cache.", "",
+        "The two timed batches run one after the other on a machine shared with other jobs; the load "
+        "average (1 min) says how busy it was. A load above about 2 on 2 cores means the second worker "
+        "had no free core and the ratio tells more about the neighbours than about the batch.",
+    ]
+    return "\n".join(lines) + "\n"
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--scenes", type=int, default=50)
+    ap.add_argument("-o", "--out-dir", type=Path, default=ROOT / "bench" / "out")
+    ap.add_argument("--doc", type=Path, default=None, help="also write the table here (docs/BATCH.md)")
+    a = ap.parse_args()
+    a.out_dir.mkdir(parents=True, exist_ok=True)
+    result = run(a.scenes, a.out_dir)
+    md = markdown(result)
+    (a.out_dir / "batch_scale.json").write_text(json.dumps(result, indent=1, default=str))
+    (a.out_dir / "batch_scale.md").write_text(md)
+    if a.doc is not None:
+        a.doc.write_text(md)
+    print(md)
+
+
+if __name__ == "__main__":
+    main()
