@@ -7,13 +7,15 @@ steps, each in the same process and the same compile cache folder (emptied at th
 1. first-shape compile cost: one scene planned with an empty cache, then again with the cache
    warm (each a fresh 1-worker batch); the difference is what compiling that OCP shape cost;
 2. warm-up: the whole batch on 2 workers (compiles every other shape, workers racing for them);
-3. timed: the batch with --force on 1 worker, then on 2 workers (every shape already compiled).
+3. timed: the batch with --force on 1 worker, then on 2 workers (every library already compiled);
+   `--pairs 2` adds a (2, 1) pair, so a drift in the machine's load hits both sides.
 
 Target (issue 13): wall on 2 workers <= 0.6 x wall on 1 worker. The machine's load average is
 recorded next to the numbers (other jobs on a 2-core machine make the ratio noisy). Writes
 bench/out/batch_scale.{json,md} and, with --doc, docs/BATCH.md.
 
-    .venv/bin/python bench/batch_scale.py [--scenes 50] [-o bench/out] [--doc docs/BATCH.md]
+    .venv/bin/python bench/batch_scale.py [--scenes 50] [--pairs N] [-o bench/out] [--doc docs/BATCH.md]
+    .venv/bin/python bench/batch_scale.py --reuse bench/out/batch_scale.json --pairs 2   # timed runs only
 """
 
 from __future__ import annotations
@@ -79,9 +81,11 @@ def timed_batch(files: list[Path], outdir: Path, workers: int, *, force: bool) -
     res = run_scene_batch(files, outdir, workers=workers, force=force)
     wall = time.perf_counter() - t0
     walls = [r["wall_s"] for r in res.rows if r["status"] == PLANNED]
+    cpus = [r["cpu_s"] for r in res.rows if r["status"] == PLANNED and r.get("cpu_s") is not None]
     return {"workers": workers, "wall_s": wall, "scenes": len(res.rows), "statuses": status_counts(res.rows),
             "median_scene_wall_s": statistics.median(walls) if walls else None,
-            "sum_scene_wall_s": sum(walls), "exit_code": res.exit_code, "load_before": load,
+            "sum_scene_wall_s": sum(walls), "sum_scene_cpu_s": sum(cpus) if cpus else None,
+            "exit_code": res.exit_code, "load_before": load,
             "load_after": os.getloadavg()[0],
             "t_end_s": {r["scene"]: r["t_end_s"] for r in res.rows}}
 
@@ -95,30 +99,42 @@ def first_shape_cost(scene: Path, out: Path) -> dict[str, Any]:
             "compile_cost_s": (c - w) if c is not None and w is not None else None}
 
 
-def run(n: int, out_dir: Path) -> dict[str, Any]:
+def run(n: int, out_dir: Path, *, pairs: int = 1, previous: dict[str, Any] | None = None) -> dict[str, Any]:
+    """The whole bench; with `previous` (an earlier result) its warm cache, first-shape and warm-up
+    numbers are reused and only the timed pairs run."""
     cache = out_dir / "batch_scale_cache"
-    shutil.rmtree(cache, ignore_errors=True)
+    work = out_dir / "batch_scale"
     os.environ["SLOSHPLAN_CACHE_DIR"] = str(cache)  # the workers inherit it
     os.environ["SLOSHPLAN_OCP_JIT"] = "1"
-    work = out_dir / "batch_scale"
-    shutil.rmtree(work, ignore_errors=True)
+    if previous is None:
+        shutil.rmtree(cache, ignore_errors=True)
+        shutil.rmtree(work, ignore_errors=True)
     files = write_variants(work / "scenes", n)
     print(f"batch_scale: {n} variants in {work / 'scenes'}, cache {cache}", flush=True)
-    first = first_shape_cost(files[-1], work / "first")
-    print(f"  first shape: cold {first['cold_scene_wall_s']:.2f} s, warm {first['warm_scene_wall_s']:.2f} s",
-          flush=True)
-    warmup = timed_batch(files, work / "out", 2, force=True)
+    if previous is None:
+        first = first_shape_cost(files[-1], work / "first")
+        print(f"  first shape: cold {first['cold_scene_wall_s']:.2f} s, warm {first['warm_scene_wall_s']:.2f} s",
+              flush=True)
+        warmup = timed_batch(files, work / "out", 2, force=True)
+        print(f"  warm-up (cold cache, 2 workers): {warmup['wall_s']:.1f} s", flush=True)
+    else:
+        first, warmup = previous["first_shape"], previous["warmup"]
     shapes = len(list(cache.glob("*.so")))
-    print(f"  warm-up (cold cache, 2 workers): {warmup['wall_s']:.1f} s, {shapes} compiled shapes", flush=True)
-    one = timed_batch(files, work / "out", 1, force=True)
-    print(f"  1 worker: {one['wall_s']:.1f} s", flush=True)
-    two = timed_batch(files, work / "out", 2, force=True)
-    print(f"  2 workers: {two['wall_s']:.1f} s", flush=True)
-    same = all(two["t_end_s"][k] == one["t_end_s"][k] for k in one["t_end_s"])
+    runs: list[dict[str, Any]] = [] if previous is None else list(
+        previous.get("runs") or [previous["one_worker"], previous["two_workers"]])
+    for k in range(len(runs) // 2, len(runs) // 2 + pairs):  # alternate the order: (1, 2), (2, 1), ...
+        for workers in ((1, 2) if k % 2 == 0 else (2, 1)):
+            rec = timed_batch(files, work / "out", workers, force=True)
+            runs.append(rec)
+            print(f"  {workers} worker(s): {rec['wall_s']:.1f} s (load {rec['load_before']:.1f})", flush=True)
+    one = [r for r in runs if r["workers"] == 1]
+    two = [r for r in runs if r["workers"] == 2]
+    same = all(r["t_end_s"] == one[0]["t_end_s"] for r in runs)
     return {"date_utc": dt.datetime.now(dt.timezone.utc).strftime("%Y-%m-%d %H:%M"),
             "machine": {"cpus": os.cpu_count(), "platform": platform.platform(), "python": platform.python_version()},
             "scenes": n, "first_shape": first, "warmup": warmup, "compiled_shapes": shapes,
-            "one_worker": one, "two_workers": two, "ratio": two["wall_s"] / one["wall_s"],
+            "runs": runs, "one_worker": one[0], "two_workers": two[0],
+            "ratio": sum(r["wall_s"] for r in two) / sum(r["wall_s"] for r in one),
             "target_ratio": TARGET_RATIO, "same_t_end_on_1_and_2_workers": same}
 
 
@@ -127,32 +143,38 @@ def _f(v: Any, spec: str = ".2f") -> str:
 
 
 def markdown(r: dict[str, Any]) -> str:
-    one, two, first, warm = r["one_worker"], r["two_workers"], r["first_shape"], r["warmup"]
+    one, first, warm = r["one_worker"], r["first_shape"], r["warmup"]
     met = "met" if r["ratio"] <= r["target_ratio"] else "MISSED"
-    rows = [(one, "1"), (two, "2")]
+    rows = [(rec, str(rec["workers"])) for rec in r.get("runs", [r["one_worker"], r["two_workers"]])]
     lines = [
         "# `sloshplan batch` at scale", "",
         f"Generated by `bench/batch_scale.py` on {r['date_utc']} UTC ({r['machine']['cpus']} CPUs, "
         f"{r['machine']['platform']}, Python {r['machine']['python']}). {r['scenes']} free-tray scene variants "
         "(4 paths x 1-8 containers x 3 limits x 3 liquids), every output written as `sloshplan run` writes it "
         "(CSV, MCAP, plots).", "",
+        "Timed batches in the order run (each after the warm-up, `--force`, every library in the cache):", "",
         "| workers | batch wall (s) | statuses | median per-scene wall (s) | sum of scene walls (s) | "
-        "load avg before / after | ratio to 1 worker |",
-        "|---|---|---|---|---|---|---|",
+        "sum of scene CPU (s) | load avg before / after | ratio to the first 1-worker run |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     for rec, w in rows:
         lines.append(f"| {w} | {rec['wall_s']:.1f} | {', '.join(f'{v} {k}' for k, v in rec['statuses'].items())} | "
                      f"{_f(rec['median_scene_wall_s'])} | {rec['sum_scene_wall_s']:.1f} | "
+                     f"{_f(rec.get('sum_scene_cpu_s'), '.1f')} | "
                      f"{rec['load_before']:.2f} / {rec['load_after']:.2f} | {rec['wall_s'] / one['wall_s']:.2f} |")
     lines += [
         "",
-        f"Target: 2 workers <= {r['target_ratio']} x 1 worker (warm cache): **{r['ratio']:.2f}, {met}**. "
+        f"Target: 2 workers <= {r['target_ratio']} x 1 worker (warm cache), as the sum of the 2-worker walls "
+        f"over the sum of the 1-worker walls: **{r['ratio']:.2f}, {met}**. "
         f"Same t_end per scene on 1 and 2 workers: {r['same_t_end_on_1_and_2_workers']}.", "",
         f"First-shape compile cost ({first['scene']}, a fresh 1-worker batch each): "
         f"{_f(first['cold_scene_wall_s'])} s with an empty cache, {_f(first['warm_scene_wall_s'])} s warm: "
-        f"**{_f(first['compile_cost_s'])} s** to compile one OCP shape. The warm-up batch (empty cache "
-        f"but that shape, 2 workers) took {warm['wall_s']:.1f} s and left {r['compiled_shapes']} compiled "
-        "shapes in the cache.", "",
+        f"**{_f(first['compile_cost_s'])} s** to compile its OCP. The warm-up batch (empty cache but that "
+        f"scene's, 2 workers) took {warm['wall_s']:.1f} s and left {r['compiled_shapes']} compiled libraries "
+        f"in the cache for {r['scenes']} scenes: today's OCP builds the scene's path and tray into its "
+        "expressions, so every scene (and every OCP model a scene switches to) is its own shape, and the "
+        "cache pays off on re-plans of the same scenes (the timed runs below the warm-up), not across "
+        "variants.", "",
         "The two timed batches run one after the other on a machine shared with other jobs; the load "
         "average (1 min) says how busy it was. A load above about 2 on 2 cores means the second worker "
         "had no free core and the ratio tells more about the neighbours than about the batch.",
@@ -165,9 +187,17 @@ def main() -> None:
     ap.add_argument("--scenes", type=int, default=50)
     ap.add_argument("-o", "--out-dir", type=Path, default=ROOT / "bench" / "out")
     ap.add_argument("--doc", type=Path, default=None, help="also write the table here (docs/BATCH.md)")
+    ap.add_argument("--pairs", type=int, default=1, help="timed (1, 2)-worker pairs, alternating order")
+    ap.add_argument("--reuse", type=Path, default=None,
+                    help="an earlier batch_scale.json: keep its warm cache and runs, add timed pairs")
+    ap.add_argument("--render", type=Path, default=None, help="only re-render a batch_scale.json")
     a = ap.parse_args()
     a.out_dir.mkdir(parents=True, exist_ok=True)
-    result = run(a.scenes, a.out_dir)
+    if a.render:
+        result = json.loads(a.render.read_text())
+    else:
+        previous = json.loads(a.reuse.read_text()) if a.reuse else None
+        result = run(a.scenes, a.out_dir, pairs=a.pairs, previous=previous)
     md = markdown(result)
     (a.out_dir / "batch_scale.json").write_text(json.dumps(result, indent=1, default=str))
     (a.out_dir / "batch_scale.md").write_text(md)

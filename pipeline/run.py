@@ -304,9 +304,12 @@ def plan_scene_and_export(scene: Any, outdir: str | Path | None, *, scene_file: 
     return replace(result, outdir=out)
 
 
-def file_sha256(path: str | Path) -> str:
-    """SHA-256 (hex) of a file's bytes."""
-    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+def file_sha256(path: str | Path) -> str | None:
+    """SHA-256 (hex) of a file's bytes; None if it cannot be read (then no batch skips it)."""
+    try:
+        return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+    except OSError:
+        return None
 
 
 def default_outdir(scene: Any) -> Path:

@@ -21,7 +21,8 @@ import os
 import statistics
 import tempfile
 import time
-from concurrent.futures import Future, as_completed
+from concurrent.futures import Future, as_completed, wait
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 from pathlib import Path, PurePosixPath
 from typing import Any, Callable, Iterable, Mapping, Protocol, Sequence
@@ -221,12 +222,13 @@ def _decode(data: bytes, file: str) -> str:
 def plan_scene_job(job: SceneJob) -> dict[str, Any]:
     """Plan one scene as `sloshplan run` would, in a private temporary folder (runs on a worker).
 
-    Returns {'row': summary row, 'files': {relative path: bytes}} (no files for bad input).
+    Returns {'row': summary row, 'files': {relative path: bytes}} (no files for bad input); the
+    row also carries `cpu_s`, this process' CPU time on the scene (not a summary.csv column).
     """
     from sloshplan.pipeline.run import plan_scene_and_export
     from sloshplan.pipeline.scene import scene_from_text
 
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     with tempfile.TemporaryDirectory(prefix="sloshplan-batch-") as tmp:
         out = Path(tmp) / job.name
         try:
@@ -237,7 +239,7 @@ def plan_scene_job(job: SceneJob) -> dict[str, Any]:
             status = BAD_INPUT if exc.exit_code == 2 else (NO_PLAN if exc.exit_code == 3 else ERROR)
             row = make_row(job.name, job.file, status, exc.exit_code, error_line(exc),
                            wall_s=time.perf_counter() - t0)
-            return {"row": row, "files": {}}
+            return {"row": {**row, "cpu_s": time.process_time() - c0}, "files": {}}
         files = _read_tree(out)
     ref, ver = result.refinement, result.verification
     values = {"solve_time_s": ref.solve_time_s if ref is not None else None,
@@ -250,7 +252,7 @@ def plan_scene_job(job: SceneJob) -> dict[str, Any]:
         code = result.error.exit_code
         row = make_row(job.name, job.file, NO_PLAN if code == 3 else ERROR, code,
                        f"no plan{stage}: {error_line(result.error)}", **values)
-    return {"row": row, "files": files}
+    return {"row": {**row, "cpu_s": time.process_time() - c0}, "files": files}
 
 
 def _read_tree(root: Path) -> dict[str, bytes]:
@@ -352,18 +354,45 @@ def _report_known(progress: BatchProgress, rows: Mapping[int, dict[str, Any]], t
 def _run_jobs(runner: Any, jobs: Sequence[SceneJob], rows: dict[int, dict[str, Any]], total: int,
               outdir: Path, progress: BatchProgress | None,
               job_fn: Callable[[SceneJob], dict[str, Any]]) -> None:
-    """Submit every job, write each result's folder as it arrives, record its row."""
+    """Submit every job, write each result's folder as it arrives, record its row.
+
+    A local worker process that dies (a crash, the OOM killer) breaks the whole pool: every scene
+    it had not finished is then planned again alone, each in a fresh 1-process pool, so only the
+    scene that kills its worker again becomes an error row.
+    """
     if progress is not None:
         progress.start(total, len(jobs), runner.label)
         _report_known(progress, rows, total, min(runner.slots, len(jobs)))
     futures: dict[Future, SceneJob] = {runner.executor.submit(job_fn, job): job for job in jobs}
     pending = len(futures)
+    lost: list[SceneJob] = []
     for fut in as_completed(futures):
         job = futures[fut]
         pending -= 1
+        if isinstance(fut.exception(), BrokenProcessPool):
+            lost.append(job)
+            continue
         rows[job.index] = collect_result(fut, job, outdir)
         if progress is not None:
-            progress.row(rows[job.index], _counts(rows, total, min(runner.slots, pending)))
+            progress.row(rows[job.index], _counts(rows, total, min(runner.slots, pending + len(lost))))
+    for k, job in enumerate(sorted(lost, key=lambda j: j.index)):
+        logger.warning("scene %s: its worker process died; planning it again alone", job.file)
+        rows[job.index] = _run_alone(job, outdir, job_fn)
+        if progress is not None:
+            progress.row(rows[job.index], _counts(rows, total, 1 if k + 1 < len(lost) else 0))
+
+
+def _run_alone(job: SceneJob, outdir: Path, job_fn: Callable[[SceneJob], dict[str, Any]]) -> dict[str, Any]:
+    """One job in a fresh 1-process pool; a second lost worker is an error row."""
+    from sloshplan.pipeline.runner import open_runner
+
+    with open_runner(1, None) as runner:
+        fut = runner.executor.submit(job_fn, job)
+        wait([fut])
+    if isinstance(fut.exception(), BrokenProcessPool):
+        return make_row(job.name, job.file, ERROR, 1, "internal error: the worker process died planning "
+                        "this scene (killed, out of memory, or a crash in a native library)")
+    return collect_result(fut, job, outdir)
 
 
 def collect_result(fut: Future, job: SceneJob, outdir: Path) -> dict[str, Any]:

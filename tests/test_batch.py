@@ -236,3 +236,22 @@ def test_progress_bar_and_plain_lines():
     assert lines == ["batch: 3 scene file(s), 3 to plan, on 2 local processes",
                      "[1/3] a: planned t_end 1.5000 s wall 2.0 s",
                      "[2/3] b: no plan wall 1.0 s (no plan in stage refine: [x] infeasible)"]
+
+
+def test_a_worker_process_that_dies_costs_only_its_own_scene(tmp_path):
+    """The pool breaks; the unfinished scenes are planned again alone: one error row, the rest fine."""
+    import batch_crash_job
+
+    scenes = tmp_path / "scenes"
+    scenes.mkdir()
+    text = GOOD["turn-in-place"].read_text()
+    for name in ("a-ok", "b-ok", "crash-me", "d-ok", "e-ok"):
+        (scenes / f"{name}.yaml").write_text(text.replace("name: turn-in-place", f"name: {name}"))
+    res = scene_batch.run_scene_batch([scenes], tmp_path / "out", workers=2,
+                                      job_fn=batch_crash_job.crash_or_answer)
+    status = {r["scene"]: (r["status"], r["exit_code"]) for r in res.rows}
+    assert status.pop("crash-me") == (ERROR, 1)
+    assert set(status.values()) == {(PLANNED, 0)} and len(status) == 4
+    assert res.exit_code == 1
+    assert sorted(p.name for p in (tmp_path / "out").iterdir()) == [
+        "a-ok", "b-ok", "d-ok", "e-ok", "summary.csv", "summary.md"]
