@@ -131,7 +131,8 @@ def run(n: int, out_dir: Path, *, pairs: int = 1, previous: dict[str, Any] | Non
     two = [r for r in runs if r["workers"] == 2]
     same = all(r["t_end_s"] == one[0]["t_end_s"] for r in runs)
     return {"date_utc": dt.datetime.now(dt.timezone.utc).strftime("%Y-%m-%d %H:%M"),
-            "machine": {"cpus": os.cpu_count(), "platform": platform.platform(), "python": platform.python_version()},
+            "machine": {"cpus": os.cpu_count(), "platform": platform.platform(), "python": platform.python_version(),
+                        "sched_autogroup": sched_autogroup()},
             "scenes": n, "first_shape": first, "warmup": warmup, "compiled_shapes": shapes,
             "runs": runs, "one_worker": one[0], "two_workers": two[0],
             "ratio": sum(r["wall_s"] for r in two) / sum(r["wall_s"] for r in one),
@@ -140,6 +141,20 @@ def run(n: int, out_dir: Path, *, pairs: int = 1, previous: dict[str, Any] | Non
 
 def _f(v: Any, spec: str = ".2f") -> str:
     return "-" if v is None else format(v, spec)
+
+
+def sched_autogroup() -> bool | None:
+    """Whether the kernel shares CPU time per session (autogroup) rather than per process."""
+    try:
+        return Path("/proc/sys/kernel/sched_autogroup_enabled").read_text().strip() == "1"
+    except OSError:
+        return None
+
+
+def _cores(rec: dict[str, Any]) -> str:
+    """How many cores the batch's workers had on average: their CPU seconds over the batch wall."""
+    cpu = rec.get("sum_scene_cpu_s")
+    return "-" if cpu is None else f"{cpu / rec['wall_s']:.2f}"
 
 
 def markdown(r: dict[str, Any]) -> str:
@@ -154,13 +169,13 @@ def markdown(r: dict[str, Any]) -> str:
         "(CSV, MCAP, plots).", "",
         "Timed batches in the order run (each after the warm-up, `--force`, every library in the cache):", "",
         "| workers | batch wall (s) | statuses | median per-scene wall (s) | sum of scene walls (s) | "
-        "sum of scene CPU (s) | load avg before / after | ratio to the first 1-worker run |",
-        "|---|---|---|---|---|---|---|---|",
+        "sum of scene CPU (s) | cores used (CPU / wall) | load avg before / after | ratio to the first 1-worker run |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     for rec, w in rows:
         lines.append(f"| {w} | {rec['wall_s']:.1f} | {', '.join(f'{v} {k}' for k, v in rec['statuses'].items())} | "
                      f"{_f(rec['median_scene_wall_s'])} | {rec['sum_scene_wall_s']:.1f} | "
-                     f"{_f(rec.get('sum_scene_cpu_s'), '.1f')} | "
+                     f"{_f(rec.get('sum_scene_cpu_s'), '.1f')} | {_cores(rec)} | "
                      f"{rec['load_before']:.2f} / {rec['load_after']:.2f} | {rec['wall_s'] / one['wall_s']:.2f} |")
     lines += [
         "",
@@ -175,10 +190,19 @@ def markdown(r: dict[str, Any]) -> str:
         "expressions, so every scene (and every OCP model a scene switches to) is its own shape, and the "
         "cache pays off on re-plans of the same scenes (the timed runs below the warm-up), not across "
         "variants.", "",
-        "The two timed batches run one after the other on a machine shared with other jobs; the load "
+        "The timed batches run one after the other on a machine shared with other jobs; the load "
         "average (1 min) says how busy it was. A load above about 2 on 2 cores means the second worker "
-        "had no free core and the ratio tells more about the neighbours than about the batch.",
+        "had no free core and the ratio tells more about the neighbours than about the batch. The CPU "
+        "columns separate the two: the sum of the workers' CPU seconds is the work (it should not grow "
+        "with the worker count), and CPU / wall is how many cores the workers actually got.",
     ]
+    if r["machine"].get("sched_autogroup"):
+        lines += ["", "This kernel has `sched_autogroup` on: CPU time is shared between *sessions*, not "
+                  "processes, so on a busy machine the batch's workers (all in the session that started "
+                  "it) share one session's slice however many there are. Where CPU / wall stays the same "
+                  "for 1 and 2 workers, the second worker got no extra CPU and the wall ratio cannot drop; "
+                  "on an idle 2-core machine the 2-worker wall would be about half the 2-worker CPU sum "
+                  "(an estimate, not measured here)."]
     return "\n".join(lines) + "\n"
 
 
