@@ -157,6 +157,16 @@ def _cores(rec: dict[str, Any]) -> str:
     return "-" if cpu is None else f"{cpu / rec['wall_s']:.2f}"
 
 
+def _pair_ratios(r: dict[str, Any]) -> str:
+    """2-worker wall over 1-worker wall of each consecutive (1, 2) or (2, 1) pair of runs."""
+    runs = r.get("runs", [r["one_worker"], r["two_workers"]])
+    out = []
+    for a, b in zip(runs[::2], runs[1::2]):
+        one, two = (a, b) if a["workers"] == 1 else (b, a)
+        out.append(f"{two['wall_s'] / one['wall_s']:.2f}")
+    return ", ".join(out)
+
+
 def markdown(r: dict[str, Any]) -> str:
     one, first, warm = r["one_worker"], r["first_shape"], r["warmup"]
     met = "met" if r["ratio"] <= r["target_ratio"] else "MISSED"
@@ -181,7 +191,8 @@ def markdown(r: dict[str, Any]) -> str:
         "",
         f"Target: 2 workers <= {r['target_ratio']} x 1 worker (warm cache), as the sum of the 2-worker walls "
         f"over the sum of the 1-worker walls: **{r['ratio']:.2f}, {met}**. "
-        f"Same t_end per scene on 1 and 2 workers: {r['same_t_end_on_1_and_2_workers']}.", "",
+        f"Same t_end per scene on 1 and 2 workers: {r['same_t_end_on_1_and_2_workers']}. Per pair (in the "
+        f"order run): {_pair_ratios(r)}.", "",
         f"First-shape compile cost ({first['scene']}, a fresh 1-worker batch each): "
         f"{_f(first['cold_scene_wall_s'])} s with an empty cache, {_f(first['warm_scene_wall_s'])} s warm: "
         f"**{_f(first['compile_cost_s'])} s** to compile its OCP. The warm-up batch (empty cache but that "
