@@ -1,4 +1,4 @@
-"""The `sloshplan` command line: run, check, schema, simulate, bench.
+"""The `sloshplan` command line: run, batch, check, schema, simulate, bench.
 
 Exit codes (CONTRACT.md): 0 planned and verified; 2 bad input (one line on stderr naming the key
 or file, nothing written); 3 no plan meets the limits (OUTDIR/report.json says why, no
@@ -191,6 +191,33 @@ def run(scene: Path = typer.Argument(..., help="Scene file (YAML)."),
 
 @app.command()
 @_guarded
+def batch(scenes: list[Path] = typer.Argument(..., help="Scene files and/or folders of *.yaml scenes."),
+          outdir: Path = typer.Option(..., "-o", "--outdir", help="Output folder: OUTDIR/<scene name>/, summary.csv."),
+          workers: int = typer.Option(2, "--workers", help="Worker processes (local pool or LocalCluster)."),
+          scheduler: Optional[str] = typer.Option(None, "--scheduler",
+                                                  help="Dask scheduler tcp://HOST:PORT, or 'local' for a LocalCluster."),
+          force: bool = typer.Option(False, "--force", help="Plan again scenes already planned from the same content.")) -> None:
+    """Plan many scenes into OUTDIR/<scene name>/ and write OUTDIR/summary.csv and summary.md."""
+    from sloshplan.pipeline.batch_progress import PlainProgress, RichProgress
+    from sloshplan.pipeline.scene_batch import run_scene_batch, status_counts
+
+    console = _console()
+    progress = RichProgress(console) if console.is_terminal else PlainProgress(typer.echo)
+    with _native_stderr_captured():
+        result = run_scene_batch(scenes, outdir, workers=workers, scheduler=scheduler, force=force,
+                                 progress=progress)
+    counts = ", ".join(f"{n} {s}" for s, n in status_counts(result.rows).items())
+    typer.echo(f"batch: {len(result.rows)} scene(s): {counts}; wall {result.wall_s:.1f} s; "
+               f"summary in {outdir / 'summary.md'}")
+    if result.exit_code != 0:
+        failed = sum(r["status"] not in ("planned", "skipped") for r in result.rows)
+        _err(f"sloshplan: batch: {failed} of {len(result.rows)} scene(s) not planned; "
+             f"see {outdir / 'summary.csv'}")
+        raise typer.Exit(result.exit_code)
+
+
+@app.command()
+@_guarded
 def check(scene: Path = typer.Argument(..., help="Scene file (YAML).")) -> None:
     """Validate SCENE (keys, types, ranges, path geometry) without planning."""
     from sloshplan.pipeline.run import run as run_stages
@@ -246,8 +273,26 @@ def simulate(motion: Path = typer.Argument(..., help="Tray motion CSV: t_s,x_m,y
 @app.command()
 @_guarded
 def bench(full: bool = typer.Option(False, "--full", help="The whole reference set (slow)."),
-          out_dir: Path = typer.Option(Path("bench/out"), "-o", "--out-dir", help="Results folder.")) -> None:
+          out_dir: Path = typer.Option(Path("bench/out"), "-o", "--out-dir", help="Results folder."),
+          sweep: bool = typer.Option(False, "--sweep", help="Only the thesis' initial-guess sweep (sec. 3.3.1)."),
+          sets: int = typer.Option(77, "--sets", help="--sweep: parameter sets (the first N of 77)."),
+          workers: int = typer.Option(2, "--workers", help="--sweep: worker processes."),
+          scheduler: Optional[str] = typer.Option(None, "--scheduler",
+                                                  help="--sweep: Dask scheduler tcp://HOST:PORT, or 'local'.")) -> None:
     """Run the reference benchmarks side by side with the thesis-style formulation."""
+    if sweep:
+        from sloshplan.pipeline.batch import N_PARAMETER_SETS, run_sweep
+        from sloshplan.pipeline.runner import check_workers
+
+        check_workers(workers)
+        if not 1 <= sets <= N_PARAMETER_SETS:
+            raise SceneError(f"--sets must be 1..{N_PARAMETER_SETS} (got {sets})", key="--sets")
+        with _native_stderr_captured():
+            summary = run_sweep(n_sets=sets, workers=workers, scheduler=scheduler, out_dir=out_dir,
+                                progress=_console().is_terminal)
+        typer.echo(summary["markdown"])
+        typer.echo(f"results in {out_dir / 'sweep.md'}")
+        return
     from sloshplan.pipeline.bench import run_bench
 
     run_bench(full=full, out_dir=out_dir)
