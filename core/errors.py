@@ -85,3 +85,14 @@ class VerificationError(SloshplanError):
     def __init__(self, message: str, *, verification: Any = None, **details: Any):
         super().__init__(message, **details)
         self.verification = verification
+
+
+class BudgetError(SloshplanError):
+    """A run's time or memory budget ran out (exit 3: no plan within the budget). `key` names
+    the scene key that sets the limit or the size (e.g. budget.max_run_s, export.rate_hz)."""
+
+    exit_code = 3
+
+    def __init__(self, message: str, *, key: str | None = None, **details: Any):
+        super().__init__(message, key=key, **details)
+        self.key = key

@@ -15,6 +15,7 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Callable, Mapping
 
+from sloshplan import budget
 from sloshplan.errors import SloshplanError, VerificationError
 from sloshplan.stages.artifacts import _frozen_mapping
 
@@ -134,6 +135,7 @@ def run(scene: Any, *, until: str | None = None, progress: Progress | None = Non
             progress(name, "start", None)
         t0 = time.perf_counter()
         try:
+            budget.check_time(f"stage {name}")
             out = fn()
         except SloshplanError as exc:
             rec = StageRecord(name, time.perf_counter() - t0, "failed", _error_diagnostics(exc))
@@ -151,6 +153,22 @@ def run(scene: Any, *, until: str | None = None, progress: Progress | None = Non
     def finish(**extra: Any) -> PipelineResult:
         return PipelineResult(scene=scene, records=tuple(records), **{**art, **extra})
 
+    with budget.activate(scene_budget(scene)):
+        return _run_stages(scene, until, base_dir, stage, finish, records, art)
+
+
+def scene_budget(scene: Any) -> budget.Budget:
+    """The scene's run budget (`budget:` section; defaults for scene-like objects without one)."""
+    section = getattr(scene, "budget", None)
+    if section is not None and hasattr(section, "as_budget"):
+        return section.as_budget()
+    return budget.Budget()
+
+
+def _run_stages(scene: Any, until: str | None, base_dir: Path | None, stage: Callable[..., Any],
+                finish: Callable[..., PipelineResult], records: list[StageRecord], art: dict[str, Any]
+                ) -> PipelineResult:
+    """The stage sequence of `run` (inside the run's budget)."""
     try:
         from sloshplan.stages.path import build_path
 
@@ -241,7 +259,8 @@ def make_plan(result: PipelineResult, *, extra: Mapping[str, Any] | None = None)
                 rounds=ref.rounds, history=tuple(ref.history), baselines=dict(ref.baselines or {}),
                 start_time_ns=result.start_time_ns,
                 extra={"timing": {"t_end_s": result.timing.t_end_s, "source": result.timing.source},
-                       **(extra or {})})
+                       **(extra or {})},
+                friction=getattr(ref, "friction", None))
 
 
 def plan_and_export(scene_path: str | Path, outdir: str | Path | None = None, *,
@@ -252,11 +271,18 @@ def plan_and_export(scene_path: str | Path, outdir: str | Path | None = None, *,
     the limits) returns a result with `.error` set, having written only OUTDIR/report.json.
     The default OUTDIR is out/<scene name>/.
     """
-    from sloshplan.pipeline.report import failure_report, write_report_only
     from sloshplan.pipeline.scene import load_scene
-    from sloshplan.stages.export import check_outdir, export_plan
 
     scene = load_scene(scene_path)
+    with budget.activate(scene_budget(scene)):
+        return _plan_and_export(scene, scene_path, outdir, progress)
+
+
+def _plan_and_export(scene: Any, scene_path: str | Path, outdir: str | Path | None,
+                     progress: Progress | None) -> PipelineResult:
+    from sloshplan.pipeline.report import failure_report, write_report_only
+    from sloshplan.stages.export import check_outdir, export_plan
+
     out = Path(outdir) if outdir is not None else default_outdir(scene)
     check_outdir(out)
     meta = {"scene_file": str(scene_path), "outdir": str(out)}

@@ -16,6 +16,7 @@ import numpy as np
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
+from sloshplan import budget as rbudget
 from sloshplan.errors import SceneError
 from sloshplan.stages.artifacts import ContainerSpec, SloshLimits, TrayLayout
 from sloshplan.stages.path import MotionSpec
@@ -27,6 +28,13 @@ logger = logging.getLogger(__name__)
 COINCIDENT_TOL_M = 1e-9
 #: Robots shipped in sloshplan/data/robots (name -> joint count), for early length checks.
 SHIPPED_ROBOT_JOINTS = {"comau-smartsix": 6}
+#: Sanity bounds of the scene's geometry (m): a point of the path farther than WORKSPACE_BOUND_M
+#: from the world origin, or a container farther than TRAY_BOUND_M from O', is a scale error
+#: (a length in mm typed as m), not a scene to plan.
+WORKSPACE_BOUND_M = 100.0
+TRAY_BOUND_M = 5.0
+#: The sloshing check's sample rate (Hz), for the memory estimates made at load time.
+CHECK_SAMPLE_HZ = 2000.0
 
 # Strict numbers: int or float, never bool or str; NaN/inf rejected by allow_inf_nan=False.
 Num = Annotated[float, Field(strict=True)]
@@ -34,6 +42,13 @@ PosNum = Annotated[float, Field(strict=True, gt=0)]
 NonNegNum = Annotated[float, Field(strict=True, ge=0)]
 Point3 = Annotated[list[Num], Field(min_length=3, max_length=3)]
 Point2 = Annotated[list[Num], Field(min_length=2, max_length=2)]
+
+
+def Bounded(lo: float | None = None, hi: float | None = None, *, gt: float | None = None,
+            integer: bool = False, description: str | None = None) -> Any:
+    """A strict number with a documented valid range (shown by `sloshplan schema`)."""
+    kind = int if integer else float
+    return Annotated[kind, Field(strict=True, ge=lo, le=hi, gt=gt, description=description)]
 
 
 class _Keyed(ValueError):
@@ -130,18 +145,28 @@ class RobotModel(_Model):
 class Row(_Model):
     """`count` containers in line along x', centred on O', `pitch_m` apart."""
 
-    count: Annotated[int, Field(strict=True, ge=1)]
-    pitch_m: PosNum
+    count: Bounded(1, 200, integer=True, description="containers in the row, 1..200")
+    pitch_m: Bounded(gt=0, hi=TRAY_BOUND_M, description="centre distance (m), 0 < pitch <= 5")
 
 
 class Tray(_Model):
     row: Row | None = None
-    containers_xy_m: Annotated[list[Point2], Field(min_length=1)] | None = None
+    containers_xy_m: Annotated[list[Point2], Field(min_length=1, max_length=200, description=(
+        "container centres in the tray frame (m), 1..200 of them, each within 5 m of O'"))] | None = None
 
     @model_validator(mode="after")
     def _one_layout(self) -> "Tray":
         if (self.row is None) == (self.containers_xy_m is None):
             raise ValueError("give exactly one of row or containers_xy_m")
+        if self.containers_xy_m is not None:
+            d = np.linalg.norm(np.asarray(self.containers_xy_m, dtype=float), axis=1)
+            i = int(np.argmax(d))
+            if d[i] > TRAY_BOUND_M:
+                raise _Keyed(f"containers_xy_m[{i}]", f"container {d[i]:.6g} m from O', farther than any tray is "
+                                                      f"long ({TRAY_BOUND_M:g} m): a length in mm typed as m?")
+        elif self.row is not None and (self.row.count - 1) * self.row.pitch_m / 2 > TRAY_BOUND_M:
+            raise _Keyed("row.pitch_m", f"the row's end containers are {(self.row.count - 1) * self.row.pitch_m / 2:.6g} "
+                                        f"m from O', farther than any tray is long ({TRAY_BOUND_M:g} m)")
         return self
 
     def offsets_m(self) -> np.ndarray:
@@ -151,27 +176,27 @@ class Tray(_Model):
 
 
 class Liquid(_Model):
-    density_kg_m3: PosNum = 1000.0
-    viscosity_pa_s: PosNum = 1.0e-3
+    density_kg_m3: Bounded(gt=0, hi=30000.0, description="kg/m^3, 0 < rho <= 30000") = 1000.0
+    viscosity_pa_s: Bounded(gt=0, hi=1000.0, description="dynamic viscosity (Pa s), 0 < mu <= 1000") = 1.0e-3
 
 
 class Friction(_Model):
     """Loosely placed containers: Coulomb friction on the tray (non-lift, non-slip, non-tip and
     non-twist constraints)."""
 
-    mu: PosNum
-    mass_kg: PosNum
-    com_height_m: PosNum
+    mu: Bounded(gt=0, hi=10.0, description="Coulomb friction coefficient, 0 < mu <= 10")
+    mass_kg: Bounded(gt=0, hi=1000.0, description="container mass with its liquid (kg), 0 < m <= 1000")
+    com_height_m: Bounded(gt=0, hi=2.0, description="centre of mass above the tray (m), 0 < h <= 2")
     # Polar moment of inertia about the container's axis over m R^2 (0.5: a solid cylinder, an upper
     # bound, since the liquid does not turn with the walls); the non-twist row needs it.
-    twist_inertia_ratio: PosNum = 0.5
+    twist_inertia_ratio: Bounded(gt=0, hi=2.0, description="J / (m R^2), 0 < ratio <= 2") = 0.5
 
 
 class Container(_Model):
-    radius_m: PosNum
-    fill_height_m: PosNum
+    radius_m: Bounded(gt=0, hi=1.0, description="inner radius (m), 0 < R <= 1")
+    fill_height_m: Bounded(gt=0, hi=2.0, description="liquid height at rest (m), 0 < h <= 2")
     liquid: Liquid = Field(default_factory=Liquid)
-    wall_height_m: PosNum | None = None
+    wall_height_m: Bounded(gt=0, hi=2.0, description="wall height (m), 0 < H <= 2") | None = None
     friction: Friction | None = None
 
     @model_validator(mode="after")
@@ -200,13 +225,16 @@ class Motion(_Model):
     """The tray path: B-spline control points, points to pass through, or way-volumes."""
 
     kind: Literal["path", "waypoints", "volumes"]
-    control_points_m: Annotated[list[Point3], Field(min_length=2)] | None = None
-    points_m: Annotated[list[Point3], Field(min_length=2)] | None = None
-    volume_radius_m: PosNum | None = None
-    theta_rad: Annotated[list[Num], Field(min_length=2, max_length=2)] = Field(
-        default_factory=lambda: [0.0, 0.0], description="tray yaw [start, goal], linear in s")
-    degree: Annotated[int, Field(strict=True, ge=2, le=7)] = 4
-    path_samples: Annotated[int, Field(strict=True, ge=11, le=100000)] = 201
+    control_points_m: Annotated[list[Point3], Field(min_length=2, max_length=1000, description=(
+        "B-spline control points (m), 2..1000, each within 100 m of the world origin"))] | None = None
+    points_m: Annotated[list[Point3], Field(min_length=2, max_length=1000, description=(
+        "points the path passes through (m), 2..1000, each within 100 m of the world origin"))] | None = None
+    volume_radius_m: Bounded(gt=0, hi=10.0, description="way-volume radius (m), 0 < r <= 10") | None = None
+    theta_rad: Annotated[list[Bounded(-100.0, 100.0)], Field(min_length=2, max_length=2)] = Field(
+        default_factory=lambda: [0.0, 0.0], description="tray yaw [start, goal] (rad), linear in s, "
+                                                        "each within +-100 rad")
+    degree: Bounded(2, 7, integer=True, description="B-spline degree, 2..7") = 4
+    path_samples: Bounded(11, 100000, integer=True, description="IK samples along the path, 11..100000") = 201
 
     @model_validator(mode="after")
     def _check(self) -> "Motion":
@@ -223,6 +251,15 @@ class Motion(_Model):
                 raise _Keyed("volume_radius_m", "required for kind volumes")
         elif self.volume_radius_m is not None:
             raise _Keyed("volume_radius_m", "only used by kind volumes")
+        for name in ("control_points_m", "points_m"):
+            pts = getattr(self, name)
+            if pts is None:
+                continue
+            d = np.linalg.norm(np.asarray(pts, dtype=float), axis=1)
+            i = int(np.argmax(d))
+            if d[i] > WORKSPACE_BOUND_M:
+                raise _Keyed(f"{name}[{i}]", f"point {d[i]:.6g} m from the world origin, beyond the "
+                                             f"{WORKSPACE_BOUND_M:g} m workspace bound: a length in mm typed as m?")
         if self.points_m is not None:
             i = _coincident_index(self.points_m)
             if i is not None:
@@ -242,43 +279,59 @@ class Motion(_Model):
 
 
 class Slosh(_Model):
-    eta_limit_m: PosNum
-    residual_ratio: Annotated[float, Field(strict=True, gt=0, le=1)] = 0.2
+    eta_limit_m: Bounded(gt=0, hi=1.0, description="sloshing height limit (m), 0 < eta <= 1")
+    residual_ratio: Bounded(gt=0, hi=1.0, description="limit after the stop / eta_limit_m, 0 < r <= 1") = 0.2
     verify_model: Literal["NL", "L", "Lp", "NLp", "Lvd", "NLvd", "envelope"] = "NL"
-    rest_s: PosNum = 3.0
+    rest_s: Bounded(gt=0, hi=120.0, description="how long after the stop the check looks (s), 0 < t <= 120") = 3.0
 
 
 class Limits(_Model):
     """Kinematic tray bounds for the toppra stage (None disables one)."""
 
-    tray_velocity_m_s: PosNum | None = 3.0
-    tray_acceleration_m_s2: PosNum | None = 20.0
-    yaw_rate_rad_s: PosNum | None = 10.0
-    yaw_acceleration_rad_s2: PosNum | None = 100.0
+    tray_velocity_m_s: Bounded(gt=0, hi=100.0, description="m/s, 0 < v <= 100") | None = 3.0
+    tray_acceleration_m_s2: Bounded(gt=0, hi=1000.0, description="m/s^2, 0 < a <= 1000") | None = 20.0
+    yaw_rate_rad_s: Bounded(gt=0, hi=100.0, description="rad/s, 0 < w <= 100") | None = 10.0
+    yaw_acceleration_rad_s2: Bounded(gt=0, hi=10000.0, description="rad/s^2, 0 < alpha <= 10000") | None = 100.0
 
 
 class Optimizer(_Model):
     model: Literal["NL", "Lp", "L", "NLp"] = "NL"
-    n_intervals: Annotated[int, Field(strict=True, ge=10, le=5000)] = 150
-    jerk_weight_s6: NonNegNum = 1.0e-3
+    n_intervals: Bounded(10, 5000, integer=True, description="OCP time intervals, 10..5000") = 150
+    jerk_weight_s6: Bounded(0.0, 1.0e3, description="k in T + k integral(u^2) (s^6), 0 <= k <= 1000") = 1.0e-3
     jerk_cost: Literal["integral", "mean"] = "integral"  # k*integral(u^2)dt (thesis) | k*mean(u^2) (MATRIX)
-    jerk_max: PosNum = 1000.0
+    jerk_max: Bounded(gt=0, hi=1.0e7, description="|d^3 s / dt^3| bound (1/s^3), 0 < u <= 1e7") = 1000.0
     solver: Literal["ipopt", "fatrop"] = "ipopt"  # fatrop: compiled, stage-structured; IPOPT takes a failed round
     transcription: Literal["hermite-simpson", "rk4"] = "hermite-simpson"  # rk4: multiple shooting (thesis)
     multi_start: bool = False
-    max_rounds: Annotated[int, Field(strict=True, ge=1, le=100)] = 6
+    max_rounds: Bounded(1, 100, integer=True, description="OCP solves (tightening rounds), 1..100") = 6
+    max_solve_s: Bounded(gt=0, hi=3600.0, description=(
+        "wall-time limit of one OCP solve (s), 0 < t <= 3600; a solve past it is a solver failure "
+        "(exit 3) naming the round")) = rbudget.DEFAULT_MAX_SOLVE_S
     jit: Literal["auto", "on", "off"] = "auto"  # compile the OCP derivatives to C, cached on disk
     switch_to_verify_model: bool = True  # an OCP-model plan that fails the NL check is re-planned with NL
     midpoint_constraints: bool = False  # sloshing bound also between nodes (about 0.1 % shorter, slower)
 
 
 class Export(_Model):
-    rate_hz: PosNum = 500.0
+    rate_hz: Bounded(1.0, 10000.0, description="controller and CSV sample rate (Hz), 1..10000") = 500.0
     controller_units: Literal["rad", "deg"] = "rad"
-    hold_s: NonNegNum = 1.0
+    hold_s: Bounded(0.0, 60.0, description="start pose held before the motion (s), 0..60") = 1.0
     joint_offsets_rad: Annotated[list[Num], Field(min_length=1)] | None = None
     plots: bool = True
     mcap: bool = True
+
+
+class RunBudget(_Model):
+    """Resource limits of one run: past them it stops with exit 3 (or 2, when the scene alone
+    decides the size), naming the key."""
+
+    max_run_s: Bounded(gt=0, hi=86400.0, description=(
+        "wall-time budget of the whole run (s), 0 < t <= 86400")) = rbudget.DEFAULT_MAX_RUN_S
+    max_memory_mb: Bounded(50.0, 1.0e6, description=(
+        "memory budget of the run's large arrays (MB), 50..1e6")) = rbudget.DEFAULT_MAX_MEMORY_MB
+
+    def as_budget(self) -> rbudget.Budget:
+        return rbudget.Budget(max_run_s=float(self.max_run_s), max_memory_mb=float(self.max_memory_mb))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -299,9 +352,11 @@ class Scene(_Model):
     limits: Limits = Field(default_factory=Limits)
     optimizer: Optimizer = Field(default_factory=Optimizer)
     export: Export = Field(default_factory=Export)
+    budget: RunBudget = Field(default_factory=RunBudget)
 
     @model_validator(mode="after")
     def _cross_checks(self) -> "Scene":
+        self._resource_checks()
         offsets = self.tray.offsets_m()
         two_r = 2.0 * self.container.radius_m
         if offsets.shape[0] > 1:
@@ -321,6 +376,34 @@ class Scene(_Model):
                 raise _Keyed("export.joint_offsets_rad",
                              f"{self.robot.model} has {n} joints (got {len(self.export.joint_offsets_rad)})")
         return self
+
+    def _resource_checks(self) -> None:
+        """Memory estimates the scene alone decides (before any t_end is known): the sloshing
+        check over rest_s, the export of the hold, the OCP and the path samples."""
+        limit = self.budget.max_memory_mb * rbudget.BYTES_PER_MB
+        n = self.tray.offsets_m().shape[0]
+        n_states = 6 if self.slosh.verify_model.endswith("vd") else 4
+        copies = 2 if self.slosh.verify_model == "envelope" else 1
+        try:
+            hull = len(self.tray_layout().outermost_indices())  # the OCP's constrained containers
+        except Exception:  # noqa: BLE001 (a degenerate layout: the OCP stage reports it)
+            hull = n
+        nx = 3 + 4 * hull
+        n_joints = SHIPPED_ROBOT_JOINTS.get(self.robot.model, 7) if self.robot is not None else 0
+        steps = rbudget.simulation_steps(0.0, self.slosh.rest_s, CHECK_SAMPLE_HZ)
+        estimates = [
+            ("slosh.rest_s", f"the sloshing check of {n} container(s) over rest_s",
+             copies * rbudget.simulation_bytes(n, n_states, steps)),
+            ("export.rate_hz", "the export of the hold at rate_hz",
+             rbudget.export_bytes(self.export.rate_hz * (self.export.hold_s + 1.0), n_joints,
+                                  mcap=self.export.mcap, plots=self.export.plots)),
+            ("optimizer.n_intervals", "the OCP", rbudget.ocp_bytes(self.optimizer.n_intervals, nx, nx - 3)),
+            ("motion.path_samples", "the path samples", rbudget.path_bytes(self.motion.path_samples, n_joints)),
+        ]
+        for key, what, nbytes in estimates:
+            if nbytes > limit:
+                raise _Keyed(key, f"{what} would need about {nbytes / rbudget.BYTES_PER_MB:,.0f} MB, more than "
+                                  f"the memory budget of {self.budget.max_memory_mb:g} MB (budget.max_memory_mb)")
 
     # --- conversions to the stages' plain dataclasses -------------------------------------
 

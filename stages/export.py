@@ -12,6 +12,10 @@ Units: SI and radians in every file except the controller file when `controller_
 from __future__ import annotations
 
 import contextlib
+import ctypes
+import ctypes.util
+import errno
+import fcntl
 import json
 import logging
 import math
@@ -25,6 +29,7 @@ from typing import Any, Iterator, Mapping, Sequence
 
 import numpy as np
 
+from sloshplan import budget
 from sloshplan.errors import SceneError, VerificationError
 from sloshplan.stages.artifacts import (ContainerSpec, GeometricPath, PathMotion, RobotPath, TimeLaw,
                                         TrayLayout, Verification, _frozen_mapping)
@@ -49,6 +54,11 @@ CONTROLLER_FMT = "%.10g"
 
 REPORT_MARKER = "report.json"
 """An existing OUTDIR is replaced only if it is empty or holds this file (a sloshplan output)."""
+
+PARTIAL_LOCK = ".sloshplan-writing"
+"""Inside a `.NAME.partial-*` folder: the file its writer holds an exclusive flock on until the
+folder is renamed into place. A partial folder whose lock nobody holds is stale (its writer was
+killed) and the next run into the same OUTDIR removes it."""
 
 
 # ---------------------------------------------------------------------------------------------
@@ -122,6 +132,7 @@ class Plan:
     baselines: Mapping[str, Any] = field(default_factory=dict)
     start_time_ns: int = 0  # MCAP log time of t = 0 (ns since the epoch)
     extra: Mapping[str, Any] = field(default_factory=dict)  # merged into report.json
+    friction: Any = None  # FrictionCheck of the plan (loosely placed containers), else None
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "stages", tuple(_frozen_mapping(s) for s in self.stages))
@@ -169,37 +180,146 @@ def check_outdir(outdir: Path) -> None:
 
 
 @contextlib.contextmanager
+def _folder_lock(folder: Path) -> Iterator[None]:
+    """An exclusive flock on `folder` itself (serializes creating, cleaning and swapping the
+    partial folders of the outputs in it); a file system without flock gets no lock."""
+    try:
+        fd = os.open(folder, os.O_RDONLY)
+    except OSError:
+        yield
+        return
+    try:
+        with contextlib.suppress(OSError):
+            fcntl.flock(fd, fcntl.LOCK_EX)
+        yield
+    finally:
+        os.close(fd)  # releases the lock
+
+
+def _partial_prefix(outdir: Path) -> str:
+    return f".{outdir.name}.partial-"
+
+
+def remove_stale_partials(outdir: Path) -> list[Path]:
+    """Remove the `.NAME.partial-*` and `.NAME.old-*` folders next to `outdir` that no live run
+    is writing (see PARTIAL_LOCK). Call with the parent folder locked. Returns what was removed."""
+    outdir = Path(outdir)
+    removed = []
+    candidates = list(outdir.parent.glob(_partial_prefix(outdir) + "*")) + list(outdir.parent.glob(
+        f".{outdir.name}.old-*"))
+    for folder in sorted(candidates):
+        if not folder.is_dir() or folder.is_symlink():
+            continue
+        try:
+            fd = os.open(folder / PARTIAL_LOCK, os.O_RDWR)
+        except OSError:
+            fd = None  # no lock file: under the parent's lock, nobody is creating or swapping it
+        try:
+            if fd is not None:
+                try:
+                    fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                except OSError:
+                    continue  # a live run holds it
+            shutil.rmtree(folder, ignore_errors=True)
+            removed.append(folder)
+        finally:
+            if fd is not None:
+                os.close(fd)
+    if removed:
+        logger.info("removed %d stale partial folder(s) of %s", len(removed), outdir)
+    return removed
+
+
+_RENAME_EXCHANGE = 2
+_AT_FDCWD = -100
+
+
+def _exchange(a: Path, b: Path) -> bool:
+    """Swap two paths atomically (Linux renameat2 RENAME_EXCHANGE); False where unsupported."""
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
+        fn = libc.renameat2
+    except (OSError, AttributeError):
+        return False
+    fn.argtypes = [ctypes.c_int, ctypes.c_char_p, ctypes.c_int, ctypes.c_char_p, ctypes.c_uint]
+    if fn(_AT_FDCWD, os.fsencode(a), _AT_FDCWD, os.fsencode(b), _RENAME_EXCHANGE) == 0:
+        return True
+    err = ctypes.get_errno()
+    if err in (errno.EINVAL, errno.ENOSYS, errno.EOPNOTSUPP):
+        return False
+    raise OSError(err, os.strerror(err), str(b))
+
+
+def _swap_into_place(tmp: Path, outdir: Path) -> None:
+    """Put the complete folder `tmp` at `outdir`; the old output (if any) is removed. At every
+    instant `outdir` is the old complete output or the new one (an exchange where the system has
+    one; else two renames, with a crash between them leaving a `.NAME.old-*` folder that the next
+    run puts back)."""
+    if not outdir.exists():
+        os.replace(tmp, outdir)
+        return
+    if _exchange(tmp, outdir):
+        shutil.rmtree(tmp, ignore_errors=True)  # tmp now holds the previous output
+        return
+    old = Path(tempfile.mkdtemp(prefix=f".{outdir.name}.old-", dir=outdir.parent))
+    os.rmdir(old)
+    os.replace(outdir, old)
+    try:
+        os.replace(tmp, outdir)
+    except BaseException:
+        os.replace(old, outdir)
+        raise
+    shutil.rmtree(old, ignore_errors=True)
+
+
+def _restore_interrupted_swap(outdir: Path) -> None:
+    """A run killed between the two renames of `_swap_into_place` left OUTDIR missing and the
+    previous output as `.NAME.old-*`: put it back."""
+    if outdir.exists():
+        return
+    olds = sorted(outdir.parent.glob(f".{outdir.name}.old-*"))
+    for old in olds:
+        if (old / REPORT_MARKER).is_file():
+            os.replace(old, outdir)
+            logger.warning("restored the previous output %s from an interrupted run", outdir)
+            return
+
+
+@contextlib.contextmanager
 def atomic_outdir(outdir: Path) -> Iterator[Path]:
     """Yield a temporary folder next to `outdir`; on success it replaces `outdir` by rename.
 
     On any exception (or KeyboardInterrupt) the temporary folder is removed and `outdir` is left
-    as it was.
+    as it was. A run killed at any moment leaves OUTDIR as it was or complete, and a
+    `.NAME.partial-*` folder that the next run into OUTDIR removes (`remove_stale_partials`).
+    Concurrent runs into one OUTDIR each write their own folder; the swaps are serialized, so
+    OUTDIR is always one run's complete output.
     """
     outdir = Path(outdir)
     check_outdir(outdir)
     outdir.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{outdir.name}.partial-", dir=outdir.parent))
+    with _folder_lock(outdir.parent):
+        _restore_interrupted_swap(outdir)
+        remove_stale_partials(outdir)
+        tmp = Path(tempfile.mkdtemp(prefix=_partial_prefix(outdir), dir=outdir.parent))
+        lock_fd = os.open(tmp / PARTIAL_LOCK, os.O_CREAT | os.O_RDWR, 0o600)
+        fcntl.flock(lock_fd, fcntl.LOCK_EX)
     try:
-        yield tmp
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
-    old = None
-    try:
-        if outdir.exists():
-            old = Path(tempfile.mkdtemp(prefix=f".{outdir.name}.old-", dir=outdir.parent))
-            os.rmdir(old)
-            os.replace(outdir, old)
-        os.replace(tmp, outdir)
-    except BaseException:
-        if old is not None and not outdir.exists():
-            os.replace(old, outdir)
-            old = None
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
+        try:
+            yield tmp
+        except BaseException:
+            shutil.rmtree(tmp, ignore_errors=True)
+            raise
+        with _folder_lock(outdir.parent):
+            try:
+                check_outdir(outdir)  # again: another run may have written it meanwhile
+                os.unlink(tmp / PARTIAL_LOCK)
+                _swap_into_place(tmp, outdir)
+            except BaseException:
+                shutil.rmtree(tmp, ignore_errors=True)
+                raise
     finally:
-        if old is not None:
-            shutil.rmtree(old, ignore_errors=True)
+        os.close(lock_fd)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -290,6 +410,7 @@ def plan_report(plan: Plan) -> dict[str, Any]:
         "verify": verification_summary(plan.verification),
         "history": jsonable(plan.history),
         "baselines": jsonable(plan.baselines),
+        "friction": None if plan.friction is None else jsonable(plan.friction.summary()),
     }
     report.update(jsonable(plan.extra))
     return report
@@ -541,6 +662,10 @@ def export_plan(outdir: Path, plan: Plan) -> ExportManifest:
             f"{plan.verification.eta_limit_m * 1e3:.3f} / {plan.verification.residual_limit_m * 1e3:.3f} mm; "
             "nothing exported", verification=plan.verification)
     opts = plan.options
+    samples = opts.rate_hz * (plan.law.t_end_s + opts.hold_s)
+    budget.require_memory(budget.export_bytes(samples, len(plan.joint_names), mcap=opts.mcap, plots=opts.plots),
+                          what=f"the export of {samples:,.0f} samples (t_end {plan.law.t_end_s:.4g} s at "
+                               f"{opts.rate_hz:g} Hz)", key="export.rate_hz")
     t = time_grid(plan.law.t_end_s, opts.rate_hz)
 
     # Everything that can fail on the numbers is computed before any file is written.

@@ -5,6 +5,8 @@
 - `joint_velocities.png`: |qd_j| / qd_max_j vs time (robot plans only)
 - `path_3d.png`: the path with the tray and its containers at a few instants
 - `baselines.png`: peak height per container of the plan vs the baseline laws (if any)
+- `friction.png`: the four friction ratios (demand / capacity, worst container) vs time, the
+  limit 1 and each row's worst point (plans with loosely placed containers)
 """
 
 from __future__ import annotations
@@ -171,6 +173,33 @@ def _baselines(plt: Any, plan: Any, out: Path) -> str | None:
     return _save(fig, out / "baselines.png")
 
 
+def _friction(plt: Any, plan: Any, out: Path) -> str | None:
+    check = getattr(plan, "friction", None)
+    if check is None:
+        return None
+    from sloshplan.stages.slosh import FRICTION_ROWS
+
+    t = np.asarray(check.t_s)
+    ratios = np.asarray(check.ratios)  # (k, n, rows)
+    fig, ax = plt.subplots(figsize=(9.5, 4.5))
+    for j, row in enumerate(FRICTION_ROWS):
+        worst = ratios[:, :, j].max(axis=1)
+        line, = ax.plot(t, worst, lw=1.0, label=row.replace("_", "-"))
+        best = max(check.containers, key=lambda c: c.ratio_max[row])
+        ax.plot([best.t_max_s[row]], [best.ratio_max[row]], "o", ms=4, color=line.get_color())
+        ax.annotate(f"{best.ratio_max[row]:.4f} (container {best.index})", (best.t_max_s[row], best.ratio_max[row]),
+                    fontsize=7, xytext=(3, 3), textcoords="offset points")
+    ax.axhline(1.0, color="k", ls="--", lw=1.0, label="limit")
+    ax.set_ylim(0.0, max(1.1, min(float(check.worst_ratio) * 1.05, 10.0)))
+    ax.set_xlabel("t (s)")
+    ax.set_ylabel("demand / capacity (worst container)")
+    ax.set_title(f"{plan.scene_name}: friction check at {check.sample_hz:g} Hz, worst "
+                 f"{check.worst_row.replace('_', '-')} {check.worst_ratio:.4f}")
+    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))
+    ax.grid(alpha=0.3)
+    return _save(fig, out / "friction.png")
+
+
 def write_plots(outdir: Path, plan: Any, js: Any = None) -> list[str]:
     """Write the figures into `outdir` (created); return their file names."""
     plt = _Figures()
@@ -181,4 +210,7 @@ def write_plots(outdir: Path, plan: Any, js: Any = None) -> list[str]:
     b = _baselines(plt, plan, outdir)
     if b:
         names.append(b)
+    f = _friction(plt, plan, outdir)
+    if f is not None:
+        names.append(f)
     return names

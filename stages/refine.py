@@ -36,8 +36,10 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
+from sloshplan import budget
 from sloshplan.errors import InfeasibleError, SolverError, VerificationError
 from sloshplan.stages import slosh
+from sloshplan.stages.friction_check import FrictionCheck, FrictionSpec, check_friction, tightened_margin
 from sloshplan.stages.slosh_ocp import (OCP_LIMIT_MARGIN, OCP_MODELS, TIGHTEN_SAFETY, SloshScaling, height_rows,
                                         residual_rows, scaled_rhs, tightening)
 from sloshplan.stages.artifacts import (GeometricPath, PathMotion, RobotPath, SloshLimits, TimeLaw,
@@ -75,17 +77,6 @@ them so the law stays within the full limits between nodes (the export re-checks
 
 
 @dataclass(frozen=True)
-class FrictionSpec:
-    """Loosely placed containers: non-lift, non-slip (mu), non-tip (R / h_G) and non-twist
-    (J theta_dd <= 2/3 mu N R, J = twist_inertia_ratio m R^2) at every node."""
-
-    mu: float
-    com_height_m: float
-    mass_kg: float | None = None
-    twist_inertia_ratio: float = 0.5
-
-
-@dataclass(frozen=True)
 class RefineOptions:
     """Options of the sloshing OCP; defaults follow the thesis (N = 150, NL, k = 1e-3 s^6)."""
 
@@ -115,6 +106,7 @@ class RefineOptions:
     switch_to_verify_model: bool = True  # a failed NL check re-plans with the checker's model
     jit: str = "auto"  # compile the derivatives to C (cached on disk): auto | on | off
     warm_barrier: bool = True  # start the interior point near the boundary (the start is a feasible law)
+    max_solve_s: float | None = None  # wall-time limit of one solve (s); the run's budget may cut it shorter
 
     def __post_init__(self) -> None:
         if self.model not in OCP_MODELS:
@@ -156,7 +148,7 @@ class RefineOptions:
             tray_acceleration_m_s2=getattr(lim, "tray_acceleration_m_s2", None),
             yaw_rate_rad_s=getattr(lim, "yaw_rate_rad_s", None),
             yaw_acceleration_rad_s2=getattr(lim, "yaw_acceleration_rad_s2", None),
-            friction=friction,
+            friction=friction, max_solve_s=getattr(opt, "max_solve_s", None),
         )
 
 
@@ -268,6 +260,54 @@ def _variable_bounds(options: RefineOptions, nx: int, n_mid: int) -> tuple[np.nd
     lbx = np.concatenate([[1e-3], lbX.ravel(order="F"), -u_bound * np.ones(N), -inf * np.ones(n_mid)])
     ubx = np.concatenate([[1e3], ubX.ravel(order="F"), u_bound * np.ones(N), inf * np.ones(n_mid)])
     return lbx, ubx
+
+
+def _ipopt_time_limits(options: RefineOptions) -> dict[str, Any]:
+    """IPOPT's own wall-time limit (optimizer.max_solve_s) and the callback that stops a solve at
+    the deadline `solve_refinement` sets (the earlier of max_solve_s and the run's budget)."""
+    opts: dict[str, Any] = {"iteration_callback": budget.deadline_callback()}
+    if options.max_solve_s is not None:
+        opts["ipopt.max_wall_time"] = float(options.max_solve_s)
+    return opts
+
+
+def _run_solver(problem: "RefinementProblem", w0: np.ndarray, eta_scale: float
+                ) -> tuple[Any, float, bool, str]:
+    """One solver call within its wall-time limit: (solution, wall s, whether the limit ran out,
+    the key that set the limit).
+
+    IPOPT is stopped at the limit by its iteration callback; FATROP (no such option) runs to its
+    iteration cap and a late solve counts as a failure ('max_solve_s exceeded'), which hands the
+    round to IPOPT like any FATROP failure.
+    """
+    limit = budget.solve_limit_s(problem.options.max_solve_s)
+    key = _time_limit_key(problem.options, limit)
+    if limit <= 0.0:
+        raise SolverError("the run's time budget is used up before the solve", solver=problem.solver_name,
+                          status="run time budget exhausted")
+    idx = problem.stage_index
+    t0 = time.perf_counter()
+    with budget.solve_window(limit):
+        if idx is None:
+            sol = problem.solver(x0=w0, lbx=problem.lbx, ubx=problem.ubx, lbg=problem.lbg, ubg=problem.ubg,
+                                 p=eta_scale)
+        else:
+            lbx_f, ubx_f = problem.stage_bounds
+            sol = problem.solver(x0=w0[idx], lbx=lbx_f, ubx=ubx_f, lbg=problem.lbg, ubg=problem.ubg,
+                                 p=eta_scale)
+        wall = time.perf_counter() - t0
+        timed_out = budget.solve_expired() or wall >= limit
+    return sol, wall, timed_out, key
+
+
+def _time_limit_key(options: RefineOptions, limit_s: float) -> str:
+    """Which key set a solve's limit: optimizer.max_solve_s, or the run's budget if it ends first."""
+    b = budget.current()
+    if options.max_solve_s is not None and options.max_solve_s <= limit_s:
+        return f"optimizer.max_solve_s = {options.max_solve_s:g} s"
+    if b.max_run_s is not None:
+        return f"{b.time_key} = {b.max_run_s:g} s, {max(limit_s, 0.0):.1f} s left"
+    return "optimizer.max_solve_s"
 
 
 def resolve_solver(options: RefineOptions) -> str:
@@ -532,22 +572,25 @@ def build_refinement(path: GeometricPath, robot_path: RobotPath | None, tray: Tr
         add(dth * sdd_k / (KINEMATIC_MARGIN * options.yaw_acceleration_rad_s2), -1.0, 1.0)
     if options.friction is not None:
         fr = options.friction
-        mu_eff = min(fr.mu, c.radius_m / fr.com_height_m)
+        spec, m = fr.row_spec(c.radius_m), fr.margin  # rows of slosh.friction_rows, planned to m x capacity
+        # Non-slip and non-tip share their demand: only the smaller capacity is a row.
+        grip_row = "non_slip" if fr.mu <= c.radius_m / fr.com_height_m else "non_tip"
         rdd = [r2v[j] * sd_k**2 + r1[j] * sdd_k for j in range(3)]
         th = path.theta_start_rad + dth * s_k
         # Non-lift: the tray only yaws, so every container has the tray's vertical acceleration
         # (one row per node, not one per container: duplicates would make the rows dependent).
-        add(-(G_M_S2 + rdd[2]) / G_M_S2, -ca.inf, 0.0)
+        common = slosh.friction_rows(0.0, 0.0, rdd[2], dth * sdd_k, **spec)
+        demand, capacity, _ = common["non_lift"]
+        add((demand - m * capacity) / G_M_S2, -ca.inf, 0.0)
         if dth != 0:
-            # Non-twist: the contact turns the container with the tray, |J thdd| <= 2/3 mu N R with
-            # J = ratio m R^2 and N = m (g + az): the same for every container (same R, az, thdd).
-            twist = fr.twist_inertia_ratio * c.radius_m * dth * sdd_k
-            grip = 2.0 / 3.0 * fr.mu * (G_M_S2 + rdd[2])
-            add(ca.vertcat(twist - grip, -twist - grip) / G_M_S2, -ca.inf, 0.0)
+            # Non-twist: the same for every container (same R, az, thdd); both signs of thdd.
+            twist, grip, _ = common["non_twist"]
+            add(ca.vertcat(twist - m * grip, -twist - m * grip) / G_M_S2, -ca.inf, 0.0)
         for i in range(nc):
             ax, ay, az = slosh.container_acceleration(offsets[i, 0], offsets[i, 1], rdd, th, dth * sd_k,
                                                       dth * sdd_k, ops=slosh.CASADI)
-            add((ax**2 + ay**2 - mu_eff**2 * (G_M_S2 + az) ** 2) / G_M_S2**2, -ca.inf, 0.0)  # non-slip
+            demand, capacity, _ = slosh.friction_rows(ax, ay, az, dth * sdd_k, **spec)[grip_row]
+            add((demand - m**2 * capacity) / G_M_S2**2, -ca.inf, 0.0)
     if robot_path is not None:
         # Joint limits through q'(s), q''(s) (B-spline interpolants of the exact IK samples).
         sg = np.asarray(robot_path.s)
@@ -624,6 +667,7 @@ def build_refinement(path: GeometricPath, robot_path: RobotPath | None, tray: Tr
         elif options.expand:
             jac_g_fun, hess_fun = jac_g_fun.expand(), hess_fun.expand()
         solver_opts.update({"jac_g": jac_g_fun, "hess_lag": hess_fun})
+    solver_opts.update(_ipopt_time_limits(options))
     solver_opts.update({
         "ipopt.print_level": 0, "ipopt.sb": "yes", "ipopt.max_iter": options.max_iterations,
         "ipopt.tol": options.tolerance, "ipopt.mu_strategy": "adaptive",
@@ -972,14 +1016,7 @@ def solve_refinement(problem: RefinementProblem, guess: TimeLaw | np.ndarray, *,
     else:
         w0 = np.asarray(guess, float)
     idx = problem.stage_index
-    t0 = time.perf_counter()
-    if idx is None:
-        sol = problem.solver(x0=w0, lbx=problem.lbx, ubx=problem.ubx, lbg=problem.lbg, ubg=problem.ubg,
-                             p=eta_scale)
-    else:
-        lbx_f, ubx_f = problem.stage_bounds
-        sol = problem.solver(x0=w0[idx], lbx=lbx_f, ubx=ubx_f, lbg=problem.lbg, ubg=problem.ubg, p=eta_scale)
-    wall = time.perf_counter() - t0
+    sol, wall, timed_out, limit_key = _run_solver(problem, w0, eta_scale)
     stats = problem.solver.stats()
     status = _status_text(problem.solver_name, stats)
     w = np.asarray(sol["x"]).ravel()
@@ -989,6 +1026,11 @@ def solve_refinement(problem: RefinementProblem, guess: TimeLaw | np.ndarray, *,
         w = w_c
     T, X, U = _unpack(problem, w)
     iters = int(stats.get("iter_count", -1))
+    if timed_out and (problem.solver_name == "fatrop" or not stats.get("success", False)):
+        raise SolverError(f"the sloshing OCP reached its wall-time limit ({limit_key}) "
+                          f"after {iters} iterations, {wall:.1f} s", solver=problem.solver_name,
+                          status=status if problem.solver_name != "fatrop" else "max_solve_s exceeded",
+                          iterations=iters, t_end_s=T, wall_s=wall)
     if not stats.get("success", False):
         raise SolverError("the sloshing OCP did not converge", solver=problem.solver_name, status=status,
                           iterations=iters, t_end_s=T)
@@ -1020,6 +1062,7 @@ class RefinementResult:
     history: tuple[Mapping[str, Any], ...]
     baselines: Mapping[str, Any] = field(default_factory=dict)
     starts: tuple[Mapping[str, Any], ...] = ()  # multi-start: every start's outcome
+    friction: FrictionCheck | None = None  # the dense friction check (loosely placed containers)
 
 
 def _verify(problem: RefinementProblem, law: TimeLaw) -> Verification:
@@ -1027,6 +1070,22 @@ def _verify(problem: RefinementProblem, law: TimeLaw) -> Verification:
 
     return verify(PathMotion(problem.path, law), problem.tray, problem.constants, problem.limits,
                   model=problem.options.verify_model, rest_s=problem.options.rest_s)
+
+
+def _check_friction(problem: RefinementProblem, law: TimeLaw) -> FrictionCheck | None:
+    """The dense friction check of every container (None without friction rows)."""
+    if problem.options.friction is None:
+        return None
+    return check_friction(PathMotion(problem.path, law), problem.tray, problem.constants.radius_m,
+                          problem.options.friction)
+
+
+def _in_round(exc: SolverError, rnd: int) -> SolverError:
+    """The same error, its message and details naming the round."""
+    exc.message = f"round {rnd}: {exc.message}"
+    exc.args = (exc.message,)
+    exc.details["round"] = rnd
+    return exc
 
 
 def refine(path: GeometricPath, robot_path: RobotPath | None, tray: TrayLayout,
@@ -1120,11 +1179,12 @@ def _refine_from(problem: RefinementProblem, guess: TimeLaw, start_name: str) ->
     build_total = problem.build_wall_s
     for rnd in range(1, options.max_rounds + 1):
         fallback = None
+        budget.check_time(f"round {rnd} of the sloshing OCP")
         try:
             law = solve_refinement(problem, w_start, eta_scale=scale, smooth_alternatives=start_name == "guess")
         except SolverError as exc:
-            if problem.solver_name != "fatrop":
-                raise
+            if problem.solver_name != "fatrop" or exc.status == "run time budget exhausted":
+                raise _in_round(exc, rnd) from None
             # FATROP has no feasibility restoration phase: let IPOPT have this round (and the rest).
             logger.warning("round %d: %s; solving it with IPOPT", rnd, exc.one_line())
             fallback = f"fatrop: {exc.status}"
@@ -1135,25 +1195,47 @@ def _refine_from(problem: RefinementProblem, guess: TimeLaw, start_name: str) ->
             build_total += problem.build_wall_s
             if isinstance(w_start, np.ndarray):
                 w_start = _rescaled_start(previous, problem, w_start)
-            law = solve_refinement(problem, w_start, eta_scale=scale, smooth_alternatives=start_name == "guess")
+            try:
+                law = solve_refinement(problem, w_start, eta_scale=scale, smooth_alternatives=start_name == "guess")
+            except SolverError as exc2:
+                raise _in_round(exc2, rnd) from None
         solve_total += law.diagnostics["solve_time_s"]
         ver = _verify(problem, law)
+        fric = _check_friction(problem, law)
         history.append({
             "round": rnd, "start": start_name, "model": options.model, "eta_scale": scale,
             "t_end_s": law.t_end_s, "solver": law.diagnostics["solver"], "fallback_from": fallback,
             "status": law.status, "iterations": law.diagnostics["iterations"],
             "solve_time_s": law.diagnostics["solve_time_s"], "eta_max_m": ver.eta_max_m,
             "eta_residual_max_m": ver.eta_residual_max_m, "passed": ver.passed,
+            **({} if fric is None else {"friction_ratio_max": fric.worst_ratio, "friction_row": fric.worst_row,
+                                        "friction_passed": fric.passed,
+                                        "friction_margin": options.friction.margin}),
         })
         logger.info("round %d: T = %.4f s, NL peak %.3f mm, passed %s", rnd, law.t_end_s,
                     ver.eta_max_m * 1e3, ver.passed)
-        if ver.passed:
+        if ver.passed and (fric is None or fric.passed):
             diag = dict(law.diagnostics)
             diag.pop("w_opt", None)
             diag.update({"rounds": rnd, "start": start_name})
             final = TimeLaw(law.breaks_s, law.coeffs, source="ocp", status=law.status, diagnostics=diag)
             return RefinementResult(law=final, verification=ver, rounds=rnd, solve_time_s=solve_total,
-                                    build_time_s=build_total, history=tuple(history))
+                                    build_time_s=build_total, history=tuple(history), friction=fric)
+        if fric is not None and not fric.passed:
+            # A friction row broke between nodes: re-plan with its capacity margin shrunk by the
+            # excess (like the sloshing limit below), warm-started from this optimum.
+            logger.info("round %d: friction %s ratio %.6f > 1 between nodes; re-planning with margin %.6f",
+                        rnd, fric.worst_row, fric.worst_ratio, tightened_margin(options.friction, fric))
+            options = replace(options, friction=replace(options.friction,
+                                                        margin=tightened_margin(options.friction, fric)))
+            previous = problem
+            problem = build_refinement(problem.path, problem.robot_path, problem.tray, problem.constants,
+                                       problem.limits, options)
+            build_total += problem.build_wall_s
+            w_start = _rescaled_start(previous, problem, np.asarray(law.diagnostics["w_opt"]))
+            if not ver.passed:
+                scale *= tightening(ver) * TIGHTEN_SAFETY
+            continue
         switch = (options.switch_to_verify_model and options.model != options.verify_model
                   and options.verify_model in OCP_MODELS)
         if switch:
@@ -1171,6 +1253,10 @@ def _refine_from(problem: RefinementProblem, guess: TimeLaw, start_name: str) ->
             continue
         scale *= tightening(ver) * TIGHTEN_SAFETY
         w_start = np.asarray(law.diagnostics["w_opt"])
+    if ver.passed:
+        raise VerificationError(
+            f"the friction check still fails after {options.max_rounds} rounds ({fric.worst_row} ratio "
+            f"{fric.worst_ratio:.6f} > 1)", verification=ver, history=history, friction=fric.summary())
     raise VerificationError(
         f"the NL check still fails after {options.max_rounds} tightening rounds "
         f"(peak {ver.eta_max_m * 1e3:.2f} mm, residual {ver.eta_residual_max_m * 1e3:.2f} mm, "

@@ -293,3 +293,53 @@ def container_acceleration(offset_x_m: Any, offset_y_m: Any, rdd: Sequence[Any],
     ax = rdd[0] - thdd * dy - thd**2 * dx
     ay = rdd[1] + thdd * dx - thd**2 * dy
     return ax, ay, rdd[2]
+
+
+# ---------------------------------------------------------------------------------------------
+# Friction of a loosely placed (rigid) container on the tray
+# ---------------------------------------------------------------------------------------------
+
+FRICTION_ROWS = ("non_lift", "non_slip", "non_tip", "non_twist")
+"""The contact conditions of a loose container, each written as demand <= capacity."""
+
+
+def friction_rows(ax: Any, ay: Any, az: Any, thdd: Any, *, radius_m: float, mu: float, com_height_m: float,
+                  twist_inertia_ratio: float) -> dict[str, tuple[Any, Any, bool]]:
+    """Per unit mass, the contact conditions of a rigid container with world acceleration
+    (ax, ay, az) (m/s^2) on a tray turning at thdd (rad/s^2) about the vertical:
+
+    - non-lift: the normal force m (g + az) stays >= 0:          -az        <= g
+    - non-slip: |F_horizontal| <= mu N:                           ax^2 + ay^2 <= (mu (g + az))^2
+    - non-tip: the resultant passes inside the base:              ax^2 + ay^2 <= (R / h_G (g + az))^2
+    - non-twist: the contact torque turns it, |J thdd| <= 2/3 mu N R with J = ratio m R^2:
+                                                                  ratio R thdd <= 2/3 mu (g + az)  (and -thdd)
+
+    Returns {row: (demand, capacity, squared)}; `squared` rows compare squares (the ratio is
+    sqrt(demand / capacity)); the twist demand is signed (its ratio takes |demand|). Works on NumPy
+    arrays and CasADi expressions alike: the OCP writes its rows from these, the dense check its ratios.
+    """
+    normal = G_M_S2 + az
+    horizontal_sq = ax * ax + ay * ay
+    return {
+        "non_lift": (-az, G_M_S2, False),
+        "non_slip": (horizontal_sq, (mu * normal) ** 2, True),
+        "non_tip": (horizontal_sq, (radius_m / com_height_m * normal) ** 2, True),
+        "non_twist": (twist_inertia_ratio * radius_m * thdd, 2.0 / 3.0 * mu * normal, False),
+    }
+
+
+def friction_ratios(ax: np.ndarray, ay: np.ndarray, az: np.ndarray, thdd: np.ndarray, **spec: float
+                    ) -> dict[str, np.ndarray]:
+    """demand / capacity of each row of `friction_rows` (<= 1 holds; inf where the normal force
+    is gone, for the rows that need it)."""
+    out: dict[str, np.ndarray] = {}
+    with np.errstate(divide="ignore", invalid="ignore"):
+        for name, (demand, capacity, squared) in friction_rows(ax, ay, az, thdd, **spec).items():
+            demand = np.abs(np.asarray(demand, dtype=float))
+            capacity = np.broadcast_to(np.asarray(capacity, dtype=float), demand.shape)
+            normal_ok = np.asarray(G_M_S2 + az, dtype=float) > 0
+            ratio = np.where(capacity > 0, demand / np.where(capacity > 0, capacity, 1.0), np.inf)
+            if name != "non_lift":
+                ratio = np.where(normal_ok, ratio, np.inf)
+            out[name] = np.sqrt(ratio) if squared else ratio
+    return out

@@ -29,6 +29,7 @@ from typing import Any, Mapping
 
 import numpy as np
 
+from sloshplan import budget
 from sloshplan.arrays import freeze_fields
 from sloshplan.stages import slosh
 from sloshplan.stages.artifacts import (ContainerCheck, SloshLimits, TrayLayout, TrayMotion,
@@ -295,12 +296,18 @@ def _peaks(t_s: np.ndarray, eta_m: np.ndarray, t_end_s: float) -> np.ndarray:
     return out
 
 
-def _time_grid(t_end_s: float, rest_s: float, sample_hz: float) -> tuple[np.ndarray, float]:
-    """Uniform grid from 0 covering [0, t_end + rest] with an even number of steps."""
+def _time_grid(t_end_s: float, rest_s: float, sample_hz: float, n: int = 1, n_states: int = 4
+               ) -> tuple[np.ndarray, float]:
+    """Uniform grid from 0 covering [0, t_end + rest] with an even number of steps; first the
+    memory the check of `n` containers on it needs is held against the run's budget."""
     if not (sample_hz > 0 and math.isfinite(sample_hz)):
         raise ValueError("sample_hz must be positive")
     if not (rest_s >= 0 and math.isfinite(rest_s)):
         raise ValueError("rest_s must be >= 0")
+    steps_f = budget.simulation_steps(t_end_s, rest_s, sample_hz)
+    budget.require_memory(budget.simulation_bytes(n, n_states, steps_f),
+                          what=(f"the sloshing check of {n} container(s) over t_end {t_end_s:.4g} s + rest_s "
+                                f"{rest_s:.4g} s at {sample_hz:g} Hz"), key="slosh.rest_s")
     dt = 1.0 / sample_hz
     steps = max(2, math.ceil((t_end_s + rest_s) * sample_hz - 1e-9))
     steps += steps % 2
@@ -324,7 +331,7 @@ def simulate(motion: TrayMotion, tray: TrayLayout, constants: SloshConstants, *,
     t_end = float(motion.t_end_s)
     offsets = np.asarray(tray.offsets_m, dtype=float)
     n = offsets.shape[0]
-    t_grid, dt = _time_grid(t_end, rest_s, sample_hz)
+    t_grid, dt = _time_grid(t_end, rest_s, sample_hz, n, m.n_states)
     steps = t_grid.size - 1
     t_nodes = np.arange(2 * steps + 1) * (0.5 * dt)  # full and half steps
     nodes, thd_nodes = _model_inputs(motion, offsets, t_nodes)

@@ -1,0 +1,241 @@
+"""Resource budgets of a run: a wall-time limit and a memory limit, and the estimates checked
+against them before every large allocation.
+
+The pipeline activates one :class:`Budget` per run (`activate`); the stages ask it, at the few
+places where a scene value decides how much is allocated or how long a loop runs:
+
+- `require_memory(nbytes, what=..., key=...)` before a large array (sloshing check samples,
+  export samples, OCP size, path samples): past `max_memory_mb` it raises, naming the key;
+- `check_time(where)` between stages and OCP rounds: past `max_run_s` it raises `BudgetError`;
+- `solve_limit_s(max_solve_s)` / `solve_window(limit_s)` around a solver call, and
+  `deadline_callback()`: an IPOPT iteration callback that stops the solve at that deadline.
+
+A backstop timer (SIGALRM, main thread only, `BACKSTOP_GRACE_S` after the deadline) raises
+`BudgetError` in Python code that overran its estimate; it never fires inside a solver window
+(the solver's own limit stops it there). Without an active budget nothing is limited, except
+memory by `DEFAULT_MAX_MEMORY_MB`.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import math
+import signal
+import threading
+import time
+from dataclasses import dataclass
+from typing import Any, Iterator
+
+from sloshplan.errors import BudgetError, SceneError
+
+logger = logging.getLogger(__name__)
+
+DEFAULT_MAX_RUN_S = 60.0
+"""Default wall-time budget of a whole run (s): no scene runs past it before it exits."""
+DEFAULT_MAX_SOLVE_S = 30.0
+"""Default wall-time limit of one OCP solve (s), `optimizer.max_solve_s`."""
+DEFAULT_MAX_MEMORY_MB = 400.0
+"""Default memory budget of the large arrays of a run (MB), `budget.max_memory_mb`."""
+BACKSTOP_GRACE_S = 5.0
+"""The backstop timer fires this long after the run's deadline (s)."""
+BYTES_PER_MB = 1024.0 * 1024.0
+FLOAT_BYTES = 8
+
+
+@dataclass(frozen=True)
+class Budget:
+    """Limits of one run: wall time (s, None: unlimited) and memory of the large arrays (MB)."""
+
+    max_run_s: float | None = DEFAULT_MAX_RUN_S
+    max_memory_mb: float = DEFAULT_MAX_MEMORY_MB
+    time_key: str = "budget.max_run_s"
+    memory_key: str = "budget.max_memory_mb"
+
+    @property
+    def max_bytes(self) -> float:
+        return self.max_memory_mb * BYTES_PER_MB
+
+
+class _State:
+    budget: Budget = Budget(max_run_s=None)
+    deadline: float = math.inf  # time.monotonic() at which the run's budget ends
+    solve_deadline: float = math.inf
+    in_solve: bool = False
+
+
+_STATE = _State()
+
+
+def current() -> Budget:
+    """The active budget (unlimited time and the default memory budget outside a run)."""
+    return _STATE.budget
+
+
+def remaining_s() -> float:
+    """Seconds left of the run's budget (inf without one)."""
+    return _STATE.deadline - time.monotonic()
+
+
+def _backstop(signum: int, frame: Any) -> None:  # pragma: no cover - timing dependent
+    if _STATE.in_solve:
+        return  # the solver's own limit stops it; check_time() reports afterwards
+    b = _STATE.budget
+    raise BudgetError(f"the run used up its time budget of {b.max_run_s:g} s ({b.time_key})",
+                      key=b.time_key, limit=b.max_run_s)
+
+
+@contextlib.contextmanager
+def activate(budget: Budget) -> Iterator[Budget]:
+    """Make `budget` the active one for the block; its clock starts now. Nested blocks keep the
+    earlier deadline if it comes first. The backstop timer is armed only in the main thread and
+    only if nobody else uses SIGALRM."""
+    previous = (_STATE.budget, _STATE.deadline)
+    deadline = math.inf if budget.max_run_s is None else time.monotonic() + budget.max_run_s
+    _STATE.budget = budget
+    _STATE.deadline = min(deadline, previous[1])
+    armed = False
+    old_handler: Any = None
+    if (math.isfinite(_STATE.deadline) and _STATE.deadline < previous[1]
+            and threading.current_thread() is threading.main_thread()):
+        with contextlib.suppress(ValueError, OSError):
+            if signal.getsignal(signal.SIGALRM) in (signal.SIG_DFL, None):
+                old_handler = signal.signal(signal.SIGALRM, _backstop)
+                signal.setitimer(signal.ITIMER_REAL, max(remaining_s(), 0.0) + BACKSTOP_GRACE_S)
+                armed = True
+    try:
+        yield budget
+    finally:
+        if armed:
+            signal.setitimer(signal.ITIMER_REAL, 0.0)
+            signal.signal(signal.SIGALRM, old_handler)
+        _STATE.budget, _STATE.deadline = previous
+
+
+def check_time(where: str) -> None:
+    """Raise BudgetError if the run's time budget is used up (`where`: e.g. 'round 3')."""
+    left = remaining_s()
+    if left <= 0.0:
+        b = _STATE.budget
+        raise BudgetError(f"the run used up its time budget of {b.max_run_s:g} s ({b.time_key}) "
+                          f"before {where}", key=b.time_key, limit=b.max_run_s, where=where)
+
+
+def solve_limit_s(max_solve_s: float | None) -> float:
+    """Wall-time limit of the next solve: `max_solve_s`, or less if the run's budget ends first."""
+    limit = math.inf if max_solve_s is None else float(max_solve_s)
+    return min(limit, remaining_s())
+
+
+@contextlib.contextmanager
+def solve_window(limit_s: float) -> Iterator[None]:
+    """The block is a solver call that `deadline_callback()` stops after `limit_s` seconds."""
+    saved = (_STATE.solve_deadline, _STATE.in_solve)
+    _STATE.solve_deadline = time.monotonic() + limit_s
+    _STATE.in_solve = True
+    try:
+        yield
+    finally:
+        _STATE.solve_deadline, _STATE.in_solve = saved
+
+
+def solve_expired() -> bool:
+    """Whether the current (or last) solve window's deadline has passed."""
+    return time.monotonic() >= _STATE.solve_deadline
+
+
+_CALLBACK: list[Any] = []
+
+
+def deadline_callback() -> Any:
+    """A CasADi iteration callback (IPOPT's `iteration_callback`) that asks the solver to stop
+    (IPOPT: User_Requested_Stop) once the current solve window's deadline has passed. One
+    instance per process, kept alive here (CasADi holds only a borrowed reference)."""
+    if _CALLBACK:
+        return _CALLBACK[0]
+    import casadi as ca
+
+    class _Deadline(ca.Callback):
+        def __init__(self) -> None:
+            ca.Callback.__init__(self)
+            self.construct("sloshplan_deadline", {})
+
+        def get_n_in(self) -> int:
+            return ca.nlpsol_n_out()
+
+        def get_n_out(self) -> int:
+            return 1
+
+        def get_name_in(self, i: int) -> str:
+            return ca.nlpsol_out(i)
+
+        def get_name_out(self, i: int) -> str:
+            return "ret"
+
+        def get_sparsity_in(self, i: int) -> Any:
+            return ca.Sparsity(0, 0)  # the iterate is not needed: only the clock is read
+
+        def eval(self, arg: Any) -> list[int]:
+            return [1 if time.monotonic() >= _STATE.solve_deadline else 0]
+
+    _CALLBACK.append(_Deadline())
+    return _CALLBACK[0]
+
+
+# ---------------------------------------------------------------------------------------------
+# Memory estimates (bytes) of the large arrays, from the sizes a scene sets
+# ---------------------------------------------------------------------------------------------
+
+
+def require_memory(nbytes: float, *, what: str, key: str, bad_input: bool = False) -> None:
+    """Raise if `nbytes` (an estimate) exceeds the memory budget: SceneError (exit 2) when
+    `bad_input` (the scene alone decides the size), else BudgetError (exit 3)."""
+    b = _STATE.budget
+    if nbytes <= b.max_bytes:
+        return
+    mb = nbytes / BYTES_PER_MB
+    msg = (f"{what} would need about {mb:,.0f} MB, more than the memory budget of "
+           f"{b.max_memory_mb:g} MB ({b.memory_key}); lower {key}")
+    if bad_input:
+        raise SceneError(msg, key=key)
+    raise BudgetError(msg, key=key, limit=b.max_memory_mb, estimate_mb=mb)
+
+
+def simulation_steps(t_end_s: float, rest_s: float, sample_hz: float) -> float:
+    """RK4 steps of a sloshing check over [0, t_end + rest] at `sample_hz` (a float: may be huge)."""
+    return max(2.0, (t_end_s + rest_s) * sample_hz)
+
+
+def simulation_bytes(n_containers: int, n_states: int, steps: float) -> float:
+    """Peak bytes of one sloshing check: model inputs at full and half steps (2 n + 4 rows,
+    twice, and three stacked copies for RK4), the tray state (about 30 columns at half steps),
+    states and heights at both rates."""
+    n = max(int(n_containers), 1)
+    per_step = (2 * (2 * n + 4) + 3 * (2 * n + 4) + 60 + 3 * n * n_states + 3 * n)
+    return float(steps) * per_step * FLOAT_BYTES
+
+
+def export_bytes(samples: float, n_joints: int, *, mcap: bool, plots: bool) -> float:
+    """Peak bytes of the export: tray state (about 20 columns), joints q, qd, qdd, Jacobians
+    (6 x n per sample), the text of the CSV / controller / JointTrajectory files, and the MCAP
+    messages (a few hundred bytes each per topic)."""
+    per_sample = 20 * FLOAT_BYTES
+    if n_joints:
+        per_sample += (3 * n_joints + 6 * n_joints + 12) * FLOAT_BYTES + 40 * n_joints * 3
+    if mcap:
+        per_sample += 2000
+    if plots:
+        per_sample += 10 * FLOAT_BYTES
+    return float(samples) * per_sample
+
+
+def ocp_bytes(n_intervals: int, n_states: int, n_mid: int) -> float:
+    """Rough peak bytes of the OCP (variables, Jacobian and Hessian blocks and the sparse LDL
+    factor of the KKT system, about 40 doubles per block entry)."""
+    block = 1 + 2 * n_states + 1 + n_mid
+    return float(n_intervals) * block * block * FLOAT_BYTES * 40.0
+
+
+def path_bytes(samples: int, n_joints: int) -> float:
+    """Bytes of the joint path samples (q, q', q'' and Jacobians per sample)."""
+    return float(samples) * (3 * max(n_joints, 1) + 6 * max(n_joints, 1) + 12) * FLOAT_BYTES
