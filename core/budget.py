@@ -10,7 +10,7 @@ places where a scene value decides how much is allocated or how long a loop runs
 - `solve_limit_s(max_solve_s)` / `solve_window(limit_s)` around a solver call, and
   `deadline_callback()`: an IPOPT iteration callback that stops the solve at that deadline.
 
-A backstop timer (SIGALRM, main thread only, `BACKSTOP_GRACE_S` after the deadline) raises
+A backstop timer (SIGALRM, main thread only, at the end of the budget) raises
 `BudgetError` in Python code that overran its estimate; it never fires inside a solver window
 (the solver's own limit stops it there). Without an active budget nothing is limited, except
 memory by `DEFAULT_MAX_MEMORY_MB`.
@@ -37,8 +37,10 @@ DEFAULT_MAX_SOLVE_S = 30.0
 """Default wall-time limit of one OCP solve (s), `optimizer.max_solve_s`."""
 DEFAULT_MAX_MEMORY_MB = 400.0
 """Default memory budget of the large arrays of a run (MB), `budget.max_memory_mb`."""
-BACKSTOP_GRACE_S = 5.0
-"""The backstop timer fires this long after the run's deadline (s)."""
+RESERVE_S = 3.0
+"""The stages' deadline comes this long before the end of the budget (s): time to write
+report.json and exit. The backstop timer fires at the end of the budget itself."""
+_PROCESS_START = time.monotonic()
 BYTES_PER_MB = 1024.0 * 1024.0
 FLOAT_BYTES = 8
 
@@ -49,6 +51,7 @@ class Budget:
 
     max_run_s: float | None = DEFAULT_MAX_RUN_S
     max_memory_mb: float = DEFAULT_MAX_MEMORY_MB
+    started_at: float | None = None  # time.monotonic() the budget counts from (None: activation)
     time_key: str = "budget.max_run_s"
     memory_key: str = "budget.max_memory_mb"
 
@@ -77,6 +80,11 @@ def remaining_s() -> float:
     return _STATE.deadline - time.monotonic()
 
 
+def process_start() -> float:
+    """time.monotonic() when this module was first imported (the CLI imports it at start-up)."""
+    return _PROCESS_START
+
+
 def _backstop(signum: int, frame: Any) -> None:  # pragma: no cover - timing dependent
     if _STATE.in_solve:
         return  # the solver's own limit stops it; check_time() reports afterwards
@@ -91,7 +99,9 @@ def activate(budget: Budget) -> Iterator[Budget]:
     earlier deadline if it comes first. The backstop timer is armed only in the main thread and
     only if nobody else uses SIGALRM."""
     previous = (_STATE.budget, _STATE.deadline)
-    deadline = math.inf if budget.max_run_s is None else time.monotonic() + budget.max_run_s
+    start = time.monotonic() if budget.started_at is None else budget.started_at
+    reserve = min(RESERVE_S, 0.1 * budget.max_run_s) if budget.max_run_s is not None else 0.0
+    deadline = math.inf if budget.max_run_s is None else start + budget.max_run_s - reserve
     _STATE.budget = budget
     _STATE.deadline = min(deadline, previous[1])
     armed = False
@@ -101,7 +111,7 @@ def activate(budget: Budget) -> Iterator[Budget]:
         with contextlib.suppress(ValueError, OSError):
             if signal.getsignal(signal.SIGALRM) in (signal.SIG_DFL, None):
                 old_handler = signal.signal(signal.SIGALRM, _backstop)
-                signal.setitimer(signal.ITIMER_REAL, max(remaining_s(), 0.0) + BACKSTOP_GRACE_S)
+                signal.setitimer(signal.ITIMER_REAL, max(remaining_s() + reserve, 1e-3))
                 armed = True
     try:
         yield budget

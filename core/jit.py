@@ -90,8 +90,14 @@ def compiled_library(source: str, tag: str, *, compiler: str = "gcc",
         c_file, so_file = os.path.join(work, f"{tag}.c"), os.path.join(work, f"{tag}.so")
         with open(c_file, "w") as fh:
             fh.write(source)
-        proc = subprocess.run([compiler, *flags, "-shared", "-fPIC", "-o", so_file, c_file, "-lm"],
-                              capture_output=True, text=True)
+        from sloshplan import budget
+
+        left = budget.remaining_s()  # a compile may not outlast the run's time budget
+        try:
+            proc = subprocess.run([compiler, *flags, "-shared", "-fPIC", "-o", so_file, c_file, "-lm"],
+                                  capture_output=True, text=True, timeout=left if left < float("inf") else None)
+        except subprocess.TimeoutExpired:
+            raise RuntimeError(f"{compiler} did not finish within the run's time budget") from None
         if proc.returncode != 0:
             raise RuntimeError(f"{compiler} failed: {proc.stderr.strip().splitlines()[:1]}")
         os.replace(so_file, library)  # atomic: concurrent runs never load a partial library

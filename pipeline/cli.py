@@ -23,6 +23,7 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import typer  # noqa: E402
 
+from sloshplan import budget  # noqa: E402  (its clock starts with the process)
 from sloshplan.errors import SceneError, SloshplanError  # noqa: E402
 
 logger = logging.getLogger(__name__)
@@ -30,7 +31,7 @@ logger = logging.getLogger(__name__)
 app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
                   help="Time-optimal anti-sloshing motion planning for trays of liquid-filled containers.")
 
-_STATE = {"debug": False}
+_STATE: dict[str, Any] = {"debug": False, "started_at": None}
 
 
 def _err(line: str) -> None:
@@ -179,9 +180,9 @@ def run(scene: Path = typer.Argument(..., help="Scene file (YAML)."),
     with _native_stderr_captured():
         if console.is_terminal:
             with _StageProgress(console) as progress:
-                result = plan_and_export(scene, outdir, progress=progress)
+                result = plan_and_export(scene, outdir, progress=progress, started_at=_STATE["started_at"])
         else:
-            result = plan_and_export(scene, outdir)
+            result = plan_and_export(scene, outdir, started_at=_STATE["started_at"])
     _summary(console, result)
     if result.error is not None:
         stage = f" in stage {result.failed_stage}" if result.failed_stage else ""
@@ -250,6 +251,7 @@ def bench(full: bool = typer.Option(False, "--full", help="The whole reference s
 
 def main() -> None:
     """Console-script entry point: command-line usage errors are one line too (exit 2)."""
+    _STATE["started_at"] = budget.process_start()  # a run's time budget includes the start-up
     try:
         code = app(standalone_mode=False, prog_name="sloshplan")
     except typer.TyperException as exc:  # from the argument parser: missing or malformed options

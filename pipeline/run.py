@@ -264,17 +264,18 @@ def make_plan(result: PipelineResult, *, extra: Mapping[str, Any] | None = None)
 
 
 def plan_and_export(scene_path: str | Path, outdir: str | Path | None = None, *,
-                    progress: Progress | None = None) -> PipelineResult:
+                    progress: Progress | None = None, started_at: float | None = None) -> PipelineResult:
     """Load, plan, verify and export a scene; the CLI's `run`.
 
     Raises SceneError (exit 2: nothing written) for bad input. For exit-3 cases (no plan meets
     the limits) returns a result with `.error` set, having written only OUTDIR/report.json.
-    The default OUTDIR is out/<scene name>/.
+    The default OUTDIR is out/<scene name>/. The scene's time budget (budget.max_run_s) counts
+    from `started_at` (time.monotonic(); the CLI passes its process start), else from now.
     """
     from sloshplan.pipeline.scene import load_scene
 
     scene = load_scene(scene_path)
-    with budget.activate(scene_budget(scene)):
+    with budget.activate(replace(scene_budget(scene), started_at=started_at)):
         return _plan_and_export(scene, scene_path, outdir, progress)
 
 

@@ -159,7 +159,8 @@ class Tray(_Model):
         if (self.row is None) == (self.containers_xy_m is None):
             raise ValueError("give exactly one of row or containers_xy_m")
         if self.containers_xy_m is not None:
-            d = np.linalg.norm(np.asarray(self.containers_xy_m, dtype=float), axis=1)
+            with np.errstate(over="ignore"):
+                d = np.linalg.norm(np.asarray(self.containers_xy_m, dtype=float), axis=1)
             i = int(np.argmax(d))
             if d[i] > TRAY_BOUND_M:
                 raise _Keyed(f"containers_xy_m[{i}]", f"container {d[i]:.6g} m from O', farther than any tray is "
@@ -255,7 +256,8 @@ class Motion(_Model):
             pts = getattr(self, name)
             if pts is None:
                 continue
-            d = np.linalg.norm(np.asarray(pts, dtype=float), axis=1)
+            with np.errstate(over="ignore"):
+                d = np.linalg.norm(np.asarray(pts, dtype=float), axis=1)
             i = int(np.argmax(d))
             if d[i] > WORKSPACE_BOUND_M:
                 raise _Keyed(f"{name}[{i}]", f"point {d[i]:.6g} m from the world origin, beyond the "
