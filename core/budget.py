@@ -37,7 +37,7 @@ DEFAULT_MAX_SOLVE_S = 30.0
 """Default wall-time limit of one OCP solve (s), `optimizer.max_solve_s`."""
 DEFAULT_MAX_MEMORY_MB = 400.0
 """Default memory budget of the large arrays of a run (MB), `budget.max_memory_mb`."""
-RESERVE_S = 3.0
+RESERVE_S = 5.0
 """The stages' deadline comes this long before the end of the budget (s): time to write
 report.json and exit. The backstop timer fires at the end of the budget itself."""
 _PROCESS_START = time.monotonic()
@@ -60,7 +60,9 @@ class Budget:
         return self.max_memory_mb * BYTES_PER_MB
 
 
-class _State:
+class _State(threading.local):
+    """Per thread (runs in threads of one process each have their own budget)."""
+
     budget: Budget = Budget(max_run_s=None)
     deadline: float = math.inf  # time.monotonic() at which the run's budget ends
     solve_deadline: float = math.inf

@@ -41,6 +41,8 @@ def failure_report(result: Any, *, extra: Mapping[str, Any] | None = None) -> di
         report["t_end_s"] = result.refinement.law.t_end_s
         report["rounds"] = result.refinement.rounds
         report["history"] = jsonable(result.refinement.history)
+        friction = getattr(result.refinement, "friction", None)
+        report["friction"] = None if friction is None else jsonable(friction.summary())
     report.update(jsonable(dict(extra or {})))
     return report
 

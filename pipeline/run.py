@@ -10,6 +10,7 @@ The physics lives in the stages; nothing here computes any.
 from __future__ import annotations
 
 import logging
+import math
 import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -109,6 +110,31 @@ def _baseline_diagnostics(comparison: Mapping[str, Any]) -> dict[str, Any]:
             for name, b in (comparison.get("baselines") or {}).items()}
 
 
+SCALE_HINT_OMEGA_H = 1.0
+"""A failed OCP whose interval (kinematic bound / n_intervals) exceeds this many 1/omega of the
+sloshing is named as a scale problem: the grid cannot resolve the sloshing of so long a path."""
+
+
+def _with_scale_hint(exc: SloshplanError, scene: Any, path: Any, timing: Any) -> SloshplanError:
+    """`exc`, its message saying what is out of range when the path is far from the thesis' scale."""
+    try:
+        omega = float(_container_constants(scene).omega_rad_s)
+        n = int(scene.optimizer.n_intervals)
+        h = float(timing.t_end_s) / n
+    except (AttributeError, TypeError, ValueError):
+        return exc
+    if omega * h <= SCALE_HINT_OMEGA_H:
+        return exc
+    hint = (f"; out of scale: the path is {float(path.length_m):.4g} m long, so even the kinematic bound "
+            f"{float(timing.t_end_s):.4g} s gives OCP intervals of {h:.3g} s, {omega * h:.2g} x 1/omega of the "
+            f"sloshing (at most {SCALE_HINT_OMEGA_H:g}): raise optimizer.n_intervals to "
+            f"{math.ceil(omega * float(timing.t_end_s) / SCALE_HINT_OMEGA_H)} or more, or shorten the path")
+    exc.message += hint
+    exc.args = (exc.message,)
+    exc.details["scale"] = {"path_length_m": float(path.length_m), "interval_s": h, "omega_h": omega * h}
+    return exc
+
+
 def _container_constants(scene: Any) -> Any:
     from sloshplan.stages.slosh import container_constants
 
@@ -204,8 +230,11 @@ def _run_stages(scene: Any, until: str | None, base_dir: Path | None, stage: Cal
         def refine_stage() -> Any:
             from sloshplan.stages.refine import RefineOptions, refine
 
-            res = refine(art["path"], art.get("robot_path"), scene.tray_layout(), _container_constants(scene),
-                         scene.slosh_limits(), RefineOptions.from_scene(scene), guess=art["timing"])
+            try:
+                res = refine(art["path"], art.get("robot_path"), scene.tray_layout(), _container_constants(scene),
+                             scene.slosh_limits(), RefineOptions.from_scene(scene), guess=art["timing"])
+            except SloshplanError as exc:
+                raise _with_scale_hint(exc, scene, art["path"], art["timing"]) from None
             if not res.verification.passed:
                 art["refinement"] = res
                 raise VerificationError("the refined plan failed the sloshing check; not exported",

@@ -1080,6 +1080,19 @@ def _check_friction(problem: RefinementProblem, law: TimeLaw) -> FrictionCheck |
                           problem.options.friction)
 
 
+def _friction_replan(problem: RefinementProblem, law: TimeLaw, fric: FrictionCheck, rnd: int
+                     ) -> tuple[RefinementProblem, np.ndarray]:
+    """A friction row broke between nodes: the problem rebuilt with its capacity margin shrunk by
+    the excess (as the sloshing limit is tightened), and the start from this optimum."""
+    margin = tightened_margin(problem.options.friction, fric)
+    logger.info("round %d: friction %s ratio %.6f > 1 between nodes; re-planning with margin %.6f",
+                rnd, fric.worst_row, fric.worst_ratio, margin)
+    options = replace(problem.options, friction=replace(problem.options.friction, margin=margin))
+    new = build_refinement(problem.path, problem.robot_path, problem.tray, problem.constants, problem.limits,
+                           options)
+    return new, _rescaled_start(problem, new, np.asarray(law.diagnostics["w_opt"]))
+
+
 def _in_round(exc: SolverError, rnd: int) -> SolverError:
     """The same error, its message and details naming the round."""
     exc.message = f"round {rnd}: {exc.message}"
@@ -1222,17 +1235,9 @@ def _refine_from(problem: RefinementProblem, guess: TimeLaw, start_name: str) ->
             return RefinementResult(law=final, verification=ver, rounds=rnd, solve_time_s=solve_total,
                                     build_time_s=build_total, history=tuple(history), friction=fric)
         if fric is not None and not fric.passed:
-            # A friction row broke between nodes: re-plan with its capacity margin shrunk by the
-            # excess (like the sloshing limit below), warm-started from this optimum.
-            logger.info("round %d: friction %s ratio %.6f > 1 between nodes; re-planning with margin %.6f",
-                        rnd, fric.worst_row, fric.worst_ratio, tightened_margin(options.friction, fric))
-            options = replace(options, friction=replace(options.friction,
-                                                        margin=tightened_margin(options.friction, fric)))
-            previous = problem
-            problem = build_refinement(problem.path, problem.robot_path, problem.tray, problem.constants,
-                                       problem.limits, options)
+            problem, w_start = _friction_replan(problem, law, fric, rnd)
+            options = problem.options
             build_total += problem.build_wall_s
-            w_start = _rescaled_start(previous, problem, np.asarray(law.diagnostics["w_opt"]))
             if not ver.passed:
                 scale *= tightening(ver) * TIGHTEN_SAFETY
             continue
