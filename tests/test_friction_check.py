@@ -88,29 +88,19 @@ def _read_csv(path: Path) -> tuple[list[str], np.ndarray]:
     return rows[0], np.array(rows[1:], dtype=float)
 
 
-@pytest.mark.slow
-def test_exported_motion_resimulated_independently_keeps_every_friction_row(tmp_path):
-    """Export the loose-row scene (3 containers, mu 0.12) at 5 kHz; from tray.csv alone
-    (second differences of x, y, z, theta), rigid containers with the scene's mu and centre-of-
-    mass height: every ratio of every container is <= 1, and non-slip binds."""
-    from sloshplan.pipeline.run import plan_and_export
-
-    out = tmp_path / "out"
-    result = plan_and_export(LOOSE_ROW, out)
-    assert result.ok, result.error
-    header, data = _read_csv(out / "tray.csv")
-    assert header == ["t_s", "x_m", "y_m", "z_m", "theta_rad"]
-    t, x, y, z, th = data.T
+def _resimulated_ratios(t: np.ndarray, r: np.ndarray, th: np.ndarray, offsets: list[tuple[float, float]], *,
+                        mu: float, hg: float, radius: float, ratio_j: float = 0.5) -> dict[str, float]:
+    """Worst ratio per row over rigid containers at `offsets` on a tray whose origin moves along
+    r(t) (k, 3) with yaw th(t): accelerations by central differences of the samples."""
     h = np.diff(t)
     interior = np.flatnonzero(np.abs(h[:-1] - h[0]) < 1e-9 * h[0]) + 1  # uniform neighbours only
     dt = h[0]
     second = lambda f: (f[interior + 1] - 2 * f[interior] + f[interior - 1]) / dt**2  # noqa: E731
     first = lambda f: (f[interior + 1] - f[interior - 1]) / (2 * dt)  # noqa: E731
-    axx, ayy, azz, thdd, thd, thc = second(x), second(y), second(z), second(th), first(th), th[interior]
-    report = json.loads((out / "report.json").read_text())
-    mu, hg, radius, ratio_j = 0.12, 0.03, 0.035, 0.5
+    axx, ayy, azz = second(r[:, 0]), second(r[:, 1]), second(r[:, 2])
+    thdd, thd, thc = second(th), first(th), th[interior]
     worst = {"non_lift": 0.0, "non_slip": 0.0, "non_tip": 0.0, "non_twist": 0.0}
-    for ox, oy in [(-0.09, 0.0), (0.0, 0.0), (0.09, 0.0)]:
+    for ox, oy in offsets:
         dx, dy = ox * np.cos(thc) - oy * np.sin(thc), ox * np.sin(thc) + oy * np.cos(thc)
         ax = axx - thdd * dy - thd**2 * dx  # rigid body: a_i = a_O + alpha x d - omega^2 d
         ay = ayy + thdd * dx - thd**2 * dy
@@ -121,11 +111,72 @@ def test_exported_motion_resimulated_independently_keeps_every_friction_row(tmp_
         worst["non_tip"] = max(worst["non_tip"], float(np.max(np.hypot(ax, ay) * hg / (radius * normal))))
         worst["non_twist"] = max(worst["non_twist"],
                                  float(np.max(ratio_j * radius * np.abs(thdd) / (2 / 3 * mu * normal))))
+    return worst
+
+
+def _check_report(report: dict, worst: dict[str, float], n: int) -> None:
+    """report.json gives each container's worst ratio per row and where, and agrees with the
+    re-simulation; the plot shows them."""
+    fr = report["friction"]
+    assert fr["passed"] and len(fr["containers"]) == n
+    assert all({"ratio_max", "t_s"} <= set(c[row]) for c in fr["containers"] for row in worst)
+    assert fr["worst_row"] == "non_slip"
+    assert fr["worst_ratio"] == pytest.approx(worst["non_slip"], rel=FD_TOL)
+
+
+@pytest.mark.slow
+def test_exported_tray_motion_resimulated_independently_keeps_every_friction_row(tmp_path):
+    """Export the loose-row scene (3 containers, mu 0.12) at 5 kHz; from tray.csv alone
+    (second differences of x, y, z, theta), rigid containers with the scene's mu and centre-of-
+    mass height: every ratio of every container is <= 1, and non-slip binds."""
+    from sloshplan.pipeline.run import plan_and_export
+
+    out = tmp_path / "out"
+    result = plan_and_export(LOOSE_ROW, out)
+    assert result.ok, result.error
+    header, data = _read_csv(out / "tray.csv")
+    assert header == ["t_s", "x_m", "y_m", "z_m", "theta_rad"]
+    worst = _resimulated_ratios(data[:, 0], data[:, 1:4], data[:, 4], [(-0.09, 0.0), (0.0, 0.0), (0.09, 0.0)],
+                                mu=0.12, hg=0.03, radius=0.035)
+    print(f"loose row, re-simulated from tray.csv: {worst}")
     assert all(v <= 1.0 for v in worst.values()), worst
     assert worst["non_slip"] >= BINDING
-    # report.json gives each container's worst ratio per row and where, and agrees with this.
-    fr = report["friction"]
-    assert fr["passed"] and len(fr["containers"]) == 3
-    assert all({"ratio_max", "t_s"} <= set(c["non_slip"]) for c in fr["containers"])
-    assert fr["worst_ratio"] == pytest.approx(worst["non_slip"], rel=FD_TOL)
+    report = json.loads((out / "report.json").read_text())
+    _check_report(report, worst, 3)
     assert "plots/friction.png" in report["export"]["files"]
+
+
+COMAU_GRID = HERE / "friction_scenes" / "comau_grid.yaml"
+TILT_TOL = 1e-6
+
+
+@pytest.mark.slow
+def test_exported_joints_resimulated_independently_keep_every_friction_row(tmp_path):
+    """The issue's case: 5 containers on the Comau, mu 0.3, IPOPT + Hermite-Simpson, exported at
+    5 kHz. From joints.csv alone: forward kinematics of every sample (pinocchio, not the OCP's
+    functions), then second differences: every ratio of every container <= 1, non-slip binds."""
+    import yaml
+
+    from sloshplan.pipeline.run import plan_and_export
+    from sloshplan.robot import load_robot
+
+    out = tmp_path / "out"
+    result = plan_and_export(COMAU_GRID, out)
+    assert result.ok, result.error
+    scene = yaml.safe_load(COMAU_GRID.read_text())
+    rob = dict(scene["robot"])
+    robot = load_robot(rob.pop("model"), base_xyz_m=tuple(rob["base_xyz_m"]), tool_xyz_m=tuple(rob["tool_xyz_m"]),
+                       tool_rpy_rad=tuple(rob["tool_rpy_rad"]))
+    _, data = _read_csv(out / "joints.csv")
+    poses = [robot.tray_pose(q) for q in data[:, 1:]]
+    r = np.array([p for p, _ in poses])
+    rot = np.array([m for _, m in poses])
+    assert np.max(np.abs(rot[:, 2, 2] - 1.0)) < TILT_TOL  # the tray stays level
+    th = np.unwrap(np.arctan2(rot[:, 1, 0], rot[:, 0, 0]))
+    fr = scene["container"]["friction"]
+    worst = _resimulated_ratios(data[:, 0], r, th, [tuple(o) for o in scene["tray"]["containers_xy_m"]],
+                                mu=fr["mu"], hg=fr["com_height_m"], radius=scene["container"]["radius_m"])
+    print(f"Comau grid, re-simulated from joints.csv: {worst}")
+    assert all(v <= 1.0 for v in worst.values()), worst
+    assert worst["non_slip"] >= BINDING
+    _check_report(json.loads((out / "report.json").read_text()), worst, 5)
