@@ -262,6 +262,10 @@ def _variable_bounds(options: RefineOptions, nx: int, n_mid: int) -> tuple[np.nd
     return lbx, ubx
 
 
+TIME_LIMIT_STATUSES = ("run time budget exhausted", "max_solve_s exceeded")
+"""Statuses of a round stopped by its time limit: no fallback to IPOPT, the run stops (exit 3)."""
+
+
 def _ipopt_time_limits(options: RefineOptions) -> dict[str, Any]:
     """IPOPT's own wall-time limit (optimizer.max_solve_s) and the callback that stops a solve at
     the deadline `solve_refinement` sets (the earlier of max_solve_s and the run's budget)."""
@@ -1196,7 +1200,7 @@ def _refine_from(problem: RefinementProblem, guess: TimeLaw, start_name: str) ->
         try:
             law = solve_refinement(problem, w_start, eta_scale=scale, smooth_alternatives=start_name == "guess")
         except SolverError as exc:
-            if problem.solver_name != "fatrop" or exc.status == "run time budget exhausted":
+            if problem.solver_name != "fatrop" or exc.status in TIME_LIMIT_STATUSES:
                 raise _in_round(exc, rnd) from None
             # FATROP has no feasibility restoration phase: let IPOPT have this round (and the rest).
             logger.warning("round %d: %s; solving it with IPOPT", rnd, exc.one_line())

@@ -55,7 +55,6 @@ def _load(path: Path):
 def test_dense_check_and_replan_when_a_row_breaks_between_nodes():
     """Planned to the full capacity (margin 1), the non-slip row holds at the nodes but not
     between them; the rounds loop re-plans with a tightened margin until the dense check passes."""
-    from sloshplan.pipeline.run import _container_constants
     from sloshplan.stages.refine import RefineOptions, refine
 
     scene, res = _load(LOOSE_ROW)
@@ -64,8 +63,10 @@ def test_dense_check_and_replan_when_a_row_breaks_between_nodes():
     opts = RefineOptions.from_scene(scene)
     assert opts.friction.margin == FRICTION_MARGIN
     full = replace(opts, friction=replace(opts.friction, margin=1.0))
-    out = refine(res.path, None, scene.tray_layout(), _container_constants(scene), scene.slosh_limits(), full,
-                 guess=res.timing)
+    spec = scene.container_spec()
+    constants = slosh.container_constants(spec.radius_m, spec.fill_height_m, density_kg_m3=spec.density_kg_m3,
+                                          viscosity_pa_s=spec.viscosity_pa_s)
+    out = refine(res.path, None, scene.tray_layout(), constants, scene.slosh_limits(), full, guess=res.timing)
     hist = out.history
     assert hist[0]["friction_passed"] is False and hist[0]["friction_ratio_max"] > 1.0
     assert hist[-1]["friction_passed"] is True and hist[-1]["friction_margin"] < 1.0
