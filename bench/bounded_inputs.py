@@ -1,5 +1,5 @@
-"""The six absurd one-key edits of issue 14, measured: exit code, wall time and peak resident memory
-of `sloshplan run` in a fresh interpreter under a 1 GiB address-space limit.
+"""The six absurd one-key edits of issue 14 (and two scale variants), measured: exit code, wall time
+and peak resident memory of `sloshplan run` in a fresh interpreter under a 1 GiB address-space limit.
 
     .venv/bin/python bench/bounded_inputs.py [-o docs/BOUNDED.md]
 
@@ -44,10 +44,16 @@ def _edits() -> dict[str, tuple[str, object]]:
     def container(s: dict) -> None:
         s["tray"] = {"containers_xy_m": [[-0.075, 0.0], [0.075, 0.0], [1.0e7, 0.0]]}
 
+    def scaled(factor: float):
+        def edit(s: dict) -> None:
+            s["motion"]["control_points_m"] = [[c * factor for c in p] for p in s["motion"]["control_points_m"]]
+        return edit
+
     a, b = "trajectory_1a_4.yaml", "trajectory_2_4.yaml"
     return {"slosh.rest_s: 1e9": (a, rest), "export.rate_hz: 1e9": (a, rate),
             "control point at x = 1e9 m": (a, far), "control point at x = 1000 m": (a, mm),
-            "trajectory_2_4 point 3 m up": (b, up), "container 10,000 km from O'": (a, container)}
+            "trajectory_2_4 point 3 m up": (b, up), "container 10,000 km from O'": (a, container),
+            "(scale) path x 30 (55 m long)": (a, scaled(30.0)), "(scale) path x 0.01 (18 mm long)": (a, scaled(0.01))}
 
 
 def _limit() -> None:

@@ -281,8 +281,8 @@ def _run_solver(problem: "RefinementProblem", w0: np.ndarray, eta_scale: float
     the key that set the limit).
 
     IPOPT is stopped at the limit by its iteration callback; FATROP (no such option) runs to its
-    iteration cap and a late solve counts as a failure ('max_solve_s exceeded'), which hands the
-    round to IPOPT like any FATROP failure.
+    iteration cap and a late solve counts as a failure ('max_solve_s exceeded') that stops the run
+    (no IPOPT fallback for a round out of time).
     """
     limit = budget.solve_limit_s(problem.options.max_solve_s)
     key = _time_limit_key(problem.options, limit)
