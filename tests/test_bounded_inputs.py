@@ -170,3 +170,19 @@ def test_run_budget_clock():
             with pytest.raises(BudgetError, match=r"budget\.max_run_s.*before round 2"):
                 budget.check_time("round 2")
     assert budget.remaining_s() == float("inf")
+
+
+def test_a_failure_far_from_the_thesis_scale_says_what_is_out_of_range():
+    """Trajectory 1A-4 scaled x30 (a 55 m path): if its OCP fails (here: a solve limit too short
+    to finish), the message says the grid is too coarse for the sloshing and what to raise."""
+    from sloshplan.pipeline.run import run
+    from sloshplan.pipeline.scene import parse_scene
+
+    scene = _scene()
+    scene["motion"]["control_points_m"] = [[30.0 * c for c in p] for p in scene["motion"]["control_points_m"]]
+    scene["optimizer"].update(max_solve_s=1e-3, max_rounds=1)
+    res = run(parse_scene(scene), until="refine")
+    assert res.error is not None and res.failed_stage == "refine"
+    msg = res.error.one_line()
+    assert "round 1" in msg and "out of scale" in msg and "optimizer.n_intervals" in msg, msg
+    assert res.error.details["scale"]["omega_h"] > 1.0
