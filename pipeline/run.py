@@ -17,7 +17,7 @@ from pathlib import Path
 from typing import Any, Callable, Mapping
 
 from sloshplan import budget
-from sloshplan.errors import SloshplanError, VerificationError
+from sloshplan.errors import BudgetError, SloshplanError, VerificationError
 from sloshplan.stages.artifacts import _frozen_mapping
 
 logger = logging.getLogger(__name__)
@@ -301,21 +301,31 @@ def plan_and_export(scene_path: str | Path, outdir: str | Path | None = None, *,
     The default OUTDIR is out/<scene name>/. The scene's time budget (budget.max_run_s) counts
     from `started_at` (time.monotonic(); the CLI passes its process start), else from now.
     """
+    from sloshplan.pipeline.report import failure_report, write_report_only
     from sloshplan.pipeline.scene import load_scene
+    from sloshplan.stages.export import check_outdir
 
     scene = load_scene(scene_path)
-    with budget.activate(replace(scene_budget(scene), started_at=started_at)):
-        return _plan_and_export(scene, scene_path, outdir, progress)
-
-
-def _plan_and_export(scene: Any, scene_path: str | Path, outdir: str | Path | None,
-                     progress: Progress | None) -> PipelineResult:
-    from sloshplan.pipeline.report import failure_report, write_report_only
-    from sloshplan.stages.export import check_outdir, export_plan
-
     out = Path(outdir) if outdir is not None else default_outdir(scene)
     check_outdir(out)
     meta = {"scene_file": str(scene_path), "outdir": str(out)}
+    with budget.activate(replace(scene_budget(scene), started_at=started_at)):
+        try:
+            return _plan_and_export(scene, scene_path, out, meta, progress)
+        except BudgetError as exc:
+            # The backstop timer fired outside a stage (a Python loop that overran its estimate,
+            # or while writing): the run still ends with exit 3 and report.json (the timer is
+            # one-shot, so this write is not interrupted).
+            result = PipelineResult(scene=scene, records=(), error=exc, failed_stage=None)
+    write_report_only(out, failure_report(result, extra=meta))
+    return replace(result, outdir=out)
+
+
+def _plan_and_export(scene: Any, scene_path: str | Path, out: Path, meta: Mapping[str, Any],
+                     progress: Progress | None) -> PipelineResult:
+    from sloshplan.pipeline.report import failure_report, write_report_only
+    from sloshplan.stages.export import export_plan
+
     result = run(scene, progress=progress, base_dir=Path(scene_path).resolve().parent)
     if result.error is not None and result.error.exit_code == 2:
         raise result.error  # bad input found by a stage (e.g. degenerate control points)

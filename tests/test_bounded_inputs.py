@@ -186,3 +186,16 @@ def test_a_failure_far_from_the_thesis_scale_says_what_is_out_of_range():
     msg = res.error.one_line()
     assert "round 1" in msg and "out of scale" in msg and "optimizer.n_intervals" in msg, msg
     assert res.error.details["scale"]["omega_h"] > 1.0
+
+
+@pytest.mark.parametrize("max_run_s", [1e-8, 1.5])
+def test_a_run_past_its_time_budget_exits_3_with_report_only(tmp_path, max_run_s):
+    """Whether the budget runs out between stages or the backstop timer fires mid-code, the run
+    ends with exit 3, one stderr line naming budget.max_run_s, and report.json only."""
+    scene = _scene()
+    scene["budget"] = {"max_run_s": max_run_s}
+    proc, _ = run_limited(scene, tmp_path, SOLVE_TIMEOUT_S)
+    line = _one_line(proc.stderr)
+    assert proc.returncode == 3 and "budget.max_run_s" in line, line
+    assert sorted(p.name for p in (tmp_path / "out").iterdir()) == ["report.json"]
+    assert json.loads((tmp_path / "out" / "report.json").read_text())["exit_code"] == 3
