@@ -116,7 +116,8 @@ sloshing is named as a scale problem: the grid cannot resolve the sloshing of so
 
 
 def _with_scale_hint(exc: SloshplanError, scene: Any, path: Any, timing: Any) -> SloshplanError:
-    """`exc`, its message saying what is out of range when the path is far from the thesis' scale."""
+    """`exc`, its message saying what is out of range when the OCP grid cannot resolve the sloshing
+    (a path far from the thesis' scale, or too few intervals)."""
     try:
         omega = float(_container_constants(scene).omega_rad_s)
         n = int(scene.optimizer.n_intervals)
@@ -125,9 +126,9 @@ def _with_scale_hint(exc: SloshplanError, scene: Any, path: Any, timing: Any) ->
         return exc
     if omega * h <= SCALE_HINT_OMEGA_H:
         return exc
-    hint = (f"; out of scale: the path is {float(path.length_m):.4g} m long, so even the kinematic bound "
-            f"{float(timing.t_end_s):.4g} s gives OCP intervals of {h:.3g} s, {omega * h:.2g} x 1/omega of the "
-            f"sloshing (at most {SCALE_HINT_OMEGA_H:g}): raise optimizer.n_intervals to "
+    hint = (f"; the OCP grid is too coarse for the sloshing (a {float(path.length_m):.4g} m path, kinematic bound "
+            f"{float(timing.t_end_s):.4g} s over {n} intervals: {h:.3g} s each, {omega * h:.2g} x 1/omega, at most "
+            f"{SCALE_HINT_OMEGA_H:g}): raise optimizer.n_intervals to "
             f"{math.ceil(omega * float(timing.t_end_s) / SCALE_HINT_OMEGA_H)} or more, or shorten the path")
     exc.message += hint
     exc.args = (exc.message,)

@@ -184,7 +184,7 @@ def test_a_failure_far_from_the_thesis_scale_says_what_is_out_of_range():
     res = run(parse_scene(scene), until="refine")
     assert res.error is not None and res.failed_stage == "refine"
     msg = res.error.one_line()
-    assert "round 1" in msg and "out of scale" in msg and "optimizer.n_intervals" in msg, msg
+    assert "round 1" in msg and "too coarse" in msg and "optimizer.n_intervals" in msg, msg
     assert res.error.details["scale"]["omega_h"] > 1.0
 
 

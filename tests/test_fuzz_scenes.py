@@ -62,6 +62,22 @@ def paths(draw: Any) -> dict:
             "theta_rad": [0.0, draw(st.floats(-3.0, 3.0))]}
 
 
+ARC_START = [[0.1508, -0.6, 1.2176], [0.309971, -0.571156, 1.309497], [0.455164, -0.486296, 1.393324],
+             [0.570504, -0.353739, 1.459916], [0.64468, -0.186487, 1.502742]]
+"""The first control points of the thesis' Path 1, in reach of the shipped Comau SMART-SiX."""
+COMAU = {"model": "comau-smartsix", "tool_xyz_m": [0.0, 0.0, 0.108],
+         "q_seed_rad": [1.319143, -0.329823, -2.086285, 0.0, -1.756462, 1.822449]}
+
+
+@st.composite
+def robot_paths(draw: Any) -> dict:
+    n = draw(st.integers(3, 5))
+    jitter = st.floats(-0.02, 0.02)
+    points = [[c + draw(jitter) for c in p] for p in ARC_START[:n]]
+    return {"kind": "path", "control_points_m": points, "degree": draw(st.integers(2, n - 1)),
+            "theta_rad": [0.0, draw(st.floats(-0.5, 0.5))]}
+
+
 @st.composite
 def valid_scenes(draw: Any) -> dict:
     radius = draw(st.floats(0.02, 0.05))
@@ -69,11 +85,12 @@ def valid_scenes(draw: Any) -> dict:
     if draw(st.booleans()):
         container["friction"] = {"mu": draw(st.floats(0.2, 1.0)), "mass_kg": draw(st.floats(0.05, 1.0)),
                                  "com_height_m": draw(st.floats(0.01, 0.06))}
-    return {
+    robot = draw(st.integers(0, 3)) == 0  # one scene in four on the Comau
+    scene = {
         "name": draw(st.from_regex(r"[a-z][a-z0-9_-]{0,12}", fullmatch=True)),
         "tray": draw(layouts(radius)),
         "container": container,
-        "motion": draw(paths()),
+        "motion": draw(robot_paths() if robot else paths()),
         "slosh": {"eta_limit_m": draw(st.floats(0.008, 0.05)), "rest_s": draw(st.floats(0.2, 1.0))},
         "limits": {"tray_velocity_m_s": draw(st.floats(0.5, 3.0)),
                    "tray_acceleration_m_s2": draw(st.floats(2.0, 20.0))},
@@ -83,6 +100,10 @@ def valid_scenes(draw: Any) -> dict:
                    "plots": False, "mcap": False},
         "budget": {"max_run_s": RUN_BUDGET_S},
     }
+    if robot:
+        scene["robot"] = copy.deepcopy(COMAU)
+        scene["motion"]["path_samples"] = 51
+    return scene
 
 
 JUNK = st.one_of(st.none(), st.booleans(), st.text(max_size=5), st.just(float("nan")), st.just(float("inf")),
