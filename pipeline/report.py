@@ -72,9 +72,10 @@ def summary_rows(result: Any) -> list[tuple[str, str]]:
                          f"(limits {ver.eta_limit_m * 1e3:.1f} / {res_lim:.1f}) {mark}"))
     friction = getattr(result.refinement, "friction", None)
     if friction is not None:
-        worst = max(friction.containers, key=lambda c: c.ratio_max[friction.worst_row])
-        rows.append(("friction worst ratio", f"{friction.worst_ratio:.4f} {friction.worst_row.replace('_', '-')} "
-                                             f"(container {worst.index}, t = {worst.t_max_s[friction.worst_row]:.3f} s) "
+        row = friction.worst_row
+        worst = max(friction.containers, key=lambda c: c.ratio_max[row])
+        rows.append(("friction worst ratio", f"{friction.worst_ratio:.4f} {row.replace('_', '-')} (container "
+                                             f"{worst.index}, t = {worst.t_max_s[row]:.3f} s) "
                                              f"{'ok' if friction.passed else 'FAIL'}"))
     if result.refinement is not None:
         for name, b in ((result.refinement.baselines or {}).get("baselines") or {}).items():

@@ -44,11 +44,10 @@ Point3 = Annotated[list[Num], Field(min_length=3, max_length=3)]
 Point2 = Annotated[list[Num], Field(min_length=2, max_length=2)]
 
 
-def Bounded(lo: float | None = None, hi: float | None = None, *, gt: float | None = None,
-            integer: bool = False, description: str | None = None) -> Any:
-    """A strict number with a documented valid range (shown by `sloshplan schema`)."""
-    kind = int if integer else float
-    return Annotated[kind, Field(strict=True, ge=lo, le=hi, gt=gt, description=description)]
+def Range(lo: float | None = None, hi: float | None = None, *, gt: float | None = None,
+          description: str | None = None) -> Any:
+    """A strict number's documented valid range (shown by `sloshplan schema`), for Annotated[...]."""
+    return Field(strict=True, ge=lo, le=hi, gt=gt, description=description)
 
 
 class _Keyed(ValueError):
@@ -145,8 +144,8 @@ class RobotModel(_Model):
 class Row(_Model):
     """`count` containers in line along x', centred on O', `pitch_m` apart."""
 
-    count: Bounded(1, 200, integer=True, description="containers in the row, 1..200")
-    pitch_m: Bounded(gt=0, hi=TRAY_BOUND_M, description="centre distance (m), 0 < pitch <= 5")
+    count: Annotated[int, Range(1, 200, description="containers in the row, 1..200")]
+    pitch_m: Annotated[float, Range(gt=0, hi=TRAY_BOUND_M, description="centre distance (m), 0 < pitch <= 5")]
 
 
 class Tray(_Model):
@@ -166,8 +165,9 @@ class Tray(_Model):
                 raise _Keyed(f"containers_xy_m[{i}]", f"container {d[i]:.6g} m from O', farther than any tray is "
                                                       f"long ({TRAY_BOUND_M:g} m): a length in mm typed as m?")
         elif self.row is not None and (self.row.count - 1) * self.row.pitch_m / 2 > TRAY_BOUND_M:
-            raise _Keyed("row.pitch_m", f"the row's end containers are {(self.row.count - 1) * self.row.pitch_m / 2:.6g} "
-                                        f"m from O', farther than any tray is long ({TRAY_BOUND_M:g} m)")
+            half = (self.row.count - 1) * self.row.pitch_m / 2
+            raise _Keyed("row.pitch_m", f"the row's end containers are {half:.6g} m from O', farther than any "
+                                        f"tray is long ({TRAY_BOUND_M:g} m)")
         return self
 
     def offsets_m(self) -> np.ndarray:
@@ -177,27 +177,29 @@ class Tray(_Model):
 
 
 class Liquid(_Model):
-    density_kg_m3: Bounded(gt=0, hi=30000.0, description="kg/m^3, 0 < rho <= 30000") = 1000.0
-    viscosity_pa_s: Bounded(gt=0, hi=1000.0, description="dynamic viscosity (Pa s), 0 < mu <= 1000") = 1.0e-3
+    density_kg_m3: Annotated[float, Range(gt=0, hi=30000.0, description="kg/m^3, 0 < rho <= 30000")] = 1000.0
+    viscosity_pa_s: Annotated[float, Range(gt=0, hi=1000.0, description=(
+        "dynamic viscosity (Pa s), 0 < mu <= 1000"))] = 1.0e-3
 
 
 class Friction(_Model):
     """Loosely placed containers: Coulomb friction on the tray (non-lift, non-slip, non-tip and
     non-twist constraints)."""
 
-    mu: Bounded(gt=0, hi=10.0, description="Coulomb friction coefficient, 0 < mu <= 10")
-    mass_kg: Bounded(gt=0, hi=1000.0, description="container mass with its liquid (kg), 0 < m <= 1000")
-    com_height_m: Bounded(gt=0, hi=2.0, description="centre of mass above the tray (m), 0 < h <= 2")
+    mu: Annotated[float, Range(gt=0, hi=10.0, description="Coulomb friction coefficient, 0 < mu <= 10")]
+    mass_kg: Annotated[float, Range(gt=0, hi=1000.0, description=(
+        "container mass with its liquid (kg), 0 < m <= 1000"))]
+    com_height_m: Annotated[float, Range(gt=0, hi=2.0, description="centre of mass above the tray (m), 0 < h <= 2")]
     # Polar moment of inertia about the container's axis over m R^2 (0.5: a solid cylinder, an upper
     # bound, since the liquid does not turn with the walls); the non-twist row needs it.
-    twist_inertia_ratio: Bounded(gt=0, hi=2.0, description="J / (m R^2), 0 < ratio <= 2") = 0.5
+    twist_inertia_ratio: Annotated[float, Range(gt=0, hi=2.0, description="J / (m R^2), 0 < ratio <= 2")] = 0.5
 
 
 class Container(_Model):
-    radius_m: Bounded(gt=0, hi=1.0, description="inner radius (m), 0 < R <= 1")
-    fill_height_m: Bounded(gt=0, hi=2.0, description="liquid height at rest (m), 0 < h <= 2")
+    radius_m: Annotated[float, Range(gt=0, hi=1.0, description="inner radius (m), 0 < R <= 1")]
+    fill_height_m: Annotated[float, Range(gt=0, hi=2.0, description="liquid height at rest (m), 0 < h <= 2")]
     liquid: Liquid = Field(default_factory=Liquid)
-    wall_height_m: Bounded(gt=0, hi=2.0, description="wall height (m), 0 < H <= 2") | None = None
+    wall_height_m: Annotated[float, Range(gt=0, hi=2.0, description="wall height (m), 0 < H <= 2")] | None = None
     friction: Friction | None = None
 
     @model_validator(mode="after")
@@ -230,12 +232,13 @@ class Motion(_Model):
         "B-spline control points (m), 2..1000, each within 100 m of the world origin"))] | None = None
     points_m: Annotated[list[Point3], Field(min_length=2, max_length=1000, description=(
         "points the path passes through (m), 2..1000, each within 100 m of the world origin"))] | None = None
-    volume_radius_m: Bounded(gt=0, hi=10.0, description="way-volume radius (m), 0 < r <= 10") | None = None
-    theta_rad: Annotated[list[Bounded(-100.0, 100.0)], Field(min_length=2, max_length=2)] = Field(
+    volume_radius_m: Annotated[float, Range(gt=0, hi=10.0, description=(
+        "way-volume radius (m), 0 < r <= 10"))] | None = None
+    theta_rad: Annotated[list[Annotated[float, Range(-100.0, 100.0)]], Field(min_length=2, max_length=2)] = Field(
         default_factory=lambda: [0.0, 0.0], description="tray yaw [start, goal] (rad), linear in s, "
                                                         "each within +-100 rad")
-    degree: Bounded(2, 7, integer=True, description="B-spline degree, 2..7") = 4
-    path_samples: Bounded(11, 100000, integer=True, description="IK samples along the path, 11..100000") = 201
+    degree: Annotated[int, Range(2, 7, description="B-spline degree, 2..7")] = 4
+    path_samples: Annotated[int, Range(11, 100000, description="IK samples along the path, 11..100000")] = 201
 
     @model_validator(mode="after")
     def _check(self) -> "Motion":
@@ -281,43 +284,49 @@ class Motion(_Model):
 
 
 class Slosh(_Model):
-    eta_limit_m: Bounded(gt=0, hi=1.0, description="sloshing height limit (m), 0 < eta <= 1")
-    residual_ratio: Bounded(gt=0, hi=1.0, description="limit after the stop / eta_limit_m, 0 < r <= 1") = 0.2
+    eta_limit_m: Annotated[float, Range(gt=0, hi=1.0, description="sloshing height limit (m), 0 < eta <= 1")]
+    residual_ratio: Annotated[float, Range(gt=0, hi=1.0, description=(
+        "limit after the stop / eta_limit_m, 0 < r <= 1"))] = 0.2
     verify_model: Literal["NL", "L", "Lp", "NLp", "Lvd", "NLvd", "envelope"] = "NL"
-    rest_s: Bounded(gt=0, hi=120.0, description="how long after the stop the check looks (s), 0 < t <= 120") = 3.0
+    rest_s: Annotated[float, Range(gt=0, hi=120.0, description=(
+        "how long after the stop the check looks (s), 0 < t <= 120"))] = 3.0
 
 
 class Limits(_Model):
     """Kinematic tray bounds for the toppra stage (None disables one)."""
 
-    tray_velocity_m_s: Bounded(gt=0, hi=100.0, description="m/s, 0 < v <= 100") | None = 3.0
-    tray_acceleration_m_s2: Bounded(gt=0, hi=1000.0, description="m/s^2, 0 < a <= 1000") | None = 20.0
-    yaw_rate_rad_s: Bounded(gt=0, hi=100.0, description="rad/s, 0 < w <= 100") | None = 10.0
-    yaw_acceleration_rad_s2: Bounded(gt=0, hi=10000.0, description="rad/s^2, 0 < alpha <= 10000") | None = 100.0
+    tray_velocity_m_s: Annotated[float, Range(gt=0, hi=100.0, description="m/s, 0 < v <= 100")] | None = 3.0
+    tray_acceleration_m_s2: Annotated[float, Range(gt=0, hi=1000.0, description="m/s^2, 0 < a <= 1000")] | None = 20.0
+    yaw_rate_rad_s: Annotated[float, Range(gt=0, hi=100.0, description="rad/s, 0 < w <= 100")] | None = 10.0
+    yaw_acceleration_rad_s2: Annotated[float, Range(gt=0, hi=10000.0, description=(
+        "rad/s^2, 0 < alpha <= 10000"))] | None = 100.0
 
 
 class Optimizer(_Model):
     model: Literal["NL", "Lp", "L", "NLp"] = "NL"
-    n_intervals: Bounded(10, 5000, integer=True, description="OCP time intervals, 10..5000") = 150
-    jerk_weight_s6: Bounded(0.0, 1.0e3, description="k in T + k integral(u^2) (s^6), 0 <= k <= 1000") = 1.0e-3
+    n_intervals: Annotated[int, Range(10, 5000, description="OCP time intervals, 10..5000")] = 150
+    jerk_weight_s6: Annotated[float, Range(0.0, 1.0e3, description=(
+        "k in T + k integral(u^2) (s^6), 0 <= k <= 1000"))] = 1.0e-3
     jerk_cost: Literal["integral", "mean"] = "integral"  # k*integral(u^2)dt (thesis) | k*mean(u^2) (MATRIX)
-    jerk_max: Bounded(gt=0, hi=1.0e7, description="|d^3 s / dt^3| bound (1/s^3), 0 < u <= 1e7") = 1000.0
+    jerk_max: Annotated[float, Range(gt=0, hi=1.0e7, description=(
+        "|d^3 s / dt^3| bound (1/s^3), 0 < u <= 1e7"))] = 1000.0
     solver: Literal["ipopt", "fatrop"] = "ipopt"  # fatrop: compiled, stage-structured; IPOPT takes a failed round
     transcription: Literal["hermite-simpson", "rk4"] = "hermite-simpson"  # rk4: multiple shooting (thesis)
     multi_start: bool = False
-    max_rounds: Bounded(1, 100, integer=True, description="OCP solves (tightening rounds), 1..100") = 6
-    max_solve_s: Bounded(gt=0, hi=3600.0, description=(
+    max_rounds: Annotated[int, Range(1, 100, description="OCP solves (tightening rounds), 1..100")] = 6
+    max_solve_s: Annotated[float, Range(gt=0, hi=3600.0, description=(
         "wall-time limit of one OCP solve (s), 0 < t <= 3600; a solve past it is a solver failure "
-        "(exit 3) naming the round")) = rbudget.DEFAULT_MAX_SOLVE_S
+        "(exit 3) naming the round"))] = rbudget.DEFAULT_MAX_SOLVE_S
     jit: Literal["auto", "on", "off"] = "auto"  # compile the OCP derivatives to C, cached on disk
     switch_to_verify_model: bool = True  # an OCP-model plan that fails the NL check is re-planned with NL
     midpoint_constraints: bool = False  # sloshing bound also between nodes (about 0.1 % shorter, slower)
 
 
 class Export(_Model):
-    rate_hz: Bounded(1.0, 10000.0, description="controller and CSV sample rate (Hz), 1..10000") = 500.0
+    rate_hz: Annotated[float, Range(1.0, 10000.0, description=(
+        "controller and CSV sample rate (Hz), 1..10000"))] = 500.0
     controller_units: Literal["rad", "deg"] = "rad"
-    hold_s: Bounded(0.0, 60.0, description="start pose held before the motion (s), 0..60") = 1.0
+    hold_s: Annotated[float, Range(0.0, 60.0, description="start pose held before the motion (s), 0..60")] = 1.0
     joint_offsets_rad: Annotated[list[Num], Field(min_length=1)] | None = None
     plots: bool = True
     mcap: bool = True
@@ -327,10 +336,10 @@ class RunBudget(_Model):
     """Resource limits of one run: past them it stops with exit 3 (or 2, when the scene alone
     decides the size), naming the key."""
 
-    max_run_s: Bounded(gt=0, hi=86400.0, description=(
-        "wall-time budget of the whole run (s), 0 < t <= 86400")) = rbudget.DEFAULT_MAX_RUN_S
-    max_memory_mb: Bounded(50.0, 1.0e6, description=(
-        "memory budget of the run's large arrays (MB), 50..1e6")) = rbudget.DEFAULT_MAX_MEMORY_MB
+    max_run_s: Annotated[float, Range(gt=0, hi=86400.0, description=(
+        "wall-time budget of the whole run (s), 0 < t <= 86400"))] = rbudget.DEFAULT_MAX_RUN_S
+    max_memory_mb: Annotated[float, Range(50.0, 1.0e6, description=(
+        "memory budget of the run's large arrays (MB), 50..1e6"))] = rbudget.DEFAULT_MAX_MEMORY_MB
 
     def as_budget(self) -> rbudget.Budget:
         return rbudget.Budget(max_run_s=float(self.max_run_s), max_memory_mb=float(self.max_memory_mb))

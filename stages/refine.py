@@ -31,7 +31,6 @@ import os
 import sys
 import time
 from dataclasses import dataclass, field, replace
-from types import MappingProxyType
 from typing import Any, Mapping, Sequence
 
 import numpy as np
