@@ -35,6 +35,8 @@ WORKSPACE_BOUND_M = 100.0
 TRAY_BOUND_M = 5.0
 #: The sloshing check's sample rate (Hz), for the memory estimates made at load time.
 CHECK_SAMPLE_HZ = 2000.0
+#: export.hold_s * export.rate_hz may differ from a whole number by this much (round-off).
+HOLD_ROWS_TOL = 1e-6
 
 # Strict numbers: int or float, never bool or str; NaN/inf rejected by allow_inf_nan=False.
 Num = Annotated[float, Field(strict=True)]
@@ -330,6 +332,14 @@ class Export(_Model):
     joint_offsets_rad: Annotated[list[Num], Field(min_length=1)] | None = None
     plots: bool = True
     mcap: bool = True
+
+    @model_validator(mode="after")
+    def _whole_hold(self) -> "Export":
+        rows = self.hold_s * self.rate_hz
+        if abs(rows - round(rows)) > HOLD_ROWS_TOL:
+            raise _Keyed("hold_s", f"hold_s * rate_hz must be a whole number of samples (got {self.hold_s:g} s "
+                                   f"* {self.rate_hz:g} Hz = {rows:g})")
+        return self
 
 
 class RunBudget(_Model):

@@ -86,6 +86,7 @@ def valid_scenes(draw: Any) -> dict:
         container["friction"] = {"mu": draw(st.floats(0.2, 1.0)), "mass_kg": draw(st.floats(0.05, 1.0)),
                                  "com_height_m": draw(st.floats(0.01, 0.06))}
     robot = draw(st.integers(0, 3)) == 0  # one scene in four on the Comau
+    rate = draw(st.sampled_from([50.0, 100.0, 200.0]))
     scene = {
         "name": draw(st.from_regex(r"[a-z][a-z0-9_-]{0,12}", fullmatch=True)),
         "tray": draw(layouts(radius)),
@@ -96,8 +97,7 @@ def valid_scenes(draw: Any) -> dict:
                    "tray_acceleration_m_s2": draw(st.floats(2.0, 20.0))},
         "optimizer": {"model": draw(st.sampled_from(["NL", "Lp"])), "n_intervals": draw(st.integers(10, 24)),
                       "max_rounds": draw(st.integers(1, 3)), "max_solve_s": 10.0},
-        "export": {"rate_hz": draw(st.sampled_from([50.0, 100.0, 200.0])), "hold_s": 0.0,
-                   "plots": False, "mcap": False},
+        "export": {"rate_hz": rate, "hold_s": draw(st.integers(0, 20)) / rate, "plots": False, "mcap": False},
         "budget": {"max_run_s": RUN_BUDGET_S},
     }
     if robot:
@@ -176,7 +176,21 @@ def _assert_clean(res: Any, allowed: tuple[int, ...] = EXIT_CODES) -> None:
 def _check(tmp: Path, scene: dict, allowed: tuple[int, ...] = EXIT_CODES) -> int:
     res = CliRunner().invoke(cli.app, ["check", str(_write(tmp, scene))])
     _assert_clean(res, allowed)
+    if res.exit_code == 0:
+        _stage_inputs(scene)
     return res.exit_code
+
+
+def _stage_inputs(data: dict) -> None:
+    """A scene that passes validation builds every stage's input without error (no ValueError
+    later, after planning, where it would be an internal error)."""
+    from sloshplan.pipeline.run import export_options, scene_budget
+    from sloshplan.pipeline.scene import parse_scene
+    from sloshplan.stages.refine import RefineOptions
+
+    scene = parse_scene(data)
+    scene.container_spec(), scene.tray_layout(), scene.slosh_limits(), scene.motion_spec()
+    scene.timing_limits(), RefineOptions.from_scene(scene), export_options(scene), scene_budget(scene)
 
 
 @settings(max_examples=CHECK_EXAMPLES // 2, **COMMON)
@@ -216,3 +230,17 @@ def test_run_of_generated_valid_scenes_ends_cleanly(tmp_path_factory, scene):
 @given(scene=broken_scenes())
 def test_run_of_broken_scenes_ends_cleanly(tmp_path_factory, scene):
     _run(tmp_path_factory.mktemp("rb"), scene)
+
+
+@settings(max_examples=50, **COMMON)
+@given(scene=valid_scenes(), rate=st.floats(1.0, 10000.0), hold=st.floats(0.0, 60.0))
+def test_any_export_timing_is_valid_or_named(tmp_path_factory, scene, rate, hold):
+    """Any rate and hold in their ranges: accepted (and the export options build) or rejected
+    naming export.hold_s, never an error after planning."""
+    scene["export"].update(rate_hz=rate, hold_s=hold)
+    res = CliRunner().invoke(cli.app, ["check", str(_write(tmp_path_factory.mktemp("h"), scene))])
+    _assert_clean(res, (0, 2))
+    if res.exit_code == 2:
+        assert "export." in res.stderr, res.stderr
+    else:
+        _stage_inputs(scene)
