@@ -6,6 +6,7 @@ plan files."""
 from __future__ import annotations
 
 import hashlib
+import json
 import os
 import signal
 import subprocess
@@ -160,3 +161,28 @@ def test_identical_scenes_give_byte_identical_plan_files(tmp_path):
     for name in PLAN_FILES:
         assert name in trees[0], sorted(trees[0])
         assert trees[0][name] == trees[1][name], name
+
+
+@pytest.mark.slow
+def test_two_runs_into_one_outdir_at_once_leave_one_complete_output(tmp_path):
+    """Two different plans (40 and 44 intervals: different t_end) run at the same time into one
+    OUTDIR: both succeed and OUTDIR is exactly one of them, its files consistent with its report."""
+    scenes = []
+    for n in (40, 44):
+        scene = yaml.safe_load(_small_free_scene(tmp_path).read_text())
+        scene["optimizer"]["n_intervals"] = n
+        path = tmp_path / f"scene{n}.yaml"
+        path.write_text(yaml.safe_dump(scene))
+        scenes.append(path)
+    out = tmp_path / "out"
+    procs = [subprocess.Popen(_cli("run", str(s), "-o", str(out)), cwd=tmp_path, stdout=subprocess.DEVNULL,
+                              stderr=subprocess.PIPE, text=True) for s in scenes]
+    errs = [p.communicate(timeout=KILL_WAIT_S)[1] for p in procs]
+    assert [p.returncode for p in procs] == [0, 0], errs
+    report = json.loads((out / "report.json").read_text())
+    assert sorted(report["export"]["files"]) == sorted(_tree(out))  # nothing missing, nothing foreign
+    rows = (out / "tray.csv").read_text().splitlines()
+    assert len(rows) - 1 == report["export"]["rows"]["tray.csv"]
+    assert float(rows[-1].split(",")[0]) == report["t_end_s"]  # the CSV belongs to this report
+    assert report["scene_file"] in {str(s) for s in scenes}
+    assert _partials(out) == [] and not list(tmp_path.glob(".out.old-*"))
