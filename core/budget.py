@@ -41,6 +41,9 @@ RESERVE_S = 5.0
 """The stages' deadline comes this long before the end of the budget (s): time to write
 report.json and exit. The backstop timer fires at the end of the budget itself."""
 _PROCESS_START = time.monotonic()
+OCP_DOUBLES_PER_BLOCK_ENTRY = 10.0
+"""Calibration of `ocp_bytes`: Trajectory 1A-8 (block of 32) from 300 to 1200 intervals grew the
+peak resident memory by 53 kB per interval; the estimate is 82 kB."""
 BYTES_PER_MB = 1024.0 * 1024.0
 FLOAT_BYTES = 8
 
@@ -243,9 +246,10 @@ def export_bytes(samples: float, n_joints: int, *, mcap: bool, plots: bool) -> f
 
 def ocp_bytes(n_intervals: int, n_states: int, n_mid: int) -> float:
     """Rough peak bytes of the OCP (variables, Jacobian and Hessian blocks and the sparse LDL
-    factor of the KKT system, about 40 doubles per block entry)."""
+    factor of the KKT system): OCP_DOUBLES_PER_BLOCK_ENTRY doubles per entry of an interval's
+    dense block."""
     block = 1 + 2 * n_states + 1 + n_mid
-    return float(n_intervals) * block * block * FLOAT_BYTES * 40.0
+    return float(n_intervals) * block * block * FLOAT_BYTES * OCP_DOUBLES_PER_BLOCK_ENTRY
 
 
 def path_bytes(samples: int, n_joints: int) -> float:
