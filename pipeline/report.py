@@ -41,6 +41,8 @@ def failure_report(result: Any, *, extra: Mapping[str, Any] | None = None) -> di
         report["t_end_s"] = result.refinement.law.t_end_s
         report["rounds"] = result.refinement.rounds
         report["history"] = jsonable(result.refinement.history)
+        friction = getattr(result.refinement, "friction", None)
+        report["friction"] = None if friction is None else jsonable(friction.summary())
     report.update(jsonable(dict(extra or {})))
     return report
 
@@ -82,6 +84,13 @@ def summary_rows(result: Any) -> list[tuple[str, str]]:
             rows.append((f"container {c.index} peak / residual",
                          f"{c.eta_max_m * 1e3:.2f} / {c.eta_residual_max_m * 1e3:.2f} mm "
                          f"(limits {ver.eta_limit_m * 1e3:.1f} / {res_lim:.1f}) {mark}"))
+    friction = getattr(result.refinement, "friction", None)
+    if friction is not None:
+        row = friction.worst_row
+        worst = max(friction.containers, key=lambda c: c.ratio_max[row])
+        rows.append(("friction worst ratio", f"{friction.worst_ratio:.4f} {row.replace('_', '-')} (container "
+                                             f"{worst.index}, t = {worst.t_max_s[row]:.3f} s) "
+                                             f"{'ok' if friction.passed else 'FAIL'}"))
     if result.refinement is not None:
         for name, b in ((result.refinement.baselines or {}).get("baselines") or {}).items():
             lo, hi = b.get("gamma_min_percent"), b.get("gamma_max_percent")

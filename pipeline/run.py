@@ -11,12 +11,14 @@ from __future__ import annotations
 
 import hashlib
 import logging
+import math
 import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Callable, Mapping
 
-from sloshplan.errors import SloshplanError, VerificationError
+from sloshplan import budget
+from sloshplan.errors import BudgetError, SloshplanError, VerificationError
 from sloshplan.stages.artifacts import _frozen_mapping
 
 logger = logging.getLogger(__name__)
@@ -118,6 +120,32 @@ def _with_motion_summary(record: StageRecord, robot_path: Any, law: Any) -> Stag
     return replace(record, diagnostics={**record.diagnostics, "motion": motion_summary(robot_path, law)})
 
 
+SCALE_HINT_OMEGA_H = 1.0
+"""A failed OCP whose interval (kinematic bound / n_intervals) exceeds this many 1/omega of the
+sloshing is named as a scale problem: the grid cannot resolve the sloshing of so long a path."""
+
+
+def _with_scale_hint(exc: SloshplanError, scene: Any, path: Any, timing: Any) -> SloshplanError:
+    """`exc`, its message saying what is out of range when the OCP grid cannot resolve the sloshing
+    (a path far from the thesis' scale, or too few intervals)."""
+    try:
+        omega = float(_container_constants(scene).omega_rad_s)
+        n = int(scene.optimizer.n_intervals)
+        h = float(timing.t_end_s) / n
+    except (AttributeError, TypeError, ValueError):
+        return exc
+    if omega * h <= SCALE_HINT_OMEGA_H:
+        return exc
+    hint = (f"; the OCP grid is too coarse for the sloshing (a {float(path.length_m):.4g} m path, kinematic bound "
+            f"{float(timing.t_end_s):.4g} s over {n} intervals: {h:.3g} s each, {omega * h:.2g} x 1/omega, at most "
+            f"{SCALE_HINT_OMEGA_H:g}): raise optimizer.n_intervals to "
+            f"{math.ceil(omega * float(timing.t_end_s) / SCALE_HINT_OMEGA_H)} or more, or shorten the path")
+    exc.message += hint
+    exc.args = (exc.message,)
+    exc.details["scale"] = {"path_length_m": float(path.length_m), "interval_s": h, "omega_h": omega * h}
+    return exc
+
+
 def _container_constants(scene: Any) -> Any:
     from sloshplan.stages.slosh import container_constants
 
@@ -144,6 +172,7 @@ def run(scene: Any, *, until: str | None = None, progress: Progress | None = Non
             progress(name, "start", None)
         t0 = time.perf_counter()
         try:
+            budget.check_time(f"stage {name}")
             out = fn()
         except SloshplanError as exc:
             rec = StageRecord(name, time.perf_counter() - t0, "failed", _error_diagnostics(exc))
@@ -161,6 +190,22 @@ def run(scene: Any, *, until: str | None = None, progress: Progress | None = Non
     def finish(**extra: Any) -> PipelineResult:
         return PipelineResult(scene=scene, records=tuple(records), **{**art, **extra})
 
+    with budget.activate(scene_budget(scene)):
+        return _run_stages(scene, until, base_dir, stage, finish, records, art)
+
+
+def scene_budget(scene: Any) -> budget.Budget:
+    """The scene's run budget (`budget:` section; defaults for scene-like objects without one)."""
+    section = getattr(scene, "budget", None)
+    if section is not None and hasattr(section, "as_budget"):
+        return section.as_budget()
+    return budget.Budget()
+
+
+def _run_stages(scene: Any, until: str | None, base_dir: Path | None, stage: Callable[..., Any],
+                finish: Callable[..., PipelineResult], records: list[StageRecord], art: dict[str, Any]
+                ) -> PipelineResult:
+    """The stage sequence of `run` (inside the run's budget)."""
     try:
         from sloshplan.stages.path import build_path
 
@@ -196,8 +241,11 @@ def run(scene: Any, *, until: str | None = None, progress: Progress | None = Non
         def refine_stage() -> Any:
             from sloshplan.stages.refine import RefineOptions, refine
 
-            res = refine(art["path"], art.get("robot_path"), scene.tray_layout(), _container_constants(scene),
-                         scene.slosh_limits(), RefineOptions.from_scene(scene), guess=art["timing"])
+            try:
+                res = refine(art["path"], art.get("robot_path"), scene.tray_layout(), _container_constants(scene),
+                             scene.slosh_limits(), RefineOptions.from_scene(scene), guess=art["timing"])
+            except SloshplanError as exc:
+                raise _with_scale_hint(exc, scene, art["path"], art["timing"]) from None
             if not res.verification.passed:
                 art["refinement"] = res
                 raise VerificationError("the refined plan failed the sloshing check; not exported",
@@ -253,29 +301,32 @@ def make_plan(result: PipelineResult, *, extra: Mapping[str, Any] | None = None)
                 rounds=ref.rounds, history=tuple(ref.history), baselines=dict(ref.baselines or {}),
                 start_time_ns=result.start_time_ns,
                 extra={"timing": {"t_end_s": result.timing.t_end_s, "source": result.timing.source},
-                       **(extra or {})})
+                       **(extra or {})},
+                friction=getattr(ref, "friction", None))
 
 
 def plan_and_export(scene_path: str | Path, outdir: str | Path | None = None, *,
-                    progress: Progress | None = None) -> PipelineResult:
+                    progress: Progress | None = None, started_at: float | None = None) -> PipelineResult:
     """Load, plan, verify and export a scene; the CLI's `run`.
 
     Raises SceneError (exit 2: nothing written) for bad input. For exit-3 cases (no plan meets
     the limits) returns a result with `.error` set, having written only OUTDIR/report.json.
-    The default OUTDIR is out/<scene name>/.
+    The default OUTDIR is out/<scene name>/. The scene's time budget (budget.max_run_s) counts
+    from `started_at` (time.monotonic(); the CLI passes its process start), else from now.
     """
     from sloshplan.pipeline.scene import load_scene
 
     scene = load_scene(scene_path)
     return plan_scene_and_export(scene, outdir, scene_file=str(scene_path),
                                  scene_sha256=file_sha256(scene_path),
-                                 base_dir=Path(scene_path).resolve().parent, progress=progress)
+                                 base_dir=Path(scene_path).resolve().parent, progress=progress,
+                                 started_at=started_at)
 
 
 def plan_scene_and_export(scene: Any, outdir: str | Path | None, *, scene_file: str,
                           scene_sha256: str | None, base_dir: Path | None,
-                          progress: Progress | None = None,
-                          report_outdir: str | None = None) -> PipelineResult:
+                          progress: Progress | None = None, report_outdir: str | None = None,
+                          started_at: float | None = None) -> PipelineResult:
     """`plan_and_export` on a loaded scene (the batch workers' entry).
 
     report.json records `scene_file`, `scene_sha256` (of the file's bytes: `sloshplan batch`
@@ -283,12 +334,29 @@ def plan_scene_and_export(scene: Any, outdir: str | Path | None, *, scene_file: 
     when the folder is written elsewhere first and moved there later).
     """
     from sloshplan.pipeline.report import failure_report, write_report_only
-    from sloshplan.stages.export import check_outdir, export_plan
+    from sloshplan.stages.export import check_outdir
 
     out = Path(outdir) if outdir is not None else default_outdir(scene)
     check_outdir(out)
     meta = {"scene_file": scene_file, "scene_sha256": scene_sha256,
             "outdir": report_outdir if report_outdir is not None else str(out)}
+    with budget.activate(replace(scene_budget(scene), started_at=started_at)):
+        try:
+            return _plan_and_export(scene, base_dir, out, meta, progress)
+        except BudgetError as exc:
+            # The backstop timer fired outside a stage (a Python loop that overran its estimate,
+            # or while writing): the run still ends with exit 3 and report.json (the timer is
+            # one-shot, so this write is not interrupted).
+            result = PipelineResult(scene=scene, records=(), error=exc, failed_stage=None)
+    write_report_only(out, failure_report(result, extra=meta))
+    return replace(result, outdir=out)
+
+
+def _plan_and_export(scene: Any, base_dir: Path | None, out: Path, meta: Mapping[str, Any],
+                     progress: Progress | None) -> PipelineResult:
+    from sloshplan.pipeline.report import failure_report, write_report_only
+    from sloshplan.stages.export import export_plan
+
     result = run(scene, progress=progress, base_dir=base_dir)
     if result.error is not None and result.error.exit_code == 2:
         raise result.error  # bad input found by a stage (e.g. degenerate control points)
