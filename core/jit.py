@@ -11,7 +11,7 @@ import logging
 import shutil
 import tempfile
 from functools import lru_cache
-from typing import Any
+from typing import Any, Callable
 
 logger = logging.getLogger(__name__)
 
@@ -76,10 +76,38 @@ def compiled_library(source: str, tag: str, *, compiler: str = "gcc",
     import casadi as ca
 
     digest = hashlib.sha256("\n".join([source, compiler, *flags, ca.__version__]).encode()).hexdigest()[:20]
-    directory = cache_directory()
-    library = directory / f"{tag}_{digest}.so"
+    library = cache_directory() / f"{tag}_{digest}.so"
     if library.exists():
         return library, True
+    build_library(source, library, compiler=compiler, flags=flags)
+    return library, False
+
+
+def keyed_library(tag: str, key: str, make_source: Callable[[], str], *, compiler: str = "gcc",
+                  flags: tuple[str, ...] = ("-O1",)) -> tuple["Path", bool]:
+    """A shared library in `cache_directory()` named by `key` (e.g. a problem's shape and the code
+    version) rather than by its source: on a hit the source is never generated. Returns the
+    library's path and whether it was already there."""
+    import hashlib
+
+    import casadi as ca
+
+    digest = hashlib.sha256("\n".join([key, compiler, *flags, ca.__version__]).encode()).hexdigest()[:20]
+    library = cache_directory() / f"{tag}_{digest}.so"
+    if library.exists():
+        return library, True
+    build_library(make_source(), library, compiler=compiler, flags=flags)
+    return library, False
+
+
+def build_library(source: str, library: "Path", *, compiler: str = "gcc", flags: tuple[str, ...] = ("-O1",)) -> None:
+    """Compile C `source` into `library` (written elsewhere, then renamed into place, so that a
+    concurrent run never loads a partial file). Raises RuntimeError when no compiler works."""
+    import os
+    import subprocess
+
+    directory = library.parent
+    tag = library.stem
     if shutil.which(compiler) is None:
         raise RuntimeError(f"no C compiler {compiler!r} on PATH")
     logger.info("compiling %s (%d kB of C) into %s; later runs of the same problem reuse it", tag,
@@ -97,4 +125,3 @@ def compiled_library(source: str, tag: str, *, compiler: str = "gcc",
         os.replace(so_file, library)  # atomic: concurrent runs never load a partial library
     finally:
         shutil.rmtree(work, ignore_errors=True)
-    return library, False

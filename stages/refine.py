@@ -25,21 +25,30 @@ derivatives; FATROP gets the same NLP laid out stage by stage (`_build_stagewise
 
 from __future__ import annotations
 
+import hashlib
 import logging
 import math
 import os
+import shutil
 import sys
 import time
 from dataclasses import dataclass, field, replace
-from types import MappingProxyType
-from typing import Any, Mapping, Sequence
+from functools import lru_cache
+from pathlib import Path
+from typing import Any, Mapping
 
 import numpy as np
 
 from sloshplan.errors import InfeasibleError, SolverError, VerificationError
 from sloshplan.stages import slosh
-from sloshplan.stages.slosh_ocp import (OCP_LIMIT_MARGIN, OCP_MODELS, TIGHTEN_SAFETY, SloshScaling, height_rows,
-                                        residual_rows, scaled_rhs, tightening)
+from sloshplan.stages.ocp.layout import Layout
+from sloshplan.stages.ocp.params import ParamLayout
+from sloshplan.stages.ocp.pieces import Series, SeriesShape, evaluate, series_function
+from sloshplan.stages.ocp.rounds import run_rounds
+from sloshplan.stages.ocp.solvers import SOLVERS, NlpsolAdapter
+from sloshplan.stages.ocp.transcription import (TRANSCRIPTIONS, NlpFunctions, PhaseFunctions, fatrop_nlp,
+                                                get_transcription, ipopt_nlp)
+from sloshplan.stages.slosh_ocp import OCP_MODELS, SloshScaling, height_rows, residual_rows, scaled_rhs
 from sloshplan.stages.artifacts import (GeometricPath, PathMotion, RobotPath, SloshLimits, TimeLaw,
                                         TrayLayout, Verification)
 
@@ -47,13 +56,6 @@ logger = logging.getLogger(__name__)
 
 G_M_S2 = slosh.G_M_S2
 JERK_COSTS = ("integral", "mean")
-SOLVERS = ("ipopt", "fatrop")
-"""ipopt: IPOPT with MUMPS (the default). fatrop: the same NLP laid out stage by stage, compiled to
-C and solved by FATROP's Riccati-structured interior point; IPOPT takes over (and the report says
-so) when the OCP cannot be compiled or for a round FATROP does not solve."""
-TRANSCRIPTIONS = ("hermite-simpson", "rk4")
-"""hermite-simpson: collocation, midpoint states as variables (the default); rk4: direct multiple
-shooting, one classical RK4 step per interval (the thesis' transcription; FATROP's fastest)."""
 FATROP_MU_INIT = 1.0e-4
 """FATROP's initial barrier parameter: the start is a feasible, stretched law (as for IPOPT).
 Iterations, FATROP's default -> 1e-4: semicircle (RK4) 22 + 21 -> 14 + 13."""
@@ -160,121 +162,9 @@ class RefineOptions:
         )
 
 
-# ---------------------------------------------------------------------------------------------
-# CasADi helpers
-# ---------------------------------------------------------------------------------------------
-
-
-def _ppoly_expr(pp: Any, s: Any) -> list[Any]:
-    """Exact CasADi expression of a scipy PPoly (vector-valued) at symbolic s.
-
-    Written in the truncated-power form p_0(s) + sum_j sum_m delta_jm (s - x_j)_+^m, where
-    delta_j is the jump of the polynomial pieces at breakpoint x_j: for a spline of continuity
-    C^r only the powers m > r survive, so the expression is short and branch-free.
-    """
-    import casadi as ca
-    from numpy.polynomial import Polynomial
-
-    c = np.asarray(pp.c)  # (order+1, pieces, dims), highest power first
-    x = np.asarray(pp.x)
-    if c.ndim == 2:
-        c = c[:, :, None]
-    _, pieces, dims = c.shape
-    scale = max(float(np.max(np.abs(c))), 1e-300)
-    out = []
-    for d in range(dims):
-        polys = [Polynomial(c[::-1, j, d]) for j in range(pieces)]
-        ds0 = s - x[0]
-        expr = 0.0
-        for coef in polys[0].coef[::-1]:  # Horner
-            expr = expr * ds0 + coef
-        for j in range(1, pieces):
-            if x[j + 1] <= x[j]:
-                continue
-            shifted = polys[j - 1](Polynomial([x[j] - x[j - 1], 1.0]))  # previous piece about x_j
-            delta = np.zeros(max(len(polys[j].coef), len(shifted.coef)))
-            delta[: len(polys[j].coef)] += polys[j].coef
-            delta[: len(shifted.coef)] -= shifted.coef
-            ramp = ca.fmax(s - x[j], 0.0)
-            power = 1.0
-            for m, dm in enumerate(delta):
-                if m > 0:
-                    power = power * ramp  # ramp**m by products (no pow: its AD needs log(ramp))
-                if abs(dm) <= 1e-12 * scale:
-                    continue
-                expr = expr + (ca.if_else(s >= x[j], dm, 0.0) if m == 0 else dm * power)
-        out.append(expr)
-    return out
-
-
-def _interp_expr(grid: np.ndarray, values: np.ndarray, s: Any, name: str) -> list[Any]:
-    """q(s)-like data on a grid as CasADi B-spline interpolants (one per column)."""
-    import casadi as ca
-
-    out = []
-    for j in range(values.shape[1]):
-        f = ca.interpolant(f"{name}_{j}", "bspline", [np.asarray(grid, float)], np.asarray(values[:, j], float))
-        out.append(f(s))
-    return out
-
-
-def _assemble(n_rows: int, n_cols: int, rows: np.ndarray, cols: np.ndarray, values: Any) -> Any:
-    """Sparse MX matrix from block triplets (duplicates summed) and their MX values (block order)."""
-    import casadi as ca
-    import scipy.sparse as sps
-
-    key = cols.astype(np.int64) * n_rows + rows.astype(np.int64)
-    uniq, inverse = np.unique(key, return_inverse=True)
-    urows, ucols = (uniq % n_rows).astype(int), (uniq // n_rows).astype(int)
-    sp = ca.Sparsity.triplet(n_rows, n_cols, urows.tolist(), ucols.tolist())
-    # Sparsity.triplet orders nonzeros column-major, as np.unique did on `key`.
-    if uniq.size == key.size and np.all(np.diff(inverse) == 1):
-        nz = values
-    elif uniq.size == key.size:
-        order = np.empty(key.size, dtype=int)
-        order[inverse] = np.arange(key.size)
-        nz = values[order.tolist()]
-    else:
-        A = sps.csc_matrix((np.ones(key.size), (inverse, np.arange(key.size))), shape=(uniq.size, key.size))
-        nz = ca.mtimes(ca.DM(A), values)
-    return ca.MX(sp, nz)
-
-
-def _local_derivatives(fun_out: Any, v: Any, lam: Any, sigma_cost: Any = None) -> tuple[Any, ...]:
-    """Nonzeros and patterns of the Jacobian of `fun_out` and the upper Hessian of its Lagrangian."""
-    import casadi as ca
-
-    J = ca.jacobian(fun_out, v)
-    lag = ca.dot(lam, fun_out) + (sigma_cost if sigma_cost is not None else 0)
-    H = ca.triu(ca.hessian(lag, v)[0])
-    jr, jc = J.sparsity().get_triplet()
-    hr, hc = H.sparsity().get_triplet()
-    return (ca.vertcat(*J.nonzeros()) if J.nnz() else ca.SX(0, 1), np.array(jr, int), np.array(jc, int),
-            ca.vertcat(*H.nonzeros()) if H.nnz() else ca.SX(0, 1), np.array(hr, int), np.array(hc, int))
-
-
-def _variable_bounds(options: RefineOptions, nx: int, n_mid: int) -> tuple[np.ndarray, np.ndarray]:
-    """Bounds of the canonical NLP vector [T, X, U, M]: 0 <= s <= 1, sd >= 0, rest (and sloshing
-    at rest) at t = 0, s = 1 at rest at T, |u| <= 1 (scaled jerk), free midpoint states."""
-    N, inf = options.n_intervals, np.inf
-    lbX = -inf * np.ones((nx, N + 1))
-    ubX = inf * np.ones((nx, N + 1))
-    lbX[0, :], ubX[0, :] = 0.0, 1.0
-    lbX[1, :] = 0.0
-    lbX[:, 0] = ubX[:, 0] = 0.0
-    lbX[0, N] = ubX[0, N] = 1.0
-    lbX[1:3, N] = ubX[1:3, N] = 0.0
-    u_bound = 1.0 if options.jerk_max else inf
-    lbx = np.concatenate([[1e-3], lbX.ravel(order="F"), -u_bound * np.ones(N), -inf * np.ones(n_mid)])
-    ubx = np.concatenate([[1e3], ubX.ravel(order="F"), u_bound * np.ones(N), inf * np.ones(n_mid)])
-    return lbx, ubx
-
-
 def resolve_solver(options: RefineOptions) -> str:
     """The solver that will run: FATROP if asked for and the OCP may be compiled (options.jit,
     SLOSHPLAN_OCP_JIT) with a C compiler on PATH, else IPOPT."""
-    import shutil
-
     if options.solver == "fatrop" and not (_jit_enabled(options) and shutil.which("gcc") is not None):
         logger.warning("optimizer.solver fatrop needs the OCP compiled (jit on and gcc); solving with IPOPT")
         return "ipopt"
@@ -288,84 +178,475 @@ def _jit_enabled(options: RefineOptions) -> bool:
     return os.environ.get(JIT_ENV, "1").strip().lower() not in ("0", "off", "false", "no")
 
 
-def _structured_derivatives(N: int, nx: int, nm: int, collocation: Any, node_fun: Any, residual_fun: Any,
-                            w: Any, p: Any, g_all: Any, T: Any, X: Any, U: Any, M: Any,
-                            jerk_cost: float, jerk_integral: bool = True) -> tuple[Any, Any]:
-    """Constraint Jacobian and Lagrangian Hessian assembled from per-interval and per-node blocks.
+# ---------------------------------------------------------------------------------------------
+# The problem's shape and its parameters
+# ---------------------------------------------------------------------------------------------
 
-    The NLP is a chain of small identical pieces; differentiating each piece once (SX) and
-    mapping it over the horizon is far cheaper to build than differentiating the whole NLP.
-    """
-    import casadi as ca
 
-    nv = 1 + 2 * nx + 1 + nm
-    v = ca.SX.sym("v", nv)
-    vT, vz, vz1, vu, vm = v[0], v[1:1 + nx], v[1 + nx:1 + 2 * nx], v[1 + 2 * nx], v[2 + 2 * nx:]
-    ps = ca.SX.sym("p")
-    d = collocation(vz, vz1, vu, vT / N, vm, ps)
-    nd = d.numel()
-    lam_d = ca.SX.sym("lam_d", nd)
-    sig = ca.SX.sym("sigma")
-    cost_k = vT / N * (1.0 + jerk_cost * vu**2) if jerk_integral else vT / N + jerk_cost / N * vu**2
-    jd, jdr, jdc, hd, hdr, hdc = _local_derivatives(d, v, lam_d, sig * cost_k)
-    zp = ca.SX.sym("z", nx)
-    gn = node_fun(zp, ps)
-    nn = gn.numel()
-    lam_n = ca.SX.sym("lam_n", nn)
-    jn, jnr, jnc, hn, hnr, hnc = _local_derivatives(gn, zp, lam_n)
-    gr = residual_fun(zp, ps)
-    nr = gr.numel()
-    lam_r = ca.SX.sym("lam_r", nr)
-    jr, jrr, jrc, hr, hrr, hrc = _local_derivatives(gr, zp, lam_r)
-    fj_int = ca.Function("interval_jac", [v, ps], [jd])
-    fh_int = ca.Function("interval_hess", [v, ps, lam_d, sig], [hd])
-    fj_node = ca.Function("node_jac", [zp, ps], [jn])
-    fh_node = ca.Function("node_hess", [zp, ps, lam_n], [hn])
-    fj_res = ca.Function("residual_jac", [zp, ps], [jr])
-    fh_res = ca.Function("residual_hess", [zp, ps, lam_r], [hr])
+@dataclass(frozen=True)
+class PathOcpShape:
+    """Everything the symbolic s(t) OCP depends on; scenes of one shape share one compiled problem."""
 
-    n_w = int(w.numel())
-    n_g = int(g_all.numel())
-    xcol = lambda k: 1 + nx * k + np.arange(nx)  # noqa: E731  (global indices of node k)
-    ucol = 1 + nx * (N + 1)
-    mcol = ucol + N
-    idx = [np.concatenate([[0], xcol(k), xcol(k + 1), [ucol + k], mcol + nm * k + np.arange(nm)])
-           for k in range(N)]
-    # Global triplets (block order: intervals, nodes, residual).
-    J_rows = np.concatenate([k * nd + jdr for k in range(N)] + [N * nd + k * nn + jnr for k in range(N + 1)]
-                            + [N * nd + (N + 1) * nn + jrr])
-    J_cols = np.concatenate([idx[k][jdc] for k in range(N)] + [xcol(k)[jnc] for k in range(N + 1)]
-                            + [xcol(N)[jrc]])
-    H_rows = np.concatenate([idx[k][hdr] for k in range(N)] + [xcol(k)[hnr] for k in range(N + 1)] + [xcol(N)[hrr]])
-    H_cols = np.concatenate([idx[k][hdc] for k in range(N)] + [xcol(k)[hnc] for k in range(N + 1)] + [xcol(N)[hrc]])
+    model: str
+    transcription: str
+    solver: str
+    n_intervals: int
+    n_containers: int
+    rk4_substeps: int
+    midpoint_constraints: bool
+    jerk_integral: bool
+    bounded_jerk: bool
+    tray_velocity: bool
+    tray_acceleration: bool
+    yaw_rate: bool
+    yaw_acceleration: bool
+    friction: bool
+    twist: bool
+    nl_w: int
+    path_series: SeriesShape
+    n_joints: int = 0
+    dq_series: SeriesShape | None = None
+    d2q_series: SeriesShape | None = None
 
-    lam_g = ca.MX.sym("lam_g", n_g)
-    lam_f = ca.MX.sym("lam_f")
-    V = ca.vertcat(ca.repmat(T, 1, N), X[:, :N], X[:, 1:], U, M)
-    LD = ca.reshape(lam_g[:N * nd], nd, N)
-    LN = ca.reshape(lam_g[N * nd:N * nd + (N + 1) * nn], nn, N + 1)
-    LR = lam_g[N * nd + (N + 1) * nn:]
-    P = ca.repmat(p, 1, N + 1)
-    PN = ca.repmat(p, 1, N)
-    JD, HD = fj_int.map(N)(V, PN), fh_int.map(N)(V, PN, LD, ca.repmat(lam_f, 1, N))
-    JN, HN = fj_node.map(N + 1)(X, P), fh_node.map(N + 1)(X, P, LN)
-    JR, HR = fj_res(X[:, N], p), fh_res(X[:, N], p, LR)
-    jac = _assemble(n_g, n_w, J_rows, J_cols, ca.vertcat(ca.vec(JD), ca.vec(JN), JR))
-    hess = _assemble(n_w, n_w, H_rows, H_cols, ca.vertcat(ca.vec(HD), ca.vec(HN), HR))
-    jac_g_fun = ca.Function("nlp_jac_g", [w, p], [g_all, jac], ["x", "p"], ["g", "jac_g_x"])
-    hess_fun = ca.Function("nlp_hess_l", [w, p, lam_f, lam_g], [hess], ["x", "p", "lam_f", "lam_g"],
-                           ["hess_gamma_x_x"])
-    return jac_g_fun, hess_fun
+    @property
+    def nx(self) -> int:
+        return 3 + 4 * self.n_containers
+
+    @property
+    def layout(self) -> Layout:
+        n_mid = 4 * self.n_containers if self.transcription == "hermite-simpson" else 0
+        return Layout(self.n_intervals, self.nx, 3, n_mid)
+
+    @property
+    def params(self) -> ParamLayout:
+        nj = self.n_joints
+        return ParamLayout((
+            ("eta_scale", 1), ("jerk_coef", 1), ("u_ref", 1), ("path", self.path_series.n_params), ("theta", 2),
+            ("offsets", 2 * self.n_containers), ("constants", 9), ("scaling", 5), ("tray_limits", 4),
+            ("friction", 3), ("qd_max", nj), ("qdd_max", nj if self.d2q_series else 0),
+            ("dq", self.dq_series.n_params if self.dq_series else 0),
+            ("d2q", self.d2q_series.n_params if self.d2q_series else 0),
+        ))
+
+
+@dataclass(frozen=True)
+class SceneData:
+    """The numbers of one scene for a shape: its series (path, joint path) and parameter values."""
+
+    shape: PathOcpShape
+    params: np.ndarray
+    scaling: SloshScaling
+    u_ref: float
+
+
+def _series(path: GeometricPath, robot_path: RobotPath | None) -> tuple[Series, Series | None, Series | None]:
+    d1 = Series.from_ppoly(path.ppoly(1))
+    if robot_path is None:
+        return d1, None, None
+    sg = np.asarray(robot_path.s)
+    dq = Series.from_samples(sg, np.asarray(robot_path.dq_ds_rad))
+    d2q = (Series.from_samples(sg, np.asarray(robot_path.d2q_ds2_rad))
+           if robot_path.qdd_max_rad_s2 is not None else None)
+    return d1, dq, d2q
+
+
+def scene_data(path: GeometricPath, robot_path: RobotPath | None, tray: TrayLayout, constants: slosh.SloshConstants,
+               limits: SloshLimits, options: RefineOptions, constrained: tuple[int, ...], solver_name: str) -> SceneData:
+    """The shape of the s(t) OCP for these inputs and the parameter vector (eta_scale 1)."""
+    d1, dq, d2q = _series(path, robot_path)
+    turns = path.dtheta_ds_rad != 0
+    shape = PathOcpShape(
+        model=slosh.get_model(options.model).name, transcription=options.transcription, solver=solver_name,
+        n_intervals=options.n_intervals, n_containers=len(constrained), rk4_substeps=options.rk4_substeps,
+        midpoint_constraints=options.midpoint_constraints and options.transcription == "hermite-simpson",
+        jerk_integral=options.jerk_cost == "integral", bounded_jerk=bool(options.jerk_max),
+        tray_velocity=options.tray_velocity_m_s is not None, tray_acceleration=options.tray_acceleration_m_s2 is not None,
+        yaw_rate=options.yaw_rate_rad_s is not None and turns,
+        yaw_acceleration=options.yaw_acceleration_rad_s2 is not None and turns,
+        friction=options.friction is not None, twist=options.friction is not None and turns, nl_w=int(constants.w),
+        path_series=d1.shape, n_joints=robot_path.n_joints if robot_path is not None else 0,
+        dq_series=dq.shape if dq else None, d2q_series=d2q.shape if d2q else None)
+    sc = SloshScaling.of(slosh.get_model(options.model), constants, limits)
+    u_ref = float(options.jerk_max) if options.jerk_max else 100.0
+    c, fr, inf = constants, options.friction, 1.0
+    values = {
+        "eta_scale": 1.0, "jerk_coef": options.jerk_weight_s6 * u_ref**2, "u_ref": u_ref, "path": d1.params,
+        "theta": [path.theta_start_rad, path.dtheta_ds_rad],
+        "offsets": np.asarray(tray.offsets_m)[list(constrained)].T.ravel(order="F"),
+        "constants": [c.radius_m, c.fill_height_m, c.nu_kin_m2_s, c.g_m_s2, c.omega_rad_s, c.mass_ratio, c.zeta,
+                      c.c_shape, c.alpha],
+        "scaling": [sc.eta_ref_m, sc.limit_over_ref, sc.rho_ref_m, sc.xd_ref_m_s, sc.residual_over_limit],
+        "tray_limits": [v if v is not None else inf for v in (options.tray_velocity_m_s, options.tray_acceleration_m_s2,
+                                                              options.yaw_rate_rad_s, options.yaw_acceleration_rad_s2)],
+        "friction": [fr.mu, fr.com_height_m, fr.twist_inertia_ratio] if fr else [0.0, 1.0, 0.5],
+        "qd_max": [] if robot_path is None else np.asarray(robot_path.qd_max_rad_s),
+        "qdd_max": [] if d2q is None else np.asarray(robot_path.qdd_max_rad_s2),
+        "dq": [] if dq is None else dq.params, "d2q": [] if d2q is None else d2q.params,
+    }
+    return SceneData(shape, shape.params.pack(values), sc, u_ref)
 
 
 # ---------------------------------------------------------------------------------------------
-# The problem
+# The symbolic problem of a shape: chain, excitation, rows, transcription pieces
+# ---------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class _Symbols:
+    """The parameter vector's blocks as CasADi symbols, and what the physics reads from them."""
+
+    P: Any
+    blocks: Mapping[str, Any]
+    constants: slosh.SloshConstants
+    scaling: SloshScaling
+
+    @classmethod
+    def of(cls, shape: PathOcpShape) -> "_Symbols":
+        import casadi as ca
+
+        P = ca.SX.sym("P", shape.params.size)
+        B = shape.params.split(P)
+        k = B["constants"]
+        c = slosh.SloshConstants(radius_m=k[0], fill_height_m=k[1], nu_kin_m2_s=k[2], g_m_s2=k[3], omega_rad_s=k[4],
+                                 mass_ratio=k[5], zeta=k[6], c_shape=k[7], alpha=k[8], w=shape.nl_w)
+        g = B["scaling"]
+        return cls(P, B, c, SloshScaling(g[0], g[1], g[2], g[3], g[4]))
+
+    def path_derivatives(self, shape: PathOcpShape, s: Any) -> tuple[Any, Any]:
+        """r'(s), r''(s) (3-vectors) from the path block."""
+        return (evaluate(shape.path_series, self.blocks["path"], s, 0),
+                evaluate(shape.path_series, self.blocks["path"], s, 1))
+
+    def yaw(self, s: Any, sd: Any, sdd: Any) -> tuple[Any, Any, Any]:
+        th0, dth = self.blocks["theta"][0], self.blocks["theta"][1]
+        return th0 + dth * s, dth * sd, dth * sdd
+
+    def offset(self, i: int) -> tuple[Any, Any]:
+        return self.blocks["offsets"][2 * i], self.blocks["offsets"][2 * i + 1]
+
+
+def _chain(z: Any, u: Any, tau: Any) -> tuple[Any, Any, Any]:
+    """s, sd, sdd after tau of constant jerk u from z = [s, sd, sdd, ...] (exact cubic)."""
+    return (z[0] + z[1] * tau + z[2] * tau**2 / 2 + u * tau**3 / 6, z[1] + z[2] * tau + u * tau**2 / 2, z[2] + u * tau)
+
+
+def _excitation(shape: PathOcpShape, sym: _Symbols, s: Any, sd: Any, sdd: Any) -> list[tuple[Any, ...]]:
+    """Per constrained container: world acceleration (ax, ay, az) and yaw (th, thd, thdd)."""
+    r1, r2 = sym.path_derivatives(shape, s)
+    rdd = [r2[k] * sd**2 + r1[k] * sdd for k in range(3)]
+    th, thd, thdd = sym.yaw(s, sd, sdd)
+    return [slosh.container_acceleration(*sym.offset(i), rdd, th, thd, thdd, ops=slosh.CASADI) + (th, thd, thdd)
+            for i in range(shape.n_containers)]
+
+
+def _slosh_rhs(shape: PathOcpShape, sym: _Symbols, zs: Any, exc: list[tuple[Any, ...]]) -> Any:
+    import casadi as ca
+
+    return ca.vertcat(*scaled_rhs(slosh.get_model(shape.model), sym.constants, sym.scaling, zs, exc))
+
+
+def _rk4(shape: PathOcpShape, sym: _Symbols, z: Any, u: Any, h: Any, substeps: int) -> Any:
+    """Sloshing states after one interval: classical RK4 with `substeps` steps, the chain exact."""
+    zs, hs = z[3:], h / substeps
+    for j in range(substeps):
+        ta = j * hs
+        e0, e1, e2 = (_excitation(shape, sym, *_chain(z, u, t)) for t in (ta, ta + hs / 2, ta + hs))
+        k1 = _slosh_rhs(shape, sym, zs, e0)
+        k2 = _slosh_rhs(shape, sym, zs + hs / 2 * k1, e1)
+        k3 = _slosh_rhs(shape, sym, zs + hs / 2 * k2, e1)
+        k4 = _slosh_rhs(shape, sym, zs + hs * k3, e2)
+        zs = zs + hs / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+    return zs
+
+
+def _height(shape: PathOcpShape, sym: _Symbols, zs: Any, sd: Any) -> list[Any]:
+    """Sloshing height rows (<= 0) of every constrained container at scale P[eta_scale]."""
+    model = slosh.get_model(shape.model)
+    thd = sym.blocks["theta"][1] * sd
+    return [row for _, row in height_rows(model, sym.constants, sym.scaling, zs, thd, sym.blocks["eta_scale"][0],
+                                          shape.n_containers)]
+
+
+def _kinematic_rows(shape: PathOcpShape, sym: _Symbols, zn: Any) -> list[tuple[Any, float, float]]:
+    """Tray speed, acceleration, yaw rate and yaw acceleration over their (margined) bounds."""
+    import casadi as ca
+
+    s, sd, sdd = zn[0], zn[1], zn[2]
+    r1, r2 = sym.path_derivatives(shape, s)
+    lim, dth, m = sym.blocks["tray_limits"], sym.blocks["theta"][1], KINEMATIC_MARGIN
+    rows = []
+    if shape.tray_velocity:
+        rows.append((ca.sumsqr(r1) * sd**2 / (m * lim[0]) ** 2, -ca.inf, 1.0))
+    if shape.tray_acceleration:
+        rows.append((ca.sumsqr(r2 * sd**2 + r1 * sdd) / (m * lim[1]) ** 2, -ca.inf, 1.0))
+    if shape.yaw_rate:
+        rows.append((dth * sd / (m * lim[2]), -1.0, 1.0))
+    if shape.yaw_acceleration:
+        rows.append((dth * sdd / (m * lim[3]), -1.0, 1.0))
+    return rows
+
+
+def _friction_rows(shape: PathOcpShape, sym: _Symbols, zn: Any) -> list[tuple[Any, float, float]]:
+    """Non-lift (one row: the tray only yaws, so all containers share az), non-twist (the same for
+    every container), non-slip per container, all normalized by g."""
+    import casadi as ca
+
+    if not shape.friction:
+        return []
+    s, sd, sdd = zn[0], zn[1], zn[2]
+    mu, com_h, twist_ratio = (sym.blocks["friction"][k] for k in range(3))
+    R = sym.constants.radius_m
+    mu_eff = ca.fmin(mu, R / com_h)
+    r1, r2 = sym.path_derivatives(shape, s)
+    rdd = [r2[j] * sd**2 + r1[j] * sdd for j in range(3)]
+    th, thd, thdd = sym.yaw(s, sd, sdd)
+    rows = [(-(G_M_S2 + rdd[2]) / G_M_S2, -ca.inf, 0.0)]
+    if shape.twist:  # |J thdd| <= 2/3 mu N R, J = ratio m R^2, N = m (g + az)
+        twist, grip = twist_ratio * R * thdd, 2.0 / 3.0 * mu * (G_M_S2 + rdd[2])
+        rows.append((ca.vertcat(twist - grip, -twist - grip) / G_M_S2, -ca.inf, 0.0))
+    for i in range(shape.n_containers):
+        ax, ay, az = slosh.container_acceleration(*sym.offset(i), rdd, th, thd, thdd, ops=slosh.CASADI)
+        rows.append(((ax**2 + ay**2 - mu_eff**2 * (G_M_S2 + az) ** 2) / G_M_S2**2, -ca.inf, 0.0))
+    return rows
+
+
+def _joint_rows(shape: PathOcpShape, sym: _Symbols, zn: Any) -> list[tuple[Any, float, float]]:
+    """Joint velocity (and acceleration) through q'(s), q''(s) over the (margined) limits."""
+    if not shape.n_joints:
+        return []
+    s, sd, sdd = zn[0], zn[1], zn[2]
+    B, m = sym.blocks, KINEMATIC_MARGIN
+    jd1 = series_function(shape.dq_series, "dq_ds")(s, B["dq"])
+    rows = [(jd1 * sd / (m * B["qd_max"]), -1.0, 1.0)]
+    if shape.d2q_series is not None:
+        jd2 = series_function(shape.d2q_series, "d2q_ds2")(s, B["d2q"])
+        rows.append(((jd2 * sd**2 + jd1 * sdd) / (m * B["qdd_max"]), -1.0, 1.0))
+    return rows
+
+
+def _node_function(shape: PathOcpShape, sym: _Symbols) -> tuple[Any, np.ndarray, np.ndarray]:
+    """All node rows as one function g(z, P) with their bounds."""
+    import casadi as ca
+
+    zn = ca.SX.sym("zn", shape.nx)
+    rows = [(r, -ca.inf, 0.0) for r in _height(shape, sym, zn[3:], zn[1])]
+    rows += _kinematic_rows(shape, sym, zn) + _friction_rows(shape, sym, zn) + _joint_rows(shape, sym, zn)
+    exprs = [r for r, _, _ in rows]
+    lb = np.concatenate([np.full(r.numel(), lo) for r, lo, _ in rows])
+    ub = np.concatenate([np.full(r.numel(), hi) for r, _, hi in rows])
+    return ca.Function("node_constraints", [zn, sym.P], [ca.vertcat(*exprs)]), lb, ub
+
+
+def _phase(shape: PathOcpShape) -> tuple[PhaseFunctions, Any]:
+    """The transcription pieces of a shape and the warm-start rollout (see stages.ocp.transcription)."""
+    import casadi as ca
+
+    sym = _Symbols.of(shape)
+    nx, nc, P = shape.nx, shape.n_containers, sym.P
+    z, z1, zm = ca.SX.sym("z", nx), ca.SX.sym("z1", nx), ca.SX.sym("zm", 4 * nc)
+    uh, h = ca.SX.sym("u_scaled"), ca.SX.sym("h")
+    u = uh * sym.blocks["u_ref"][0]
+    chain1 = ca.vertcat(*_chain(z, u, h))
+    step = ca.Function("step", [z, uh, h, P], [ca.vertcat(chain1, _rk4(shape, sym, z, u, h, shape.rk4_substeps))])
+    f0 = _slosh_rhs(shape, sym, z[3:], _excitation(shape, sym, z[0], z[1], z[2]))
+    f1 = _slosh_rhs(shape, sym, z1[3:], _excitation(shape, sym, z1[0], z1[1], z1[2]))
+    mid = _chain(z, u, h / 2)
+    fm = _slosh_rhs(shape, sym, zm, _excitation(shape, sym, *mid))
+    defect = ca.vertcat(z1[:3] - chain1, z1[3:] - z[3:] - h / 6 * (f0 + 4 * fm + f1),
+                        zm - (z[3:] + z1[3:]) / 2 - h / 8 * (f0 - f1))
+    mid_rows = _height(shape, sym, zm, mid[1]) if shape.midpoint_constraints else []
+    collocation = ca.Function("hermite_simpson", [z, z1, uh, h, zm, P], [ca.vertcat(defect, *mid_rows)])
+    node, lbn, ubn = _node_function(shape, sym)
+    zr = ca.SX.sym("zr", nx)
+    residual = ca.Function("residual_bound", [zr, P], [ca.vertcat(*residual_rows(
+        slosh.get_model(shape.model), sym.constants, sym.scaling, zr[3:], sym.blocks["eta_scale"][0], nc))])
+    ph = PhaseFunctions(n_intervals=shape.n_intervals, nx=nx, n_params=shape.params.size, step=step,
+                        collocation=collocation, n_eq_rows=int(defect.numel()), n_mid_rows=len(mid_rows), node=node,
+                        node_lb=lbn, node_ub=ubn, residual=residual,
+                        jerk_coef_index=shape.params.offsets()["jerk_coef"].start,
+                        jerk_integral=shape.jerk_integral, bounded_jerk=shape.bounded_jerk, n_slosh=4 * nc)
+    return ph, _rollout(shape, sym, z, uh, h)
+
+
+def _rollout(shape: PathOcpShape, sym: _Symbols, z: Any, uh: Any, h: Any) -> Any:
+    """rollout(zs0, [s, sd, sdd, u_scaled, h] per interval (5, N), P) -> sloshing states (4 nc, N)
+    of the model under a prescribed law (ROLLOUT_SUBSTEPS RK4 steps per interval: stable up to
+    omega h ~ 2.8 ROLLOUT_SUBSTEPS, i.e. long guesses on coarse grids)."""
+    import casadi as ca
+
+    nc, N = shape.n_containers, shape.n_intervals
+    zs_in, law_k = ca.SX.sym("zs", 4 * nc), ca.SX.sym("law_k", 3)
+    zfull = ca.vertcat(law_k, zs_in)
+    nxt = _rk4(shape, sym, zfull, uh * sym.blocks["u_ref"][0], h, ROLLOUT_SUBSTEPS)
+    one = ca.Function("rollout_step", [zs_in, ca.vertcat(law_k, uh, h), sym.P], [nxt])
+    acc = one.mapaccum("rollout_acc", N)
+    zs0, inputs, Pm = ca.MX.sym("zs0", 4 * nc), ca.MX.sym("inputs", 5, N), ca.MX.sym("p", shape.params.size)
+    return ca.Function("rollout", [zs0, inputs, Pm], [acc(zs0, inputs, ca.repmat(Pm, 1, N))])
+
+
+def _node_bounds(shape: PathOcpShape) -> tuple[np.ndarray, np.ndarray]:
+    """0 <= s <= 1, sd >= 0; rest (sloshing at rest) at t = 0; s = 1 at rest at T."""
+    nx, N, inf = shape.nx, shape.n_intervals, np.inf
+    lbX, ubX = -inf * np.ones((nx, N + 1)), inf * np.ones((nx, N + 1))
+    lbX[0, :], ubX[0, :] = 0.0, 1.0
+    lbX[1, :] = 0.0
+    lbX[:, 0] = ubX[:, 0] = 0.0
+    lbX[0, N] = ubX[0, N] = 1.0
+    lbX[1:3, N] = ubX[1:3, N] = 0.0
+    return lbX, ubX
+
+
+def shape_nlp(shape: PathOcpShape) -> tuple[NlpFunctions, Any]:
+    """The NLP of a shape in its solver's layout, and the rollout (symbolic; not compiled)."""
+    ph, rollout = _phase(shape)
+    strategy = get_transcription(shape.transcription)
+    build = fatrop_nlp if shape.solver == "fatrop" else ipopt_nlp
+    return build(ph, strategy, *_node_bounds(shape)), rollout
+
+
+# ---------------------------------------------------------------------------------------------
+# Compiled once per shape: in this process (memory) and across runs (the disk cache)
+# ---------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class CompiledOcp:
+    """A shape's solver (behind its adapter), its warm-start rollout and how it was obtained."""
+
+    shape: PathOcpShape
+    adapter: NlpsolAdapter
+    rollout: Any
+    diagnostics: Mapping[str, Any]
+
+
+_COMPILED: dict[tuple[Any, ...], CompiledOcp] = {}
+_CODE_FILES = ("refine.py", "slosh.py", "slosh_ocp.py", "ocp/pieces.py", "ocp/transcription.py",
+               "ocp/derivatives.py", "ocp/params.py")
+
+
+@lru_cache(maxsize=1)
+def code_version() -> str:
+    """Hash of the sources the generated problem depends on (a new version never loads an old library)."""
+    root = Path(__file__).resolve().parent
+    digest = hashlib.sha256()
+    for name in _CODE_FILES:
+        digest.update((root / name).read_bytes())
+    return digest.hexdigest()[:16]
+
+
+def _solver_options(shape: PathOcpShape, options: RefineOptions, lbg: np.ndarray, ubg: np.ndarray) -> dict[str, Any]:
+    if shape.solver == "fatrop":
+        opts: dict[str, Any] = {"print_time": False, "structure_detection": "auto",
+                                "equality": [bool(lo == hi) for lo, hi in zip(lbg, ubg)], "fatrop.print_level": 0,
+                                "fatrop.max_iter": options.max_iterations, "fatrop.tol": options.tolerance}
+        if options.warm_barrier:
+            opts["fatrop.mu_init"] = FATROP_MU_INIT
+        return opts
+    opts = {"print_time": False, "ipopt.print_level": 0, "ipopt.sb": "yes", "ipopt.max_iter": options.max_iterations,
+            "ipopt.tol": options.tolerance, "ipopt.mu_strategy": "adaptive", "ipopt.linear_solver": "mumps",
+            "ipopt.mumps_pivot_order": MUMPS_PIVOT_ORDER}
+    if options.warm_barrier:
+        # Every start is a stretched, sloshing-feasible law or a previous optimum: begin with a
+        # small barrier parameter. Measured iterations, default -> these: matrix_arc 42 -> 29,
+        # trajectory_2_4 75 -> 45, experiment_2 60 -> 33, semicircle 13 -> 10 (trajectory_1a_8
+        # 29 -> 47). A multiplier push of 1e-3 (IPOPT's default) stalled MUMPS on a non-binding case.
+        opts.update({"ipopt.warm_start_init_point": "yes", "ipopt.mu_init": IPOPT_WARM_MU_INIT,
+                     "ipopt.warm_start_mult_bound_push": IPOPT_WARM_MULT_PUSH})
+    return opts
+
+
+def _library_problem(shape: PathOcpShape, options: RefineOptions) -> CompiledOcp:
+    """Load the shape's compiled library from the disk cache, generating and compiling it first if
+    it is not there (raises RuntimeError when it cannot be compiled)."""
+    import casadi as ca
+
+    from sloshplan.jit import keyed_library
+
+    built: dict[str, Any] = {}
+
+    def source() -> str:
+        nlp, rollout = shape_nlp(shape)
+        built["nlp"] = nlp
+        cg = ca.CodeGenerator("sloshplan_ocp", {"with_header": False})
+        for fn in (*nlp.functions, rollout):
+            cg.add(fn)
+        return cg.dump()
+
+    t0 = time.perf_counter()
+    key = f"{shape!r} code {code_version()}"
+    library, hit = keyed_library(f"sloshplan_{shape.solver}", key, source)
+    bounds_file = library.with_suffix(".npz")
+    if "nlp" in built or not bounds_file.exists():
+        nlp = built.get("nlp") or shape_nlp(shape)[0]
+        arrays = {"lbx": nlp.lbx, "ubx": nlp.ubx, "lbg": nlp.lbg, "ubg": nlp.ubg,
+                  "index": nlp.index if nlp.index is not None else np.zeros(0, np.int64)}
+        tmp = bounds_file.with_name(f".{bounds_file.name}.{os.getpid()}.npz")
+        np.savez(tmp, **arrays)
+        os.replace(tmp, bounds_file)
+    with np.load(bounds_file) as data:
+        b = {k: np.array(data[k]) for k in data.files}
+    index = b["index"] if b["index"].size else None
+    opts = _solver_options(shape, options, b["lbg"], b["ubg"])
+    try:
+        function = ca.nlpsol("refine", shape.solver, str(library), opts)
+    except RuntimeError as exc:
+        raise SolverError(f"{shape.solver} could not take the OCP ({str(exc).strip().splitlines()[-1][:200]})",
+                          solver=shape.solver, status="setup failed") from exc
+    adapter = NlpsolAdapter(shape.solver, function, b["lbx"], b["ubx"], b["lbg"], b["ubg"], index)
+    diag = {"jit_cache_hit": hit, "jit_wall_s": time.perf_counter() - t0, "jit_library": str(library),
+            "compiled": not hit}
+    return CompiledOcp(shape, adapter, ca.external("rollout", str(library)), diag)
+
+
+def _vm_problem(shape: PathOcpShape, options: RefineOptions) -> CompiledOcp:
+    """The shape's problem on CasADi's virtual machine (IPOPT with the structured derivatives)."""
+    import casadi as ca
+
+    nlp, rollout = shape_nlp(shape)
+    w, p = ca.MX.sym("w", nlp.lbx.size), ca.MX.sym("p", shape.params.size)
+    f, g = nlp.get("nlp")(w, p)
+    opts = {**_solver_options(shape, options, nlp.lbg, nlp.ubg), "expand": options.expand}
+    if options.structured_derivatives:
+        opts.update({"jac_g": nlp.get("nlp_jac_g"), "hess_lag": nlp.get("nlp_hess_l")})
+    function = ca.nlpsol("refine", "ipopt", {"x": w, "f": f, "g": g, "p": p}, opts)
+    adapter = NlpsolAdapter("ipopt", function, nlp.lbx, nlp.ubx, nlp.lbg, nlp.ubg, None)
+    return CompiledOcp(shape, adapter, rollout, {"jit_cache_hit": False, "compiled": False, "virtual_machine": True})
+
+
+def compiled_ocp(shape: PathOcpShape, options: RefineOptions) -> tuple[CompiledOcp, bool]:
+    """The solver of `shape`, built (or loaded) once per process; whether it was already in memory.
+
+    Compiled to C through the disk cache when options.jit allows it (FATROP needs it), else the
+    CasADi virtual machine. Raises SolverError when FATROP cannot be set up.
+    """
+    jit = _jit_enabled(options) and shutil.which("gcc") is not None
+    key = (shape, jit, options.max_iterations, options.tolerance, options.warm_barrier, options.expand,
+           options.structured_derivatives)
+    if key in _COMPILED:
+        return _COMPILED[key], True
+    if jit:
+        try:
+            problem = _library_problem(shape, options)
+        except RuntimeError as exc:
+            if shape.solver == "fatrop":
+                raise SolverError(f"FATROP needs the OCP compiled to C ({exc})", solver="fatrop",
+                                  status="not compiled") from exc
+            logger.warning("OCP not compiled (%s); using the CasADi virtual machine", exc)
+            problem = _vm_problem(shape, options)
+    else:
+        problem = _vm_problem(shape, options)
+    _COMPILED[key] = problem
+    return problem, False
+
+
+# ---------------------------------------------------------------------------------------------
+# The problem: a compiled shape and one scene's numbers
 # ---------------------------------------------------------------------------------------------
 
 
 @dataclass(frozen=True)
 class RefinementProblem:
-    """A built sloshing OCP: the NLP solver, its bounds and the scaling (see module doc)."""
+    """A sloshing OCP ready to solve: the compiled shape and this scene's parameters."""
 
     path: GeometricPath
     robot_path: RobotPath | None
@@ -374,435 +655,107 @@ class RefinementProblem:
     limits: SloshLimits
     options: RefineOptions
     constrained: tuple[int, ...]
-    solver: Any  # casadi nlpsol Function
-    rollout: Any  # casadi Function: sloshing response of the model to a given law on the grid
-    lbx: np.ndarray
-    ubx: np.ndarray
-    lbg: np.ndarray
-    ubg: np.ndarray
-    rho_ref_m: float  # radial displacement at eta = eta_ref_m (scale of x, y)
-    limit_over_ref: float  # eta_limit / eta_ref (1 unless the limit exceeds the container radius)
-    u_ref: float
+    compiled: CompiledOcp
+    data: SceneData
     build_wall_s: float
-    n_constraints: int
-    n_variables: int
     build_diagnostics: Mapping[str, Any] = field(default_factory=dict)
-    stage_index: np.ndarray | None = None  # solver vector = canonical[stage_index] (FATROP layout)
-    solver_name: str = "ipopt"  # the solver actually used (IPOPT when FATROP could not be set up)
-    stage_bounds: tuple[np.ndarray, np.ndarray] | None = None  # variable bounds in the FATROP layout
-    transcription: str = "hermite-simpson"
+
+    @property
+    def layout(self) -> Layout:
+        return self.compiled.shape.layout
+
+    @property
+    def solver_name(self) -> str:
+        return self.compiled.adapter.name
+
+    @property
+    def transcription(self) -> str:
+        return self.compiled.shape.transcription
+
+    @property
+    def solver(self) -> Any:
+        return self.compiled.adapter.function
+
+    @property
+    def rollout(self) -> Any:
+        return self.compiled.rollout
+
+    @property
+    def lbg(self) -> np.ndarray:
+        return self.compiled.adapter.lbg
+
+    @property
+    def stage_index(self) -> np.ndarray | None:
+        return self.compiled.adapter.index
 
     @property
     def n_states(self) -> int:
-        return 3 + 4 * len(self.constrained)
+        return self.layout.nx
 
     @property
     def n_midpoints(self) -> int:
         """Hermite-Simpson midpoint states in the NLP vector (0 for RK4 shooting)."""
-        return self.lbx.size - 1 - self.n_states * (self.options.n_intervals + 1) - self.options.n_intervals
+        return self.layout.n_mid * self.options.n_intervals
+
+    @property
+    def n_constraints(self) -> int:
+        return int(self.lbg.size)
+
+    @property
+    def n_variables(self) -> int:
+        return self.layout.size
+
+    @property
+    def rho_ref_m(self) -> float:
+        return self.data.scaling.rho_ref_m
+
+    @property
+    def limit_over_ref(self) -> float:
+        return self.data.scaling.limit_over_ref
+
+    @property
+    def u_ref(self) -> float:
+        return self.data.u_ref
 
     @property
     def model(self) -> slosh.SloshModel:
         return slosh.get_model(self.options.model)
 
+    def params(self, eta_scale: float = 1.0) -> np.ndarray:
+        """The parameter vector with the OCP's limit at eta_scale (tightening)."""
+        p = self.data.params.copy()
+        p[0] = eta_scale
+        return p
+
 
 def build_refinement(path: GeometricPath, robot_path: RobotPath | None, tray: TrayLayout,
                      constants: slosh.SloshConstants, limits: SloshLimits,
                      options: RefineOptions) -> RefinementProblem:
-    """Build the CasADi NLP of the sloshing OCP (no solving). See the module docstring."""
-    import casadi as ca
-
+    """The sloshing OCP for these inputs (no solving): its shape's compiled problem (built once per
+    shape and process, loaded from the disk cache when compiled before) and this scene's parameters."""
     t0 = time.perf_counter()
-    model = slosh.get_model(options.model)
-    solver_name, transcription = resolve_solver(options), options.transcription
-    c = constants
-    N = options.n_intervals
     constrained = tuple(options.constrained) if options.constrained is not None else tray.outermost_indices()
     if any(i < 0 or i >= tray.count for i in constrained):
         raise ValueError(f"constrained containers {constrained} outside 0..{tray.count - 1}")
-    offsets = np.asarray(tray.offsets_m)[list(constrained)]
-    nc = len(constrained)
-    nx = 3 + 4 * nc
-    scaling = SloshScaling.of(model, c, limits)
-    k_lim, rho_ref = scaling.limit_over_ref, scaling.rho_ref_m
-    u_ref = float(options.jerk_max) if options.jerk_max else 100.0
-    dth = path.dtheta_ds_rad
-
-    # Path derivatives as exact piecewise polynomials of s.
-    d1_pp, d2_pp = path.ppoly(1), path.ppoly(2)
-
-    s_sym = ca.SX.sym("s")
-    d1 = ca.vertcat(*_ppoly_expr(d1_pp, s_sym))
-    d2 = ca.vertcat(*_ppoly_expr(d2_pp, s_sym))
-    path_derivs = ca.Function("path_derivs", [s_sym], [d1, d2])
-
-    def excitation(s: Any, sd: Any, sdd: Any) -> list[tuple[Any, Any, Any, Any, Any, Any]]:
-        """Per constrained container: world acceleration (ax, ay, az) and yaw (th, thd, thdd)."""
-        r1, r2 = path_derivs(s)
-        rdd = [r2[k] * sd**2 + r1[k] * sdd for k in range(3)]
-        th, thd, thdd = path.theta_start_rad + dth * s, dth * sd, dth * sdd
-        return [slosh.container_acceleration(offsets[i, 0], offsets[i, 1], rdd, th, thd, thdd,
-                                             ops=slosh.CASADI) + (th, thd, thdd) for i in range(nc)]
-
-    def slosh_rhs(zs: Any, exc: list[tuple[Any, ...]]) -> Any:
-        """d/dt of the scaled sloshing states of every constrained container."""
-        return ca.vertcat(*scaled_rhs(model, c, scaling, zs, exc))
-
-    # One interval: exact cubic for s, RK4 (with sub-steps) for the sloshing states.
-    z = ca.SX.sym("z", nx)
-    uh = ca.SX.sym("u_scaled")
-    h = ca.SX.sym("h")
-    u = uh * u_ref
-    s0, sd0, sdd0 = z[0], z[1], z[2]
-
-    def chain(tau: Any) -> tuple[Any, Any, Any]:
-        return (s0 + sd0 * tau + sdd0 * tau**2 / 2 + u * tau**3 / 6,
-                sd0 + sdd0 * tau + u * tau**2 / 2, sdd0 + u * tau)
-
-    def rk4(substeps: int) -> Any:
-        zs = z[3:]
-        hs = h / substeps
-        for j in range(substeps):
-            ta = j * hs
-            e0, e1, e2 = (excitation(*chain(ta)), excitation(*chain(ta + hs / 2)), excitation(*chain(ta + hs)))
-            k1 = slosh_rhs(zs, e0)
-            k2 = slosh_rhs(zs + hs / 2 * k1, e1)
-            k3 = slosh_rhs(zs + hs / 2 * k2, e1)
-            k4 = slosh_rhs(zs + hs * k3, e2)
-            zs = zs + hs / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
-        return zs
-
-    s1, sd1, sdd1 = chain(h)
-    step = ca.Function("step", [z, uh, h], [ca.vertcat(s1, sd1, sdd1, rk4(options.rk4_substeps))])
-    # The warm-start rollout takes ROLLOUT_SUBSTEPS RK4 steps per interval: stable up to
-    # omega h ~ 2.8 * ROLLOUT_SUBSTEPS, i.e. long guesses on coarse grids.
-    rollout_step = ca.Function("rollout_step", [z, uh, h], [ca.vertcat(s1, sd1, sdd1, rk4(ROLLOUT_SUBSTEPS))])
-
-    # Hermite-Simpson collocation of the sloshing states on one interval (separated form: the
-    # midpoint states are variables), the s-chain exact as above.
-    z1 = ca.SX.sym("z1", nx)
-    zm = ca.SX.sym("zm", 4 * nc)
-    f0 = slosh_rhs(z[3:], excitation(s0, sd0, sdd0))
-    f1 = slosh_rhs(z1[3:], excitation(z1[0], z1[1], z1[2]))
-    fm = slosh_rhs(zm, excitation(*chain(h / 2)))
-    hs_defect = ca.vertcat(
-        z1[:3] - ca.vertcat(s1, sd1, sdd1),
-        z1[3:] - z[3:] - h / 6 * (f0 + 4 * fm + f1),
-        zm - (z[3:] + z1[3:]) / 2 - h / 8 * (f0 - f1),
-    )
-    # The sloshing-height bound also at the interval midpoint (halves the between-node overshoot).
-    p_mid = ca.SX.sym("eta_scale_mid")
-    mid_rows = ([row for _, row in height_rows(model, c, scaling, zm, dth * chain(h / 2)[1], p_mid, nc)]
-                if options.midpoint_constraints else [])
-    n_mid_rows = len(mid_rows)
-    collocation = ca.Function("hermite_simpson", [z, z1, uh, h, zm, p_mid],
-                              [ca.vertcat(hs_defect, *mid_rows)])
-    n_eq_rows = int(hs_defect.numel())
-
-    # Sloshing response to a prescribed law (for the warm start): only the sloshing part.
-    zs_in = ca.SX.sym("zs", 4 * nc)
-    law_k = ca.SX.sym("law_k", 3)
-    nxt = rollout_step(ca.vertcat(law_k, zs_in), uh, h)
-    rollout = ca.Function("rollout_step", [zs_in, ca.vertcat(law_k, uh, h)], [nxt[3:]]).mapaccum("rollout", N)
-
-    # Per-node constraints g_node(z, eta_scale) (same bounds at every node).
-    zn = ca.SX.sym("zn", nx)
-    p_scale = ca.SX.sym("eta_scale")  # the OCP's limit as a fraction of eta_limit (tightening)
-    gn: list[Any] = []
-    lbn: list[float] = []
-    ubn: list[float] = []
-
-    def add(expr: Any, lo: float, hi: float) -> None:
-        gn.append(expr)
-        lbn.extend([lo] * expr.numel())
-        ubn.extend([hi] * expr.numel())
-
-    s_k, sd_k, sdd_k = zn[0], zn[1], zn[2]
-    for _, row in height_rows(model, c, scaling, zn[3:], dth * sd_k, p_scale, nc):
-        add(row, -ca.inf, 0.0)
-    r1, r2v = path_derivs(s_k)
-    if options.tray_velocity_m_s is not None:
-        add(ca.sumsqr(r1) * sd_k**2 / (KINEMATIC_MARGIN * options.tray_velocity_m_s) ** 2, -ca.inf, 1.0)
-    if options.tray_acceleration_m_s2 is not None:
-        add(ca.sumsqr(r2v * sd_k**2 + r1 * sdd_k) / (KINEMATIC_MARGIN * options.tray_acceleration_m_s2) ** 2,
-            -ca.inf, 1.0)
-    if options.yaw_rate_rad_s is not None and dth != 0:
-        add(dth * sd_k / (KINEMATIC_MARGIN * options.yaw_rate_rad_s), -1.0, 1.0)
-    if options.yaw_acceleration_rad_s2 is not None and dth != 0:
-        add(dth * sdd_k / (KINEMATIC_MARGIN * options.yaw_acceleration_rad_s2), -1.0, 1.0)
-    if options.friction is not None:
-        fr = options.friction
-        mu_eff = min(fr.mu, c.radius_m / fr.com_height_m)
-        rdd = [r2v[j] * sd_k**2 + r1[j] * sdd_k for j in range(3)]
-        th = path.theta_start_rad + dth * s_k
-        # Non-lift: the tray only yaws, so every container has the tray's vertical acceleration
-        # (one row per node, not one per container: duplicates would make the rows dependent).
-        add(-(G_M_S2 + rdd[2]) / G_M_S2, -ca.inf, 0.0)
-        if dth != 0:
-            # Non-twist: the contact turns the container with the tray, |J thdd| <= 2/3 mu N R with
-            # J = ratio m R^2 and N = m (g + az): the same for every container (same R, az, thdd).
-            twist = fr.twist_inertia_ratio * c.radius_m * dth * sdd_k
-            grip = 2.0 / 3.0 * fr.mu * (G_M_S2 + rdd[2])
-            add(ca.vertcat(twist - grip, -twist - grip) / G_M_S2, -ca.inf, 0.0)
-        for i in range(nc):
-            ax, ay, az = slosh.container_acceleration(offsets[i, 0], offsets[i, 1], rdd, th, dth * sd_k,
-                                                      dth * sdd_k, ops=slosh.CASADI)
-            add((ax**2 + ay**2 - mu_eff**2 * (G_M_S2 + az) ** 2) / G_M_S2**2, -ca.inf, 0.0)  # non-slip
-    if robot_path is not None:
-        # Joint limits through q'(s), q''(s) (B-spline interpolants of the exact IK samples).
-        sg = np.asarray(robot_path.s)
-        jd1 = ca.vertcat(*_interp_expr(sg, np.asarray(robot_path.dq_ds_rad), s_k, "dq_ds"))
-        add(jd1 * sd_k / (KINEMATIC_MARGIN * np.asarray(robot_path.qd_max_rad_s)), -1.0, 1.0)
-        if robot_path.qdd_max_rad_s2 is not None:
-            jd2 = ca.vertcat(*_interp_expr(sg, np.asarray(robot_path.d2q_ds2_rad), s_k, "d2q_ds2"))
-            add((jd2 * sd_k**2 + jd1 * sdd_k) / (KINEMATIC_MARGIN * np.asarray(robot_path.qdd_max_rad_s2)),
-                -1.0, 1.0)
-    node_fun = ca.Function("node_constraints", [zn, p_scale], [ca.vertcat(*gn)])
-
-    # Residual sloshing after the stop: the free-energy bound at T, per constrained container.
-    residual_fun = ca.Function("residual_bound", [zn, p_scale],
-                               [ca.vertcat(*residual_rows(model, c, scaling, zn[3:], p_scale, nc))])
-
-    if solver_name == "fatrop":
-        try:
-            return _build_stagewise(options, path, robot_path, tray, c, limits, constrained, step, collocation,
-                                    n_eq_rows, n_mid_rows, node_fun, residual_fun, rollout, lbn, ubn, nx, nc,
-                                    rho_ref, k_lim, u_ref, t0, transcription)
-        except SolverError as exc:
-            logger.warning("%s; solving with IPOPT instead", exc.one_line())
-            solver_name = "ipopt"
-
-    # The NLP, structured: maps over intervals and nodes (no full expansion: fast to build).
-    T = ca.MX.sym("T")
-    Xv = ca.MX.sym("X", nx * (N + 1))
-    Uv = ca.MX.sym("U", N)
-    p = ca.MX.sym("p")
-    X = ca.reshape(Xv, nx, N + 1)
-    U = ca.reshape(Uv, 1, N)
-    hT = T / N
-    n_mid = 4 * nc * N if transcription == "hermite-simpson" else 0
-    Mv = ca.MX.sym("M", n_mid)
-    if n_mid:
-        M = ca.reshape(Mv, 4 * nc, N)
-    else:  # RK4 shooting in the same interval form: defect = step(z_k) - z_{k+1}
-        M = ca.MX(0, N)
-        collocation = ca.Function("shooting", [z, z1, uh, h, ca.SX.sym("zm0", 0), p_mid],
-                                  [step(z, uh, h) - z1])
-    defects = collocation.map(N)(X[:, :N], X[:, 1:], U, ca.repmat(hT, 1, N), M, ca.repmat(p, 1, N))
-    n_def = int(defects.numel())
-    g_nodes = node_fun.map(N + 1)(X, ca.repmat(p, 1, N + 1))
-    g_res = residual_fun(X[:, N], p)
-    g_all = ca.vertcat(ca.vec(defects), ca.vec(g_nodes), g_res)
-    if n_mid:
-        lb_int = np.tile(np.concatenate([np.zeros(n_eq_rows), -np.inf * np.ones(n_mid_rows)]), N)
-        ub_int = np.zeros(n_def)
-    else:
-        lb_int = ub_int = np.zeros(n_def)
-    lbg = np.concatenate([lb_int, np.tile(lbn, N + 1), -np.inf * np.ones(nc)])
-    ubg = np.concatenate([ub_int, np.tile(ubn, N + 1), np.zeros(nc)])
-    w = ca.vertcat(T, Xv, Uv, Mv)
-    jerk_interval = hT if options.jerk_cost == "integral" else 1.0 / N
-    cost = T + options.jerk_weight_s6 * jerk_interval * u_ref**2 * ca.sumsqr(Uv)
-    nlp = {"x": w, "f": cost, "g": g_all, "p": p}
-
-    lbx, ubx = _variable_bounds(options, nx, n_mid)
-
-    solver_opts: dict[str, Any] = {"print_time": False, "expand": options.expand}
-    jit_diag: dict[str, Any] = {}
-    if options.structured_derivatives:
-        jac_g_fun, hess_fun = _structured_derivatives(
-            N, nx, n_mid // N, collocation, node_fun, residual_fun, w, p, g_all, T, X, U, M,
-            options.jerk_weight_s6 * u_ref**2, options.jerk_cost == "integral")
-        if _jit_enabled(options):
-            from sloshplan.jit import compile_functions
-
-            try:
-                (jac_g_fun, hess_fun), jit_diag = compile_functions([jac_g_fun, hess_fun], "sloshplan_ocp")
-            except RuntimeError as exc:
-                logger.warning("OCP derivatives not compiled (%s); using the CasADi virtual machine", exc)
-                jit_diag = {"jit_error": str(exc)}
-        elif options.expand:
-            jac_g_fun, hess_fun = jac_g_fun.expand(), hess_fun.expand()
-        solver_opts.update({"jac_g": jac_g_fun, "hess_lag": hess_fun})
-    solver_opts.update({
-        "ipopt.print_level": 0, "ipopt.sb": "yes", "ipopt.max_iter": options.max_iterations,
-        "ipopt.tol": options.tolerance, "ipopt.mu_strategy": "adaptive",
-        "ipopt.linear_solver": "mumps",
-        "ipopt.mumps_pivot_order": MUMPS_PIVOT_ORDER,
-    })
-    if options.warm_barrier:
-        # Every start is a stretched, sloshing-feasible law or a previous optimum: begin with a
-        # small barrier parameter. Measured iterations, default -> these: matrix_arc 42 -> 29,
-        # trajectory_2_4 75 -> 45, experiment_2 60 -> 33, semicircle 13 -> 10 (trajectory_1a_8
-        # 29 -> 47). A multiplier push of 1e-3 (IPOPT's default) stalled MUMPS on a non-binding case.
-        solver_opts.update({"ipopt.warm_start_init_point": "yes", "ipopt.mu_init": IPOPT_WARM_MU_INIT,
-                            "ipopt.warm_start_mult_bound_push": IPOPT_WARM_MULT_PUSH})
-    solver = ca.nlpsol("refine", "ipopt", nlp, solver_opts)
-
-    wall = time.perf_counter() - t0
-    logger.debug("built sloshing OCP: %d variables, %d constraints in %.3f s", w.numel(), lbg.size, wall)
-    return RefinementProblem(
-        path=path, robot_path=robot_path, tray=tray, constants=c, limits=limits, options=options,
-        constrained=constrained, solver=solver, rollout=rollout, lbx=lbx, ubx=ubx,
-        lbg=lbg, ubg=ubg, rho_ref_m=rho_ref, limit_over_ref=k_lim, u_ref=u_ref,
-        build_wall_s=wall, n_constraints=int(lbg.size), n_variables=int(w.numel()),
-        build_diagnostics={"build_wall_s": wall, **jit_diag}, solver_name="ipopt", transcription=transcription,
-    )
-
-
-def _build_stagewise(options: RefineOptions, path: GeometricPath, robot_path: RobotPath | None,
-                     tray: TrayLayout, c: slosh.SloshConstants, limits: SloshLimits,
-                     constrained: tuple[int, ...], step: Any, collocation: Any, n_eq_rows: int,
-                     n_mid_rows: int, node_fun: Any, residual_fun: Any, rollout: Any, lbn: list[float],
-                     ubn: list[float], nx: int, nc: int, rho_ref: float, k_lim: float, u_ref: float,
-                     t0: float, transcription: str) -> RefinementProblem:
-    """The same OCP laid out stage by stage for FATROP.
-
-    Stage k holds the state x_k = [T_k, z_k] (T is carried as a constant state) and the control
-    u_k: the jerk for RK4 shooting, whose dynamics x_{k+1} = [T_k, step(z_k, u_k)] are explicit;
-    for Hermite-Simpson [jerk, midpoint states, next node states z1], with x_{k+1} = [T_k, z1]
-    and the collocation defects as equality path constraints of the stage, so FATROP solves the
-    very NLP that IPOPT does. Constraints come as [gap_k, path_k] per stage, then [path_N,
-    residual]. The NLP vector re-indexes the canonical one [T, X, U, M] (`stage_index`). The
-    NLP's functions (value, gradient, Jacobian, Lagrangian Hessian) are assembled from per-stage
-    SX derivatives and compiled once into the disk cache.
-    """
-    import casadi as ca
-
-    N = options.n_intervals
-    hermite = transcription == "hermite-simpson"
-    nm = 4 * nc if hermite else 0
-    nxs = 1 + nx  # stage state [T, z]
-    nb = nxs + 1 + (nm + nx if hermite else 0)  # stage block [T, z, u (, zm, z1)]
-    jerk_cost = options.jerk_weight_s6 * u_ref**2
-    integral = options.jerk_cost == "integral"
-
-    # One stage, symbolic: v = [T, z, u (, zm, z1)], the next stage state xn, the parameter.
-    v = ca.SX.sym("v", nb)
-    xn = ca.SX.sym("xn", nxs)
-    ps = ca.SX.sym("p")
-    vT, vz, vu = v[0], v[1:nxs], v[nxs]
-    if hermite:
-        vm, vz1 = v[nxs + 1:nxs + 1 + nm], v[nxs + 1 + nm:]
-        g_stage = ca.vertcat(xn - ca.vertcat(vT, vz1), collocation(vz, vz1, vu, vT / N, vm, ps),
-                             node_fun(vz, ps))
-        path_lb = np.concatenate([np.zeros(n_eq_rows), -np.inf * np.ones(n_mid_rows), lbn])
-        path_ub = np.concatenate([np.zeros(n_eq_rows + n_mid_rows), ubn])
-    else:
-        g_stage = ca.vertcat(xn - ca.vertcat(vT, step(vz, vu, vT / N)), node_fun(vz, ps))
-        path_lb, path_ub = np.asarray(lbn, float), np.asarray(ubn, float)
-    c_stage = jerk_cost * (vT / N if integral else 1.0 / N) * vu**2
-    ng_s = int(g_stage.numel())
-    lam_s = ca.SX.sym("lam_s", ng_s)
-    sig = ca.SX.sym("sigma")
-    vv = ca.vertcat(v, xn)
-    J_s = ca.jacobian(g_stage, vv)
-    H_s = ca.hessian(sig * c_stage + ca.dot(lam_s, g_stage), v)[0]
-    zN = ca.SX.sym("zN", nxs)
-    g_last = ca.vertcat(node_fun(zN[1:], ps), residual_fun(zN[1:], ps))
-    ng_l = int(g_last.numel())
-    lam_l = ca.SX.sym("lam_l", ng_l)
-    J_l = ca.jacobian(g_last, zN)
-    H_l = ca.hessian(ca.dot(lam_l, g_last), zN)[0]
-    f_stage = ca.Function("stage", [v, xn, ps], [g_stage])
-    f_cost = ca.Function("stage_cost", [v], [c_stage, ca.gradient(c_stage, v)])
-    f_jac = ca.Function("stage_jac", [v, xn, ps], [ca.vertcat(*J_s.nonzeros())])
-    f_hess = ca.Function("stage_hess", [v, ps, lam_s, sig], [ca.vertcat(*H_s.nonzeros())])
-    f_last = ca.Function("last", [zN, ps], [g_last])
-    f_ljac = ca.Function("last_jac", [zN, ps], [ca.vertcat(*J_l.nonzeros())])
-    f_lhess = ca.Function("last_hess", [zN, ps, lam_l], [ca.vertcat(*H_l.nonzeros())])
-
-    # The whole NLP over w = [x_0, u_0, ..., x_{N-1}, u_{N-1}, x_N].
-    n_w = N * nb + nxs
-    n_g = N * ng_s + ng_l
-    w = ca.MX.sym("x", n_w)
-    p = ca.MX.sym("p")
-    lam_f = ca.MX.sym("lam_f")
-    lam_g = ca.MX.sym("lam_g", n_g)
-    W = ca.reshape(w[:N * nb], nb, N)
-    x_last = w[N * nb:]
-    X_next = ca.horzcat(W[:nxs, 1:], x_last)
-    P = ca.repmat(p, 1, N)
-    G = f_stage.map(N)(W, X_next, P)
-    C, GC = f_cost.map(N)(W)
-    g_all = ca.vertcat(ca.vec(G), f_last(x_last, p))
-    f_all = W[0, 0] + ca.sum2(C)
-    grad_f = ca.vertcat(ca.vec(GC), ca.MX.zeros(nxs, 1)) + ca.DM(np.eye(n_w, 1))
-    jr, jc = (np.array(a, int) for a in J_s.sparsity().get_triplet())
-    lr, lc = (np.array(a, int) for a in J_l.sparsity().get_triplet())
-    J_rows = np.concatenate([k * ng_s + jr for k in range(N)] + [N * ng_s + lr])
-    J_cols = np.concatenate([k * nb + jc for k in range(N)] + [N * nb + lc])
-    jac = _assemble(n_g, n_w, J_rows, J_cols,
-                    ca.vertcat(ca.vec(f_jac.map(N)(W, X_next, P)), f_ljac(x_last, p)))
-    hr, hc = (np.array(a, int) for a in H_s.sparsity().get_triplet())
-    qr, qc = (np.array(a, int) for a in H_l.sparsity().get_triplet())
-    H_rows = np.concatenate([k * nb + hr for k in range(N)] + [N * nb + qr])
-    H_cols = np.concatenate([k * nb + hc for k in range(N)] + [N * nb + qc])
-    LS = ca.reshape(lam_g[:N * ng_s], ng_s, N)
-    hess = _assemble(n_w, n_w, H_rows, H_cols,
-                     ca.vertcat(ca.vec(f_hess.map(N)(W, P, LS, ca.repmat(lam_f, 1, N))),
-                                f_lhess(x_last, p, lam_g[N * ng_s:])))
-    grad_lag = lam_f * grad_f + ca.mtimes(jac.T, lam_g)
-    grad_p = ca.gradient(lam_f * f_all + ca.dot(lam_g, g_all), p)
-    functions = [
-        ca.Function("nlp", [w, p], [f_all, g_all], ["x", "p"], ["f", "g"]),
-        ca.Function("nlp_f", [w, p], [f_all], ["x", "p"], ["f"]),
-        ca.Function("nlp_g", [w, p], [g_all], ["x", "p"], ["g"]),
-        ca.Function("nlp_grad_f", [w, p], [grad_f], ["x", "p"], ["grad_f_x"]),
-        ca.Function("nlp_grad", [w, p, lam_f, lam_g], [f_all, g_all, grad_lag, grad_p],
-                    ["x", "p", "lam_f", "lam_g"], ["f", "g", "grad_gamma_x", "grad_gamma_p"]),
-        ca.Function("nlp_jac_g", [w, p], [g_all, jac], ["x", "p"], ["g", "jac_g_x"]),
-        ca.Function("nlp_hess_l", [w, p, lam_f, lam_g], [grad_lag, hess], ["x", "p", "lam_f", "lam_g"],
-                    ["grad_gamma_x", "hess_gamma_x_x"]),
-    ]
-
-    lbg = np.concatenate([np.tile(np.concatenate([np.zeros(nxs), path_lb]), N), lbn, -np.inf * np.ones(nc)])
-    ubg = np.concatenate([np.tile(np.concatenate([np.zeros(nxs), path_ub]), N), ubn, np.zeros(nc)])
-    equality = [bool(lo == hi) for lo, hi in zip(lbg, ubg)]
-    ucol, mcol = 1 + nx * (N + 1), 1 + nx * (N + 1) + N
-    xcol = lambda k: 1 + nx * k + np.arange(nx)  # noqa: E731  (canonical indices of node k)
-    stage_cols = [np.concatenate([[0], xcol(k), [ucol + k]]
-                                 + ([mcol + nm * k + np.arange(nm), xcol(k + 1)] if hermite else []))
-                  for k in range(N)]
-    index = np.concatenate(stage_cols + [np.concatenate([[0], xcol(N)])])
-
-    lbx, ubx = _variable_bounds(options, nx, nm * N)
-    lbx_f, ubx_f = lbx[index], ubx[index]
-    if hermite:  # the copy z1 of the next node carries no bound of its own (the node has them)
-        for k in range(N):
-            cols = k * nb + nxs + 1 + nm + np.arange(nx)
-            lbx_f[cols], ubx_f[cols] = -np.inf, np.inf
-    solver_opts: dict[str, Any] = {
-        "print_time": False, "structure_detection": "auto", "equality": equality,
-        "fatrop.print_level": 0, "fatrop.max_iter": options.max_iterations, "fatrop.tol": options.tolerance}
-    if options.warm_barrier:
-        solver_opts["fatrop.mu_init"] = FATROP_MU_INIT
-    t_jit = time.perf_counter()
-    cg = ca.CodeGenerator("sloshplan_fatrop", {"with_header": False})
-    for fn in functions:
-        cg.add(fn)
-    from sloshplan.jit import compiled_library
-
+    solver_name = resolve_solver(options)
+    data = scene_data(path, robot_path, tray, constants, limits, options, constrained, solver_name)
     try:
-        library, hit = compiled_library(cg.dump(), "sloshplan_fatrop")
-    except RuntimeError as exc:
-        raise SolverError(f"FATROP needs the OCP compiled to C ({exc})", solver="fatrop",
-                          status="not compiled") from exc
-    try:
-        solver = ca.nlpsol("refine", "fatrop", str(library), solver_opts)
-    except RuntimeError as exc:
-        raise SolverError(f"FATROP could not take the OCP ({str(exc).strip().splitlines()[-1][:200]})",
-                          solver="fatrop", status="setup failed") from exc
-    jit_diag = {"jit_cache_hit": hit, "jit_wall_s": time.perf_counter() - t_jit, "jit_library": str(library)}
+        compiled, in_memory = compiled_ocp(data.shape, options)
+    except SolverError as exc:
+        if solver_name != "fatrop":
+            raise
+        logger.warning("%s; solving with IPOPT instead", exc.one_line())
+        options = replace(options, solver="ipopt")
+        data = scene_data(path, robot_path, tray, constants, limits, options, constrained, "ipopt")
+        compiled, in_memory = compiled_ocp(data.shape, options)
     wall = time.perf_counter() - t0
-    return RefinementProblem(
-        path=path, robot_path=robot_path, tray=tray, constants=c, limits=limits, options=options,
-        constrained=constrained, solver=solver, rollout=rollout, lbx=lbx, ubx=ubx,
-        lbg=lbg, ubg=ubg, rho_ref_m=rho_ref, limit_over_ref=k_lim, u_ref=u_ref,
-        build_wall_s=wall, n_constraints=int(lbg.size), n_variables=int(lbx.size),
-        build_diagnostics={"build_wall_s": wall, **jit_diag}, stage_index=index.astype(np.int64),
-        solver_name="fatrop", transcription=transcription, stage_bounds=(lbx_f, ubx_f),
-    )
+    diag = {"build_wall_s": wall, "in_memory": in_memory, **compiled.diagnostics}
+    if in_memory:
+        diag["jit_cache_hit"] = True
+    logger.debug("sloshing OCP: %d variables, %d constraints in %.3f s (%s)", compiled.shape.layout.size,
+                 compiled.adapter.lbg.size, wall, "in memory" if in_memory else "built")
+    return RefinementProblem(path, robot_path, tray, constants, limits, options, constrained, compiled, data, wall,
+                             diag)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -830,7 +783,7 @@ def _guess_peak(problem: RefinementProblem, nodes: np.ndarray, jerk: np.ndarray,
     nc = len(problem.constrained)
     h = duration_s / N
     inputs = np.vstack([nodes[:, :-1], jerk[None, :] / problem.u_ref, h * np.ones((1, N))])
-    zs = np.asarray(problem.rollout(np.zeros(4 * nc), inputs))  # (4 nc, N)
+    zs = np.asarray(problem.rollout(np.zeros(4 * nc), inputs, problem.params()))  # (4 nc, N)
     zs = np.hstack([np.zeros((4 * nc, 1)), zs])
     model = problem.model
     c = problem.constants
@@ -906,16 +859,14 @@ def feasible_guess(problem: RefinementProblem, law: TimeLaw, *, eta_scale: float
     _, zs = _guess_peak(problem, nodes, jerk, hi)
     X = np.vstack([nodes, zs])
     u = np.clip(jerk / problem.u_ref, -1.0, 1.0) if problem.options.jerk_max else jerk / problem.u_ref
-    mids = 0.5 * (zs[:, :-1] + zs[:, 1:]) if problem.n_midpoints else zs[:, :0]
-    w0 = np.concatenate([[hi], X.ravel(order="F"), u, mids.ravel(order="F")])
-    return w0, hi
+    return problem.layout.pack(hi, X, u, problem.layout.midpoint_average(X)), hi
 
 
 def _guess_cost(problem: RefinementProblem, w0: np.ndarray) -> float:
     """The OCP's cost T + k h sum(u^2) at an initial vector."""
-    T, _, U = _unpack(problem, w0)
+    T, _, U, _ = problem.layout.unpack(w0)
     per = T if problem.options.jerk_cost == "integral" else 1.0
-    return T + problem.options.jerk_weight_s6 * per / problem.options.n_intervals * float(np.sum(U**2))
+    return T + problem.options.jerk_weight_s6 * per / problem.options.n_intervals * float(np.sum((U * problem.u_ref) ** 2))
 
 
 def warm_start(problem: RefinementProblem, law: TimeLaw, *, eta_scale: float = 1.0
@@ -941,22 +892,6 @@ def warm_start(problem: RefinementProblem, law: TimeLaw, *, eta_scale: float = 1
 # ---------------------------------------------------------------------------------------------
 
 
-def _unpack(problem: RefinementProblem, w: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
-    N, nx = problem.options.n_intervals, problem.n_states
-    T = float(w[0])
-    X = w[1:1 + nx * (N + 1)].reshape((nx, N + 1), order="F")
-    U = w[1 + nx * (N + 1):1 + nx * (N + 1) + N] * problem.u_ref
-    return T, X, U
-
-
-def _status_text(solver_name: str, stats: Mapping[str, Any]) -> str:
-    """The solver's return status as text (FATROP reports an integer code, 0 on success)."""
-    status = stats.get("return_status", stats.get("success"))
-    if solver_name == "fatrop":
-        return "Solve_Succeeded" if stats.get("success", False) else f"fatrop_code_{status}"
-    return str(status)
-
-
 def solve_refinement(problem: RefinementProblem, guess: TimeLaw | np.ndarray, *,
                      eta_scale: float = 1.0, smooth_alternatives: bool = True) -> TimeLaw:
     """Solve the built OCP from `guess` (a law, stretched to be feasible, or an NLP vector).
@@ -971,34 +906,18 @@ def solve_refinement(problem: RefinementProblem, guess: TimeLaw | np.ndarray, *,
         w0, start = feasible_guess(problem, guess, eta_scale=eta_scale)[0], guess.source
     else:
         w0 = np.asarray(guess, float)
-    idx = problem.stage_index
-    t0 = time.perf_counter()
-    if idx is None:
-        sol = problem.solver(x0=w0, lbx=problem.lbx, ubx=problem.ubx, lbg=problem.lbg, ubg=problem.ubg,
-                             p=eta_scale)
-    else:
-        lbx_f, ubx_f = problem.stage_bounds
-        sol = problem.solver(x0=w0[idx], lbx=lbx_f, ubx=ubx_f, lbg=problem.lbg, ubg=problem.ubg, p=eta_scale)
-    wall = time.perf_counter() - t0
-    stats = problem.solver.stats()
-    status = _status_text(problem.solver_name, stats)
-    w = np.asarray(sol["x"]).ravel()
-    if idx is not None:
-        w_c = np.empty(problem.lbx.size)
-        w_c[idx] = w
-        w = w_c
-    T, X, U = _unpack(problem, w)
-    iters = int(stats.get("iter_count", -1))
-    if not stats.get("success", False):
-        raise SolverError("the sloshing OCP did not converge", solver=problem.solver_name, status=status,
-                          iterations=iters, t_end_s=T)
+    out = problem.compiled.adapter.solve(w0, problem.params(eta_scale))
+    T, _, U, _ = problem.layout.unpack(np.asarray(out.w))
+    if not out.success:
+        raise SolverError("the sloshing OCP did not converge", solver=out.solver, status=out.status,
+                          iterations=out.iterations, t_end_s=T)
     t_nodes = np.linspace(0.0, T, problem.options.n_intervals + 1)
-    law = TimeLaw.from_jerk(t_nodes, U, source="ocp", status=status, diagnostics={
-        "solver": problem.solver_name, "transcription": problem.transcription, "status": status,
-        "iterations": iters, "solve_time_s": wall,
-        "t_end_s": T, "cost": float(sol["f"]), "eta_scale": eta_scale, "model": problem.options.model,
+    law = TimeLaw.from_jerk(t_nodes, U * problem.u_ref, source="ocp", status=out.status, diagnostics={
+        "solver": out.solver, "transcription": problem.transcription, "status": out.status,
+        "iterations": out.iterations, "solve_time_s": out.wall_s,
+        "t_end_s": T, "cost": out.cost, "eta_scale": eta_scale, "model": problem.options.model,
         "n_intervals": problem.options.n_intervals, "constrained": list(problem.constrained),
-        "warm_start": start, "w_opt": w,
+        "warm_start": start, "w_opt": np.asarray(out.w),
     })
     return law
 
@@ -1091,87 +1010,64 @@ def _solve_start(args: tuple) -> "RefinementResult | _StartFailure":
         return _StartFailure(f"{name}: {exc.one_line()}", getattr(exc, "status", type(exc).__name__))
 
 
-def _rescaled_start(old: RefinementProblem, new: RefinementProblem, w: np.ndarray) -> np.ndarray:
+def rescaled_start(old: RefinementProblem, new: RefinementProblem, w: np.ndarray) -> np.ndarray:
     """An optimum of `old` as a start for `new` (same T, node states and jerk; Hermite-Simpson
-    midpoints kept, dropped or made the node average as `new` needs); the sloshing states are
-    rescaled, since each model scales them by its own height gain."""
-    N, nx = old.options.n_intervals, old.n_states
-    ratio = old.rho_ref_m / new.rho_ref_m
-    n_head = 1 + nx * (N + 1) + N
-    head = w[:n_head].copy()
-    X = head[1:1 + nx * (N + 1)].reshape((nx, N + 1), order="F")
-    X[3:] *= ratio
-    head[1:1 + nx * (N + 1)] = X.ravel(order="F")
-    if new.n_midpoints == old.n_midpoints:
-        mids = w[n_head:] * ratio
-    elif new.n_midpoints:
-        mids = (0.5 * (X[3:, :-1] + X[3:, 1:])).ravel(order="F")
-    else:
-        mids = w[:0]
-    return np.concatenate([head, mids])
+    midpoints kept, or made the node average); the sloshing states are rescaled, since each model
+    scales them by its own height gain."""
+    return new.layout.carry_over(np.asarray(w, float), old.layout, old.rho_ref_m / new.rho_ref_m)
+
+
+@dataclass(frozen=True)
+class _PathRounds:
+    """The s(t) OCP as the rounds loop sees it (stages.ocp.rounds.RoundsProblem)."""
+
+    problem: RefinementProblem
+    smooth_alternatives: bool
+
+    @property
+    def model_name(self) -> str:
+        return self.problem.options.model
+
+    @property
+    def solver_name(self) -> str:
+        return self.problem.solver_name
+
+    def solve(self, start: TimeLaw | np.ndarray, eta_scale: float) -> tuple[TimeLaw, np.ndarray, dict[str, Any]]:
+        law = solve_refinement(self.problem, start, eta_scale=eta_scale, smooth_alternatives=self.smooth_alternatives)
+        info = {k: law.diagnostics[k] for k in ("solver", "iterations", "solve_time_s")}
+        return law, np.asarray(law.diagnostics["w_opt"]), {**info, "status": law.status}
+
+    def check(self, law: TimeLaw) -> Verification:
+        return _verify(self.problem, law)
+
+    def _rebuilt(self, options: RefineOptions) -> "_PathRounds":
+        p = self.problem
+        return replace(self, problem=build_refinement(p.path, p.robot_path, p.tray, p.constants, p.limits, options))
+
+    def with_model(self, model: str) -> "_PathRounds":
+        return self._rebuilt(replace(self.problem.options, model=model))
+
+    def with_fallback_solver(self) -> "_PathRounds | None":
+        # FATROP has no feasibility restoration phase: let IPOPT have this round (and the rest).
+        if self.problem.solver_name != "fatrop":
+            return None
+        return self._rebuilt(replace(self.problem.options, solver="ipopt"))
+
+    def carry(self, start: TimeLaw | np.ndarray, target: "_PathRounds") -> TimeLaw | np.ndarray:
+        return start if isinstance(start, TimeLaw) else rescaled_start(self.problem, target.problem, start)
 
 
 def _refine_from(problem: RefinementProblem, guess: TimeLaw, start_name: str) -> RefinementResult:
     options = problem.options
-    history: list[dict[str, Any]] = []
-    scale = OCP_LIMIT_MARGIN
-    w_start: TimeLaw | np.ndarray = guess
-    solve_total = 0.0
-    build_total = problem.build_wall_s
-    for rnd in range(1, options.max_rounds + 1):
-        fallback = None
-        try:
-            law = solve_refinement(problem, w_start, eta_scale=scale, smooth_alternatives=start_name == "guess")
-        except SolverError as exc:
-            if problem.solver_name != "fatrop":
-                raise
-            # FATROP has no feasibility restoration phase: let IPOPT have this round (and the rest).
-            logger.warning("round %d: %s; solving it with IPOPT", rnd, exc.one_line())
-            fallback = f"fatrop: {exc.status}"
-            options = replace(options, solver="ipopt")
-            previous = problem
-            problem = build_refinement(problem.path, problem.robot_path, problem.tray, problem.constants,
-                                       problem.limits, options)
-            build_total += problem.build_wall_s
-            if isinstance(w_start, np.ndarray):
-                w_start = _rescaled_start(previous, problem, w_start)
-            law = solve_refinement(problem, w_start, eta_scale=scale, smooth_alternatives=start_name == "guess")
-        solve_total += law.diagnostics["solve_time_s"]
-        ver = _verify(problem, law)
-        history.append({
-            "round": rnd, "start": start_name, "model": options.model, "eta_scale": scale,
-            "t_end_s": law.t_end_s, "solver": law.diagnostics["solver"], "fallback_from": fallback,
-            "status": law.status, "iterations": law.diagnostics["iterations"],
-            "solve_time_s": law.diagnostics["solve_time_s"], "eta_max_m": ver.eta_max_m,
-            "eta_residual_max_m": ver.eta_residual_max_m, "passed": ver.passed,
-        })
-        logger.info("round %d: T = %.4f s, NL peak %.3f mm, passed %s", rnd, law.t_end_s,
-                    ver.eta_max_m * 1e3, ver.passed)
-        if ver.passed:
-            diag = dict(law.diagnostics)
-            diag.pop("w_opt", None)
-            diag.update({"rounds": rnd, "start": start_name})
-            final = TimeLaw(law.breaks_s, law.coeffs, source="ocp", status=law.status, diagnostics=diag)
-            return RefinementResult(law=final, verification=ver, rounds=rnd, solve_time_s=solve_total,
-                                    build_time_s=build_total, history=tuple(history))
-        switch = (options.switch_to_verify_model and options.model != options.verify_model
-                  and options.verify_model in OCP_MODELS)
-        if switch:
-            # The OCP's model and the checker disagree (L_p vs NL at large amplitude, or after the
-            # stop): re-plan with the checker's model, warm-started from this optimum, instead of
-            # shrinking a limit the OCP model does not see.
-            logger.info("round %d: %s plan fails the %s check; re-planning with %s", rnd, options.model,
-                        options.verify_model, options.verify_model)
-            options = replace(options, model=options.verify_model)
-            previous = problem
-            problem = build_refinement(problem.path, problem.robot_path, problem.tray, problem.constants,
-                                       problem.limits, options)
-            build_total += problem.build_wall_s
-            w_start = _rescaled_start(previous, problem, np.asarray(law.diagnostics["w_opt"]))
-            continue
-        scale *= tightening(ver) * TIGHTEN_SAFETY
-        w_start = np.asarray(law.diagnostics["w_opt"])
-    raise VerificationError(
-        f"the NL check still fails after {options.max_rounds} tightening rounds "
-        f"(peak {ver.eta_max_m * 1e3:.2f} mm, residual {ver.eta_residual_max_m * 1e3:.2f} mm, "
-        f"limit {ver.eta_limit_m * 1e3:.2f} mm)", verification=ver, history=history)
+    out = run_rounds(_PathRounds(problem, start_name == "guess"), guess, start_name=start_name,
+                     verify_model=options.verify_model, max_rounds=options.max_rounds,
+                     switch_to_verify_model=options.switch_to_verify_model)
+    law = out.plan
+    diag = dict(law.diagnostics)
+    diag.pop("w_opt", None)
+    diag.update({"rounds": len(out.records), "start": start_name})
+    final = TimeLaw(law.breaks_s, law.coeffs, source="ocp", status=law.status, diagnostics=diag)
+    return RefinementResult(law=final, verification=out.verification, rounds=len(out.records),
+                            solve_time_s=out.solve_time_s, build_time_s=problem.build_wall_s + (
+                                out.problem.problem.build_wall_s if out.problem.problem is not problem else 0.0),
+                            history=out.records)

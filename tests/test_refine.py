@@ -13,8 +13,8 @@ from sloshplan.stages import slosh
 from sloshplan.stages.artifacts import GeometricPath, PathMotion, SloshLimits, TrayLayout
 from sloshplan.stages.laws import initial_law
 from sloshplan.stages.path import clamped_uniform_knots
-from sloshplan.stages.refine import (RefineOptions, _ppoly_expr, build_refinement, feasible_guess,
-                                     refine, solve_refinement)
+from sloshplan.stages.ocp.pieces import Series, evaluate
+from sloshplan.stages.refine import RefineOptions, build_refinement, feasible_guess, refine, solve_refinement
 from sloshplan.stages.timing import TimingLimits, time_optimal
 from sloshplan.stages.verify import simulate
 
@@ -52,14 +52,17 @@ def arc_result(row8):
     return refine(arc_path(), None, tray, c, limits, RefineOptions(model="NL"), guess=guess)
 
 
-def test_ppoly_expression_is_exact():
+def test_path_series_is_exact_symbolically_and_numerically():
+    """r'(s) as OCP parameters (truncated-power form): its value and derivative are the path's."""
     path = arc_path()
-    s = ca.SX.sym("s")
-    for order in (1, 2):
-        pp = path.ppoly(order)
-        f = ca.Function("f", [s], [ca.vertcat(*_ppoly_expr(pp, s))])
-        for sv in np.linspace(0.0, 1.0, 37):
-            np.testing.assert_allclose(np.asarray(f(sv)).ravel(), path.derivative(sv, order), atol=PPOLY_TOL)
+    ser = Series.from_ppoly(path.ppoly(1))
+    s, P = ca.SX.sym("s"), ca.SX.sym("P", ser.shape.n_params)
+    f = ca.Function("f", [s, P], [evaluate(ser.shape, P, s, 0), evaluate(ser.shape, P, s, 1)])
+    for sv in np.linspace(0.0, 1.0, 37):
+        d1, d2 = (np.asarray(v).ravel() for v in f(sv, ser.params))
+        np.testing.assert_allclose(d1, path.derivative(sv, 1), atol=PPOLY_TOL)
+        np.testing.assert_allclose(d2, path.derivative(sv, 2), atol=PPOLY_TOL)
+        np.testing.assert_allclose(ser.evaluate(sv, 1), path.derivative(sv, 2), atol=PPOLY_TOL)
 
 
 @pytest.mark.parametrize("jerk_cost", ["integral", "mean"])
@@ -218,20 +221,20 @@ def test_a_plan_failing_the_nl_check_is_replanned_with_the_checker_model():
 
 def test_model_switch_start_keeps_the_physical_sloshing_states(row8):
     """L_p and NL scale their states by different height gains; the carried-over start must not."""
-    from sloshplan.stages.refine import _rescaled_start
+    from sloshplan.stages.refine import rescaled_start
 
     tray, c = row8
     lp = build_refinement(arc_path(), None, tray, c, SloshLimits(0.015), RefineOptions(model="Lp", jit="off"))
     nl = build_refinement(arc_path(), None, tray, c, SloshLimits(0.015), RefineOptions(model="NL", jit="off"))
     assert lp.rho_ref_m != pytest.approx(nl.rho_ref_m)
     w, _ = feasible_guess(lp, initial_law("poly5", 3.0))
-    w_nl = _rescaled_start(lp, nl, w)
-    N, nx = lp.options.n_intervals, lp.n_states
-    X_lp = w[1:1 + nx * (N + 1)].reshape((nx, N + 1), order="F")
-    X_nl = w_nl[1:1 + nx * (N + 1)].reshape((nx, N + 1), order="F")
+    w_nl = rescaled_start(lp, nl, w)
+    T_lp, X_lp, U_lp, _ = lp.layout.unpack(w)
+    T_nl, X_nl, U_nl, _ = nl.layout.unpack(w_nl)
     np.testing.assert_allclose(X_nl[3:] * nl.rho_ref_m, X_lp[3:] * lp.rho_ref_m, rtol=1e-12)
-    np.testing.assert_array_equal(X_nl[:3], X_lp[:3])  # s, sd, sdd and T unchanged
-    assert w_nl[0] == w[0]
+    np.testing.assert_array_equal(X_nl[:3], X_lp[:3])  # s, sd, sdd, T and the jerk unchanged
+    np.testing.assert_array_equal(U_nl, U_lp)
+    assert T_nl == T_lp
 
 
 FRICTION_TOL = 1e-6  # node constraints hold to the solver's tolerance

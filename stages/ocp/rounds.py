@@ -1,0 +1,148 @@
+"""One rounds loop for every sloshing OCP: solve, check in continuous time, and while the check
+fails re-plan with the checker's model (once), then tighten the OCP's limit by limit / peak.
+
+A problem plugs in through `RoundsProblem`; what happened in each round is a frozen `RoundRecord`
+(also readable as a mapping, so reports serialize it as it is). Events: a model switch, a
+solver fallback (the adapter that failed, the status), a tightening.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Mapping
+from dataclasses import dataclass, fields
+from typing import Any, Iterator, Protocol
+
+from sloshplan.errors import SolverError, VerificationError
+from sloshplan.stages.artifacts import Verification
+from sloshplan.stages.slosh_ocp import OCP_LIMIT_MARGIN, OCP_MODELS, TIGHTEN_SAFETY, tightening
+
+logger = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class RoundRecord(Mapping):
+    """One round: the model and limit it planned with, what the solver and the check said."""
+
+    round: int
+    start: str
+    model: str
+    eta_scale: float
+    t_end_s: float
+    solver: str
+    fallback_from: str | None
+    status: str
+    iterations: int
+    solve_time_s: float
+    eta_max_m: float
+    eta_residual_max_m: float
+    passed: bool
+    event: str  # what follows: "passed", "switch model", "tighten"
+
+    def __getitem__(self, key: str) -> Any:
+        if key not in self._names():
+            raise KeyError(key)
+        return getattr(self, key)
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(self._names())
+
+    def __len__(self) -> int:
+        return len(self._names())
+
+    @classmethod
+    def _names(cls) -> tuple[str, ...]:
+        return tuple(f.name for f in fields(cls))
+
+
+class Plan(Protocol):
+    """What a solve gives: its duration and the solver facts the record needs."""
+
+    @property
+    def t_end_s(self) -> float: ...
+
+
+class RoundsProblem(Protocol):
+    """A built OCP the rounds loop can drive."""
+
+    model_name: str
+    solver_name: str
+
+    def solve(self, start: Any, eta_scale: float) -> tuple[Plan, Any, dict[str, Any]]:
+        """(plan, optimal vector, {solver, status, iterations, solve_time_s}); raises SolverError."""
+
+    def check(self, plan: Plan) -> Verification: ...
+
+    def with_model(self, model: str) -> "RoundsProblem": ...
+
+    def with_fallback_solver(self) -> "RoundsProblem | None": ...
+
+    def carry(self, start: Any, target: "RoundsProblem") -> Any:
+        """A start (an optimal vector of this problem, or a law) as a start of `target`."""
+
+
+@dataclass(frozen=True)
+class RoundsOutcome:
+    """The plan that passed, its check, the records of every round and the solve time summed."""
+
+    plan: Any
+    verification: Verification
+    records: tuple[RoundRecord, ...]
+    solve_time_s: float
+    problem: Any  # the problem of the last round (its model and solver)
+
+
+def _solve_with_fallback(problem: RoundsProblem, start: Any, scale: float, rnd: int
+                         ) -> tuple[RoundsProblem, Plan, Any, dict[str, Any], str | None]:
+    try:
+        return (problem, *problem.solve(start, scale), None)
+    except SolverError as exc:
+        other = problem.with_fallback_solver()
+        if other is None:
+            raise
+        logger.warning("round %d: %s; solving it with %s", rnd, exc.one_line(), other.solver_name)
+        fallback = f"{problem.solver_name}: {exc.status}"
+        start = problem.carry(start, other)
+        return (other, *other.solve(start, scale), fallback)
+
+
+def run_rounds(problem: RoundsProblem, start: Any, *, start_name: str, verify_model: str, max_rounds: int,
+               switch_to_verify_model: bool = True) -> RoundsOutcome:
+    """Solve, check, switch model or tighten until the check passes (at most max_rounds rounds).
+
+    Raises VerificationError (with the last check and the records) when it never passes.
+    """
+    records: list[RoundRecord] = []
+    scale, total = OCP_LIMIT_MARGIN, 0.0
+    for rnd in range(1, max_rounds + 1):
+        problem, plan, w, info, fallback = _solve_with_fallback(problem, start, scale, rnd)
+        total += info["solve_time_s"]
+        ver = problem.check(plan)
+        switch = (not ver.passed and switch_to_verify_model and problem.model_name != verify_model
+                  and verify_model in OCP_MODELS)
+        event = "passed" if ver.passed else ("switch model" if switch else "tighten")
+        records.append(RoundRecord(
+            round=rnd, start=start_name, model=problem.model_name, eta_scale=scale, t_end_s=plan.t_end_s,
+            solver=info["solver"], fallback_from=fallback, status=info["status"], iterations=info["iterations"],
+            solve_time_s=info["solve_time_s"], eta_max_m=ver.eta_max_m, eta_residual_max_m=ver.eta_residual_max_m,
+            passed=ver.passed, event=event))
+        logger.info("round %d: T = %.4f s, %s peak %.3f mm, %s", rnd, plan.t_end_s, verify_model,
+                    ver.eta_max_m * 1e3, event)
+        if ver.passed:
+            return RoundsOutcome(plan, ver, tuple(records), total, problem)
+        if switch:
+            # The OCP's model and the checker disagree (L_p vs NL at large amplitude, or after the
+            # stop): re-plan with the checker's model from this optimum instead of shrinking a
+            # limit the OCP's model does not see.
+            target = problem.with_model(verify_model)
+            start, problem = problem.carry(w, target), target
+            continue
+        scale *= tightening(ver) * TIGHTEN_SAFETY
+        start = w
+    raise VerificationError(
+        f"the {verify_model} check still fails after {max_rounds} rounds "
+        f"(peak {ver.eta_max_m * 1e3:.2f} mm, residual {ver.eta_residual_max_m * 1e3:.2f} mm, "
+        f"limit {ver.eta_limit_m * 1e3:.2f} mm)", verification=ver, history=[dict(r) for r in records])
+
+
+__all__ = ["RoundRecord", "RoundsProblem", "RoundsOutcome", "run_rounds"]
