@@ -6,3 +6,15 @@ Sub-packages: `sloshplan.stages` (one module per pipeline stage, plus the physic
 """
 
 __version__ = "0.1.0"
+
+
+def __getattr__(name: str):
+    """`from sloshplan import Planner` without loading the planner's dependencies on every import."""
+    if name in ("Planner", "PlanResult"):
+        from sloshplan.pipeline import planner
+
+        return getattr(planner, name)
+    raise AttributeError(f"module 'sloshplan' has no attribute {name!r}")
+
+
+__all__ = ["Planner", "PlanResult", "__version__"]

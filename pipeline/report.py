@@ -60,6 +60,12 @@ def summary_rows(result: Any) -> list[tuple[str, str]]:
         ref = result.refinement
         rows.append(("t_end", f"{ref.law.t_end_s:.4f} s"))
         rows.append(("OCP solve time", f"{ref.solve_time_s:.3f} s ({ref.rounds} round(s))"))
+        build = getattr(ref, "build", None) or {}
+        if build.get("ocp_build"):
+            how = {"compiled": "compiled to C for a new problem shape (once; later runs of this shape load it)",
+                   "loaded": "loaded (compiled by an earlier run)", "in memory": "in memory",
+                   "virtual machine": "CasADi virtual machine (not compiled)"}.get(build["ocp_build"], build["ocp_build"])
+            rows.append(("OCP problem", f"{how}, {build.get('ocp_build_wall_s', 0.0):.2f} s"))
     ver = result.verification
     if ver is not None:
         res_lim = ver.residual_limit_m * 1e3

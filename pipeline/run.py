@@ -100,6 +100,7 @@ def _refine_diagnostics(res: Any) -> dict[str, Any]:
     return {"t_end_s": res.law.t_end_s, "solve_time_s": res.solve_time_s, "rounds": res.rounds,
             "law_status": res.law.status, "verification_passed": bool(ver.passed),
             "eta_max_m": ver.eta_max_m, "eta_residual_max_m": ver.eta_residual_max_m,
+            **{k: v for k, v in (getattr(res, "build", None) or {}).items() if v is not None},
             **{k: v for k, v in (res.law.diagnostics or {}).items() if isinstance(v, (int, float, str, bool))}}
 
 
@@ -117,10 +118,12 @@ def _container_constants(scene: Any) -> Any:
 
 
 def run(scene: Any, *, until: str | None = None, progress: Progress | None = None,
-        base_dir: Path | None = None) -> PipelineResult:
+        base_dir: Path | None = None, warm: Any = None, baselines: bool = True) -> PipelineResult:
     """Run the planning stages on a loaded scene, up to and including `until` (default: all).
 
-    `base_dir` (the scene file's folder) resolves a relative URDF path. Never raises a
+    `base_dir` (the scene file's folder) resolves a relative URDF path. `warm` (a previous plan's
+    `refine.WarmStart`, same problem shape) starts the OCP from that plan: the toppra stage is
+    skipped. `baselines` False skips the same-duration baseline laws. Never raises a
     SloshplanError from a stage: it is recorded with its stage and returned in `result.error`.
     Programming errors (anything else) propagate.
     """
@@ -176,10 +179,13 @@ def run(scene: Any, *, until: str | None = None, progress: Progress | None = Non
         if until == "joints":
             return finish()
 
-        from sloshplan.stages.timing import time_optimal
+        if warm is None:
+            from sloshplan.stages.timing import time_optimal
 
-        art["timing"] = stage("timing", lambda: time_optimal(art["path"], art.get("robot_path"),
-                                                             scene.timing_limits()), _artifact_diagnostics)
+            art["timing"] = stage("timing", lambda: time_optimal(art["path"], art.get("robot_path"),
+                                                                 scene.timing_limits()), _artifact_diagnostics)
+        else:
+            records.append(StageRecord("timing", 0.0, "skipped", {"reason": "warm-started from the previous plan"}))
         if until == "timing":
             return finish()
 
@@ -187,7 +193,8 @@ def run(scene: Any, *, until: str | None = None, progress: Progress | None = Non
             from sloshplan.stages.refine import RefineOptions, refine
 
             res = refine(art["path"], art.get("robot_path"), scene.tray_layout(), _container_constants(scene),
-                         scene.slosh_limits(), RefineOptions.from_scene(scene), guess=art["timing"])
+                         scene.slosh_limits(), RefineOptions.from_scene(scene), guess=art.get("timing"),
+                         **({"warm": warm} if warm is not None else {}))
             if not res.verification.passed:
                 art["refinement"] = res
                 raise VerificationError("the refined plan failed the sloshing check; not exported",
@@ -198,8 +205,9 @@ def run(scene: Any, *, until: str | None = None, progress: Progress | None = Non
         if until == "refine":
             return finish()
 
-        if art["refinement"].baselines:
-            records.append(StageRecord("baselines", 0.0, "skipped", {"reason": "computed by refine"}))
+        if art["refinement"].baselines or not baselines:
+            why = "computed by refine" if baselines else "not asked for"
+            records.append(StageRecord("baselines", 0.0, "skipped", {"reason": why}))
         else:
             def baselines_stage() -> Any:
                 from sloshplan.stages.baseline import baseline_comparison, baseline_laws
@@ -240,7 +248,8 @@ def make_plan(result: PipelineResult, *, extra: Mapping[str, Any] | None = None)
                 stages=tuple(r.as_dict() for r in result.records), solve_time_s=ref.solve_time_s,
                 rounds=ref.rounds, history=tuple(ref.history), baselines=dict(ref.baselines or {}),
                 start_time_ns=result.start_time_ns,
-                extra={"timing": {"t_end_s": result.timing.t_end_s, "source": result.timing.source},
+                extra={"timing": ({"t_end_s": result.timing.t_end_s, "source": result.timing.source}
+                                  if result.timing is not None else {"skipped": "warm-started from the previous plan"}),
                        **(extra or {})})
 
 

@@ -39,6 +39,7 @@ from typing import Any, Mapping
 
 import numpy as np
 
+from sloshplan.arrays import frozen
 from sloshplan.errors import InfeasibleError, SolverError, VerificationError
 from sloshplan.stages import slosh
 from sloshplan.stages.ocp.layout import Layout
@@ -48,7 +49,7 @@ from sloshplan.stages.ocp.rounds import run_rounds
 from sloshplan.stages.ocp.solvers import SOLVERS, NlpsolAdapter
 from sloshplan.stages.ocp.transcription import (TRANSCRIPTIONS, NlpFunctions, PhaseFunctions, fatrop_nlp,
                                                 get_transcription, ipopt_nlp)
-from sloshplan.stages.slosh_ocp import OCP_MODELS, SloshScaling, height_rows, residual_rows, scaled_rhs
+from sloshplan.stages.slosh_ocp import OCP_LIMIT_MARGIN, OCP_MODELS, SloshScaling, height_rows, residual_rows, scaled_rhs
 from sloshplan.stages.artifacts import (GeometricPath, PathMotion, RobotPath, SloshLimits, TimeLaw,
                                         TrayLayout, Verification)
 
@@ -59,6 +60,9 @@ JERK_COSTS = ("integral", "mean")
 FATROP_MU_INIT = 1.0e-4
 """FATROP's initial barrier parameter: the start is a feasible, stretched law (as for IPOPT).
 Iterations, FATROP's default -> 1e-4: semicircle (RK4) 22 + 21 -> 14 + 13."""
+REPLAN_MU_INIT = 1.0e-6
+"""Initial barrier parameter when a plan starts from a previous optimum (a re-plan): matrix_arc with
+its goal moved 2 cm, FATROP 21 -> 14 iterations (1e-8: 14; a smaller bound push: worse)."""
 GUESS_MARGIN = 0.9
 """The time-scaled warm start is stretched until its peak is this fraction of the OCP limit."""
 MUMPS_PIVOT_ORDER = 0
@@ -117,6 +121,7 @@ class RefineOptions:
     switch_to_verify_model: bool = True  # a failed NL check re-plans with the checker's model
     jit: str = "auto"  # compile the derivatives to C (cached on disk): auto | on | off
     warm_barrier: bool = True  # start the interior point near the boundary (the start is a feasible law)
+    mu_init: float | None = None  # initial barrier parameter (None: the solver's warm value, see below)
 
     def __post_init__(self) -> None:
         if self.model not in OCP_MODELS:
@@ -540,7 +545,7 @@ def _solver_options(shape: PathOcpShape, options: RefineOptions, lbg: np.ndarray
                                 "equality": [bool(lo == hi) for lo, hi in zip(lbg, ubg)], "fatrop.print_level": 0,
                                 "fatrop.max_iter": options.max_iterations, "fatrop.tol": options.tolerance}
         if options.warm_barrier:
-            opts["fatrop.mu_init"] = FATROP_MU_INIT
+            opts["fatrop.mu_init"] = options.mu_init or FATROP_MU_INIT
         return opts
     opts = {"print_time": False, "ipopt.print_level": 0, "ipopt.sb": "yes", "ipopt.max_iter": options.max_iterations,
             "ipopt.tol": options.tolerance, "ipopt.mu_strategy": "adaptive", "ipopt.linear_solver": "mumps",
@@ -550,7 +555,7 @@ def _solver_options(shape: PathOcpShape, options: RefineOptions, lbg: np.ndarray
         # small barrier parameter. Measured iterations, default -> these: matrix_arc 42 -> 29,
         # trajectory_2_4 75 -> 45, experiment_2 60 -> 33, semicircle 13 -> 10 (trajectory_1a_8
         # 29 -> 47). A multiplier push of 1e-3 (IPOPT's default) stalled MUMPS on a non-binding case.
-        opts.update({"ipopt.warm_start_init_point": "yes", "ipopt.mu_init": IPOPT_WARM_MU_INIT,
+        opts.update({"ipopt.warm_start_init_point": "yes", "ipopt.mu_init": options.mu_init or IPOPT_WARM_MU_INIT,
                      "ipopt.warm_start_mult_bound_push": IPOPT_WARM_MULT_PUSH})
     return opts
 
@@ -620,8 +625,8 @@ def compiled_ocp(shape: PathOcpShape, options: RefineOptions) -> tuple[CompiledO
     CasADi virtual machine. Raises SolverError when FATROP cannot be set up.
     """
     jit = _jit_enabled(options) and shutil.which("gcc") is not None
-    key = (shape, jit, options.max_iterations, options.tolerance, options.warm_barrier, options.expand,
-           options.structured_derivatives)
+    key = (shape, jit, options.max_iterations, options.tolerance, options.warm_barrier, options.mu_init,
+           options.expand, options.structured_derivatives)
     if key in _COMPILED:
         return _COMPILED[key], True
     if jit:
@@ -726,6 +731,16 @@ class RefinementProblem:
         p = self.data.params.copy()
         p[0] = eta_scale
         return p
+
+
+def build_summary(problem: RefinementProblem) -> dict[str, Any]:
+    """How a problem was obtained, for reports: 'compiled' (a new shape, generated and compiled to C
+    now), 'loaded' (compiled by an earlier run), 'in memory' (this process had it), 'virtual machine'."""
+    d = problem.build_diagnostics
+    how = ("in memory" if d.get("in_memory") else "compiled" if d.get("compiled")
+           else "virtual machine" if d.get("virtual_machine") else "loaded")
+    return {"ocp_build": how, "ocp_build_wall_s": float(problem.build_wall_s),
+            "ocp_library": d.get("jit_library"), "ocp_shape_solver": problem.solver_name}
 
 
 def build_refinement(path: GeometricPath, robot_path: RobotPath | None, tray: TrayLayout,
@@ -928,6 +943,19 @@ def solve_refinement(problem: RefinementProblem, guess: TimeLaw | np.ndarray, *,
 
 
 @dataclass(frozen=True)
+class WarmStart:
+    """Where a plan ended, to start the next one of the same shape from: the optimal canonical
+    vector, the limit scale and the model of its last round."""
+
+    w: np.ndarray
+    eta_scale: float
+    model: str
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "w", frozen(self.w, shape=(None,), name="w"))
+
+
+@dataclass(frozen=True)
 class RefinementResult:
     """The verified OCP law, its NL check, and how it was reached."""
 
@@ -939,6 +967,8 @@ class RefinementResult:
     history: tuple[Mapping[str, Any], ...]
     baselines: Mapping[str, Any] = field(default_factory=dict)
     starts: tuple[Mapping[str, Any], ...] = ()  # multi-start: every start's outcome
+    warm: WarmStart | None = None  # the last round's optimum (a start for a re-plan)
+    build: Mapping[str, Any] = field(default_factory=dict)  # how the first round's problem was obtained
 
 
 def _verify(problem: RefinementProblem, law: TimeLaw) -> Verification:
@@ -950,13 +980,25 @@ def _verify(problem: RefinementProblem, law: TimeLaw) -> Verification:
 
 def refine(path: GeometricPath, robot_path: RobotPath | None, tray: TrayLayout,
            constants: slosh.SloshConstants, limits: SloshLimits, options: RefineOptions, *,
-           guess: TimeLaw) -> RefinementResult:
+           guess: TimeLaw | None, warm: WarmStart | None = None) -> RefinementResult:
     """Shortest law along `path` whose NL-checked sloshing stays under the limits (all containers).
 
     Solves the OCP from `guess` (stretched until feasible), checks the result with the
     continuous-time verifier on every container, and while the check fails scales the OCP's limit
     by limit/peak and re-solves from the previous optimum (at most options.max_rounds rounds).
+    `warm` (a previous plan of the same shape, e.g. before its goal moved) starts the first round
+    from that plan's optimum, with its model and limit scale, instead of `guess`.
     """
+    if warm is not None:
+        warm_options = replace(options, model=warm.model, mu_init=options.mu_init or REPLAN_MU_INIT)
+        problem = build_refinement(path, robot_path, tray, constants, limits, warm_options)
+        if warm.w.size == problem.layout.size:
+            return _refine_from(problem, np.asarray(warm.w), "previous plan", first_scale=warm.eta_scale)
+        logger.info("the previous plan has another layout; starting from the guess")
+        if guess is None:
+            from sloshplan.stages.laws import initial_law
+
+            guess = initial_law("poly7", float(warm.w[0]))
     starts: list[tuple[str, TimeLaw]] = [("guess", guess)]
     if options.multi_start:
         from sloshplan.stages.laws import INITIAL_LAWS, initial_law
@@ -1057,17 +1099,18 @@ class _PathRounds:
         return start if isinstance(start, TimeLaw) else rescaled_start(self.problem, target.problem, start)
 
 
-def _refine_from(problem: RefinementProblem, guess: TimeLaw, start_name: str) -> RefinementResult:
+def _refine_from(problem: RefinementProblem, guess: TimeLaw | np.ndarray, start_name: str, *,
+                 first_scale: float = OCP_LIMIT_MARGIN) -> RefinementResult:
     options = problem.options
     out = run_rounds(_PathRounds(problem, start_name == "guess"), guess, start_name=start_name,
                      verify_model=options.verify_model, max_rounds=options.max_rounds,
-                     switch_to_verify_model=options.switch_to_verify_model)
+                     switch_to_verify_model=options.switch_to_verify_model, first_scale=first_scale)
     law = out.plan
     diag = dict(law.diagnostics)
-    diag.pop("w_opt", None)
+    warm = WarmStart(np.asarray(diag.pop("w_opt")), out.records[-1].eta_scale, out.records[-1].model)
     diag.update({"rounds": len(out.records), "start": start_name})
     final = TimeLaw(law.breaks_s, law.coeffs, source="ocp", status=law.status, diagnostics=diag)
     return RefinementResult(law=final, verification=out.verification, rounds=len(out.records),
                             solve_time_s=out.solve_time_s, build_time_s=problem.build_wall_s + (
                                 out.problem.problem.build_wall_s if out.problem.problem is not problem else 0.0),
-                            history=out.records)
+                            history=out.records, warm=warm, build=build_summary(problem))

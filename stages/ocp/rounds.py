@@ -107,13 +107,14 @@ def _solve_with_fallback(problem: RoundsProblem, start: Any, scale: float, rnd: 
 
 
 def run_rounds(problem: RoundsProblem, start: Any, *, start_name: str, verify_model: str, max_rounds: int,
-               switch_to_verify_model: bool = True) -> RoundsOutcome:
-    """Solve, check, switch model or tighten until the check passes (at most max_rounds rounds).
+               switch_to_verify_model: bool = True, first_scale: float = OCP_LIMIT_MARGIN) -> RoundsOutcome:
+    """Solve, check, switch model or tighten until the check passes (at most max_rounds rounds),
+    the first round at `first_scale` of the limits.
 
     Raises VerificationError (with the last check and the records) when it never passes.
     """
     records: list[RoundRecord] = []
-    scale, total = OCP_LIMIT_MARGIN, 0.0
+    scale, total = first_scale, 0.0
     for rnd in range(1, max_rounds + 1):
         problem, plan, w, info, fallback = _solve_with_fallback(problem, start, scale, rnd)
         total += info["solve_time_s"]

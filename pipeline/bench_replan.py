@@ -1,0 +1,129 @@
+"""Benchmarks of a plan's cost around the solve: the same scene again, the scene with its goal moved,
+and `Planner.replan` over a series of goal moves (issue 10). Ratios within one process only."""
+
+from __future__ import annotations
+
+import logging
+import statistics
+import time
+from pathlib import Path
+from typing import Any, Callable, Mapping, Sequence
+
+import numpy as np
+
+logger = logging.getLogger(__name__)
+
+GOAL_MOVE_M = (0.02, 0.0, 0.0)
+"""The moved-goal run: the last control point (or point) 2 cm along x."""
+REPLAN_MOVES = 12
+REPLAN_MOVE_RANGE_M = (0.01, 0.05)
+
+
+def _goal(scene: Any) -> np.ndarray:
+    m = scene.motion
+    return np.asarray((m.control_points_m or m.points_m)[-1], dtype=float)
+
+
+def _wall(runner: Callable[[Any], Any], scene: Any) -> tuple[float, Any]:
+    t0 = time.perf_counter()
+    result = runner(scene)
+    return time.perf_counter() - t0, result
+
+
+def moved_goal_record(scene: Any, runner: Callable[[Any], Any], cold_wall_s: float | None = None) -> dict[str, Any]:
+    """Wall of the identical scene run again (warm) and of the scene with its goal moved 2 cm."""
+    from sloshplan.pipeline.planner import moved_goal
+
+    warm_s, warm = _wall(runner, scene)
+    moved_s, moved = _wall(runner, moved_goal(scene, _goal(scene) + np.asarray(GOAL_MOVE_M)))
+    ref = moved.refinement
+    return {"cold_wall_s": cold_wall_s, "warm_wall_s": warm_s, "moved_wall_s": moved_s,
+            "moved_over_warm": moved_s / warm_s if warm_s > 0 else None,
+            "moved_t_end_s": None if ref is None else ref.law.t_end_s,
+            "moved_passed": None if ref is None else bool(ref.verification.passed),
+            "moved_ocp_build": None if ref is None else (ref.build or {}).get("ocp_build"),
+            "warm_ocp_build": None if warm.refinement is None else (warm.refinement.build or {}).get("ocp_build")}
+
+
+def _moves(n: int, seed: int = 0) -> list[np.ndarray]:
+    """n goal displacements of 1 to 5 cm in random directions (fixed seed)."""
+    rng = np.random.default_rng(seed)
+    lo, hi = REPLAN_MOVE_RANGE_M
+    out = []
+    for k in range(n):
+        d = rng.standard_normal(3)
+        out.append(d / np.linalg.norm(d) * (lo + (hi - lo) * k / max(n - 1, 1)))
+    return out
+
+
+def bench_replanner(scene_file: Path, *, moves: int = REPLAN_MOVES) -> dict[str, Any]:
+    """`Planner.plan` once, then `replan` over `moves` goal moves: walls, solves, iterations, checks."""
+    from sloshplan.pipeline.planner import Planner
+
+    t0 = time.perf_counter()
+    planner = Planner.from_scene(scene_file)
+    first = planner.plan()
+    first_wall = time.perf_counter() - t0
+    goal0 = _goal(planner.scene)
+    rows = []
+    for d in _moves(moves):
+        r = planner.replan(goal0 + d)
+        ref = r.pipeline.refinement
+        rows.append({"move_m": float(np.linalg.norm(d)), "ok": r.ok, "wall_s": r.wall_s,
+                     "solve_time_s": r.solve_time_s, "t_end_s": r.t_end_s,
+                     "passed": bool(r.verification.passed) if r.verification is not None else False,
+                     "iterations": [h["iterations"] for h in ref.history] if ref is not None else None,
+                     "stages_s": {x.name: x.wall_s for x in r.pipeline.records},
+                     "error": None if r.ok else r.error.one_line()})
+    ok = [r for r in rows if r["ok"]]
+    build = (first.pipeline.refinement.build or {}) if first.ok else {}
+    return {"scene": scene_file.stem, "first_plan_wall_s": first_wall, "first_t_end_s": first.t_end_s,
+            "first_ocp_build": build.get("ocp_build"), "first_ocp_build_wall_s": build.get("ocp_build_wall_s"),
+            "moves": rows, "all_verified": bool(rows) and all(r["passed"] for r in rows),
+            "median_wall_s": statistics.median(r["wall_s"] for r in ok) if ok else None,
+            "median_solve_s": statistics.median(r["solve_time_s"] for r in ok) if ok else None,
+            "median_iterations": statistics.median(sum(r["iterations"]) for r in ok) if ok else None}
+
+
+def _f(v: Any, spec: str = ".3f") -> str:
+    return "-" if v is None else format(v, spec)
+
+
+def moved_goal_markdown(records: Sequence[Mapping[str, Any]]) -> list[str]:
+    """The cold / warm / moved-goal table (one row per scene that has the record)."""
+    rows = [r for r in records if r.get("replan")]
+    if not rows:
+        return []
+    out = ["## Cold, warm and moved-goal runs (issue 10)", "",
+           "Cold: the scene's first run in this process (its OCP problem compiled to C if its shape is new, "
+           "else loaded from the disk cache). Warm: the identical scene again. Moved: the goal (last control "
+           "point) moved 2 cm along x; the problem has the same shape, so it is not compiled again.", "",
+           "| scene | cold (s) | OCP problem, cold | warm (s) | moved goal (s) | moved / warm | moved t_end (s) | verified |",
+           "|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        m = r["replan"]
+        out.append(f"| {r['scene']} | {_f(m.get('cold_wall_s'), '.2f')} | {r.get('cold_ocp_build') or '-'} | "
+                   f"{_f(m.get('warm_wall_s'), '.2f')} | {_f(m.get('moved_wall_s'), '.2f')} | "
+                   f"{_f(m.get('moved_over_warm'), '.2f')} | {_f(m.get('moved_t_end_s'), '.4f')} | "
+                   f"{m.get('moved_passed')} |")
+    return out + [""]
+
+
+def replanner_markdown(rep: Mapping[str, Any] | None) -> list[str]:
+    if not rep:
+        return []
+    out = [f"## `Planner.replan` on {rep['scene']} ({len(rep['moves'])} goal moves of 1-5 cm)", "",
+           f"First plan: {_f(rep['first_plan_wall_s'], '.2f')} s wall (OCP problem {rep.get('first_ocp_build')}, "
+           f"{_f(rep.get('first_ocp_build_wall_s'), '.2f')} s), t_end {_f(rep.get('first_t_end_s'), '.4f')} s. "
+           f"Re-plans: median wall {_f(rep['median_wall_s'])} s (IK, OCP from the previous optimum, continuous "
+           f"NL check of every container), median OCP solve {_f(rep['median_solve_s'])} s, median iterations "
+           f"{_f(rep['median_iterations'], '.0f')}; every plan verified: {rep['all_verified']}.", "",
+           "| move (cm) | wall (s) | OCP solve (s) | iterations | t_end (s) | verified |", "|---|---|---|---|---|---|"]
+    for r in rep["moves"]:
+        out.append(f"| {100 * r['move_m']:.1f} | {_f(r['wall_s'])} | {_f(r['solve_time_s'])} | "
+                   f"{'+'.join(map(str, r['iterations'] or [])) or '-'} | {_f(r['t_end_s'], '.4f')} | "
+                   f"{r['passed'] if r['ok'] else r['error']} |")
+    return out + [""]
+
+
+__all__ = ["moved_goal_record", "bench_replanner", "moved_goal_markdown", "replanner_markdown"]

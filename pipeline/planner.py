@@ -1,0 +1,139 @@
+"""Plan a scene, then re-plan it as its goal moves, with the compiled OCP kept in memory.
+
+    from sloshplan import Planner
+    planner = Planner.from_scene("data/scenes/matrix_arc.yaml")
+    first = planner.plan()                        # .t_end_s, .solve_time_s, .verification.passed
+    moved = planner.replan(goal_m=[x, y, z])      # warm-started from the last plan
+    moved.export("out/moved")
+
+A re-plan builds the new path (the last control point, or the last point, moved to `goal_m`),
+follows it with the IK, and solves the sloshing OCP from the previous plan's optimum: the problem
+has the same shape, so nothing is compiled and the toppra stage is skipped. What it returns has
+passed the same continuous-time check of every container as `sloshplan run`; a failure is
+reported like `run` does (`result.error`, with the same exit code).
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+
+from sloshplan.errors import SceneError
+from sloshplan.pipeline.run import PipelineResult, make_plan, run
+from sloshplan.pipeline.scene import load_scene, parse_scene
+
+logger = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class PlanResult:
+    """One plan (or why there is none) and how long it took."""
+
+    pipeline: PipelineResult
+    wall_s: float
+    base_dir: Path | None = None
+
+    @property
+    def ok(self) -> bool:
+        return self.pipeline.ok
+
+    @property
+    def error(self) -> Any:
+        return self.pipeline.error
+
+    @property
+    def scene(self) -> Any:
+        return self.pipeline.scene
+
+    @property
+    def t_end_s(self) -> float | None:
+        law = self.pipeline.law
+        return None if law is None else law.t_end_s
+
+    @property
+    def solve_time_s(self) -> float | None:
+        ref = self.pipeline.refinement
+        return None if ref is None else ref.solve_time_s
+
+    @property
+    def verification(self) -> Any:
+        return self.pipeline.verification
+
+    def export(self, outdir: str | Path) -> Path:
+        """Write the plan's files into `outdir` (as `sloshplan run -o outdir`); raises the plan's
+        error when there is no verified plan to export."""
+        from sloshplan.stages.export import check_outdir, export_plan
+
+        if not self.ok:
+            raise self.error
+        out = Path(outdir)
+        check_outdir(out)
+        export_plan(out, make_plan(self.pipeline, extra={"outdir": str(out), "planner": "Planner"}))
+        return out
+
+
+class Planner:
+    """A scene's planner: `plan()` once, then `replan(goal_m=...)` as often as the goal moves."""
+
+    def __init__(self, scene: Any, *, base_dir: Path | None = None, baselines: bool = False) -> None:
+        self._scene = scene
+        self._base_dir = base_dir
+        self._baselines = baselines
+        self._last: PlanResult | None = None
+
+    @classmethod
+    def from_scene(cls, path: str | Path, *, baselines: bool = False) -> "Planner":
+        """A planner for the scene file at `path` (raises SceneError for bad input)."""
+        return cls(load_scene(path), base_dir=Path(path).resolve().parent, baselines=baselines)
+
+    @property
+    def scene(self) -> Any:
+        return self._scene
+
+    @property
+    def last(self) -> PlanResult | None:
+        return self._last
+
+    def plan(self) -> PlanResult:
+        """Plan the current scene from scratch (toppra, then the OCP)."""
+        return self._run(self._scene, warm=None)
+
+    def replan(self, goal_m: Sequence[float]) -> PlanResult:
+        """Move the goal (the last control point, or the last point) to `goal_m` (m) and plan again
+        from the last verified plan (from scratch if there is none)."""
+        scene = moved_goal(self._scene, goal_m)
+        ref = self._last.pipeline.refinement if self._last is not None and self._last.ok else None
+        warm = None if ref is None else ref.warm
+        result = self._run(scene, warm=warm)
+        if result.ok:
+            self._scene = scene
+        return result
+
+    def _run(self, scene: Any, *, warm: Any) -> PlanResult:
+        t0 = time.perf_counter()
+        pipe = run(scene, base_dir=self._base_dir, warm=warm, baselines=self._baselines)
+        result = PlanResult(pipe, time.perf_counter() - t0, self._base_dir)
+        if result.ok:
+            self._last = result
+        return result
+
+
+def moved_goal(scene: Any, goal_m: Sequence[float]) -> Any:
+    """The scene with its goal (the last control point or point of motion) at `goal_m`, validated
+    again as a whole (raises SceneError naming the key)."""
+    goal = np.asarray(goal_m, dtype=float)
+    if goal.shape != (3,) or not np.all(np.isfinite(goal)):
+        raise SceneError("goal_m: three finite coordinates (m)", key="goal_m")
+    data = scene.model_dump()
+    motion = data["motion"]
+    key = "control_points_m" if motion.get("control_points_m") is not None else "points_m"
+    motion[key] = [list(map(float, p)) for p in motion[key][:-1]] + [goal.tolist()]
+    return parse_scene(data, file=None)
+
+
+__all__ = ["Planner", "PlanResult", "moved_goal"]
