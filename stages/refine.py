@@ -60,9 +60,12 @@ JERK_COSTS = ("integral", "mean")
 FATROP_MU_INIT = 1.0e-4
 """FATROP's initial barrier parameter: the start is a feasible, stretched law (as for IPOPT).
 Iterations, FATROP's default -> 1e-4: semicircle (RK4) 22 + 21 -> 14 + 13."""
-REPLAN_MU_INIT = 1.0e-6
-"""Initial barrier parameter when a plan starts from a previous optimum (a re-plan): matrix_arc with
-its goal moved 2 cm, FATROP 21 -> 14 iterations (1e-8: 14; a smaller bound push: worse)."""
+REPLAN_MU_INIT = 1.0e-7
+REPLAN_TOLERANCE = 1.0e-6
+"""A plan started from a previous optimum (a re-plan) begins with this barrier parameter and stops
+at this tolerance (1e-8 otherwise): matrix_arc with its goal moved 2 cm, FATROP 21 -> 11 iterations,
+t_end 3e-5 longer (mu 1e-6 at tol 1e-8: 14 iterations; a smaller bound push: worse). The plan is
+checked in continuous time as any other."""
 GUESS_MARGIN = 0.9
 """The time-scaled warm start is stretched until its peak is this fraction of the OCP limit."""
 MUMPS_PIVOT_ORDER = 0
@@ -990,7 +993,8 @@ def refine(path: GeometricPath, robot_path: RobotPath | None, tray: TrayLayout,
     from that plan's optimum, with its model and limit scale, instead of `guess`.
     """
     if warm is not None:
-        warm_options = replace(options, model=warm.model, mu_init=options.mu_init or REPLAN_MU_INIT)
+        warm_options = replace(options, model=warm.model, mu_init=options.mu_init or REPLAN_MU_INIT,
+                               tolerance=max(options.tolerance, REPLAN_TOLERANCE))
         problem = build_refinement(path, robot_path, tray, constants, limits, warm_options)
         if warm.w.size == problem.layout.size:
             return _refine_from(problem, np.asarray(warm.w), "previous plan", first_scale=warm.eta_scale)

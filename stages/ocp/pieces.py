@@ -20,7 +20,6 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from numpy.polynomial import Polynomial
 from scipy.interpolate import PPoly, make_interp_spline
 
 JUMP_TOL = 1e-10
@@ -57,26 +56,20 @@ class Series:
             c = c[:, :, None]
         order, pieces, dims = c.shape
         degree = order - 1
-        live = [j for j in range(pieces) if x[j + 1] > x[j]]
-        polys = [[Polynomial(c[::-1, j, d]) for d in range(dims)] for j in range(pieces)]
-        first = live[0]
-        base = np.array([[polys[first][d].coef[m] if m < len(polys[first][d].coef) else 0.0
-                          for d in range(dims)] for m in range(order)])
-        breaks, jumps = [], []
-        for prev, j in zip(live[:-1], live[1:]):
-            jump = np.zeros((order, dims))
-            for d in range(dims):
-                shifted = polys[prev][d](Polynomial([x[j] - x[prev], 1.0]))  # previous piece about x_j
-                jump[: len(polys[j][d].coef), d] += polys[j][d].coef
-                jump[: len(shifted.coef), d] -= shifted.coef
-            breaks.append(x[j])
-            jumps.append(jump)
-        jumps_arr = np.array(jumps).reshape(len(breaks), order, dims)
+        live = np.array([j for j in range(pieces) if x[j + 1] > x[j]])
+        asc = c[::-1][:, live, :]  # (order, live pieces, dims): Taylor coefficients about each piece's start
+        dx = x[live[1:]] - x[live[:-1]]
+        # The previous piece re-expanded about the next breakpoint: sum_k a_k C(k, m) dx^(k - m).
+        shifted = np.zeros((order, live.size - 1, dims))
+        for m in range(order):
+            for k in range(m, order):
+                shifted[m] += asc[k, :-1, :] * math.comb(k, m) * (dx ** (k - m))[:, None]
+        jumps = asc[:, 1:, :] - shifted  # (order, breaks, dims)
         scale = max(float(np.max(np.abs(c))), 1e-300)
-        powers = tuple(m for m in range(order) if jumps_arr.size and np.max(np.abs(jumps_arr[:, m, :])) > JUMP_TOL * scale)
-        deltas = np.stack([jumps_arr[:, m, :] for m in powers]) if powers else np.zeros((0, len(breaks), dims))
-        shape = SeriesShape(degree, len(breaks), powers, dims)
-        params = np.concatenate([[x[first]], breaks, base.ravel(), deltas.ravel()])
+        powers = tuple(m for m in range(order) if jumps.shape[1] and np.max(np.abs(jumps[m])) > JUMP_TOL * scale)
+        deltas = np.stack([jumps[m] for m in powers]) if powers else np.zeros((0, live.size - 1, dims))
+        shape = SeriesShape(degree, live.size - 1, powers, dims)
+        params = np.concatenate([[x[live[0]]], x[live[1:]], asc[:, 0, :].ravel(), deltas.ravel()])
         return cls(shape, params)
 
     @classmethod
