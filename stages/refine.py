@@ -46,7 +46,7 @@ from sloshplan.stages.ocp.layout import Layout
 from sloshplan.stages.ocp.params import ParamLayout
 from sloshplan.stages.ocp.pieces import Series, SeriesShape, evaluate, series_function
 from sloshplan.stages.ocp.rounds import run_rounds
-from sloshplan.stages.ocp.solvers import SOLVERS, NlpsolAdapter
+from sloshplan.stages.ocp.solvers import SOLVERS, NlpsolAdapter, SolveOutcome
 from sloshplan.stages.ocp.transcription import (TRANSCRIPTIONS, NlpFunctions, PhaseFunctions, fatrop_nlp,
                                                 get_transcription, ipopt_nlp)
 from sloshplan.stages.slosh_ocp import OCP_LIMIT_MARGIN, OCP_MODELS, SloshScaling, height_rows, residual_rows, scaled_rhs
@@ -60,6 +60,11 @@ JERK_COSTS = ("integral", "mean")
 FATROP_MU_INIT = 1.0e-4
 """FATROP's initial barrier parameter: the start is a feasible, stretched law (as for IPOPT).
 Iterations, FATROP's default -> 1e-4: semicircle (RK4) 22 + 21 -> 14 + 13."""
+WARM_ITERATION_CAP = 80
+"""IPOPT's warm barrier (below) saves iterations from a good start but can crawl from a poor one
+(Trajectory 2 through 50 mm volumes, 4 containers: 341 iterations; the default barrier from the
+same start: 62). A warm solve not done after this many iterations is restarted with the default
+barrier; the reference scenes need at most 47."""
 REPLAN_MU_INIT = 1.0e-7
 REPLAN_TOLERANCE = 1.0e-6
 """A plan started from a previous optimum (a re-plan) begins with this barrier parameter and stops
@@ -527,7 +532,6 @@ class CompiledOcp:
     diagnostics: Mapping[str, Any]
 
 
-_COMPILED: dict[tuple[Any, ...], CompiledOcp] = {}
 _CODE_FILES = ("refine.py", "slosh.py", "slosh_ocp.py", "ocp/pieces.py", "ocp/transcription.py",
                "ocp/derivatives.py", "ocp/params.py")
 
@@ -563,9 +567,30 @@ def _solver_options(shape: PathOcpShape, options: RefineOptions, lbg: np.ndarray
     return opts
 
 
-def _library_problem(shape: PathOcpShape, options: RefineOptions) -> CompiledOcp:
-    """Load the shape's compiled library from the disk cache, generating and compiling it first if
-    it is not there (raises RuntimeError when it cannot be compiled)."""
+@dataclass(frozen=True)
+class _ShapeNlp:
+    """A shape's NLP, obtained once per process: its compiled library (or, on the virtual machine,
+    its symbolic functions), bounds in the solver's layout and the warm-start rollout."""
+
+    shape: PathOcpShape
+    library: str | None
+    nlp: NlpFunctions | None
+    rollout: Any
+    bounds: Mapping[str, np.ndarray]  # lbx, ubx, lbg, ubg, index (empty: canonical layout)
+    diagnostics: Mapping[str, Any]
+
+
+def _save_bounds(path: Path, nlp: NlpFunctions) -> None:
+    arrays = {"lbx": nlp.lbx, "ubx": nlp.ubx, "lbg": nlp.lbg, "ubg": nlp.ubg,
+              "index": nlp.index if nlp.index is not None else np.zeros(0, np.int64)}
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.npz")
+    np.savez(tmp, **arrays)
+    os.replace(tmp, path)  # atomic: a concurrent run never reads a partial file
+
+
+def _library_nlp(shape: PathOcpShape) -> _ShapeNlp:
+    """The shape's library from the disk cache, generated and compiled first if it is not there
+    (raises RuntimeError when it cannot be compiled)."""
     import casadi as ca
 
     from sloshplan.jit import keyed_library
@@ -581,70 +606,82 @@ def _library_problem(shape: PathOcpShape, options: RefineOptions) -> CompiledOcp
         return cg.dump()
 
     t0 = time.perf_counter()
-    key = f"{shape!r} code {code_version()}"
-    library, hit = keyed_library(f"sloshplan_{shape.solver}", key, source)
+    library, hit = keyed_library(f"sloshplan_{shape.solver}", f"{shape!r} code {code_version()}", source)
     bounds_file = library.with_suffix(".npz")
     if "nlp" in built or not bounds_file.exists():
-        nlp = built.get("nlp") or shape_nlp(shape)[0]
-        arrays = {"lbx": nlp.lbx, "ubx": nlp.ubx, "lbg": nlp.lbg, "ubg": nlp.ubg,
-                  "index": nlp.index if nlp.index is not None else np.zeros(0, np.int64)}
-        tmp = bounds_file.with_name(f".{bounds_file.name}.{os.getpid()}.npz")
-        np.savez(tmp, **arrays)
-        os.replace(tmp, bounds_file)
+        _save_bounds(bounds_file, built.get("nlp") or shape_nlp(shape)[0])
     with np.load(bounds_file) as data:
-        b = {k: np.array(data[k]) for k in data.files}
-    index = b["index"] if b["index"].size else None
-    opts = _solver_options(shape, options, b["lbg"], b["ubg"])
-    try:
-        function = ca.nlpsol("refine", shape.solver, str(library), opts)
-    except RuntimeError as exc:
-        raise SolverError(f"{shape.solver} could not take the OCP ({str(exc).strip().splitlines()[-1][:200]})",
-                          solver=shape.solver, status="setup failed") from exc
-    adapter = NlpsolAdapter(shape.solver, function, b["lbx"], b["ubx"], b["lbg"], b["ubg"], index)
+        bounds = {k: np.array(data[k]) for k in data.files}
     diag = {"jit_cache_hit": hit, "jit_wall_s": time.perf_counter() - t0, "jit_library": str(library),
             "compiled": not hit}
-    return CompiledOcp(shape, adapter, ca.external("rollout", str(library)), diag)
+    return _ShapeNlp(shape, str(library), None, ca.external("rollout", str(library)), bounds, diag)
 
 
-def _vm_problem(shape: PathOcpShape, options: RefineOptions) -> CompiledOcp:
-    """The shape's problem on CasADi's virtual machine (IPOPT with the structured derivatives)."""
+def _vm_nlp(shape: PathOcpShape) -> _ShapeNlp:
+    nlp, rollout = shape_nlp(shape)
+    bounds = {"lbx": nlp.lbx, "ubx": nlp.ubx, "lbg": nlp.lbg, "ubg": nlp.ubg, "index": np.zeros(0, np.int64)}
+    return _ShapeNlp(shape, None, nlp, rollout, bounds, {"jit_cache_hit": False, "compiled": False,
+                                                         "virtual_machine": True})
+
+
+def _solver_for(nlp: _ShapeNlp, options: RefineOptions) -> NlpsolAdapter:
+    """An nlpsol of the shape's NLP with these solver options (cheap: nothing is generated)."""
     import casadi as ca
 
-    nlp, rollout = shape_nlp(shape)
-    w, p = ca.MX.sym("w", nlp.lbx.size), ca.MX.sym("p", shape.params.size)
-    f, g = nlp.get("nlp")(w, p)
-    opts = {**_solver_options(shape, options, nlp.lbg, nlp.ubg), "expand": options.expand}
-    if options.structured_derivatives:
-        opts.update({"jac_g": nlp.get("nlp_jac_g"), "hess_lag": nlp.get("nlp_hess_l")})
-    function = ca.nlpsol("refine", "ipopt", {"x": w, "f": f, "g": g, "p": p}, opts)
-    adapter = NlpsolAdapter("ipopt", function, nlp.lbx, nlp.ubx, nlp.lbg, nlp.ubg, None)
-    return CompiledOcp(shape, adapter, rollout, {"jit_cache_hit": False, "compiled": False, "virtual_machine": True})
+    shape, b = nlp.shape, nlp.bounds
+    opts = _solver_options(shape, options, b["lbg"], b["ubg"])
+    if nlp.library is not None:
+        try:
+            function = ca.nlpsol("refine", shape.solver, nlp.library, opts)
+        except RuntimeError as exc:
+            raise SolverError(f"{shape.solver} could not take the OCP ({str(exc).strip().splitlines()[-1][:200]})",
+                              solver=shape.solver, status="setup failed") from exc
+    else:
+        w, p = ca.MX.sym("w", b["lbx"].size), ca.MX.sym("p", shape.params.size)
+        f, g = nlp.nlp.get("nlp")(w, p)
+        opts["expand"] = options.expand
+        if options.structured_derivatives:
+            opts.update({"jac_g": nlp.nlp.get("nlp_jac_g"), "hess_lag": nlp.nlp.get("nlp_hess_l")})
+        function = ca.nlpsol("refine", "ipopt", {"x": w, "f": f, "g": g, "p": p}, opts)
+    index = b["index"] if b["index"].size else None
+    return NlpsolAdapter(shape.solver, function, b["lbx"], b["ubx"], b["lbg"], b["ubg"], index)
+
+
+_NLPS: dict[tuple[PathOcpShape, bool], _ShapeNlp] = {}
+_SOLVERS: dict[tuple[Any, ...], NlpsolAdapter] = {}
+
+
+def clear_compiled() -> None:
+    """Forget every problem this process built or loaded (as a new process would start)."""
+    _NLPS.clear()
+    _SOLVERS.clear()
 
 
 def compiled_ocp(shape: PathOcpShape, options: RefineOptions) -> tuple[CompiledOcp, bool]:
-    """The solver of `shape`, built (or loaded) once per process; whether it was already in memory.
+    """The solver of `shape`, its NLP built (or loaded) once per process; whether the NLP was
+    already in memory.
 
     Compiled to C through the disk cache when options.jit allows it (FATROP needs it), else the
     CasADi virtual machine. Raises SolverError when FATROP cannot be set up.
     """
     jit = _jit_enabled(options) and shutil.which("gcc") is not None
-    key = (shape, jit, options.max_iterations, options.tolerance, options.warm_barrier, options.mu_init,
-           options.expand, options.structured_derivatives)
-    if key in _COMPILED:
-        return _COMPILED[key], True
-    if jit:
+    nlp = _NLPS.get((shape, jit))
+    in_memory = nlp is not None
+    if nlp is None:
         try:
-            problem = _library_problem(shape, options)
+            nlp = _library_nlp(shape) if jit else _vm_nlp(shape)
         except RuntimeError as exc:
             if shape.solver == "fatrop":
                 raise SolverError(f"FATROP needs the OCP compiled to C ({exc})", solver="fatrop",
                                   status="not compiled") from exc
             logger.warning("OCP not compiled (%s); using the CasADi virtual machine", exc)
-            problem = _vm_problem(shape, options)
-    else:
-        problem = _vm_problem(shape, options)
-    _COMPILED[key] = problem
-    return problem, False
+            nlp = _vm_nlp(shape)
+        _NLPS[(shape, jit)] = nlp
+    key = (shape, jit, options.max_iterations, options.tolerance, options.warm_barrier, options.mu_init,
+           options.expand, options.structured_derivatives)
+    if key not in _SOLVERS:
+        _SOLVERS[key] = _solver_for(nlp, options)
+    return CompiledOcp(shape, _SOLVERS[key], nlp.rollout, nlp.diagnostics), in_memory
 
 
 # ---------------------------------------------------------------------------------------------
@@ -910,6 +947,26 @@ def warm_start(problem: RefinementProblem, law: TimeLaw, *, eta_scale: float = 1
 # ---------------------------------------------------------------------------------------------
 
 
+def _solve_from(problem: RefinementProblem, w0: np.ndarray, eta_scale: float) -> tuple[SolveOutcome, bool]:
+    """IPOPT with its warm barrier, capped at WARM_ITERATION_CAP iterations; past the cap the same
+    start again with IPOPT's default barrier. Returns the outcome (iterations and wall of both
+    attempts) and whether it restarted."""
+    opts = problem.options
+    p = problem.params(eta_scale)
+    if problem.solver_name != "ipopt" or not opts.warm_barrier or opts.max_iterations <= WARM_ITERATION_CAP:
+        return problem.compiled.adapter.solve(w0, p), False
+    capped, _ = compiled_ocp(problem.compiled.shape, replace(opts, max_iterations=WARM_ITERATION_CAP))
+    first = capped.adapter.solve(w0, p)
+    if first.success or first.status != "Maximum_Iterations_Exceeded":
+        return first, False
+    logger.info("warm-barrier IPOPT not converged in %d iterations; restarting with the default barrier",
+                WARM_ITERATION_CAP)
+    cold, _ = compiled_ocp(problem.compiled.shape, replace(opts, warm_barrier=False,
+                                                            max_iterations=opts.max_iterations - WARM_ITERATION_CAP))
+    second = cold.adapter.solve(w0, p)
+    return replace(second, iterations=first.iterations + second.iterations, wall_s=first.wall_s + second.wall_s), True
+
+
 def solve_refinement(problem: RefinementProblem, guess: TimeLaw | np.ndarray, *,
                      eta_scale: float = 1.0, smooth_alternatives: bool = True) -> TimeLaw:
     """Solve the built OCP from `guess` (a law, stretched to be feasible, or an NLP vector).
@@ -924,7 +981,7 @@ def solve_refinement(problem: RefinementProblem, guess: TimeLaw | np.ndarray, *,
         w0, start = feasible_guess(problem, guess, eta_scale=eta_scale)[0], guess.source
     else:
         w0 = np.asarray(guess, float)
-    out = problem.compiled.adapter.solve(w0, problem.params(eta_scale))
+    out, restarted = _solve_from(problem, w0, eta_scale)
     T, _, U, _ = problem.layout.unpack(np.asarray(out.w))
     if not out.success:
         raise SolverError("the sloshing OCP did not converge", solver=out.solver, status=out.status,
@@ -935,7 +992,7 @@ def solve_refinement(problem: RefinementProblem, guess: TimeLaw | np.ndarray, *,
         "iterations": out.iterations, "solve_time_s": out.wall_s,
         "t_end_s": T, "cost": out.cost, "eta_scale": eta_scale, "model": problem.options.model,
         "n_intervals": problem.options.n_intervals, "constrained": list(problem.constrained),
-        "warm_start": start, "w_opt": np.asarray(out.w),
+        "warm_start": start, "w_opt": np.asarray(out.w), "restarted_cold": restarted,
     })
     return law
 

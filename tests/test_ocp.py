@@ -106,11 +106,11 @@ def test_one_compiled_problem_solves_every_scene_of_its_shape(tray_and_constants
     guess = initial_law("poly5", 2.0)
     first = build_refinement(arc(), None, tray, c, limits, opts)
     moved = build_refinement(arc((0.03, -0.02, 0.01)), None, tray, c, limits, opts)
-    assert moved.compiled is first.compiled and moved.build_diagnostics["in_memory"]
+    assert moved.compiled.adapter is first.compiled.adapter and moved.build_diagnostics["in_memory"]
     law_shared = solve_refinement(moved, guess)
-    monkeypatch.setattr(refine_mod, "_COMPILED", {})
+    refine_mod.clear_compiled()
     alone = build_refinement(arc((0.03, -0.02, 0.01)), None, tray, c, limits, opts)
-    assert alone.compiled is not first.compiled
+    assert alone.compiled.adapter is not first.compiled.adapter
     law_alone = solve_refinement(alone, guess)
     assert law_shared.t_end_s == pytest.approx(law_alone.t_end_s, rel=SAME_OPTIMUM_REL)
     law_first = solve_refinement(first, guess)
@@ -123,20 +123,20 @@ def test_the_disk_library_is_keyed_by_shape(tray_and_constants, tmp_path, monkey
     """Compiled once: another scene of the shape loads the library (nothing new on disk) and gets
     the optimum of a problem compiled for that scene alone."""
     monkeypatch.setenv("SLOSHPLAN_CACHE_DIR", str(tmp_path))
-    monkeypatch.setattr(refine_mod, "_COMPILED", {})
+    refine_mod.clear_compiled()
     tray, c = tray_and_constants
     opts = RefineOptions(model="NL", n_intervals=12, jit="on", solver=solver, transcription=transcription)
     limits = SloshLimits(0.015)
     first = build_refinement(arc(), None, tray, c, limits, opts)
     assert refine_mod.build_summary(first)["ocp_build"] == "compiled"
-    monkeypatch.setattr(refine_mod, "_COMPILED", {})  # a new process
+    refine_mod.clear_compiled()  # as a new process
     moved = build_refinement(arc((0.05, 0.03, 0.0)), None, tray, c, limits, opts)
     assert refine_mod.build_summary(moved)["ocp_build"] == "loaded"
     assert len(list(tmp_path.glob("*.so"))) == 1
     guess = initial_law("poly5", 2.0)
     compiled_law = solve_refinement(moved, guess, smooth_alternatives=False)
     monkeypatch.setenv("SLOSHPLAN_CACHE_DIR", str(tmp_path / "alone"))
-    monkeypatch.setattr(refine_mod, "_COMPILED", {})
+    refine_mod.clear_compiled()
     alone = build_refinement(arc((0.05, 0.03, 0.0)), None, tray, c, limits, opts)
     assert refine_mod.build_summary(alone)["ocp_build"] == "compiled"
     alone_law = solve_refinement(alone, guess, smooth_alternatives=False)
