@@ -35,7 +35,7 @@ import time
 from dataclasses import dataclass, field, replace
 from functools import lru_cache
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any, Mapping, NamedTuple
 
 import numpy as np
 
@@ -65,6 +65,8 @@ WARM_ITERATION_CAP = 80
 (Trajectory 2 through 50 mm volumes, 4 containers: 341 iterations; the default barrier from the
 same start: 62). A warm solve not done after this many iterations is restarted with the default
 barrier; the reference scenes need at most 47."""
+RATIO_SAMPLES_PER_INTERVAL = 4
+"""The warm start checks the kinematic rows at this many samples per OCP interval."""
 REPLAN_MU_INIT = 1.0e-7
 REPLAN_TOLERANCE = 1.0e-6
 """A plan started from a previous optimum (a re-plan) begins with this barrier parameter and stops
@@ -380,7 +382,21 @@ def _height(shape: PathOcpShape, sym: _Symbols, zs: Any, sd: Any) -> list[Any]:
                                           shape.n_containers)]
 
 
-def _kinematic_rows(shape: PathOcpShape, sym: _Symbols, zn: Any) -> list[tuple[Any, float, float]]:
+class Row(NamedTuple):
+    """A set of node rows lo <= expr <= hi; `kind` says how it scales when the law is slowed by
+    lambda: 'velocity' (~ 1/lambda), 'acceleration' (~ 1/lambda^2), their squares ('velocity_sq',
+    'acceleration_sq'), or neither ('slosh', 'friction'). The warm start reads the kinematic kinds."""
+
+    expr: Any
+    lo: float
+    hi: float
+    kind: str
+
+
+KINEMATIC_KINDS = ("velocity", "velocity_sq", "acceleration", "acceleration_sq")
+
+
+def _kinematic_rows(shape: PathOcpShape, sym: _Symbols, zn: Any) -> list[Row]:
     """Tray speed, acceleration, yaw rate and yaw acceleration over their (margined) bounds."""
     import casadi as ca
 
@@ -389,17 +405,17 @@ def _kinematic_rows(shape: PathOcpShape, sym: _Symbols, zn: Any) -> list[tuple[A
     lim, dth, m = sym.blocks["tray_limits"], sym.blocks["theta"][1], KINEMATIC_MARGIN
     rows = []
     if shape.tray_velocity:
-        rows.append((ca.sumsqr(r1) * sd**2 / (m * lim[0]) ** 2, -ca.inf, 1.0))
+        rows.append(Row(ca.sumsqr(r1) * sd**2 / (m * lim[0]) ** 2, -ca.inf, 1.0, "velocity_sq"))
     if shape.tray_acceleration:
-        rows.append((ca.sumsqr(r2 * sd**2 + r1 * sdd) / (m * lim[1]) ** 2, -ca.inf, 1.0))
+        rows.append(Row(ca.sumsqr(r2 * sd**2 + r1 * sdd) / (m * lim[1]) ** 2, -ca.inf, 1.0, "acceleration_sq"))
     if shape.yaw_rate:
-        rows.append((dth * sd / (m * lim[2]), -1.0, 1.0))
+        rows.append(Row(dth * sd / (m * lim[2]), -1.0, 1.0, "velocity"))
     if shape.yaw_acceleration:
-        rows.append((dth * sdd / (m * lim[3]), -1.0, 1.0))
+        rows.append(Row(dth * sdd / (m * lim[3]), -1.0, 1.0, "acceleration"))
     return rows
 
 
-def _friction_rows(shape: PathOcpShape, sym: _Symbols, zn: Any) -> list[tuple[Any, float, float]]:
+def _friction_rows(shape: PathOcpShape, sym: _Symbols, zn: Any) -> list[Row]:
     """Non-lift (one row: the tray only yaws, so all containers share az), non-twist (the same for
     every container), non-slip per container, all normalized by g."""
     import casadi as ca
@@ -413,44 +429,58 @@ def _friction_rows(shape: PathOcpShape, sym: _Symbols, zn: Any) -> list[tuple[An
     r1, r2 = sym.path_derivatives(shape, s)
     rdd = [r2[j] * sd**2 + r1[j] * sdd for j in range(3)]
     th, thd, thdd = sym.yaw(s, sd, sdd)
-    rows = [(-(G_M_S2 + rdd[2]) / G_M_S2, -ca.inf, 0.0)]
+    rows = [Row(-(G_M_S2 + rdd[2]) / G_M_S2, -ca.inf, 0.0, "friction")]
     if shape.twist:  # |J thdd| <= 2/3 mu N R, J = ratio m R^2, N = m (g + az)
         twist, grip = twist_ratio * R * thdd, 2.0 / 3.0 * mu * (G_M_S2 + rdd[2])
-        rows.append((ca.vertcat(twist - grip, -twist - grip) / G_M_S2, -ca.inf, 0.0))
+        rows.append(Row(ca.vertcat(twist - grip, -twist - grip) / G_M_S2, -ca.inf, 0.0, "friction"))
     for i in range(shape.n_containers):
         ax, ay, az = slosh.container_acceleration(*sym.offset(i), rdd, th, thd, thdd, ops=slosh.CASADI)
-        rows.append(((ax**2 + ay**2 - mu_eff**2 * (G_M_S2 + az) ** 2) / G_M_S2**2, -ca.inf, 0.0))
+        rows.append(Row((ax**2 + ay**2 - mu_eff**2 * (G_M_S2 + az) ** 2) / G_M_S2**2, -ca.inf, 0.0, "friction"))
     return rows
 
 
-def _joint_rows(shape: PathOcpShape, sym: _Symbols, zn: Any) -> list[tuple[Any, float, float]]:
+def _joint_rows(shape: PathOcpShape, sym: _Symbols, zn: Any) -> list[Row]:
     """Joint velocity (and acceleration) through q'(s), q''(s) over the (margined) limits."""
     if not shape.n_joints:
         return []
     s, sd, sdd = zn[0], zn[1], zn[2]
     B, m = sym.blocks, KINEMATIC_MARGIN
     jd1 = series_function(shape.dq_series, "dq_ds")(s, B["dq"])
-    rows = [(jd1 * sd / (m * B["qd_max"]), -1.0, 1.0)]
+    rows = [Row(jd1 * sd / (m * B["qd_max"]), -1.0, 1.0, "velocity")]
     if shape.d2q_series is not None:
         jd2 = series_function(shape.d2q_series, "d2q_ds2")(s, B["d2q"])
-        rows.append(((jd2 * sd**2 + jd1 * sdd) / (m * B["qdd_max"]), -1.0, 1.0))
+        rows.append(Row((jd2 * sd**2 + jd1 * sdd) / (m * B["qdd_max"]), -1.0, 1.0, "acceleration"))
     return rows
 
 
-def _node_function(shape: PathOcpShape, sym: _Symbols) -> tuple[Any, np.ndarray, np.ndarray]:
-    """All node rows as one function g(z, P) with their bounds."""
+def _node_rows(shape: PathOcpShape, sym: _Symbols, zn: Any) -> list[Row]:
+    """Every row set at a node: sloshing height, tray kinematics, friction, joints."""
+    import casadi as ca
+
+    rows = [Row(r, -ca.inf, 0.0, "slosh") for r in _height(shape, sym, zn[3:], zn[1])]
+    return rows + _kinematic_rows(shape, sym, zn) + _friction_rows(shape, sym, zn) + _joint_rows(shape, sym, zn)
+
+
+def _node_function(shape: PathOcpShape, sym: _Symbols) -> tuple[Any, Any, np.ndarray, np.ndarray]:
+    """All node rows as one function g(z, P) with their bounds, and the same kinematic rows as
+    `kinematic_ratios(z, P) -> (velocity ratio, acceleration ratio)`: the largest of each kind,
+    as a fraction of its (margined) bound, for the warm start's time scaling."""
     import casadi as ca
 
     zn = ca.SX.sym("zn", shape.nx)
-    rows = [(r, -ca.inf, 0.0) for r in _height(shape, sym, zn[3:], zn[1])]
-    rows += _kinematic_rows(shape, sym, zn) + _friction_rows(shape, sym, zn) + _joint_rows(shape, sym, zn)
-    exprs = [r for r, _, _ in rows]
-    lb = np.concatenate([np.full(r.numel(), lo) for r, lo, _ in rows])
-    ub = np.concatenate([np.full(r.numel(), hi) for r, _, hi in rows])
-    return ca.Function("node_constraints", [zn, sym.P], [ca.vertcat(*exprs)]), lb, ub
+    rows = _node_rows(shape, sym, zn)
+    lb = np.concatenate([np.full(r.expr.numel(), r.lo) for r in rows])
+    ub = np.concatenate([np.full(r.expr.numel(), r.hi) for r in rows])
+    node = ca.Function("node_constraints", [zn, sym.P], [ca.vertcat(*[r.expr for r in rows])])
+    vel = [ca.fabs(r.expr) if r.kind == "velocity" else ca.sqrt(ca.fmax(r.expr, 0.0))
+           for r in rows if r.kind in ("velocity", "velocity_sq")]
+    acc = [ca.fabs(r.expr) if r.kind == "acceleration" else ca.sqrt(ca.fmax(r.expr, 0.0))
+           for r in rows if r.kind in ("acceleration", "acceleration_sq")]
+    ratios = ca.Function("kinematic_ratios", [zn, sym.P], [ca.mmax(ca.vertcat(0.0, *vel)), ca.mmax(ca.vertcat(0.0, *acc))])
+    return node, ratios, lb, ub
 
 
-def _phase(shape: PathOcpShape) -> tuple[PhaseFunctions, Any]:
+def _phase(shape: PathOcpShape) -> tuple[PhaseFunctions, "_WarmStartFunctions"]:
     """The transcription pieces of a shape and the warm-start rollout (see stages.ocp.transcription)."""
     import casadi as ca
 
@@ -469,7 +499,7 @@ def _phase(shape: PathOcpShape) -> tuple[PhaseFunctions, Any]:
                         zm - (z[3:] + z1[3:]) / 2 - h / 8 * (f0 - f1))
     mid_rows = _height(shape, sym, zm, mid[1]) if shape.midpoint_constraints else []
     collocation = ca.Function("hermite_simpson", [z, z1, uh, h, zm, P], [ca.vertcat(defect, *mid_rows)])
-    node, lbn, ubn = _node_function(shape, sym)
+    node, ratios, lbn, ubn = _node_function(shape, sym)
     zr = ca.SX.sym("zr", nx)
     residual = ca.Function("residual_bound", [zr, P], [ca.vertcat(*residual_rows(
         slosh.get_model(shape.model), sym.constants, sym.scaling, zr[3:], sym.blocks["eta_scale"][0], nc))])
@@ -478,7 +508,30 @@ def _phase(shape: PathOcpShape) -> tuple[PhaseFunctions, Any]:
                         node_lb=lbn, node_ub=ubn, residual=residual,
                         jerk_coef_index=shape.params.offsets()["jerk_coef"].start,
                         jerk_integral=shape.jerk_integral, bounded_jerk=shape.bounded_jerk, n_slosh=4 * nc)
-    return ph, _rollout(shape, sym, z, uh, h)
+    return ph, _WarmStartFunctions(_rollout(shape, sym, z, uh, h), _ratios_along(shape, ratios))
+
+
+@dataclass(frozen=True)
+class _WarmStartFunctions:
+    """What the warm start evaluates: the model's sloshing under a prescribed law, and the node
+    rows' kinematic ratios along it (the OCP's own rows, mapped over 4 N + 1 samples)."""
+
+    rollout: Any
+    ratios: Any
+
+    @property
+    def functions(self) -> tuple[Any, Any]:
+        return self.rollout, self.ratios
+
+
+def _ratios_along(shape: PathOcpShape, ratios: Any) -> Any:
+    """kinematic_ratios_along(Z (nx, 4 N + 1), P) -> the largest velocity and acceleration ratio."""
+    import casadi as ca
+
+    m = RATIO_SAMPLES_PER_INTERVAL * shape.n_intervals + 1
+    Z, P = ca.MX.sym("z", shape.nx, m), ca.MX.sym("p", shape.params.size)
+    vel, acc = ratios.map(m)(Z, ca.repmat(P, 1, m))
+    return ca.Function("kinematic_ratios_along", [Z, P], [ca.mmax(vel), ca.mmax(acc)])
 
 
 def _rollout(shape: PathOcpShape, sym: _Symbols, z: Any, uh: Any, h: Any) -> Any:
@@ -509,12 +562,12 @@ def _node_bounds(shape: PathOcpShape) -> tuple[np.ndarray, np.ndarray]:
     return lbX, ubX
 
 
-def shape_nlp(shape: PathOcpShape) -> tuple[NlpFunctions, Any]:
-    """The NLP of a shape in its solver's layout, and the rollout (symbolic; not compiled)."""
-    ph, rollout = _phase(shape)
+def shape_nlp(shape: PathOcpShape) -> tuple[NlpFunctions, "_WarmStartFunctions"]:
+    """The NLP of a shape in its solver's layout, and the warm start's functions (symbolic)."""
+    ph, warm = _phase(shape)
     strategy = get_transcription(shape.transcription)
     build = fatrop_nlp if shape.solver == "fatrop" else ipopt_nlp
-    return build(ph, strategy, *_node_bounds(shape)), rollout
+    return build(ph, strategy, *_node_bounds(shape)), warm
 
 
 # ---------------------------------------------------------------------------------------------
@@ -524,11 +577,11 @@ def shape_nlp(shape: PathOcpShape) -> tuple[NlpFunctions, Any]:
 
 @dataclass(frozen=True)
 class CompiledOcp:
-    """A shape's solver (behind its adapter), its warm-start rollout and how it was obtained."""
+    """A shape's solver (behind its adapter), its warm-start functions and how it was obtained."""
 
     shape: PathOcpShape
     adapter: NlpsolAdapter
-    rollout: Any
+    warm: "_WarmStartFunctions"
     diagnostics: Mapping[str, Any]
 
 
@@ -570,12 +623,12 @@ def _solver_options(shape: PathOcpShape, options: RefineOptions, lbg: np.ndarray
 @dataclass(frozen=True)
 class _ShapeNlp:
     """A shape's NLP, obtained once per process: its compiled library (or, on the virtual machine,
-    its symbolic functions), bounds in the solver's layout and the warm-start rollout."""
+    its symbolic functions), bounds in the solver's layout and the warm start's functions."""
 
     shape: PathOcpShape
     library: str | None
     nlp: NlpFunctions | None
-    rollout: Any
+    warm: "_WarmStartFunctions"
     bounds: Mapping[str, np.ndarray]  # lbx, ubx, lbg, ubg, index (empty: canonical layout)
     diagnostics: Mapping[str, Any]
 
@@ -598,10 +651,10 @@ def _library_nlp(shape: PathOcpShape) -> _ShapeNlp:
     built: dict[str, Any] = {}
 
     def source() -> str:
-        nlp, rollout = shape_nlp(shape)
+        nlp, warm = shape_nlp(shape)
         built["nlp"] = nlp
         cg = ca.CodeGenerator("sloshplan_ocp", {"with_header": False})
-        for fn in (*nlp.functions, rollout):
+        for fn in (*nlp.functions, *warm.functions):
             cg.add(fn)
         return cg.dump()
 
@@ -614,13 +667,14 @@ def _library_nlp(shape: PathOcpShape) -> _ShapeNlp:
         bounds = {k: np.array(data[k]) for k in data.files}
     diag = {"jit_cache_hit": hit, "jit_wall_s": time.perf_counter() - t0, "jit_library": str(library),
             "compiled": not hit}
-    return _ShapeNlp(shape, str(library), None, ca.external("rollout", str(library)), bounds, diag)
+    warm = _WarmStartFunctions(*(ca.external(name, str(library)) for name in ("rollout", "kinematic_ratios_along")))
+    return _ShapeNlp(shape, str(library), None, warm, bounds, diag)
 
 
 def _vm_nlp(shape: PathOcpShape) -> _ShapeNlp:
-    nlp, rollout = shape_nlp(shape)
+    nlp, warm = shape_nlp(shape)
     bounds = {"lbx": nlp.lbx, "ubx": nlp.ubx, "lbg": nlp.lbg, "ubg": nlp.ubg, "index": np.zeros(0, np.int64)}
-    return _ShapeNlp(shape, None, nlp, rollout, bounds, {"jit_cache_hit": False, "compiled": False,
+    return _ShapeNlp(shape, None, nlp, warm, bounds, {"jit_cache_hit": False, "compiled": False,
                                                          "virtual_machine": True})
 
 
@@ -681,7 +735,7 @@ def compiled_ocp(shape: PathOcpShape, options: RefineOptions) -> tuple[CompiledO
            options.expand, options.structured_derivatives)
     if key not in _SOLVERS:
         _SOLVERS[key] = _solver_for(nlp, options)
-    return CompiledOcp(shape, _SOLVERS[key], nlp.rollout, nlp.diagnostics), in_memory
+    return CompiledOcp(shape, _SOLVERS[key], nlp.warm, nlp.diagnostics), in_memory
 
 
 # ---------------------------------------------------------------------------------------------
@@ -723,7 +777,7 @@ class RefinementProblem:
 
     @property
     def rollout(self) -> Any:
-        return self.compiled.rollout
+        return self.compiled.warm.rollout
 
     @property
     def lbg(self) -> np.ndarray:
@@ -859,30 +913,14 @@ def _guess_peak(problem: RefinementProblem, nodes: np.ndarray, jerk: np.ndarray,
 
 
 def _kinematic_stretch(problem: RefinementProblem, law: TimeLaw) -> float:
-    """Smallest factor by which `law` must be slowed to meet the OCP's (margined) kinematic bounds."""
-    opts = problem.options
-    t = np.linspace(0.0, law.t_end_s, 4 * opts.n_intervals + 1)
-    s = np.clip(law.evaluate(t, 0), 0.0, 1.0)
-    sd, sdd = law.evaluate(t, 1), law.evaluate(t, 2)
-    d1, d2 = problem.path.derivative(s, 1), problem.path.derivative(s, 2)
-    vel, acc = [0.0], [0.0]  # ratios to the bounds: velocity ~ 1/lambda, acceleration ~ 1/lambda^2
-    rp = problem.robot_path
-    if rp is not None:
-        vel.append(float(np.max(np.abs(rp.dq_ds_at(s) * sd[:, None]) / np.asarray(rp.qd_max_rad_s))))
-        if rp.qdd_max_rad_s2 is not None:
-            qdd = rp.d2q_ds2_at(s) * (sd**2)[:, None] + rp.dq_ds_at(s) * sdd[:, None]
-            acc.append(float(np.max(np.abs(qdd) / np.asarray(rp.qdd_max_rad_s2))))
-    if opts.tray_velocity_m_s:
-        vel.append(float(np.max(np.linalg.norm(d1, axis=1) * sd)) / opts.tray_velocity_m_s)
-    if opts.tray_acceleration_m_s2:
-        a = d2 * (sd**2)[:, None] + d1 * sdd[:, None]
-        acc.append(float(np.max(np.linalg.norm(a, axis=1))) / opts.tray_acceleration_m_s2)
-    dth = abs(problem.path.dtheta_ds_rad)
-    if opts.yaw_rate_rad_s and dth:
-        vel.append(dth * float(np.max(np.abs(sd))) / opts.yaw_rate_rad_s)
-    if opts.yaw_acceleration_rad_s2 and dth:
-        acc.append(dth * float(np.max(np.abs(sdd))) / opts.yaw_acceleration_rad_s2)
-    return max(max(vel), math.sqrt(max(acc)), 1e-3) / KINEMATIC_MARGIN
+    """Smallest factor by which `law` must be slowed to meet the OCP's (margined) kinematic rows,
+    evaluated by the OCP's own row functions at RATIO_SAMPLES_PER_INTERVAL samples per interval."""
+    m = RATIO_SAMPLES_PER_INTERVAL * problem.options.n_intervals + 1
+    t = np.linspace(0.0, law.t_end_s, m)
+    Z = np.zeros((problem.n_states, m))
+    Z[0], Z[1], Z[2] = np.clip(law.evaluate(t, 0), 0.0, 1.0), law.evaluate(t, 1), law.evaluate(t, 2)
+    vel, acc = (float(v) for v in problem.compiled.warm.ratios(Z, problem.params()))
+    return max(vel, math.sqrt(acc), 1e-3)  # velocity rows ~ 1/lambda, acceleration rows ~ 1/lambda^2
 
 
 def feasible_guess(problem: RefinementProblem, law: TimeLaw, *, eta_scale: float = 1.0
