@@ -12,7 +12,7 @@ import logging
 import shutil
 import tempfile
 from functools import lru_cache
-from typing import Any, Iterator
+from typing import Any, Callable, Iterator
 
 logger = logging.getLogger(__name__)
 
@@ -76,11 +76,26 @@ def compiled_library(source: str, tag: str, *, compiler: str = "gcc",
     per library (`<name>.lock`, released by the OS if its holder dies) makes the processes that
     ask for the same library at once wait for the first one's build instead of compiling it again.
     """
+    return _cached_library(tag, _digest(source, compiler, flags), lambda: source, compiler, flags)
+
+
+def keyed_library(tag: str, key: str, make_source: Callable[[], str], *, compiler: str = "gcc",
+                  flags: tuple[str, ...] = ("-O1",)) -> tuple["Path", bool]:
+    """As `compiled_library`, but the library is named by `key` (e.g. a problem's shape and the
+    code version) rather than by its source: on a hit the source is never generated."""
+    return _cached_library(tag, _digest(key, compiler, flags), make_source, compiler, flags)
+
+
+def _digest(text: str, compiler: str, flags: tuple[str, ...]) -> str:
     import hashlib
 
     import casadi as ca
 
-    digest = hashlib.sha256("\n".join([source, compiler, *flags, ca.__version__]).encode()).hexdigest()[:20]
+    return hashlib.sha256("\n".join([text, compiler, *flags, ca.__version__]).encode()).hexdigest()[:20]
+
+
+def _cached_library(tag: str, digest: str, make_source: Callable[[], str], compiler: str,
+                    flags: tuple[str, ...]) -> tuple["Path", bool]:
     directory = cache_directory()
     library = directory / f"{tag}_{digest}.so"
     if library.exists():
@@ -91,6 +106,7 @@ def compiled_library(source: str, tag: str, *, compiler: str = "gcc",
     with _exclusive_lock(directory / f"{tag}_{digest}.lock"):
         if library.exists():  # built by another process while this one waited for the lock
             return library, True
+        source = make_source()
         logger.info("compiling %s (%d kB of C) into %s; later runs of the same problem reuse it", tag,
                     len(source) // 1024, directory)
         _build_library(source, tag, library, compiler, flags)

@@ -103,6 +103,7 @@ def _refine_diagnostics(res: Any) -> dict[str, Any]:
     return {"t_end_s": res.law.t_end_s, "solve_time_s": res.solve_time_s, "rounds": res.rounds,
             "law_status": res.law.status, "verification_passed": bool(ver.passed),
             "eta_max_m": ver.eta_max_m, "eta_residual_max_m": ver.eta_residual_max_m,
+            **{k: v for k, v in (getattr(res, "build", None) or {}).items() if v is not None},
             **{k: v for k, v in (res.law.diagnostics or {}).items() if isinstance(v, (int, float, str, bool))}}
 
 
@@ -155,10 +156,12 @@ def _container_constants(scene: Any) -> Any:
 
 
 def run(scene: Any, *, until: str | None = None, progress: Progress | None = None,
-        base_dir: Path | None = None) -> PipelineResult:
+        base_dir: Path | None = None, warm: Any = None, baselines: bool = True) -> PipelineResult:
     """Run the planning stages on a loaded scene, up to and including `until` (default: all).
 
-    `base_dir` (the scene file's folder) resolves a relative URDF path. Never raises a
+    `base_dir` (the scene file's folder) resolves a relative URDF path. `warm` (a previous plan's
+    `refine.WarmStart`, same problem shape) starts the OCP from that plan: the toppra stage is
+    skipped. `baselines` False skips the same-duration baseline laws. Never raises a
     SloshplanError from a stage: it is recorded with its stage and returned in `result.error`.
     Programming errors (anything else) propagate.
     """
@@ -191,7 +194,7 @@ def run(scene: Any, *, until: str | None = None, progress: Progress | None = Non
         return PipelineResult(scene=scene, records=tuple(records), **{**art, **extra})
 
     with budget.activate(scene_budget(scene)):
-        return _run_stages(scene, until, base_dir, stage, finish, records, art)
+        return _run_stages(scene, until, base_dir, stage, finish, records, art, warm=warm, baselines=baselines)
 
 
 def scene_budget(scene: Any) -> budget.Budget:
@@ -203,8 +206,8 @@ def scene_budget(scene: Any) -> budget.Budget:
 
 
 def _run_stages(scene: Any, until: str | None, base_dir: Path | None, stage: Callable[..., Any],
-                finish: Callable[..., PipelineResult], records: list[StageRecord], art: dict[str, Any]
-                ) -> PipelineResult:
+                finish: Callable[..., PipelineResult], records: list[StageRecord], art: dict[str, Any], *,
+                warm: Any = None, baselines: bool = True) -> PipelineResult:
     """The stage sequence of `run` (inside the run's budget)."""
     try:
         from sloshplan.stages.path import build_path
@@ -231,10 +234,13 @@ def _run_stages(scene: Any, until: str | None, base_dir: Path | None, stage: Cal
         if until == "joints":
             return finish()
 
-        from sloshplan.stages.timing import time_optimal
+        if warm is None:
+            from sloshplan.stages.timing import time_optimal
 
-        art["timing"] = stage("timing", lambda: time_optimal(art["path"], art.get("robot_path"),
-                                                             scene.timing_limits()), _artifact_diagnostics)
+            art["timing"] = stage("timing", lambda: time_optimal(art["path"], art.get("robot_path"),
+                                                                 scene.timing_limits()), _artifact_diagnostics)
+        else:
+            records.append(StageRecord("timing", 0.0, "skipped", {"reason": "warm-started from the previous plan"}))
         if until == "timing":
             return finish()
 
@@ -243,8 +249,11 @@ def _run_stages(scene: Any, until: str | None, base_dir: Path | None, stage: Cal
 
             try:
                 res = refine(art["path"], art.get("robot_path"), scene.tray_layout(), _container_constants(scene),
-                             scene.slosh_limits(), RefineOptions.from_scene(scene), guess=art["timing"])
+                             scene.slosh_limits(), RefineOptions.from_scene(scene), guess=art.get("timing"),
+                             **({"warm": warm} if warm is not None else {}))
             except SloshplanError as exc:
+                if art.get("timing") is None:
+                    raise
                 raise _with_scale_hint(exc, scene, art["path"], art["timing"]) from None
             if not res.verification.passed:
                 art["refinement"] = res
@@ -258,8 +267,9 @@ def _run_stages(scene: Any, until: str | None, base_dir: Path | None, stage: Cal
         if until == "refine":
             return finish()
 
-        if art["refinement"].baselines:
-            records.append(StageRecord("baselines", 0.0, "skipped", {"reason": "computed by refine"}))
+        if art["refinement"].baselines or not baselines:
+            why = "computed by refine" if baselines else "not asked for"
+            records.append(StageRecord("baselines", 0.0, "skipped", {"reason": why}))
         else:
             def baselines_stage() -> Any:
                 from sloshplan.stages.baseline import baseline_comparison, baseline_laws
@@ -300,7 +310,8 @@ def make_plan(result: PipelineResult, *, extra: Mapping[str, Any] | None = None)
                 stages=tuple(r.as_dict() for r in result.records), solve_time_s=ref.solve_time_s,
                 rounds=ref.rounds, history=tuple(ref.history), baselines=dict(ref.baselines or {}),
                 start_time_ns=result.start_time_ns,
-                extra={"timing": {"t_end_s": result.timing.t_end_s, "source": result.timing.source},
+                extra={"timing": ({"t_end_s": result.timing.t_end_s, "source": result.timing.source}
+                                  if result.timing is not None else {"skipped": "warm-started from the previous plan"}),
                        **(extra or {})},
                 friction=getattr(ref, "friction", None))
 
