@@ -203,6 +203,12 @@ class Motion(_Model):
     control_points_m: Annotated[list[Point3], Field(min_length=2)] | None = None
     points_m: Annotated[list[Point3], Field(min_length=2)] | None = None
     volume_radius_m: PosNum | None = None
+    volume_radii_m: Annotated[list[PosNum], Field(min_length=1)] | None = None
+    volume_half_extents_m: Annotated[list[Annotated[list[PosNum], Field(min_length=3, max_length=3)]],
+                                     Field(min_length=1)] | None = None
+    optimize_path: bool = False  # waypoints / volumes: the optimizer shapes the path (thesis ch. 4)
+    z_min_m: Num | None = None  # optimize_path: height band of the tray origin (eq. 5.7i)
+    z_max_m: Num | None = None
     theta_rad: Annotated[list[Num], Field(min_length=2, max_length=2)] = Field(
         default_factory=lambda: [0.0, 0.0], description="tray yaw [start, goal], linear in s")
     degree: Annotated[int, Field(strict=True, ge=2, le=7)] = 4
@@ -218,11 +224,8 @@ class Motion(_Model):
                 raise _Keyed("control_points_m", f"not used by kind {self.kind} (give points_m)")
             if self.points_m is None:
                 raise _Keyed("points_m", f"required for kind {self.kind}")
-        if self.kind == "volumes":
-            if self.volume_radius_m is None:
-                raise _Keyed("volume_radius_m", "required for kind volumes")
-        elif self.volume_radius_m is not None:
-            raise _Keyed("volume_radius_m", "only used by kind volumes")
+        self._check_volumes()
+        self._check_optimize_path()
         if self.points_m is not None:
             i = _coincident_index(self.points_m)
             if i is not None:
@@ -234,6 +237,60 @@ class Motion(_Model):
                 raise _Keyed("control_points_m", "all control points coincide and the yaw does not "
                                                  "change: nothing to move")
         return self
+
+    def _check_volumes(self) -> None:
+        given = [k for k in VOLUME_KEYS if getattr(self, k) is not None]
+        if self.kind != "volumes":
+            if given:
+                raise _Keyed(given[0], "only used by kind volumes")
+            return
+        if len(given) != 1:
+            raise _Keyed(given[1] if given else "volume_radius_m",
+                         f"kind volumes needs exactly one of {', '.join(VOLUME_KEYS)}")
+        n_inner = len(self.points_m or []) - 2
+        values = getattr(self, given[0])
+        if given[0] != "volume_radius_m" and len(values) != n_inner:
+            raise _Keyed(given[0], f"needs one entry per intermediate point of points_m ({n_inner}, "
+                                   f"got {len(values)})")
+        ends = np.asarray([self.points_m[0], self.points_m[-1]], dtype=float)
+        for i, (centre, half) in enumerate(self.volume_boxes_or_balls(), start=1):
+            inside = _in_volume(ends, np.asarray(centre, dtype=float), half)
+            if inside.any():
+                which = "start" if inside[0] else "goal"
+                raise _Keyed(f"points_m[{i}]", f"its volume ({given[0]}) contains the {which} point")
+
+    def volume_boxes_or_balls(self) -> list[tuple[list[float], Any]]:
+        """(centre, radius (float) or half extents ([hx, hy, hz])) of each intermediate volume."""
+        inner = (self.points_m or [])[1:-1]
+        if self.volume_half_extents_m is not None:
+            return [(c, list(h)) for c, h in zip(inner, self.volume_half_extents_m)]
+        radii = self.volume_radii_m or [self.volume_radius_m] * len(inner)
+        return [(c, float(r)) for c, r in zip(inner, radii)]
+
+    def _check_optimize_path(self) -> None:
+        if self.optimize_path and self.kind == "path":
+            raise _Keyed("optimize_path", "needs kind waypoints or volumes (kind path fixes the path)")
+        for key in ("z_min_m", "z_max_m"):
+            if getattr(self, key) is not None and not self.optimize_path:
+                raise _Keyed(key, "only used with optimize_path: true")
+        if self.z_min_m is not None and self.z_max_m is not None and not self.z_min_m < self.z_max_m:
+            raise _Keyed("z_max_m", f"must be > z_min_m = {self.z_min_m} (got {self.z_max_m})")
+        pts = self.points_m or []
+        for i in (0, len(pts) - 1) if pts else ():
+            z = pts[i][2]
+            if (self.z_min_m is not None and z < self.z_min_m) or (self.z_max_m is not None and z > self.z_max_m):
+                raise _Keyed(f"points_m[{i}]", f"z = {z} outside [z_min_m, z_max_m]")
+
+
+VOLUME_KEYS = ("volume_radius_m", "volume_radii_m", "volume_half_extents_m")
+"""The ways to give the way-volumes of kind volumes (exactly one)."""
+
+
+def _in_volume(points: np.ndarray, centre: np.ndarray, half: Any) -> np.ndarray:
+    """Which of `points` (k, 3) lie in the ball (half: radius) or box (half: [hx, hy, hz])."""
+    if isinstance(half, float):
+        return np.linalg.norm(points - centre, axis=1) <= half
+    return np.all(np.abs(points - centre) <= np.asarray(half), axis=1)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -346,6 +403,8 @@ class Scene(_Model):
             theta_start_rad=float(m.theta_rad[0]),
             theta_end_rad=float(m.theta_rad[1]),
             volume_radius_m=m.volume_radius_m,
+            volume_radii_m=None if m.volume_radii_m is None else np.asarray(m.volume_radii_m, float),
+            volume_half_extents_m=None if m.volume_half_extents_m is None else np.asarray(m.volume_half_extents_m, float),
         )
 
     def timing_limits(self) -> TimingLimits:

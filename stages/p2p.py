@@ -27,7 +27,7 @@ from __future__ import annotations
 import logging
 import time
 from dataclasses import dataclass, field, replace
-from typing import Any, Mapping, Sequence
+from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 
@@ -62,6 +62,7 @@ class PointToPointOptions:
     tray_acceleration_m_s2: float | None = None  # |rdd| bound at the nodes
     yaw_rate_rad_s: float | None = None
     yaw_acceleration_rad_s2: float | None = None
+    lift_ratio_min: float | None = 0.5  # (g + r_z'') / g at the nodes: the liquid keeps this much weight
     constrained: tuple[int, ...] | None = None  # default: the tray layout's hull (IC and EC)
     rest_s: float = 3.0
     switch_to_verify_model: bool = True  # a plan failing the check is re-planned with its model
@@ -69,6 +70,8 @@ class PointToPointOptions:
     max_iterations: int = 2000
     max_wall_time_s: float | None = None  # per solve (IPOPT's max_wall_time)
     tolerance: float = 1.0e-8
+    rk4_substeps: int = 1  # RK4 steps of the sloshing states per interval
+    expand: bool = True  # the NLP in CasADi's SX (faster evaluation)
 
     def __post_init__(self) -> None:
         if self.model not in OCP_MODELS:
@@ -145,6 +148,7 @@ class PointToPointProblem:
     ubg: np.ndarray
     rho_ref_m: float
     build_wall_s: float
+    volumes: Any = None  # Volumes
 
     @property
     def n_legs(self) -> int:
@@ -159,57 +163,60 @@ class PointToPointProblem:
         return self.n_legs * self.options.n_per_phase
 
 
-def build_point_to_point(waypoints_m: np.ndarray, theta_rad: tuple[float, float], tray: TrayLayout,
-                         constants: slosh.SloshConstants, limits: SloshLimits,
-                         options: PointToPointOptions,
-                         volume_radii_m: Sequence[float] | None = None) -> PointToPointProblem:
-    """Build the CasADi NLP (no solving) through `waypoints_m` = [start, r_1 .. r_np, goal] (m).
+@dataclass(frozen=True)
+class Volumes:
+    """Way-volumes around the inner waypoints (thesis sec. 4.3): spheres (`radii_m`, 0 = through
+    the point) or axis-aligned boxes (`half_extents_m`, (n_p, 3)), m."""
 
-    `volume_radii_m` (one per inner waypoint, m): way-volumes (thesis sec. 4.3), the leg ends
-    anywhere within that distance of its waypoint (0: exactly through it).
-    """
+    radii_m: np.ndarray
+    half_extents_m: np.ndarray | None = None
+
+    @classmethod
+    def of(cls, n_inner: int, radii_m: Sequence[float] | None = None,
+           half_extents_m: np.ndarray | None = None) -> "Volumes":
+        radii = np.zeros(n_inner) if radii_m is None else np.asarray(radii_m, dtype=float)
+        if radii.shape != (n_inner,) or np.any(radii < 0) or not np.all(np.isfinite(radii)):
+            raise ValueError(f"volume_radii_m: {n_inner} radii >= 0 (one per inner waypoint)")
+        half = None if half_extents_m is None else np.asarray(half_extents_m, dtype=float)
+        if half is not None and (half.shape != (n_inner, 3) or np.any(half < 0) or not np.all(np.isfinite(half))):
+            raise ValueError(f"volume_half_extents_m: {n_inner} rows [hx, hy, hz] >= 0")
+        return cls(radii, half)
+
+    def spheres(self) -> list[int]:
+        """Leg ends (1-based waypoint indices) that end inside a sphere."""
+        return [j + 1 for j in range(self.radii_m.size) if self.radii_m[j] > 0]
+
+
+def _chain(z: Any, u: Any, tau: Any) -> tuple[list[Any], list[Any], list[Any], Any, Any, Any]:
+    """The exact constant-jerk cubic from node state z over tau (CasADi expressions)."""
+    r = [z[k] + z[3 + k] * tau + z[6 + k] * tau**2 / 2 + u[k] * tau**3 / 6 for k in range(3)]
+    rd = [z[3 + k] + z[6 + k] * tau + u[k] * tau**2 / 2 for k in range(3)]
+    rdd = [z[6 + k] + u[k] * tau for k in range(3)]
+    th = z[9] + z[10] * tau + z[11] * tau**2 / 2 + u[3] * tau**3 / 6
+    thd = z[10] + z[11] * tau + u[3] * tau**2 / 2
+    thdd = z[11] + u[3] * tau
+    return r, rd, rdd, th, thd, thdd
+
+
+def _transcription(model: slosh.SloshModel, c: slosh.SloshConstants, scaling: SloshScaling, offsets: np.ndarray,
+                   u_ref: np.ndarray, substeps: int, n_intervals: int) -> tuple[Any, Any]:
+    """(step(z, u_scaled, h) -> next node state, rollout mapaccum of the sloshing states): the
+    kinematics exactly, the sloshing states by `substeps` classical RK4 steps per interval."""
     import casadi as ca
 
-    t0 = time.perf_counter()
-    pts = np.asarray(waypoints_m, dtype=float)
-    if pts.ndim != 2 or pts.shape[1] != 3 or pts.shape[0] < 2:
-        raise ValueError("waypoints_m: (n, 3) with n >= 2 (start, ..., goal)")
-    radii = np.zeros(pts.shape[0] - 2) if volume_radii_m is None else np.asarray(volume_radii_m, dtype=float)
-    if radii.shape != (pts.shape[0] - 2,) or np.any(radii < 0) or not np.all(np.isfinite(radii)):
-        raise ValueError(f"volume_radii_m: {pts.shape[0] - 2} radii >= 0 (one per inner waypoint)")
-    model, c = slosh.get_model(options.model), constants
-    constrained = tuple(options.constrained) if options.constrained is not None else tray.outermost_indices()
-    offsets = np.asarray(tray.offsets_m)[list(constrained)]
-    nc = len(constrained)
-    nx = N_KIN + 4 * nc
-    n_legs, M = pts.shape[0] - 1, options.n_per_phase
-    N = n_legs * M
-    scaling = SloshScaling.of(model, c, limits)
-    u_ref = np.array([options.jerk_max_m_s3] * 3 + [options.jerk_max_rad_s3])
-
-    z = ca.SX.sym("z", nx)
-    uh = ca.SX.sym("u", 4)
-    h = ca.SX.sym("h")
+    nc = offsets.shape[0]
+    z, uh, h = ca.SX.sym("z", N_KIN + 4 * nc), ca.SX.sym("u", 4), ca.SX.sym("h")
     u = uh * u_ref
 
-    def chain(tau: Any) -> tuple[Any, Any, Any, Any, Any, Any]:
-        r = [z[k] + z[3 + k] * tau + z[6 + k] * tau**2 / 2 + u[k] * tau**3 / 6 for k in range(3)]
-        rd = [z[3 + k] + z[6 + k] * tau + u[k] * tau**2 / 2 for k in range(3)]
-        rdd = [z[6 + k] + u[k] * tau for k in range(3)]
-        th = z[9] + z[10] * tau + z[11] * tau**2 / 2 + u[3] * tau**3 / 6
-        thd = z[10] + z[11] * tau + u[3] * tau**2 / 2
-        thdd = z[11] + u[3] * tau
-        return r, rd, rdd, th, thd, thdd
-
     def slosh_rhs(zs: Any, tau: Any) -> Any:
-        _, _, rdd, th, thd, thdd = chain(tau)
+        _, _, rdd, th, thd, thdd = _chain(z, u, tau)
         exc = [slosh.container_acceleration(offsets[i, 0], offsets[i, 1], rdd, th, thd, thdd, ops=slosh.CASADI)
                + (th, thd, thdd) for i in range(nc)]
         return ca.vertcat(*scaled_rhs(model, c, scaling, zs, exc))
 
-    def rk4(substeps: int) -> Any:
-        zs, hs = z[N_KIN:], h / substeps
-        for j in range(substeps):
+    def rk4(n_sub: int) -> Any:
+        zs, hs = z[N_KIN:], h / n_sub
+        for j in range(n_sub):
             ta = j * hs
             k1 = slosh_rhs(zs, ta)
             k2 = slosh_rhs(zs + hs / 2 * k1, ta + hs / 2)
@@ -218,18 +225,22 @@ def build_point_to_point(waypoints_m: np.ndarray, theta_rad: tuple[float, float]
             zs = zs + hs / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
         return zs
 
-    r1, rd1, rdd1, th1, thd1, thdd1 = chain(h)
-    kin1 = ca.vertcat(*r1, *rd1, *rdd1, th1, thd1, thdd1)
-    step = ca.Function("p2p_step", [z, uh, h], [ca.vertcat(kin1, rk4(1))])
-    zs_in = ca.SX.sym("zs", 4 * nc)
-    kin_in = ca.SX.sym("kin", N_KIN)
-    roll = ca.Function("p2p_roll", [z, uh, h], [rk4(ROLLOUT_SUBSTEPS)])
+    r1, rd1, rdd1, th1, thd1, thdd1 = _chain(z, u, h)
+    step = ca.Function("p2p_step", [z, uh, h], [ca.vertcat(*r1, *rd1, *rdd1, th1, thd1, thdd1, rk4(substeps))])
+    zs_in, kin_in = ca.SX.sym("zs", 4 * nc), ca.SX.sym("kin", N_KIN)
+    roll = ca.Function("p2p_roll", [z, uh, h], [rk4(max(substeps, ROLLOUT_SUBSTEPS))])
     rollout = ca.Function("p2p_rollout_step", [zs_in, ca.vertcat(kin_in, uh, h)],
-                          [roll(ca.vertcat(kin_in, zs_in), uh, h)]).mapaccum("p2p_rollout", N)
+                          [roll(ca.vertcat(kin_in, zs_in), uh, h)]).mapaccum("p2p_rollout", n_intervals)
+    return step, rollout
 
-    # Node constraints: sloshing height (and vortex for the *_p models), height band of r_z.
-    zn = ca.SX.sym("zn", nx)
-    p_scale = ca.SX.sym("eta_scale")
+
+def _node_rows(model: slosh.SloshModel, c: slosh.SloshConstants, scaling: SloshScaling, options: PointToPointOptions,
+               nc: int) -> tuple[Any, Any, list[float], list[float]]:
+    """(rows at every node, residual rows at the end, their lower and upper bounds): sloshing
+    height, tray speed / acceleration / yaw rate bounds, the lift ratio."""
+    import casadi as ca
+
+    zn, p_scale = ca.SX.sym("zn", N_KIN + 4 * nc), ca.SX.sym("eta_scale")
     rows = [row for _, row in height_rows(model, c, scaling, zn[N_KIN:], zn[10], p_scale, nc)]
     lbn, ubn = [-ca.inf] * len(rows), [0.0] * len(rows)
     for value, expr in ((options.tray_velocity_m_s, ca.sumsqr(zn[3:6])),
@@ -239,32 +250,23 @@ def build_point_to_point(waypoints_m: np.ndarray, theta_rad: tuple[float, float]
             rows.append(expr / value**2)
             lbn.append(-ca.inf)
             ubn.append(1.0)
+    if options.lift_ratio_min is not None:  # (g + az) / g >= ratio
+        rows.append(options.lift_ratio_min - (slosh.G_M_S2 + zn[8]) / slosh.G_M_S2)
+        lbn.append(-ca.inf)
+        ubn.append(0.0)
     node_fun = ca.Function("p2p_nodes", [zn, p_scale], [ca.vertcat(*rows)])
     residual_fun = ca.Function("p2p_residual", [zn, p_scale],
                                [ca.vertcat(*residual_rows(model, c, scaling, zn[N_KIN:], p_scale, nc))])
+    return node_fun, residual_fun, lbn, ubn
 
-    # The NLP: T per leg, states at the N + 1 nodes, jerk per interval.
-    Tl = ca.MX.sym("T", n_legs)
-    Xv = ca.MX.sym("X", nx * (N + 1))
-    Uv = ca.MX.sym("U", 4 * N)
-    p = ca.MX.sym("p")
-    X = ca.reshape(Xv, nx, N + 1)
-    U = ca.reshape(Uv, 4, N)
-    H = ca.reshape(ca.repmat(ca.reshape(Tl / M, 1, n_legs), M, 1), 1, N)  # h of every interval
-    defects = step.map(N)(X[:, :N], U, H) - X[:, 1:]
-    g_nodes = node_fun.map(N + 1)(X, ca.repmat(p, 1, N + 1))
-    volumes = [j for j in range(1, n_legs) if radii[j - 1] > 0]  # leg ends inside a sphere
-    g_vol = [ca.sumsqr(X[0:3, j * M] - ca.DM(pts[j])) / radii[j - 1] ** 2 for j in volumes]
-    g_all = ca.vertcat(ca.vec(defects), ca.vec(g_nodes), residual_fun(X[:, N], p), *g_vol)
-    weights = np.array([options.jerk_weight_r] * 3 + [options.jerk_weight_theta]) * u_ref**2
-    cost = ca.sum1(Tl) + ca.sum2(H * ca.mtimes(ca.DM(weights).T, U**2))
-    w = ca.vertcat(Tl, Xv, Uv)
-    nlp = {"x": w, "f": cost, "g": g_all, "p": p}
-    lbg = np.concatenate([np.zeros(nx * N), np.tile(lbn, N + 1), -np.inf * np.ones(nc), -np.inf * np.ones(len(volumes))])
-    ubg = np.concatenate([np.zeros(nx * N), np.tile(ubn, N + 1), np.zeros(nc), np.ones(len(volumes))])
 
-    inf = np.inf
-    lbX, ubX = -inf * np.ones((nx, N + 1)), inf * np.ones((nx, N + 1))
+def _state_bounds(pts: np.ndarray, theta_rad: tuple[float, float], volumes: Volumes, options: PointToPointOptions,
+                  nx: int) -> tuple[np.ndarray, np.ndarray]:
+    """Bounds of the node states (nx, N + 1): rest at both ends, the leg ends at their waypoints
+    (or in their boxes), the height band."""
+    n_legs, M = pts.shape[0] - 1, options.n_per_phase
+    N = n_legs * M
+    lbX, ubX = -np.inf * np.ones((nx, N + 1)), np.inf * np.ones((nx, N + 1))
     if options.z_min_m is not None:
         lbX[2, :] = options.z_min_m
     if options.z_max_m is not None:
@@ -272,26 +274,84 @@ def build_point_to_point(waypoints_m: np.ndarray, theta_rad: tuple[float, float]
     for k in (0, N):  # rest at both ends: pose given, derivatives 0 (sloshing at rest at t = 0)
         lbX[3:9, k] = ubX[3:9, k] = 0.0
         lbX[10:12, k] = ubX[10:12, k] = 0.0
-    lbX[0:3, 0] = ubX[0:3, 0] = pts[0]
-    lbX[9, 0] = ubX[9, 0] = theta_rad[0]
-    lbX[9, N] = ubX[9, N] = theta_rad[1]
+    lbX[9, 0], ubX[9, 0] = theta_rad[0], theta_rad[0]
+    lbX[9, N], ubX[9, N] = theta_rad[1], theta_rad[1]
     lbX[N_KIN:, 0] = ubX[N_KIN:, 0] = 0.0
+    lbX[0:3, 0] = ubX[0:3, 0] = pts[0]
+    spheres = volumes.spheres()
     for j in range(1, n_legs + 1):  # the end of leg j is waypoint j (the goal for the last)
-        if j not in volumes:
-            lbX[0:3, j * M] = ubX[0:3, j * M] = pts[j]
+        if j in spheres:
+            continue
+        lbX[0:3, j * M], ubX[0:3, j * M] = pts[j], pts[j]
+        if volumes.half_extents_m is not None and j < n_legs:
+            lbX[0:3, j * M] = pts[j] - volumes.half_extents_m[j - 1]
+            ubX[0:3, j * M] = pts[j] + volumes.half_extents_m[j - 1]
+    return lbX, ubX
+
+
+def _ipopt_options(options: PointToPointOptions) -> dict[str, Any]:
+    opts = {"print_time": False, "ipopt.print_level": 0, "ipopt.sb": "yes", "ipopt.max_iter": options.max_iterations,
+            "ipopt.tol": options.tolerance, "ipopt.mu_strategy": "adaptive", "ipopt.linear_solver": "mumps",
+            "expand": bool(options.expand)}
+    if options.max_wall_time_s is not None:
+        opts["ipopt.max_wall_time"] = float(options.max_wall_time_s)
+    return opts
+
+
+def build_point_to_point(waypoints_m: np.ndarray, theta_rad: tuple[float, float], tray: TrayLayout,
+                         constants: slosh.SloshConstants, limits: SloshLimits,
+                         options: PointToPointOptions,
+                         volume_radii_m: Sequence[float] | None = None,
+                         volume_half_extents_m: np.ndarray | None = None) -> PointToPointProblem:
+    """Build the CasADi NLP (no solving) through `waypoints_m` = [start, r_1 .. r_np, goal] (m).
+
+    `volume_radii_m` (one per inner waypoint, m): way-volumes (thesis sec. 4.3), the leg ends
+    anywhere within that distance of its waypoint (0: exactly through it).
+    `volume_half_extents_m` ((n_p, 3), m): axis-aligned boxes around the waypoints instead.
+    """
+    import casadi as ca
+
+    t0 = time.perf_counter()
+    pts = np.asarray(waypoints_m, dtype=float)
+    if pts.ndim != 2 or pts.shape[1] != 3 or pts.shape[0] < 2:
+        raise ValueError("waypoints_m: (n, 3) with n >= 2 (start, ..., goal)")
+    volumes = Volumes.of(pts.shape[0] - 2, volume_radii_m, volume_half_extents_m)
+    model, c = slosh.get_model(options.model), constants
+    constrained = tuple(options.constrained) if options.constrained is not None else tray.outermost_indices()
+    nc = len(constrained)
+    nx = N_KIN + 4 * nc
+    n_legs, M = pts.shape[0] - 1, options.n_per_phase
+    N = n_legs * M
+    scaling = SloshScaling.of(model, c, limits)
+    u_ref = np.array([options.jerk_max_m_s3] * 3 + [options.jerk_max_rad_s3])
+    step, rollout = _transcription(model, c, scaling, np.asarray(tray.offsets_m)[list(constrained)], u_ref,
+                                   options.rk4_substeps, N)
+    node_fun, residual_fun, lbn, ubn = _node_rows(model, c, scaling, options, nc)
+
+    # The NLP: T per leg, states at the N + 1 nodes, jerk per interval.
+    Tl, Xv, Uv, p = ca.MX.sym("T", n_legs), ca.MX.sym("X", nx * (N + 1)), ca.MX.sym("U", 4 * N), ca.MX.sym("p")
+    X, U = ca.reshape(Xv, nx, N + 1), ca.reshape(Uv, 4, N)
+    H = ca.reshape(ca.repmat(ca.reshape(Tl / M, 1, n_legs), M, 1), 1, N)  # h of every interval
+    defects = step.map(N)(X[:, :N], U, H) - X[:, 1:]
+    g_nodes = node_fun.map(N + 1)(X, ca.repmat(p, 1, N + 1))
+    spheres = volumes.spheres()
+    g_vol = [ca.sumsqr(X[0:3, j * M] - ca.DM(pts[j])) / volumes.radii_m[j - 1] ** 2 for j in spheres]
+    g_all = ca.vertcat(ca.vec(defects), ca.vec(g_nodes), residual_fun(X[:, N], p), *g_vol)
+    weights = np.array([options.jerk_weight_r] * 3 + [options.jerk_weight_theta]) * u_ref**2
+    cost = ca.sum1(Tl) + ca.sum2(H * ca.mtimes(ca.DM(weights).T, U**2))
+    w = ca.vertcat(Tl, Xv, Uv)
+    lbg = np.concatenate([np.zeros(nx * N), np.tile(lbn, N + 1), -np.inf * np.ones(nc), -np.inf * np.ones(len(spheres))])
+    ubg = np.concatenate([np.zeros(nx * N), np.tile(ubn, N + 1), np.zeros(nc), np.ones(len(spheres))])
+    lbX, ubX = _state_bounds(pts, theta_rad, volumes, options, nx)
     lbx = np.concatenate([1e-3 * np.ones(n_legs), lbX.ravel(order="F"), -np.ones(4 * N)])
     ubx = np.concatenate([1e3 * np.ones(n_legs), ubX.ravel(order="F"), np.ones(4 * N)])
-    ipopt = {"print_time": False, "ipopt.print_level": 0, "ipopt.sb": "yes", "ipopt.max_iter": options.max_iterations,
-             "ipopt.tol": options.tolerance, "ipopt.mu_strategy": "adaptive", "ipopt.linear_solver": "mumps"}
-    if options.max_wall_time_s is not None:
-        ipopt["ipopt.max_wall_time"] = float(options.max_wall_time_s)
-    solver = ca.nlpsol("p2p", "ipopt", nlp, ipopt)
+    solver = ca.nlpsol("p2p", "ipopt", {"x": w, "f": cost, "g": g_all, "p": p}, _ipopt_options(options))
     wall = time.perf_counter() - t0
     logger.debug("built point-to-point OCP: %d variables, %d constraints in %.3f s", w.numel(), lbg.size, wall)
     return PointToPointProblem(
         waypoints_m=pts, theta_rad=(float(theta_rad[0]), float(theta_rad[1])), tray=tray, constants=c,
         limits=limits, options=options, constrained=constrained, solver=solver, rollout=rollout,
-        lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg, rho_ref_m=scaling.rho_ref_m, build_wall_s=wall)
+        lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg, rho_ref_m=scaling.rho_ref_m, build_wall_s=wall, volumes=volumes)
 
 
 def _leg_end_times(problem: PointToPointProblem, motion: TrayMotion, n_dense: int = 4001) -> np.ndarray:
@@ -373,23 +433,37 @@ class PointToPointResult:
 
 def plan_point_to_point(waypoints_m: np.ndarray, theta_rad: tuple[float, float], tray: TrayLayout,
                         constants: slosh.SloshConstants, limits: SloshLimits, options: PointToPointOptions,
-                        *, start: TrayMotion, volume_radii_m: Sequence[float] | None = None) -> PointToPointResult:
-    """Shortest motion through the waypoints (or their way-volumes, `volume_radii_m`) whose checked
-    sloshing meets the limits (all containers), from `start` (any tray motion through the
-    waypoints, e.g. a path plan)."""
+                        *, start: TrayMotion, volume_radii_m: Sequence[float] | None = None,
+                        volume_half_extents_m: np.ndarray | None = None) -> PointToPointResult:
+    """Shortest motion through the waypoints (or their way-volumes: spheres `volume_radii_m` or
+    boxes `volume_half_extents_m`) whose checked sloshing meets the limits (all containers), from
+    `start` (any tray motion through the waypoints, e.g. a path plan)."""
+    def build(opts: PointToPointOptions) -> PointToPointProblem:
+        return build_point_to_point(waypoints_m, theta_rad, tray, constants, limits, opts, volume_radii_m,
+                                    volume_half_extents_m)
+
+    return run_rounds(build, options, start)
+
+
+def run_rounds(build: Callable[[PointToPointOptions], PointToPointProblem], options: PointToPointOptions,
+               start: TrayMotion) -> PointToPointResult:
+    """Solve, check every container in continuous time (`stages.verify`), and re-plan until the
+    check passes: with the checker's model once (if it differs), then under a limit tightened by
+    limit / peak. Raises VerificationError after `options.max_rounds` rounds."""
     from sloshplan.stages.verify import verify
 
-    problem = build_point_to_point(waypoints_m, theta_rad, tray, constants, limits, options, volume_radii_m)
+    problem = build(options)
     scale, w_start, total = OCP_LIMIT_MARGIN, start, 0.0
     model = options.model
     history: list[dict[str, Any]] = []
     for rnd in range(1, options.max_rounds + 1):
         motion, w = solve_point_to_point(problem, w_start, eta_scale=scale)
         total += motion.diagnostics["solve_time_s"]
-        ver = verify(motion, tray, constants, limits, model=options.verify_model, rest_s=options.rest_s)
+        ver = verify(motion, problem.tray, problem.constants, problem.limits, model=options.verify_model,
+                     rest_s=options.rest_s)
         history.append({"round": rnd, "model": model, "eta_scale": scale, "t_end_s": motion.t_end_s,
-                        "iterations": motion.diagnostics["iterations"], "eta_max_m": ver.eta_max_m,
-                        "eta_residual_max_m": ver.eta_residual_max_m, "passed": ver.passed})
+                        "iterations": motion.diagnostics["iterations"], "solve_time_s": motion.diagnostics["solve_time_s"],
+                        "eta_max_m": ver.eta_max_m, "eta_residual_max_m": ver.eta_residual_max_m, "passed": ver.passed})
         logger.info("p2p round %d: T = %.4f s, peak %.3f mm, passed %s", rnd, motion.t_end_s,
                     ver.eta_max_m * 1e3, ver.passed)
         if ver.passed:
@@ -399,8 +473,7 @@ def plan_point_to_point(waypoints_m: np.ndarray, theta_rad: tuple[float, float],
             # the tray, which L_p does not feel); re-plan with the checker's model from here.
             model = options.verify_model
             previous = problem
-            problem = build_point_to_point(waypoints_m, theta_rad, tray, constants, limits,
-                                           replace(options, model=model), volume_radii_m)
+            problem = build(replace(options, model=model))
             w_start = _rescaled(previous, problem, w)
             continue
         scale *= tightening(ver) * TIGHTEN_SAFETY
@@ -426,6 +499,6 @@ def bang_bang_time_s(distance_m: float, jerk_max_m_s3: float) -> float:
     return (32.0 * distance_m / jerk_max_m_s3) ** (1.0 / 3.0)
 
 
-__all__ = ["PointToPointOptions", "PointToPointProblem", "PointToPointResult", "JerkMotion",
+__all__ = ["PointToPointOptions", "Volumes", "run_rounds", "PointToPointProblem", "PointToPointResult", "JerkMotion",
            "build_point_to_point", "solve_point_to_point", "plan_point_to_point", "initial_vector",
            "bang_bang_time_s"]

@@ -61,12 +61,15 @@ class MotionSpec:
     theta_start_rad: float = 0.0
     theta_end_rad: float = 0.0
     volume_radius_m: float | None = None
+    volume_radii_m: np.ndarray | None = None  # (n - 2,): one sphere radius per intermediate point
+    volume_half_extents_m: np.ndarray | None = None  # (n - 2, 3): axis-aligned boxes instead
 
     def __post_init__(self) -> None:
-        for name in ("control_points_m", "points_m"):
+        for name, shape in (("control_points_m", (None, 3)), ("points_m", (None, 3)), ("volume_radii_m", (None,)),
+                            ("volume_half_extents_m", (None, 3))):
             value = getattr(self, name)
             if value is not None:
-                object.__setattr__(self, name, frozen(value, shape=(None, 3), name=name))
+                object.__setattr__(self, name, frozen(value, shape=shape, name=name))
         if self.kind not in KINDS:
             raise ValueError(f"kind must be one of {KINDS}")
 
@@ -138,8 +141,10 @@ def _check_points(points: np.ndarray, key: str) -> None:
 
 
 def _solve_volume_nlp(d1: np.ndarray, d2: np.ndarray, wq: np.ndarray, start: np.ndarray, centres: np.ndarray,
-                      radius_m: float, w_curv: float) -> tuple[np.ndarray, str]:
-    """min sum_q wq |d1 P|_q + w_curv sum_q wq |d2 P|_q^2 s.t. |p_i - c_i| <= radius (CasADi/IPOPT).
+                      radius_m: np.ndarray | None, w_curv: float,
+                      half_m: np.ndarray | None = None) -> tuple[np.ndarray, str]:
+    """min sum_q wq |d1 P|_q + w_curv sum_q wq |d2 P|_q^2 s.t. |p_i - c_i| <= radius_i, or
+    |p_i - c_i| <= half_i per axis for boxes (CasADi/IPOPT).
 
     P = start with its intermediate rows free; returns those rows flattened and IPOPT's status.
     """
@@ -156,12 +161,18 @@ def _solve_volume_nlp(d1: np.ndarray, d2: np.ndarray, wq: np.ndarray, start: np.
     opts = {"ipopt.print_level": 0, "ipopt.sb": "yes", "print_time": 0, "ipopt.tol": 1e-12,
             "ipopt.max_iter": 500}
     solver = ca.nlpsol("volumes", "ipopt", {"x": X, "f": f, "g": g}, opts)
-    res = solver(x0=start[1:-1].ravel(), lbg=-ca.inf, ubg=radius_m**2)
+    if half_m is not None:  # boxes: bounds on the points, the ball rows left free
+        lbx, ubx = (centres[1:-1] - half_m).ravel(), (centres[1:-1] + half_m).ravel()
+        res = solver(x0=np.clip(start[1:-1].ravel(), lbx, ubx), lbx=lbx, ubx=ubx, lbg=-ca.inf, ubg=ca.inf)
+    else:
+        res = solver(x0=start[1:-1].ravel(), lbg=-ca.inf, ubg=np.asarray(radius_m) ** 2)
     return np.asarray(res["x"]).ravel(), str(solver.stats().get("return_status", "?"))
 
 
-def _select_in_volumes(points: np.ndarray, radius_m: float, degree: int) -> tuple[np.ndarray, dict]:
-    """Choose one point per intermediate sphere minimizing spline length (+ small curvature)."""
+def _select_in_volumes(points: np.ndarray, radius_m: np.ndarray | None, degree: int,
+                       half_m: np.ndarray | None = None) -> tuple[np.ndarray, dict]:
+    """Choose one point per intermediate sphere (radius_m, one per point) or box (half_m, (n-2, 3))
+    minimizing spline length (+ small curvature)."""
     n = points.shape[0]
     centres = points.copy()
     if n <= 2:
@@ -186,7 +197,7 @@ def _select_in_volumes(points: np.ndarray, radius_m: float, degree: int) -> tupl
         d1 = basis.derivative(1)(sq)  # (nq, n): r'(s_q) = d1 @ P
         d2 = basis.derivative(2)(sq) if k >= 2 else np.zeros_like(d1)
         w_curv = VOLUME_CURVATURE_WEIGHT / max(l_centres, 1e-12)
-        x_opt, stat = _solve_volume_nlp(d1, d2, wq, current, centres, radius_m, w_curv)
+        x_opt, stat = _solve_volume_nlp(d1, d2, wq, current, centres, radius_m, w_curv, half_m)
         status.append(stat)
 
         def unpack(z):
@@ -196,10 +207,13 @@ def _select_in_volumes(points: np.ndarray, radius_m: float, degree: int) -> tupl
 
         cand = unpack(x_opt)
         off = cand[inner] - centres[inner]
-        dist = np.linalg.norm(off, axis=1)
-        lim = radius_m * (1.0 - VOLUME_INSET)
-        scale = np.where(dist > lim, lim / np.maximum(dist, 1e-300), 1.0)
-        cand[inner] = centres[inner] + off * scale[:, None]
+        if half_m is not None:
+            cand[inner] = centres[inner] + np.clip(off, -half_m * (1.0 - VOLUME_INSET), half_m * (1.0 - VOLUME_INSET))
+        else:
+            dist = np.linalg.norm(off, axis=1)
+            lim = np.asarray(radius_m) * (1.0 - VOLUME_INSET)
+            scale = np.where(dist > lim, lim / np.maximum(dist, 1e-300), 1.0)
+            cand[inner] = centres[inner] + off * scale[:, None]
         if np.min(np.linalg.norm(np.diff(cand, axis=0), axis=1)) < COINCIDENT_TOL_M:
             break
         length = _spline_length(interpolating_spline(cand, degree))
@@ -216,6 +230,23 @@ def _select_in_volumes(points: np.ndarray, radius_m: float, degree: int) -> tupl
         "volume_displacement_max_m": float(np.max(np.linalg.norm(chosen - centres, axis=1))),
     }
     return chosen, diag
+
+
+def _volume_sizes(spec: MotionSpec, n_inner: int) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """(radii (n_inner,), None) for spheres or (None, half extents (n_inner, 3)) for boxes."""
+    if spec.volume_half_extents_m is not None:
+        half = np.asarray(spec.volume_half_extents_m, dtype=float).reshape(-1, 3)
+        if half.shape[0] != n_inner or not np.all(half > 0):
+            raise _err("motion.volume_half_extents_m", f"needs {n_inner} boxes with half extents > 0")
+        return None, half
+    if spec.volume_radii_m is not None:
+        radii = np.asarray(spec.volume_radii_m, dtype=float).ravel()
+        if radii.shape != (n_inner,) or not np.all(radii > 0):
+            raise _err("motion.volume_radii_m", f"needs {n_inner} radii > 0")
+        return radii, None
+    if spec.volume_radius_m is None or not spec.volume_radius_m > 0:
+        raise _err("motion.volume_radius_m", f"must be > 0 for kind volumes (got {spec.volume_radius_m})")
+    return np.full(n_inner, float(spec.volume_radius_m)), None
 
 
 def build_path(spec: MotionSpec) -> GeometricPath:
@@ -249,9 +280,8 @@ def build_path(spec: MotionSpec) -> GeometricPath:
             raise _err(key, f"needs at least 2 points (got {pts.shape[0]})")
         _check_points(pts, key)
         if spec.kind == "volumes":
-            if spec.volume_radius_m is None or not spec.volume_radius_m > 0:
-                raise _err("motion.volume_radius_m", f"must be > 0 for kind volumes (got {spec.volume_radius_m})")
-            pts, vdiag = _select_in_volumes(pts, float(spec.volume_radius_m), spec.degree)
+            radii, half = _volume_sizes(spec, pts.shape[0] - 2)
+            pts, vdiag = _select_in_volumes(pts, radii, spec.degree, half)
             diag.update(vdiag)
         spline = interpolating_spline(pts, spec.degree)
         k = int(spline.k)
