@@ -37,6 +37,8 @@ def failure_report(result: Any, *, extra: Mapping[str, Any] | None = None) -> di
         "verify": verification_summary(ver) if ver is not None else None,
         "timing": law_summary(result.timing) if result.timing is not None else None,
     }
+    if getattr(result, "planner", None):
+        report["planner"] = jsonable(dict(result.planner))
     if result.refinement is not None:
         report["t_end_s"] = result.refinement.law.t_end_s
         report["rounds"] = result.refinement.rounds
@@ -60,6 +62,12 @@ def summary_rows(result: Any) -> list[tuple[str, str]]:
         ref = result.refinement
         rows.append(("t_end", f"{ref.law.t_end_s:.4f} s"))
         rows.append(("OCP solve time", f"{ref.solve_time_s:.3f} s ({ref.rounds} round(s))"))
+    if getattr(result, "planner", None):
+        pl = result.planner
+        rows.append(("planner", f"kept {pl['kept']}: {pl['why']}"))
+        if getattr(result, "p2p", None) is not None:
+            rows.append(("t_end (point-to-point)", f"{result.p2p.motion.t_end_s:.4f} s "
+                                                   f"(solve {result.p2p.solve_time_s:.3f} s, {result.p2p.rounds} round(s))"))
     ver = result.verification
     if ver is not None:
         res_lim = ver.residual_limit_m * 1e3

@@ -20,9 +20,11 @@ from sloshplan.stages.artifacts import _frozen_mapping
 
 logger = logging.getLogger(__name__)
 
-STAGES = ("path", "joints", "timing", "refine", "baselines")
+STAGES = ("path", "joints", "timing", "refine", "baselines", "p2p")
 """Planning stages in order (`export` follows in plan_and_export). `baselines` simulates the
-non-optimized laws of the same duration (thesis fig. 5.6, eq. 5.9) unless refine already did."""
+non-optimized laws of the same duration (thesis fig. 5.6, eq. 5.9) unless refine already did.
+`p2p` (motion.optimize_path) re-plans point to point from the refined plan and keeps it if it is
+verified, shorter and (robot scenes) within the joint limits along the new motion."""
 
 Progress = Callable[[str, str, "StageRecord | None"], None]
 """progress(stage_name, event, record): event 'start' (record None) or 'done'."""
@@ -61,6 +63,8 @@ class PipelineResult:
     start_time_ns: int = 0
     manifest: Any = None  # ExportManifest, once exported
     outdir: Path | None = None
+    p2p: Any = None  # PointToPointResult, when the point-to-point plan is kept
+    planner: Mapping[str, Any] | None = None  # report.json `planner`: what was tried, kept and why
 
     @property
     def ok(self) -> bool:
@@ -69,6 +73,8 @@ class PipelineResult:
     @property
     def verification(self) -> Any:
         """The final verification: the refinement's, or the one a VerificationError carried."""
+        if self.p2p is not None:
+            return self.p2p.verification
         if self.refinement is not None:
             return self.refinement.verification
         return getattr(self.error, "verification", None)
@@ -167,6 +173,8 @@ def run(scene: Any, *, until: str | None = None, progress: Progress | None = Non
                 kwargs = r.load_kwargs(base_dir=base_dir)
                 robot = load_robot(kwargs.pop("model"), **kwargs)
                 art["robot"] = robot
+                if scene.motion.kind != "path":
+                    check_points_reachable(robot, scene)
                 return follow_path(art["path"], robot, q_seed_rad=r.q_seed_rad,
                                    n_samples=scene.motion.path_samples)
 
@@ -216,9 +224,123 @@ def run(scene: Any, *, until: str | None = None, progress: Progress | None = Non
                 logger.warning("baselines failed: %s", exc.one_line())
             else:
                 art["refinement"] = replace(art["refinement"], baselines=comparison)
+        if until == "baselines":
+            return finish()
+        p2p_stage(scene, art, records, progress)
         return finish()
     except SloshplanError as exc:
         return finish(error=exc, failed_stage=records[-1].name if records else None)
+
+
+def check_points_reachable(robot: Any, scene: Any) -> None:
+    """Each point of kind waypoints / volumes has an upright pose of the robot (a volume: its centre
+    or the middle of one of its faces), at the yaw the spline would give there; UnreachableError
+    naming `motion.points_m[i]` otherwise."""
+    import numpy as np
+
+    from sloshplan.errors import UnreachableError
+
+    m = scene.motion
+    pts = np.asarray(m.points_m, dtype=float)
+    chord = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))])
+    yaw = m.theta_rad[0] + (m.theta_rad[1] - m.theta_rad[0]) * chord / max(chord[-1], 1e-300)
+    sizes = dict(enumerate((s for _, s in m.volume_boxes_or_balls()), start=1)) if m.kind == "volumes" else {}
+    seeds = [np.asarray(v, dtype=float) for v in (scene.robot.q_seed_rad, robot.q_mid_rad) if v is not None]
+    for i, p in enumerate(pts):
+        size = sizes.get(i)
+        candidates = [p]
+        if size is not None:
+            half = np.full(3, size) if isinstance(size, float) else np.asarray(size, dtype=float)
+            candidates += [p + sign * half[a] * np.eye(3)[a] for a in range(3) for sign in (-1.0, 1.0)]
+        if not any(robot.ik_solve(c, float(yaw[i]), q0).converged and robot.limit_violation(
+                robot.ik_solve(c, float(yaw[i]), q0).q_rad) is None for c in candidates for q0 in seeds):
+            what = "its volume" if size is not None else "the point"
+            raise UnreachableError(f"motion.points_m[{i}]: no upright pose of the robot reaches {what} "
+                                   f"({np.round(p, 4).tolist()} m)", s=float(chord[i] / max(chord[-1], 1e-300)))
+
+
+def p2p_stage(scene: Any, art: dict[str, Any], records: list[StageRecord], progress: Progress | None) -> None:
+    """Point-to-point from the refined plan (motion.optimize_path); keeps it in art['p2p'] if it is
+    verified, shorter and (robot scenes) passes the joint re-check along it. Never stops the run:
+    art['planner'] says what was tried, kept and why."""
+    if not scene.motion.optimize_path:
+        records.append(StageRecord("p2p", 0.0, "skipped", {"reason": "motion.optimize_path is false"}))
+        return
+    if progress:
+        progress("p2p", "start", None)
+    t0 = time.perf_counter()
+    spline_t = art["refinement"].law.t_end_s
+    planner: dict[str, Any] = {"tried": ["spline", "point-to-point"], "spline_t_end_s": spline_t}
+    status = "ok"
+    try:
+        res = _plan_p2p(scene, art)
+        planner.update(p2p_t_end_s=res.motion.t_end_s, p2p_solve_time_s=res.solve_time_s, p2p_rounds=res.rounds,
+                       p2p_history=list(res.history), leg_durations_s=res.motion.diagnostics.get("leg_durations_s"),
+                       passage_times="free (each leg's duration optimized)")
+        if res.motion.t_end_s >= spline_t:
+            planner.update(kept="spline", why=f"the point-to-point plan ({res.motion.t_end_s:.4f} s) is not "
+                                              f"shorter than the spline plan ({spline_t:.4f} s)")
+        else:
+            if art.get("robot") is not None:
+                planner["joints"] = p2p_joint_check(art["robot"], art["robot_path"], res.motion,
+                                                    export_options(scene).rate_hz)
+            art["p2p"] = res
+            planner.update(kept="point-to-point", why=f"verified on every container and "
+                                                      f"{100 * (1 - res.motion.t_end_s / spline_t):.1f} % shorter")
+    except SloshplanError as exc:
+        status = "failed"
+        planner.update(kept="spline", why=f"point-to-point failed: {exc.one_line()}")
+        art.pop("p2p", None)
+    art["planner"] = planner
+    rec = StageRecord("p2p", time.perf_counter() - t0, status,
+                      {k: v for k, v in planner.items() if isinstance(v, (int, float, str, bool))})
+    records.append(rec)
+    if progress:
+        progress("p2p", "done", rec)
+    logger.info("stage p2p: kept %s (%s)", planner["kept"], planner["why"])
+
+
+def _plan_p2p(scene: Any, art: Mapping[str, Any]) -> Any:
+    import numpy as np
+
+    from sloshplan.stages.artifacts import PathMotion
+    from sloshplan.stages.p2p import PointToPointOptions, plan_point_to_point
+
+    m = scene.motion
+    pts = np.asarray(m.points_m, dtype=float)
+    radii = half = None
+    if m.kind == "volumes":
+        sizes = [size for _, size in m.volume_boxes_or_balls()]
+        if m.volume_half_extents_m is not None:
+            half = np.asarray(sizes, dtype=float)
+        else:
+            radii = [float(r) for r in sizes]
+    opts = PointToPointOptions.from_scene(scene, pts.shape[0] - 1)
+    start = PathMotion(art["path"], art["refinement"].law)
+    return plan_point_to_point(pts, (float(m.theta_rad[0]), float(m.theta_rad[1])), scene.tray_layout(),
+                               _container_constants(scene), scene.slosh_limits(), opts, start=start,
+                               volume_radii_m=radii, volume_half_extents_m=half)
+
+
+def p2p_joint_check(robot: Any, robot_path: Any, motion: Any, rate_hz: float) -> dict[str, Any]:
+    """IK along the point-to-point motion on the export grid, the joint re-check of the export and
+    the smallest Jacobian singular value; raises (VerificationError / UnreachableError) if one fails."""
+    import numpy as np
+
+    from sloshplan.errors import UnreachableError
+    from sloshplan.stages.export import check_joint_limits, motion_joint_samples, time_grid
+    from sloshplan.stages.joints import SIGMA_MIN_LIMIT
+
+    t = time_grid(motion.t_end_s, rate_hz)
+    js = motion_joint_samples(robot, motion, t, np.asarray(robot_path.q_at(0.0)))
+    peaks = check_joint_limits(js, robot_path, rate_hz)
+    sigma = np.array([robot.sigma_min(q) for q in js.q_rad[::5]])
+    k = int(np.argmin(sigma))
+    if sigma[k] < SIGMA_MIN_LIMIT:
+        raise UnreachableError(f"near-singular pose along the point-to-point motion at t = {t[::5][k]:.4f} s "
+                               f"(sigma_min {sigma[k]:.3g} < {SIGMA_MIN_LIMIT:g})", sigma_min=float(sigma[k]))
+    return {"sigma_min": float(sigma[k]), "qd_ratio_max": peaks["qd_ratio_max"],
+            "qdd_ratio_max": peaks["qdd_ratio_max"]}
 
 
 def export_options(scene: Any) -> Any:
@@ -233,7 +355,18 @@ def make_plan(result: PipelineResult, *, extra: Mapping[str, Any] | None = None)
 
     if not result.ok or result.refinement is None:
         raise ValueError("make_plan needs a run that reached the refine stage without error")
-    scene, ref = result.scene, result.refinement
+    scene, ref, p2p = result.scene, result.refinement, result.p2p
+    planner = {"planner": dict(result.planner)} if result.planner is not None else {}
+    if p2p is not None:
+        return Plan(scene_name=scene.name, path=result.path, law=ref.law, verification=p2p.verification,
+                    tray=scene.tray_layout(), options=export_options(scene), container=scene.container_spec(),
+                    robot=result.robot, robot_path=result.robot_path,
+                    stages=tuple(r.as_dict() for r in result.records), solve_time_s=ref.solve_time_s + p2p.solve_time_s,
+                    rounds=ref.rounds + p2p.rounds, history=tuple(ref.history) + tuple(p2p.history),
+                    start_time_ns=result.start_time_ns, tray_motion=p2p.motion,
+                    volumes=tuple((tuple(c), s) for c, s in scene.motion.volume_boxes_or_balls()),
+                    extra={"timing": {"t_end_s": result.timing.t_end_s, "source": result.timing.source},
+                           **planner, **(extra or {})})
     return Plan(scene_name=scene.name, path=result.path, law=ref.law, verification=ref.verification,
                 tray=scene.tray_layout(), options=export_options(scene), container=scene.container_spec(),
                 robot=result.robot, robot_path=result.robot_path,
@@ -241,7 +374,7 @@ def make_plan(result: PipelineResult, *, extra: Mapping[str, Any] | None = None)
                 rounds=ref.rounds, history=tuple(ref.history), baselines=dict(ref.baselines or {}),
                 start_time_ns=result.start_time_ns,
                 extra={"timing": {"t_end_s": result.timing.t_end_s, "source": result.timing.source},
-                       **(extra or {})})
+                       **planner, **(extra or {})})
 
 
 def plan_and_export(scene_path: str | Path, outdir: str | Path | None = None, *,

@@ -261,7 +261,7 @@ class Motion(_Model):
 
     def volume_boxes_or_balls(self) -> list[tuple[list[float], Any]]:
         """(centre, radius (float) or half extents ([hx, hy, hz])) of each intermediate volume."""
-        inner = (self.points_m or [])[1:-1]
+        inner = (self.points_m or [])[1:-1] if self.kind == "volumes" else []
         if self.volume_half_extents_m is not None:
             return [(c, list(h)) for c, h in zip(inner, self.volume_half_extents_m)]
         radii = self.volume_radii_m or [self.volume_radius_m] * len(inner)

@@ -26,7 +26,7 @@ from typing import Any, Iterator, Mapping, Sequence
 import numpy as np
 
 from sloshplan.errors import SceneError, VerificationError
-from sloshplan.stages.artifacts import (ContainerSpec, GeometricPath, PathMotion, RobotPath, TimeLaw,
+from sloshplan.stages.artifacts import (ContainerSpec, GeometricPath, PathMotion, RobotPath, TimeLaw, TrayMotion,
                                         TrayLayout, Verification, _frozen_mapping)
 
 logger = logging.getLogger(__name__)
@@ -35,6 +35,8 @@ LIMIT_TOL_REL = 1.0e-6
 """Relative slack on joint limits in the post-resampling re-check (round-off only)."""
 
 IK_BRANCH_TOL_RAD = 1.0e-3
+IK_STEP_TOL_RAD = 0.05
+"""Largest joint change between consecutive samples of IK along a motion (a branch change beyond)."""
 """IK on the export grid may move a joint this far from the planned q(s) (rad); more = a branch jump."""
 
 TIME_EPS_S = 1.0e-9
@@ -122,6 +124,10 @@ class Plan:
     baselines: Mapping[str, Any] = field(default_factory=dict)
     start_time_ns: int = 0  # MCAP log time of t = 0 (ns since the epoch)
     extra: Mapping[str, Any] = field(default_factory=dict)  # merged into report.json
+    # A motion not on `path` (point-to-point: the optimizer shaped the path); `path` and `law`
+    # then stay the spline plan it started from (plots and MCAP show both).
+    tray_motion: TrayMotion | None = None
+    volumes: tuple[tuple[tuple[float, float, float], Any], ...] = ()  # (centre, radius or [hx, hy, hz])
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "stages", tuple(_frozen_mapping(s) for s in self.stages))
@@ -136,8 +142,13 @@ class Plan:
         return tuple(self.robot_path.joint_names) if self.robot_path is not None else ()
 
     @property
-    def motion(self) -> PathMotion:
-        return PathMotion(self.path, self.law)
+    def motion(self) -> TrayMotion:
+        """The exported tray motion."""
+        return self.tray_motion if self.tray_motion is not None else PathMotion(self.path, self.law)
+
+    @property
+    def t_end_s(self) -> float:
+        return float(self.motion.t_end_s)
 
 
 @dataclass(frozen=True)
@@ -280,7 +291,7 @@ def plan_report(plan: Plan) -> dict[str, Any]:
         "scene": plan.scene_name,
         "status": "planned",
         "exit_code": 0,
-        "t_end_s": plan.law.t_end_s,
+        "t_end_s": plan.t_end_s,
         "solve_time_s": plan.solve_time_s,
         "rounds": plan.rounds,
         "law": law_summary(plan.law),
@@ -377,6 +388,8 @@ def joint_samples(plan: Plan, t_s: np.ndarray) -> JointSamples:
     """
     rp = plan.robot_path
     assert rp is not None
+    if plan.tray_motion is not None:
+        return motion_joint_samples(plan.robot, plan.tray_motion, t_s, np.asarray(rp.q_at(0.0)))
     s = np.clip(plan.law.evaluate(t_s, 0), 0.0, 1.0)
     sd = plan.law.evaluate(t_s, 1)
     sdd = plan.law.evaluate(t_s, 2)
@@ -391,6 +404,32 @@ def joint_samples(plan: Plan, t_s: np.ndarray) -> JointSamples:
         qdd = d2q * (sd**2)[:, None] + dq * sdd[:, None]
         correction = float("nan")
     return JointSamples(t_s=t_s, s=s, q_rad=q, qd_rad_s=qd, qdd_rad_s2=qdd, ik_correction_rad=correction)
+
+
+def motion_joint_samples(robot: Any, motion: TrayMotion, t_s: np.ndarray, q_start_rad: np.ndarray) -> JointSamples:
+    """q by IK along any tray motion (tray upright, each sample seeded by the previous one), qd and
+    qdd from the tray Jacobian as in `_robot_kinematics`; `s` is t / t_end. Raises
+    VerificationError where IK fails or jumps (a branch change)."""
+    st = motion.state(t_s)
+    twist = np.zeros((t_s.size, 6))
+    twist[:, :3], twist[:, 5] = st.rd_m_s, st.thd_rad_s
+    accel = np.zeros((t_s.size, 6))
+    accel[:, :3], accel[:, 5] = st.rdd_m_s2, st.thdd_rad_s2
+    q = np.empty((t_s.size, robot.n_joints))
+    q_prev = np.asarray(q_start_rad, dtype=float)
+    for k in range(t_s.size):
+        res = robot.ik_solve(st.r_m[k], float(st.theta_rad[k]), q_prev)
+        if not res.converged or np.max(np.abs(res.q_rad - q_prev)) > IK_STEP_TOL_RAD:
+            raise VerificationError(f"IK along the motion failed at t = {t_s[k]:.4f} s (pose error "
+                                    f"{res.error_norm:.3g}, converged {res.converged})", check="ik", t_s=float(t_s[k]))
+        q[k] = q_prev = res.q_rad
+    jac = np.stack([robot.tray_jacobian(qk) for qk in q])
+    qd = _solve_jacobian(jac, twist)
+    bias = np.stack([robot.tray_bias_acceleration(q[k], qd[k]) for k in range(t_s.size)])
+    qdd = _solve_jacobian(jac, accel - bias)
+    s = t_s / max(float(motion.t_end_s), 1e-300)
+    return JointSamples(t_s=t_s, s=s, q_rad=q, qd_rad_s=qd, qdd_rad_s2=qdd,
+                        ik_correction_rad=float(np.max(np.abs(q[0] - q_start_rad))))
 
 
 def check_joint_limits(js: JointSamples, rp: RobotPath, rate_hz: float) -> dict[str, Any]:
@@ -541,7 +580,7 @@ def export_plan(outdir: Path, plan: Plan) -> ExportManifest:
             f"{plan.verification.eta_limit_m * 1e3:.3f} / {plan.verification.residual_limit_m * 1e3:.3f} mm; "
             "nothing exported", verification=plan.verification)
     opts = plan.options
-    t = time_grid(plan.law.t_end_s, opts.rate_hz)
+    t = time_grid(plan.t_end_s, opts.rate_hz)
 
     # Everything that can fail on the numbers is computed before any file is written.
     js = peaks = None

@@ -98,6 +98,36 @@ def eta_indices(t_s: np.ndarray, rate_hz: float) -> np.ndarray:
     return idx if idx[-1] == t.size - 1 else np.r_[idx, t.size - 1]
 
 
+def _entity(t0: int, ident: str, **shapes: Any) -> dict[str, Any]:
+    ent = {"timestamp": _stamp(t0), "frame_id": "world", "id": ident, "lifetime": {"sec": 0, "nsec": 0},
+           "frame_locked": False, "metadata": [], "arrows": [], "cubes": [], "spheres": [], "cylinders": [],
+           "lines": [], "triangles": [], "texts": [], "models": []}
+    ent.update(shapes)
+    return ent
+
+
+def _p2p_entities(plan: Any, t0: int) -> Iterable[tuple[str, int, dict[str, Any]]]:
+    """A point-to-point plan: the optimized path (the spline plan's is /path) and the way-volumes."""
+    if getattr(plan, "tray_motion", None) is None:
+        return
+    pts = plan.tray_motion.state(np.linspace(0.0, plan.t_end_s, PATH_POINTS)).r_m
+    yield "/path/optimized", t0, {"deletions": [], "entities": [_entity(t0, "optimized_path", lines=[{
+        "type": 0, "pose": _identity(), "thickness": 0.005, "scale_invariant": False,
+        "points": [{"x": float(p[0]), "y": float(p[1]), "z": float(p[2])} for p in pts],
+        "color": {"r": 1.0, "g": 0.4, "b": 0.1, "a": 1.0}, "colors": [], "indices": []}])]}
+    spheres, cubes = [], []
+    for centre, size in plan.volumes:
+        pose = {"position": {"x": float(centre[0]), "y": float(centre[1]), "z": float(centre[2])},
+                "orientation": _yaw_quat(0.0)}
+        color = {"r": 0.2, "g": 0.8, "b": 0.3, "a": 0.3}
+        if isinstance(size, (int, float)):
+            spheres.append({"pose": pose, "size": {"x": 2 * size, "y": 2 * size, "z": 2 * size}, "color": color})
+        else:
+            cubes.append({"pose": pose, "size": {"x": 2 * size[0], "y": 2 * size[1], "z": 2 * size[2]},
+                          "color": color})
+    yield "/volumes", t0, {"deletions": [], "entities": [_entity(t0, "volumes", spheres=spheres, cubes=cubes)]}
+
+
 def _messages(plan: Any, t_s: np.ndarray, js: Any) -> Iterable[tuple[str, int, dict[str, Any]]]:
     """(topic, log_time_ns, message) in time order."""
     t0 = int(plan.start_time_ns)
@@ -119,6 +149,7 @@ def _messages(plan: Any, t_s: np.ndarray, js: Any) -> Iterable[tuple[str, int, d
                    "points": [{"x": float(p[0]), "y": float(p[1]), "z": float(p[2])} for p in pts],
                    "color": {"r": 0.2, "g": 0.5, "b": 1.0, "a": 1.0}, "colors": [], "indices": []}],
         "triangles": [], "texts": [], "models": []}]}
+    yield from _p2p_entities(plan, t0)
     radius = plan.container.radius_m if plan.container is not None else 0.03
     height = plan.container.fill_height_m if plan.container is not None else 0.05
     yield "/tray/containers", t0, {"deletions": [], "entities": [{
@@ -161,13 +192,13 @@ def _messages(plan: Any, t_s: np.ndarray, js: Any) -> Iterable[tuple[str, int, d
     for ns, items in merged:
         for topic, msg in items:
             yield topic, ns, msg
-    end_ns = _log_time(t0, float(v.t_s[-1]) if v.t_s.size else plan.law.t_end_s)
+    end_ns = _log_time(t0, float(v.t_s[-1]) if v.t_s.size else plan.t_end_s)
     yield "/log", end_ns, {
         "timestamp": _stamp(end_ns), "level": LOG_INFO if v.passed else LOG_ERROR,
         "message": (f"verification {v.model}: {'passed' if v.passed else 'FAILED'}; peak "
                     f"{v.eta_max_m * 1e3:.3f} mm (limit {v.eta_limit_m * 1e3:.3f}), residual "
                     f"{v.eta_residual_max_m * 1e3:.3f} mm (limit {v.residual_limit_m * 1e3:.3f}); "
-                    f"t_end {plan.law.t_end_s:.4f} s"),
+                    f"t_end {plan.t_end_s:.4f} s"),
         "name": "sloshplan.verify", "file": "", "line": 0}
 
 
@@ -177,13 +208,16 @@ def expected_counts(plan: Any, t_s: np.ndarray, with_joints: bool) -> dict[str, 
               "/slosh/eta": int(eta_indices(plan.verification.t_s, plan.options.rate_hz).size)}
     if with_joints:
         counts["/joint_states"] = n
+    if getattr(plan, "tray_motion", None) is not None:
+        counts.update({"/path/optimized": 1, "/volumes": 1})
     return counts
 
 
 TOPIC_SCHEMAS = {"/log": "foxglove.Log", "/path": "foxglove.SceneUpdate",
                  "/tray/containers": "foxglove.SceneUpdate", "/tray/pose": "foxglove.PoseInFrame",
                  "/tf": "foxglove.FrameTransform", "/joint_states": "sloshplan.JointState",
-                 "/slosh/eta": "sloshplan.SloshHeights"}
+                 "/slosh/eta": "sloshplan.SloshHeights", "/path/optimized": "foxglove.SceneUpdate",
+                 "/volumes": "foxglove.SceneUpdate"}
 
 
 def read_counts(path: Path) -> dict[str, int]:

@@ -43,6 +43,8 @@ logger = logging.getLogger(__name__)
 ROLLOUT_SUBSTEPS = 4
 """RK4 sub-steps per interval when the start's sloshing states are simulated."""
 N_KIN = 12  # r, rd, rdd, theta, thd, thdd
+MIN_PER_PHASE, MAX_PER_PHASE = 10, 50
+"""Intervals per leg from a scene: its n_intervals shared by the legs, within these."""
 
 
 @dataclass(frozen=True)
@@ -72,6 +74,18 @@ class PointToPointOptions:
     tolerance: float = 1.0e-8
     rk4_substeps: int = 1  # RK4 steps of the sloshing states per interval
     expand: bool = True  # the NLP in CasADi's SX (faster evaluation)
+
+    @classmethod
+    def from_scene(cls, scene: Any, n_legs: int) -> "PointToPointOptions":
+        """Options from a validated scene (pipeline.scene.Scene) for `n_legs` legs: the scene's
+        OCP model, check, tray limits, height band and rounds; n_intervals shared by the legs."""
+        opt, lim, m = scene.optimizer, scene.limits, scene.motion
+        return cls(model=opt.model, verify_model=scene.slosh.verify_model,
+                   n_per_phase=int(np.clip(opt.n_intervals // n_legs, MIN_PER_PHASE, MAX_PER_PHASE)),
+                   z_min_m=m.z_min_m, z_max_m=m.z_max_m, tray_velocity_m_s=lim.tray_velocity_m_s,
+                   tray_acceleration_m_s2=lim.tray_acceleration_m_s2, yaw_rate_rad_s=lim.yaw_rate_rad_s,
+                   yaw_acceleration_rad_s2=lim.yaw_acceleration_rad_s2, rest_s=scene.slosh.rest_s,
+                   switch_to_verify_model=opt.switch_to_verify_model, max_rounds=opt.max_rounds)
 
     def __post_init__(self) -> None:
         if self.model not in OCP_MODELS:

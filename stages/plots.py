@@ -15,6 +15,8 @@ from typing import Any, Mapping
 
 import numpy as np
 
+from sloshplan.stages.artifacts import PathMotion
+
 logger = logging.getLogger(__name__)
 
 DPI = 110
@@ -66,6 +68,8 @@ def _sloshing(plt: Any, plan: Any, out: Path) -> str:
 
 
 def _law(plt: Any, plan: Any, out: Path) -> str:
+    if plan.tray_motion is not None:
+        return _speed(plt, plan, out)
     t = np.linspace(0.0, plan.law.t_end_s, 600)
     fig, axes = plt.subplots(3, 1, figsize=(7, 6), sharex=True)
     for order, (ax, label) in enumerate(zip(axes, ["s", "sd (1/s)", "sdd (1/s^2)"])):
@@ -75,6 +79,41 @@ def _law(plt: Any, plan: Any, out: Path) -> str:
     axes[0].set_title(f"motion law s(t) ({plan.law.source}), t_end = {plan.law.t_end_s:.3f} s")
     axes[-1].set_xlabel("t (s)")
     return _save(fig, out / "motion_law.png")
+
+
+def _speed(plt: Any, plan: Any, out: Path) -> str:
+    """A point-to-point plan has no s(t): tray speed, acceleration and yaw rate against the spline plan's."""
+    fig, axes = plt.subplots(3, 1, figsize=(7, 6), sharex=True)
+    spline = PathMotion(plan.path, plan.law)
+    for motion, label in ((plan.tray_motion, "optimized"), (spline, "spline plan")):
+        t = np.linspace(0.0, motion.t_end_s, 600)
+        st = motion.state(t)
+        for ax, y in zip(axes, (np.linalg.norm(st.rd_m_s, axis=1), np.linalg.norm(st.rdd_m_s2, axis=1), st.thd_rad_s)):
+            ax.plot(t, y, lw=1.2, label=label)
+    for ax, name in zip(axes, ("|rd| (m/s)", "|rdd| (m/s^2)", "thd (rad/s)")):
+        ax.set_ylabel(name)
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=7)
+    axes[0].set_title(f"point-to-point: t_end {plan.t_end_s:.3f} s (spline plan {plan.law.t_end_s:.3f} s)")
+    axes[-1].set_xlabel("t (s)")
+    return _save(fig, out / "motion_law.png")
+
+
+def _volumes3d(ax: Any, plan: Any) -> None:
+    """The way-volumes as wire spheres or boxes."""
+    u, v = np.meshgrid(np.linspace(0, 2 * np.pi, 13), np.linspace(0, np.pi, 7))
+    for centre, size in plan.volumes:
+        c = np.asarray(centre, dtype=float)
+        if isinstance(size, (int, float)):
+            ax.plot_wireframe(c[0] + size * np.cos(u) * np.sin(v), c[1] + size * np.sin(u) * np.sin(v),
+                              c[2] + size * np.cos(v), color="C2", lw=0.4, alpha=0.6)
+            continue
+        h = np.asarray(size, dtype=float)
+        for dx, dy in ((-1, -1), (1, -1), (1, 1), (-1, 1)):
+            ax.plot([c[0] + dx * h[0]] * 2, [c[1] + dy * h[1]] * 2, [c[2] - h[2], c[2] + h[2]], color="C2", lw=0.5)
+        for dz in (-1, 1):
+            sq = np.array([[-1, -1], [1, -1], [1, 1], [-1, 1], [-1, -1]]) * h[:2] + c[:2]
+            ax.plot(sq[:, 0], sq[:, 1], np.full(5, c[2] + dz * h[2]), color="C2", lw=0.5)
 
 
 def _joints(plt: Any, plan: Any, js: Any, out: Path) -> str:
@@ -97,11 +136,16 @@ def _path3d(plt: Any, plan: Any, out: Path) -> str:
     s = np.linspace(0.0, 1.0, 300)
     r = plan.path.position_m(s)
     ax.plot(r[:, 0], r[:, 1], r[:, 2], lw=1.5, label="path r(s)")
+    if plan.tray_motion is not None:
+        ro = plan.tray_motion.state(np.linspace(0.0, plan.t_end_s, 300)).r_m
+        ax.plot(ro[:, 0], ro[:, 1], ro[:, 2], lw=1.5, color="C3", label="optimized path")
+        _volumes3d(ax, plan)
+        ax.legend(fontsize=7)
     offsets = np.asarray(plan.tray.offsets_m)
     ext = np.max(np.abs(offsets), axis=0) + (plan.container.radius_m if plan.container else 0.03)
     corners = np.array([[-ext[0], -ext[1]], [ext[0], -ext[1]], [ext[0], ext[1]], [-ext[0], ext[1]],
                         [-ext[0], -ext[1]]])
-    t = np.linspace(0.0, plan.law.t_end_s, TRAY_INSTANTS)
+    t = np.linspace(0.0, plan.t_end_s, TRAY_INSTANTS)
     st = plan.motion.state(t)
     for k in range(t.size):
         c, sn = np.cos(st.theta_rad[k]), np.sin(st.theta_rad[k])
@@ -121,7 +165,8 @@ def _path3d(plt: Any, plan: Any, out: Path) -> str:
     ax.set_xlabel("x (m)")
     ax.set_ylabel("y (m)")
     ax.set_zlabel("z (m)")
-    ax.set_title(f"path ({plan.path.length_m:.3f} m) and tray at {TRAY_INSTANTS} instants")
+    ax.set_title(f"path ({plan.path.length_m:.3f} m) and tray at {TRAY_INSTANTS} instants"
+                 + (" (optimized motion)" if plan.tray_motion is not None else ""))
     return _save(fig, out / "path_3d.png")
 
 
@@ -178,7 +223,7 @@ def write_plots(outdir: Path, plan: Any, js: Any = None) -> list[str]:
     names = [_sloshing(plt, plan, outdir), _law(plt, plan, outdir), _path3d(plt, plan, outdir)]
     if js is not None and plan.robot_path is not None:
         names.append(_joints(plt, plan, js, outdir))
-    b = _baselines(plt, plan, outdir)
+    b = _baselines(plt, plan, outdir) if plan.tray_motion is None else None  # same-duration laws of the spline plan
     if b:
         names.append(b)
     return names
