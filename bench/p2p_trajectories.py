@@ -1,23 +1,23 @@
-"""Point-to-point through waypoints (thesis ch. 4.2, tables 4.1-4.3) on the nine trajectory scenes.
+"""Point-to-point planning (thesis ch. 4, tables 4.4-4.6) on the nine trajectory scenes.
 
-For each scene: the assigned-path plan (the whole pipeline up to the NL-checked OCP), then the
-point-to-point plan through waypoints on that path, started from it, under the same tray limits,
-the scene's OCP model and check, and the assigned plan's own Cartesian jerk envelope (so the
-assigned plan is a feasible start and the comparison isolates the freedom of the path).
-Waypoints (our reading of figs. 4.2-4.3): Path 1, the point at s = 0.5; Path 2, the path points
-nearest to its 8 inner corner points. Writes docs/P2P.md.
+For each scene (free tray, thesis set-up: R 49 mm, h 80 mm, pitch 150 mm, 15 mm limit, L_p in the
+OCP, NL check) three pipeline runs, each of them the whole `sloshplan run` pipeline without export:
+- the assigned path (the scene as shipped);
+- `kind: waypoints` through the waypoints with `optimize_path: true`: the spline through them
+  (refine), then point to point from it (the p2p stage);
+- `kind: volumes` through 50 mm spheres around them with `optimize_path: true`.
+Waypoints (our reading of figs. 4.2-4.3 and 4.12-4.13): Path 1, its point at s = 0.5; Path 2,
+its 8 inner corner points (the control points, each used twice in the scene). The passage times
+float (the thesis fixes them). `solve` is the OCP solve time of the stage (refine: all its rounds;
+point to point: all its rounds), not the wall time. Writes docs/P2P.md.
 
-Known (2026-12-15): through Path 2's eight corners the L_p round does not converge within the
-20 s cap. With a looser jerk bound (200 m/s^3) it solves in ~1 s, but the continuous NL check
-then departs from the OCP's RK4 nodes (peaks of 0.1-0.5 m against the OCP's 15 mm, also with 40
-intervals per leg): this case needs a finer or collocated transcription.
-
-    .venv/bin/python bench/p2p_trajectories.py [-o docs/P2P.md]
+    .venv/bin/python bench/p2p_trajectories.py [-o docs/P2P.md] [--scenes trajectory_2_8 ...]
 """
 
 from __future__ import annotations
 
 import argparse
+import copy
 import datetime as dt
 import os
 import platform
@@ -27,88 +27,114 @@ from pathlib import Path
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import numpy as np  # noqa: E402
+import yaml  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 SCENES = [f"trajectory_{t}_{n}" for t in ("1a", "1b", "2") for n in (4, 6, 8)]
-MAX_ROUNDS = 4  # model switch plus tightening rounds, per scene
-MAX_ITERATIONS = 500  # per IPOPT solve
-MAX_SOLVE_S = 20.0  # per IPOPT solve
-THESIS = {  # tables 4.1-4.3: (assigned path, assigned points), s
-    "1a": ((2.28, 2.45, 2.63), (2.20, 2.37, 2.53)),
-    "1b": ((2.87, 3.33, 3.71), (2.54, 2.95, 3.33)),
-    "2": ((4.73, 4.87, 5.01), (4.95, 4.95, 4.95)),
+VOLUME_RADIUS_M = 0.05
+THESIS = {  # tables 4.4-4.6: assigned path, assigned points, assigned volumes (s), for 4 / 6 / 8
+    "1a": ((2.28, 2.45, 2.63), (2.20, 2.37, 2.53), (2.15, 2.33, 2.49)),
+    "1b": ((2.87, 3.33, 3.71), (2.54, 2.95, 3.33), (2.51, 2.93, 3.32)),
+    "2": ((4.73, 4.87, 5.01), (4.95, 4.95, 4.95), (4.14, 4.14, 4.14)),
+}
+THESIS_SOLVE = {  # t_calc (s) of the same tables
+    "1a": ((11.89, 12.45, 13.02), (16.22, 18.19, 22.11), (16.68, 15.11, 13.63)),
+    "1b": ((11.75, 10.18, 13.18), (20.23, 25.23, 69.56), (22.00, 49.70, 44.94)),
+    "2": ((89.70, 71.57, 129.89), (20.19, 18.48, 15.33), (26.55, 15.73, 18.03)),
 }
 
 
-def waypoints(path, scene) -> np.ndarray:
-    """Start, the waypoints, goal (m)."""
-    if scene.motion.control_points_m is not None and len(scene.motion.control_points_m) > 11:
-        corners = np.asarray(scene.motion.control_points_m)[::2][1:-1]  # each point is used twice
-        s = np.linspace(0.0, 1.0, 20001)
-        r = path.position_m(s)
-        inner = [r[int(np.argmin(np.linalg.norm(r - p, axis=1)))] for p in corners]
-        return np.vstack([r[0], inner, r[-1]])
+def waypoints(raw: dict) -> np.ndarray:
+    """Start, the waypoints, goal (m) of a shipped trajectory scene."""
+    from sloshplan.pipeline.scene import parse_scene
+    from sloshplan.stages.path import build_path
+
+    ctrl = np.asarray(raw["motion"]["control_points_m"], dtype=float)
+    if ctrl.shape[0] > 11:  # Path 2: each corner is used twice
+        return ctrl[::2]
+    path = build_path(parse_scene(raw).motion_spec())
     return path.position_m(np.array([0.0, 0.5, 1.0]))
 
 
-def run_scene(name: str) -> dict:
-    from sloshplan.pipeline.run import _container_constants, run
-    from sloshplan.pipeline.scene import load_scene
-    from sloshplan.stages.artifacts import PathMotion
-    from sloshplan.stages.p2p import PointToPointOptions, plan_point_to_point
+def point_scene(raw: dict, kind: str) -> dict:
+    out = copy.deepcopy(raw)
+    out["name"] = f"{raw['name']}-{kind}"
+    out["motion"] = {"kind": kind, "points_m": waypoints(raw).tolist(), "theta_rad": raw["motion"]["theta_rad"],
+                     "optimize_path": True}
+    if kind == "volumes":
+        out["motion"]["volume_radius_m"] = VOLUME_RADIUS_M
+    return out
 
-    scene = load_scene(ROOT / "data" / "scenes" / f"{name}.yaml")
-    res = run(scene, until="refine")
-    path, law = res.path, res.refinement.law
-    start = PathMotion(path, law)
-    t = np.linspace(0.0, law.t_end_s, 8001)
-    st = start.state(t)
-    jerk_r = float(np.max(np.abs(np.diff(st.rdd_m_s2, axis=0) / np.diff(t)[:, None])))
-    jerk_th = float(np.max(np.abs(np.diff(st.thdd_rad_s2) / np.diff(t))))
-    pts = waypoints(path, scene)
-    lim = scene.limits
-    opts = PointToPointOptions(model=scene.optimizer.model, verify_model=scene.slosh.verify_model,
-                               n_per_phase=max(10, 150 // (len(pts) - 1)), jerk_max_m_s3=jerk_r,
-                               jerk_max_rad_s3=jerk_th, tray_velocity_m_s=lim.tray_velocity_m_s,
-                               tray_acceleration_m_s2=lim.tray_acceleration_m_s2,
-                               yaw_rate_rad_s=lim.yaw_rate_rad_s, yaw_acceleration_rad_s2=lim.yaw_acceleration_rad_s2,
-                               max_rounds=MAX_ROUNDS, max_iterations=MAX_ITERATIONS, max_wall_time_s=MAX_SOLVE_S)
-    theta = (path.theta_start_rad, path.theta_start_rad + path.dtheta_ds_rad)
+
+def run_one(raw: dict) -> dict:
+    from sloshplan.pipeline.run import run
+    from sloshplan.pipeline.scene import parse_scene
+
     t0 = time.perf_counter()
-    rec = {"scene": name, "assigned_t_end_s": law.t_end_s, "waypoints": len(pts) - 2}
-    try:
-        p2p = plan_point_to_point(pts, theta, scene.tray_layout(), _container_constants(scene),
-                                  scene.slosh_limits(), opts, start=start)
-        rec.update(p2p_t_end_s=p2p.motion.t_end_s, rounds=p2p.rounds, solve_s=p2p.solve_time_s,
-                   passed=bool(p2p.verification.passed),
-                   peaks_mm=[1e3 * c.eta_max_m for c in p2p.verification.containers])
-    except Exception as exc:  # noqa: BLE001 - the table says what failed
-        rec["error"] = f"{type(exc).__name__}: {exc}"
-    rec["wall_s"] = time.perf_counter() - t0
+    res = run(parse_scene(raw))
+    rec: dict = {"wall_s": time.perf_counter() - t0}
+    if res.refinement is None:
+        rec["error"] = res.error.one_line() if res.error else "no plan"
+        return rec
+    rec.update(spline_t_end_s=res.refinement.law.t_end_s, spline_solve_s=res.refinement.solve_time_s)
+    pl = res.planner or {}
+    rec["planner"] = {k: pl.get(k) for k in ("kept", "why", "p2p_t_end_s", "p2p_solve_time_s", "p2p_rounds")}
+    if res.p2p is not None:
+        ver = res.p2p.verification
+        rec.update(p2p_t_end_s=res.p2p.motion.t_end_s, p2p_solve_s=res.p2p.solve_time_s, p2p_rounds=res.p2p.rounds,
+                   p2p_passed=bool(ver.passed) and all(c.passed for c in ver.containers),
+                   p2p_containers=len(ver.containers), p2p_peak_mm=1e3 * ver.eta_max_m)
     return rec
 
 
+def run_scene(name: str) -> dict:
+    raw = yaml.safe_load((ROOT / "data" / "scenes" / f"{name}.yaml").read_text())
+    rec = {"scene": name, "assigned": run_one(raw)}
+    for kind in ("waypoints", "volumes"):
+        rec[kind] = run_one(point_scene(raw, kind))
+    return rec
+
+
+def _t(rec: dict, key: str, solve: str) -> str:
+    if key not in rec:
+        why = rec.get("error") or (rec.get("planner") or {}).get("why") or "-"
+        return f"- ({why[:60]})"
+    return f"{rec[key]:.3f} / {rec[solve]:.2f}"
+
+
+def _change(rec: dict) -> str:
+    if "p2p_t_end_s" not in rec:
+        return "-"
+    return f"{100.0 * (rec['p2p_t_end_s'] / rec['spline_t_end_s'] - 1.0):+.1f} %"
+
+
 def markdown(records: list[dict], wall_s: float) -> str:
-    out = ["# Point-to-point through waypoints (thesis ch. 4.2)", "",
+    out = ["# Point-to-point planning (thesis ch. 4, tables 4.4-4.6)", "",
            f"Generated by `bench/p2p_trajectories.py` on {dt.datetime.now(dt.timezone.utc):%Y-%m-%d %H:%M} UTC "
-           f"({platform.platform()}, {os.cpu_count()} cores). See the script's docstring for the set-up: "
-           "the same tray limits, OCP model and NL check as the assigned-path plan, whose own jerk "
-           "envelope bounds the point-to-point jerk. The thesis fixes the times at which the waypoints "
-           "are passed (sec. 4.2.3); here each leg's duration is free.", "",
-           "| scene | waypoints | ours, assigned path (s) | ours, through waypoints (s) | change | rounds "
-           "| solve (s) | NL peaks (mm) | passed | thesis, assigned path / points (s) |",
+           f"({platform.platform()}, {os.cpu_count()} cores; the machine was shared, solve times are "
+           "load-dependent). Free tray, the thesis set-up; see the script's docstring. Each cell: "
+           "t_end (s) / OCP solve time (s). 'spline' is the whole pipeline through the points or volumes "
+           "(refine on the spline path), 'optimized' the p2p stage started from it (`motion.optimize_path: "
+           "true`, passage times free); 'change' is optimized against its spline plan. 'NL ok' = the "
+           "optimized plan passes the continuous NL check on every container.", "",
+           "| scene | assigned path | spline, waypoints | optimized, waypoints | change | spline, volumes "
+           "| optimized, volumes | change | NL ok (wp / vol) | thesis path / points / volumes (t_end; t_calc) |",
            "|---|---|---|---|---|---|---|---|---|---|"]
     for r in records:
         traj, n = r["scene"].split("_")[1], int(r["scene"].split("_")[2])
-        th_path, th_pts = THESIS[traj][0][(n - 4) // 2], THESIS[traj][1][(n - 4) // 2]
-        if "error" in r:
-            out.append(f"| {r['scene']} | {r['waypoints']} | {r['assigned_t_end_s']:.4f} | failed: {r['error'][:120]} "
-                       f"| - | - | - | - | - | {th_path} / {th_pts} |")
-            continue
-        change = 100.0 * (r["p2p_t_end_s"] / r["assigned_t_end_s"] - 1.0)
-        out.append(f"| {r['scene']} | {r['waypoints']} | {r['assigned_t_end_s']:.4f} | {r['p2p_t_end_s']:.4f} | "
-                   f"{change:+.1f} % | {r['rounds']} | {r['solve_s']:.2f} | "
-                   f"{', '.join(f'{v:.2f}' for v in r['peaks_mm'])} | {r['passed']} | {th_path} / {th_pts} |")
+        i = (n - 4) // 2
+        th = " / ".join(f"{THESIS[traj][k][i]:.2f}" for k in range(3))
+        th_solve = " / ".join(f"{THESIS_SOLVE[traj][k][i]:.1f}" for k in range(3))
+        a, w, v = r["assigned"], r["waypoints"], r["volumes"]
+        ok = " / ".join(str(x.get("p2p_passed", "-")) for x in (w, v))
+        out.append(f"| {r['scene']} | {_t(a, 'spline_t_end_s', 'spline_solve_s')} | "
+                   f"{_t(w, 'spline_t_end_s', 'spline_solve_s')} | {_t(w, 'p2p_t_end_s', 'p2p_solve_s')} | "
+                   f"{_change(w)} | {_t(v, 'spline_t_end_s', 'spline_solve_s')} | {_t(v, 'p2p_t_end_s', 'p2p_solve_s')} "
+                   f"| {_change(v)} | {ok} | {th}; {th_solve} |")
+    solves = [x["p2p_solve_s"] for r in records for x in (r["waypoints"], r["volumes"]) if "p2p_solve_s" in x]
+    if solves:
+        out += ["", f"Point-to-point solve time: median {np.median(solves):.2f} s, max {max(solves):.2f} s over "
+                    f"{len(solves)} plans (target <= 3 s each)."]
     out += ["", f"Whole run: {wall_s:.0f} s wall.", ""]
     return "\n".join(out)
 
@@ -116,10 +142,11 @@ def markdown(records: list[dict], wall_s: float) -> str:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("-o", "--output", default=str(ROOT / "docs" / "P2P.md"))
+    ap.add_argument("--scenes", nargs="*", default=SCENES)
     args = ap.parse_args()
     t0 = time.perf_counter()
     records = []
-    for name in SCENES:
+    for name in args.scenes:
         rec = run_scene(name)
         print(rec, flush=True)
         records.append(rec)

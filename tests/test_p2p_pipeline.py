@@ -1,0 +1,99 @@
+"""Point-to-point as a scene mode (motion.optimize_path): the scene keys and their errors, the
+pipeline keeping the shorter verified plan, and its export checked again from the files."""
+
+from __future__ import annotations
+
+import copy
+import json
+
+import numpy as np
+import pytest
+
+from sloshplan.errors import SceneError
+from sloshplan.pipeline.run import plan_and_export
+from sloshplan.pipeline.scene import parse_scene
+from sloshplan.stages import slosh
+from sloshplan.stages.artifacts import SloshLimits, TrayLayout
+from sloshplan.stages.motion import read_motion_csv
+from sloshplan.stages.verify import verify
+
+RESAMPLED_REL = 1e-3  # the exported 500 Hz samples re-splined vs the planned motion's peak
+
+BASE = {
+    "name": "p2p-small",
+    "tray": {"row": {"count": 2, "pitch_m": 0.12}},
+    "container": {"radius_m": 0.049, "fill_height_m": 0.08},
+    "motion": {"kind": "volumes", "points_m": [[0.0, 0.0, 1.2], [0.25, 0.15, 1.3], [0.5, 0.0, 1.2]],
+               "volume_radius_m": 0.05, "theta_rad": [0.0, 1.0], "optimize_path": True},
+    "slosh": {"eta_limit_m": 0.015},
+    "optimizer": {"model": "NL", "n_intervals": 30},
+    "export": {"plots": False},
+}
+
+
+def scene_dict(**motion):
+    raw = copy.deepcopy(BASE)
+    raw["motion"].update(motion)
+    return {k: v for k, v in raw.items()}
+
+
+def motion_without(raw, *keys):
+    for k in keys:
+        raw["motion"].pop(k, None)
+    return raw
+
+
+@pytest.mark.parametrize("change, key", [
+    (dict(kind="path", control_points_m=[[0, 0, 1.2], [0.5, 0, 1.2]], points_m=None, volume_radius_m=None),
+     "motion.optimize_path"),
+    (dict(volume_radius_m=0.32), "motion.points_m[1]"),  # the ball holds the start point
+    (dict(volume_radius_m=None, volume_half_extents_m=[[0.3, 0.2, 0.2]]), "motion.points_m[1]"),
+    (dict(volume_radius_m=None, volume_radii_m=[0.05, 0.05]), "motion.volume_radii_m"),
+    (dict(volume_radii_m=[0.05]), "motion.volume_radii_m"),  # two ways at once
+    (dict(z_min_m=1.25), "motion.points_m[0]"),
+    (dict(z_min_m=1.3, z_max_m=1.1), "motion.z_max_m"),
+])
+def test_bad_point_to_point_keys_name_the_key(change, key):
+    raw = scene_dict(**change)
+    raw["motion"] = {k: v for k, v in raw["motion"].items() if v is not None}
+    with pytest.raises(SceneError) as err:
+        parse_scene(raw)
+    assert err.value.details.get("key") == key or str(err.value).startswith(key), str(err.value)
+
+
+def test_z_band_needs_optimize_path():
+    with pytest.raises(SceneError, match="motion.z_min_m"):
+        parse_scene(scene_dict(optimize_path=False, z_min_m=1.0))
+
+
+def test_boxes_and_radii_parse_to_volumes():
+    boxes = parse_scene(motion_without(scene_dict(volume_half_extents_m=[[0.05, 0.04, 0.03]]), "volume_radius_m"))
+    assert boxes.motion.volume_boxes_or_balls() == [([0.25, 0.15, 1.3], [0.05, 0.04, 0.03])]
+    radii = parse_scene(motion_without(scene_dict(volume_radii_m=[0.07]), "volume_radius_m"))
+    assert radii.motion.volume_boxes_or_balls() == [([0.25, 0.15, 1.3], 0.07)]
+
+
+def test_free_tray_plan_is_optimized_kept_and_exported(tmp_path):
+    """Through a 5 cm box: the point-to-point plan is kept, shorter than the spline plan, passes
+    its leg end inside the box, and the exported tray.csv re-checked with NL meets the limit."""
+    import yaml
+
+    raw = motion_without(scene_dict(volume_half_extents_m=[[0.05, 0.05, 0.05]]), "volume_radius_m")
+    path = tmp_path / "scene.yaml"
+    path.write_text(yaml.safe_dump(raw))
+    res = plan_and_export(path, tmp_path / "out")
+    assert res.ok, res.error
+    report = json.loads((tmp_path / "out" / "report.json").read_text())
+    planner = report["planner"]
+    assert planner["kept"] == "point-to-point", planner["why"]
+    assert report["t_end_s"] == pytest.approx(planner["p2p_t_end_s"])
+    assert planner["p2p_t_end_s"] < planner["spline_t_end_s"]
+    assert report["verify"]["passed"]
+    end_leg = res.p2p.motion.state(res.p2p.motion.waypoint_times_s()[:1]).r_m[0]
+    assert np.all(np.abs(end_leg - np.array([0.25, 0.15, 1.3])) <= 0.05 * (1 + 1e-6))
+    exported = read_motion_csv(tmp_path / "out" / "tray.csv")
+    assert exported.t_end_s == pytest.approx(res.p2p.motion.t_end_s, abs=1e-9)
+    c = slosh.container_constants(0.049, 0.08)
+    ver = verify(exported, TrayLayout.row(2, 0.12), c, SloshLimits(0.015), model="NL")
+    assert ver.eta_max_m <= 0.015 * (1 + RESAMPLED_REL)
+    assert {"/path/optimized", "/volumes"} <= set(report["export"]["mcap_messages"])
