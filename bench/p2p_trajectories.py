@@ -150,7 +150,7 @@ def main() -> None:
         rec = run_scene(name)
         print(rec, flush=True)
         records.append(rec)
-    Path(args.output).write_text(markdown(records, time.perf_counter() - t0))
+        Path(args.output).write_text(markdown(records, time.perf_counter() - t0))  # after each scene
     print(f"wrote {args.output}")
 
 

@@ -417,9 +417,11 @@ def motion_joint_samples(robot: Any, motion: TrayMotion, t_s: np.ndarray, q_star
     accel[:, :3], accel[:, 5] = st.rdd_m_s2, st.thdd_rad_s2
     q = np.empty((t_s.size, robot.n_joints))
     q_prev = np.asarray(q_start_rad, dtype=float)
+    # A branch change jumps further than twice the fastest joint could move between samples.
+    allowed = IK_STEP_TOL_RAD + 2.0 * float(np.max(robot.qd_max_rad_s)) * np.diff(t_s, prepend=t_s[:1])
     for k in range(t_s.size):
         res = robot.ik_solve(st.r_m[k], float(st.theta_rad[k]), q_prev)
-        if not res.converged or np.max(np.abs(res.q_rad - q_prev)) > IK_STEP_TOL_RAD:
+        if not res.converged or np.max(np.abs(res.q_rad - q_prev)) > allowed[k]:
             raise VerificationError(f"IK along the motion failed at t = {t_s[k]:.4f} s (pose error "
                                     f"{res.error_norm:.3g}, converged {res.converged})", check="ik", t_s=float(t_s[k]))
         q[k] = q_prev = res.q_rad

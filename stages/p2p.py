@@ -69,6 +69,7 @@ class PointToPointOptions:
     rest_s: float = 3.0
     switch_to_verify_model: bool = True  # a plan failing the check is re-planned with its model
     max_rounds: int = 6
+    n_joints: int = 0  # > 0: joint-rate rows |A_k [rd; thd]| <= 1 per node, A_k given at solve time
     max_iterations: int = 2000
     max_wall_time_s: float | None = None  # per solve (IPOPT's max_wall_time)
     tolerance: float = 1.0e-8
@@ -312,6 +313,14 @@ def _ipopt_options(options: PointToPointOptions) -> dict[str, Any]:
     return opts
 
 
+def _joint_rate_fun(nx: int, nj: int) -> Any:
+    """(node state, vec of A (nj, 4)) -> A [rd; thd]: joint rates over their limits, IK-linearized."""
+    import casadi as ca
+
+    z, a = ca.SX.sym("z", nx), ca.SX.sym("a", 4 * nj)
+    return ca.Function("p2p_joint_rates", [z, a], [ca.mtimes(ca.reshape(a, nj, 4), ca.vertcat(z[3:6], z[10]))])
+
+
 def build_point_to_point(waypoints_m: np.ndarray, theta_rad: tuple[float, float], tray: TrayLayout,
                          constants: slosh.SloshConstants, limits: SloshLimits,
                          options: PointToPointOptions,
@@ -343,23 +352,29 @@ def build_point_to_point(waypoints_m: np.ndarray, theta_rad: tuple[float, float]
     node_fun, residual_fun, lbn, ubn = _node_rows(model, c, scaling, options, nc)
 
     # The NLP: T per leg, states at the N + 1 nodes, jerk per interval.
-    Tl, Xv, Uv, p = ca.MX.sym("T", n_legs), ca.MX.sym("X", nx * (N + 1)), ca.MX.sym("U", 4 * N), ca.MX.sym("p")
+    nj = options.n_joints
+    Tl, Xv, Uv = ca.MX.sym("T", n_legs), ca.MX.sym("X", nx * (N + 1)), ca.MX.sym("U", 4 * N)
+    pv = ca.MX.sym("p", 1 + 4 * nj * (N + 1))  # the limit scale, then the joint-rate maps A_k
+    p = pv[0]
     X, U = ca.reshape(Xv, nx, N + 1), ca.reshape(Uv, 4, N)
     H = ca.reshape(ca.repmat(ca.reshape(Tl / M, 1, n_legs), M, 1), 1, N)  # h of every interval
     defects = step.map(N)(X[:, :N], U, H) - X[:, 1:]
     g_nodes = node_fun.map(N + 1)(X, ca.repmat(p, 1, N + 1))
     spheres = volumes.spheres()
     g_vol = [ca.sumsqr(X[0:3, j * M] - ca.DM(pts[j])) / volumes.radii_m[j - 1] ** 2 for j in spheres]
-    g_all = ca.vertcat(ca.vec(defects), ca.vec(g_nodes), residual_fun(X[:, N], p), *g_vol)
+    g_joint = [ca.vec(_joint_rate_fun(nx, nj).map(N + 1)(X, ca.reshape(pv[1:], 4 * nj, N + 1)))] if nj else []
+    g_all = ca.vertcat(ca.vec(defects), ca.vec(g_nodes), residual_fun(X[:, N], p), *g_vol, *g_joint)
     weights = np.array([options.jerk_weight_r] * 3 + [options.jerk_weight_theta]) * u_ref**2
     cost = ca.sum1(Tl) + ca.sum2(H * ca.mtimes(ca.DM(weights).T, U**2))
     w = ca.vertcat(Tl, Xv, Uv)
     lbg = np.concatenate([np.zeros(nx * N), np.tile(lbn, N + 1), -np.inf * np.ones(nc), -np.inf * np.ones(len(spheres))])
     ubg = np.concatenate([np.zeros(nx * N), np.tile(ubn, N + 1), np.zeros(nc), np.ones(len(spheres))])
+    lbg = np.concatenate([lbg, -np.ones(nj * (N + 1))])
+    ubg = np.concatenate([ubg, np.ones(nj * (N + 1))])
     lbX, ubX = _state_bounds(pts, theta_rad, volumes, options, nx)
     lbx = np.concatenate([1e-3 * np.ones(n_legs), lbX.ravel(order="F"), -np.ones(4 * N)])
     ubx = np.concatenate([1e3 * np.ones(n_legs), ubX.ravel(order="F"), np.ones(4 * N)])
-    solver = ca.nlpsol("p2p", "ipopt", {"x": w, "f": cost, "g": g_all, "p": p}, _ipopt_options(options))
+    solver = ca.nlpsol("p2p", "ipopt", {"x": w, "f": cost, "g": g_all, "p": pv}, _ipopt_options(options))
     wall = time.perf_counter() - t0
     logger.debug("built point-to-point OCP: %d variables, %d constraints in %.3f s", w.numel(), lbg.size, wall)
     return PointToPointProblem(
@@ -412,7 +427,7 @@ def _unpack(problem: PointToPointProblem, w: np.ndarray) -> JerkMotion:
 
 
 def solve_point_to_point(problem: PointToPointProblem, start: TrayMotion | np.ndarray, *,
-                         eta_scale: float = 1.0) -> tuple[JerkMotion, np.ndarray]:
+                         eta_scale: float = 1.0, joint_maps: np.ndarray | None = None) -> tuple[JerkMotion, np.ndarray]:
     """Solve from a tray motion (or an NLP vector); the motion and the optimal vector.
 
     Raises SolverError with IPOPT's status when it does not succeed.
@@ -420,7 +435,7 @@ def solve_point_to_point(problem: PointToPointProblem, start: TrayMotion | np.nd
     w0 = start if isinstance(start, np.ndarray) else initial_vector(problem, start)
     t0 = time.perf_counter()
     sol = problem.solver(x0=w0, lbx=problem.lbx, ubx=problem.ubx, lbg=problem.lbg, ubg=problem.ubg,
-                         p=eta_scale)
+                         p=_parameters(problem, eta_scale, joint_maps))
     wall = time.perf_counter() - t0
     stats = problem.solver.stats()
     status = str(stats.get("return_status"))
@@ -432,6 +447,15 @@ def solve_point_to_point(problem: PointToPointProblem, start: TrayMotion | np.nd
     diag = dict(motion.diagnostics, status=status, iterations=int(stats.get("iter_count", -1)),
                 solve_time_s=wall, eta_scale=eta_scale, model=problem.options.model)
     return replace(motion, diagnostics=diag), w
+
+
+def _parameters(problem: PointToPointProblem, eta_scale: float, joint_maps: np.ndarray | None) -> np.ndarray:
+    nj = problem.options.n_joints
+    if nj == 0:
+        return np.array([eta_scale])
+    if joint_maps is None or joint_maps.shape != (problem.n_intervals + 1, nj, 4):
+        raise ValueError(f"joint_maps: ({problem.n_intervals + 1}, {nj}, 4) needed (n_joints = {nj})")
+    return np.concatenate([[eta_scale], np.transpose(joint_maps, (0, 2, 1)).reshape(-1)])
 
 
 @dataclass(frozen=True)
@@ -448,7 +472,8 @@ class PointToPointResult:
 def plan_point_to_point(waypoints_m: np.ndarray, theta_rad: tuple[float, float], tray: TrayLayout,
                         constants: slosh.SloshConstants, limits: SloshLimits, options: PointToPointOptions,
                         *, start: TrayMotion, volume_radii_m: Sequence[float] | None = None,
-                        volume_half_extents_m: np.ndarray | None = None) -> PointToPointResult:
+                        volume_half_extents_m: np.ndarray | None = None, joint_maps: JointMaps | None = None,
+                        joint_check: JointCheck | None = None) -> PointToPointResult:
     """Shortest motion through the waypoints (or their way-volumes: spheres `volume_radii_m` or
     boxes `volume_half_extents_m`) whose checked sloshing meets the limits (all containers), from
     `start` (any tray motion through the waypoints, e.g. a path plan)."""
@@ -456,22 +481,44 @@ def plan_point_to_point(waypoints_m: np.ndarray, theta_rad: tuple[float, float],
         return build_point_to_point(waypoints_m, theta_rad, tray, constants, limits, opts, volume_radii_m,
                                     volume_half_extents_m)
 
-    return run_rounds(build, options, start)
+    return run_rounds(build, options, start, joint_maps, joint_check)
+
+
+def node_times(problem: PointToPointProblem, motion: TrayMotion) -> np.ndarray:
+    """The NLP's node times for `motion`: its own nodes for a solution, the start's split otherwise (s)."""
+    if isinstance(motion, JerkMotion) and motion.t_nodes_s.size == problem.n_intervals + 1:
+        return np.asarray(motion.t_nodes_s)
+    M, ends = problem.options.n_per_phase, _leg_end_times(problem, motion)
+    starts = np.concatenate([[0.0], ends[:-1]])
+    return np.concatenate([np.linspace(a, b, M + 1)[:-1] for a, b in zip(starts, ends)] + [[ends[-1]]])
+
+
+JointMaps = Callable[[TrayMotion, np.ndarray, float], np.ndarray]
+"""joint_maps(motion, node times, factor) -> A (N + 1, n_joints, 4): joint rates per [rd; thd] over
+factor * their limits, linearized on `motion` at those times."""
+JointCheck = Callable[[TrayMotion], float]
+"""joint_check(motion) -> the largest joint rate over its limit along it (raises if it cannot say)."""
+JOINT_SAFETY = 0.98
+"""Each joint re-linearization round scales the joint-rate bound by (1 / checked peak ratio) times this."""
 
 
 def run_rounds(build: Callable[[PointToPointOptions], PointToPointProblem], options: PointToPointOptions,
-               start: TrayMotion) -> PointToPointResult:
+               start: TrayMotion, joint_maps: JointMaps | None = None,
+               joint_check: JointCheck | None = None) -> PointToPointResult:
     """Solve, check every container in continuous time (`stages.verify`), and re-plan until the
     check passes: with the checker's model once (if it differs), then under a limit tightened by
-    limit / peak. Raises VerificationError after `options.max_rounds` rounds."""
+    limit / peak. With `joint_maps` (robot scenes) the joint-rate rows are linearized on the start,
+    then, while `joint_check` finds a rate over its limit, re-linearized on the last solution under
+    a bound scaled by 1 / ratio. Raises VerificationError after `options.max_rounds` rounds."""
     from sloshplan.stages.verify import verify
 
     problem = build(options)
-    scale, w_start, total = OCP_LIMIT_MARGIN, start, 0.0
+    scale, w_start, total, factor = OCP_LIMIT_MARGIN, start, 0.0, 1.0
+    maps = None if joint_maps is None else joint_maps(start, node_times(problem, start), factor)
     model = options.model
     history: list[dict[str, Any]] = []
     for rnd in range(1, options.max_rounds + 1):
-        motion, w = solve_point_to_point(problem, w_start, eta_scale=scale)
+        motion, w = solve_point_to_point(problem, w_start, eta_scale=scale, joint_maps=maps)
         total += motion.diagnostics["solve_time_s"]
         ver = verify(motion, problem.tray, problem.constants, problem.limits, model=options.verify_model,
                      rest_s=options.rest_s)
@@ -480,6 +527,14 @@ def run_rounds(build: Callable[[PointToPointOptions], PointToPointProblem], opti
                         "eta_max_m": ver.eta_max_m, "eta_residual_max_m": ver.eta_residual_max_m, "passed": ver.passed})
         logger.info("p2p round %d: T = %.4f s, peak %.3f mm, passed %s", rnd, motion.t_end_s,
                     ver.eta_max_m * 1e3, ver.passed)
+        if ver.passed and joint_check is not None:
+            ratio = joint_check(motion)
+            history[-1].update(joint_rate_ratio=ratio, joint_factor=factor)
+            if ratio > 1.0:
+                factor *= JOINT_SAFETY / ratio
+                maps = joint_maps(motion, node_times(problem, motion), factor)
+                w_start = w
+                continue
         if ver.passed:
             return PointToPointResult(motion, ver, rnd, total, tuple(history))
         if options.switch_to_verify_model and model != options.verify_model and options.verify_model in OCP_MODELS:
