@@ -31,6 +31,9 @@ import yaml  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 SCENES = [f"trajectory_{t}_{n}" for t in ("1a", "1b", "2") for n in (4, 6, 8)]
+ROBOT_SCENES = ["experiment_2", "matrix_arc_nofriction"]
+"""On the Comau: experiment_2's corners (thesis sec. 5.3.4) and the MATRIX arc's control points
+(its 9 middle ones as volumes) as 50 mm way-volumes, or as waypoints."""
 VOLUME_RADIUS_M = 0.05
 THESIS = {  # tables 4.4-4.6: assigned path, assigned points, assigned volumes (s), for 4 / 6 / 8
     "1a": ((2.28, 2.45, 2.63), (2.20, 2.37, 2.53), (2.15, 2.33, 2.49)),
@@ -52,6 +55,8 @@ def waypoints(raw: dict) -> np.ndarray:
     ctrl = np.asarray(raw["motion"]["control_points_m"], dtype=float)
     if ctrl.shape[0] > 11:  # Path 2: each corner is used twice
         return ctrl[::2]
+    if raw.get("robot") is not None:  # the MATRIX arc: its control points
+        return ctrl
     path = build_path(parse_scene(raw).motion_spec())
     return path.position_m(np.array([0.0, 0.5, 1.0]))
 
@@ -79,6 +84,8 @@ def run_one(raw: dict) -> dict:
     rec.update(spline_t_end_s=res.refinement.law.t_end_s, spline_solve_s=res.refinement.solve_time_s)
     pl = res.planner or {}
     rec["planner"] = {k: pl.get(k) for k in ("kept", "why", "p2p_t_end_s", "p2p_solve_time_s", "p2p_rounds")}
+    if pl.get("joints"):
+        rec["joints"] = {"qd_ratio_max": max(pl["joints"]["qd_ratio_max"]), "sigma_min": pl["joints"]["sigma_min"]}
     if res.p2p is not None:
         ver = res.p2p.verification
         rec.update(p2p_t_end_s=res.p2p.motion.t_end_s, p2p_solve_s=res.p2p.solve_time_s, p2p_rounds=res.p2p.rounds,
@@ -121,6 +128,8 @@ def markdown(records: list[dict], wall_s: float) -> str:
            "| optimized, volumes | change | NL ok (wp / vol) | thesis path / points / volumes (t_end; t_calc) |",
            "|---|---|---|---|---|---|---|---|---|---|"]
     for r in records:
+        if r["scene"] in ROBOT_SCENES:
+            continue
         traj, n = r["scene"].split("_")[1], int(r["scene"].split("_")[2])
         i = (n - 4) // 2
         th = " / ".join(f"{THESIS[traj][k][i]:.2f}" for k in range(3))
@@ -131,6 +140,21 @@ def markdown(records: list[dict], wall_s: float) -> str:
                    f"{_t(w, 'spline_t_end_s', 'spline_solve_s')} | {_t(w, 'p2p_t_end_s', 'p2p_solve_s')} | "
                    f"{_change(w)} | {_t(v, 'spline_t_end_s', 'spline_solve_s')} | {_t(v, 'p2p_t_end_s', 'p2p_solve_s')} "
                    f"| {_change(v)} | {ok} | {th}; {th_solve} |")
+    robots = [r for r in records if r["scene"] in ROBOT_SCENES]
+    if robots:
+        out += ["", "## On the Comau SMART-SiX (joint velocity limits in the OCP, the export's 500 Hz joint re-check)", "",
+                "| scene | assigned path | spline, waypoints | optimized, waypoints | change | spline, volumes "
+                "| optimized, volumes | change | NL ok (wp / vol) | peak qd / qd_max, sigma_min (wp; vol) |",
+                "|---|---|---|---|---|---|---|---|---|---|"]
+        for r in robots:
+            a, w, v = r["assigned"], r["waypoints"], r["volumes"]
+            ok = " / ".join(str(x.get("p2p_passed", "-")) for x in (w, v))
+            jt = "; ".join(f"{x['joints']['qd_ratio_max']:.3f}, {x['joints']['sigma_min']:.3f}" if x.get("joints") else "-"
+                           for x in (w, v))
+            out.append(f"| {r['scene']} | {_t(a, 'spline_t_end_s', 'spline_solve_s')} | "
+                       f"{_t(w, 'spline_t_end_s', 'spline_solve_s')} | {_t(w, 'p2p_t_end_s', 'p2p_solve_s')} | "
+                       f"{_change(w)} | {_t(v, 'spline_t_end_s', 'spline_solve_s')} | "
+                       f"{_t(v, 'p2p_t_end_s', 'p2p_solve_s')} | {_change(v)} | {ok} | {jt} |")
     solves = [x["p2p_solve_s"] for r in records for x in (r["waypoints"], r["volumes"]) if "p2p_solve_s" in x]
     if solves:
         out += ["", f"Point-to-point solve time: median {np.median(solves):.2f} s, max {max(solves):.2f} s over "
@@ -142,7 +166,7 @@ def markdown(records: list[dict], wall_s: float) -> str:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("-o", "--output", default=str(ROOT / "docs" / "P2P.md"))
-    ap.add_argument("--scenes", nargs="*", default=SCENES)
+    ap.add_argument("--scenes", nargs="*", default=SCENES + ROBOT_SCENES)
     args = ap.parse_args()
     t0 = time.perf_counter()
     records = []

@@ -266,6 +266,11 @@ def p2p_stage(scene: Any, art: dict[str, Any], records: list[StageRecord], progr
     if not scene.motion.optimize_path:
         records.append(StageRecord("p2p", 0.0, "skipped", {"reason": "motion.optimize_path is false"}))
         return
+    if scene.container.friction is not None:  # the point-to-point OCP has no friction rows (yet)
+        why = "container.friction: the point-to-point OCP has no friction rows; the spline plan is kept"
+        art["planner"] = {"tried": ["spline"], "kept": "spline", "why": why}
+        records.append(StageRecord("p2p", 0.0, "skipped", {"reason": why}))
+        return
     if progress:
         progress("p2p", "start", None)
     t0 = time.perf_counter()

@@ -4,6 +4,7 @@ pipeline keeping the shorter verified plan, and its export checked again from th
 from __future__ import annotations
 
 import copy
+from pathlib import Path
 import json
 
 import numpy as np
@@ -97,3 +98,54 @@ def test_free_tray_plan_is_optimized_kept_and_exported(tmp_path):
     ver = verify(exported, TrayLayout.row(2, 0.12), c, SloshLimits(0.015), model="NL")
     assert ver.eta_max_m <= 0.015 * (1 + RESAMPLED_REL)
     assert {"/path/optimized", "/volumes"} <= set(report["export"]["mcap_messages"])
+
+
+def test_joint_rate_rows_bound_the_mapped_rate():
+    """A one-'joint' map qd = rd_x / v_max on the straight 0.2 m move: the OCP's peak x speed
+    drops to v_max (at the nodes and, for this constant-jerk motion, between them) and the
+    move takes longer than under the jerk bound alone."""
+    from sloshplan.stages.p2p import PointToPointOptions, build_point_to_point, node_times, solve_point_to_point
+    from test_p2p import straight_start
+
+    tray, c = TrayLayout.row(1, 0.09), slosh.container_constants(0.035, 0.040)
+    points = np.array([[0.0, 0.0, 0.0], [0.1, 0.0, 0.0], [0.2, 0.0, 0.0]])
+    free = PointToPointOptions(model="L", verify_model="L", n_per_phase=20, lift_ratio_min=None)
+    prob = build_point_to_point(points, (0.0, 0.0), tray, c, SloshLimits(1.0), free)
+    unbounded, _ = solve_point_to_point(prob, straight_start())
+    v_peak = float(np.max(unbounded.state(np.linspace(0, unbounded.t_end_s, 2001)).rd_m_s[:, 0]))
+    v_max = 0.6 * v_peak
+    from dataclasses import replace
+    prob1 = build_point_to_point(points, (0.0, 0.0), tray, c, SloshLimits(1.0), replace(free, n_joints=1))
+    maps = np.zeros((prob1.n_intervals + 1, 1, 4))
+    maps[:, 0, 0] = 1.0 / v_max
+    bounded, _ = solve_point_to_point(prob1, straight_start(), joint_maps=maps)
+    fine = bounded.state(np.linspace(0, bounded.t_end_s, 4001)).rd_m_s[:, 0]
+    assert np.max(np.abs(bounded.state(bounded.t_nodes_s).rd_m_s[:, 0])) <= v_max * (1 + 1e-6)
+    assert np.max(np.abs(fine)) <= v_max * (1 + 1e-3)
+    assert bounded.t_end_s > unbounded.t_end_s * 1.05
+    assert node_times(prob1, bounded).size == prob1.n_intervals + 1
+    with pytest.raises(ValueError, match="joint_maps"):
+        solve_point_to_point(prob1, straight_start())
+
+
+@pytest.mark.slow
+def test_robot_plan_is_optimized_within_the_joint_limits(tmp_path):
+    """The small Comau scene's path as three waypoints: the point-to-point plan is kept only if its
+    500 Hz joint re-check passes; either way the exported plan passes it and names what it kept."""
+    import yaml
+
+    raw = yaml.safe_load((Path(__file__).parent / "pipeline_scenes" / "small_robot.yaml").read_text())
+    ctrl = np.asarray(raw["motion"]["control_points_m"])
+    raw["motion"] = {"kind": "waypoints", "points_m": [ctrl[0].tolist(), ctrl[2].tolist(), ctrl[4].tolist()],
+                     "theta_rad": raw["motion"]["theta_rad"], "optimize_path": True}
+    raw["optimizer"]["n_intervals"] = 30
+    raw["export"]["plots"] = False
+    path = tmp_path / "robot.yaml"
+    path.write_text(yaml.safe_dump(raw))
+    res = plan_and_export(path, tmp_path / "out")
+    assert res.ok, res.error
+    report = json.loads((tmp_path / "out" / "report.json").read_text())
+    assert report["planner"]["kept"] == "point-to-point", report["planner"]["why"]
+    assert report["t_end_s"] < report["planner"]["spline_t_end_s"]
+    assert max(report["export"]["joint_peaks"]["qd_ratio_max"]) <= 1.0 + 1e-6
+    assert report["planner"]["joints"]["sigma_min"] >= 1e-2
