@@ -173,7 +173,7 @@ def run(scene: Any, *, until: str | None = None, progress: Progress | None = Non
                 kwargs = r.load_kwargs(base_dir=base_dir)
                 robot = load_robot(kwargs.pop("model"), **kwargs)
                 art["robot"] = robot
-                if scene.motion.kind != "path":
+                if getattr(scene.motion, "kind", "path") != "path":
                     check_points_reachable(robot, scene)
                 return follow_path(art["path"], robot, q_seed_rad=r.q_seed_rad,
                                    n_samples=scene.motion.path_samples)
@@ -263,7 +263,7 @@ def p2p_stage(scene: Any, art: dict[str, Any], records: list[StageRecord], progr
     """Point-to-point from the refined plan (motion.optimize_path); keeps it in art['p2p'] if it is
     verified, shorter and (robot scenes) passes the joint re-check along it. Never stops the run:
     art['planner'] says what was tried, kept and why."""
-    if not scene.motion.optimize_path:
+    if not getattr(scene.motion, "optimize_path", False):
         records.append(StageRecord("p2p", 0.0, "skipped", {"reason": "motion.optimize_path is false"}))
         return
     if scene.container.friction is not None:  # the point-to-point OCP has no friction rows (yet)

@@ -149,3 +149,20 @@ def test_robot_plan_is_optimized_within_the_joint_limits(tmp_path):
     assert report["t_end_s"] < report["planner"]["spline_t_end_s"]
     assert max(report["export"]["joint_peaks"]["qd_ratio_max"]) <= 1.0 + 1e-6
     assert report["planner"]["joints"]["sigma_min"] >= 1e-2
+
+
+def test_a_waypoint_out_of_reach_names_its_index(tmp_path):
+    """A robot scene whose second waypoint is 3 m away: exit 3 naming motion.points_m[1], only
+    report.json written."""
+    import yaml
+
+    raw = yaml.safe_load((Path(__file__).parent / "pipeline_scenes" / "small_robot.yaml").read_text())
+    ctrl = np.asarray(raw["motion"]["control_points_m"])
+    raw["motion"] = {"kind": "waypoints", "points_m": [ctrl[0].tolist(), [3.0, 0.0, 1.2], ctrl[4].tolist()],
+                     "theta_rad": raw["motion"]["theta_rad"], "optimize_path": True}
+    path = tmp_path / "far.yaml"
+    path.write_text(yaml.safe_dump(raw))
+    res = plan_and_export(path, tmp_path / "out")
+    assert res.error is not None and res.error.exit_code == 3
+    assert "motion.points_m[1]" in res.error.one_line()
+    assert sorted(p.name for p in (tmp_path / "out").iterdir()) == ["report.json"]

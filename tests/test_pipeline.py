@@ -128,7 +128,7 @@ def test_stages_run_in_order_with_records(monkeypatch, robot):
     assert res.record("baselines").status == "skipped"  # refine brought its own
     assert all(r.wall_s >= 0 for r in res.records)
     assert res.record("refine").diagnostics["rounds"] == 2
-    ran = [n for n in STAGES if (n != "joints" or robot) and n != "baselines"]
+    ran = [n for n in STAGES if (n != "joints" or robot) and n not in ("baselines", "p2p")]  # skipped: no events
     assert events == [(n, ev) for n in ran for ev in ("start", "done")]
     assert res.law.t_end_s == fake.t_end and res.timing.t_end_s == 1.0
 
