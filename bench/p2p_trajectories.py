@@ -68,6 +68,7 @@ def point_scene(raw: dict, kind: str) -> dict:
                      "optimize_path": True}
     if kind == "volumes":
         out["motion"]["volume_radius_m"] = VOLUME_RADIUS_M
+    out.setdefault("optimizer", {})["jit"] = "on"  # the p2p step compiled to C (refine compiles with "auto" too)
     return out
 
 
@@ -82,6 +83,9 @@ def run_one(raw: dict) -> dict:
         rec["error"] = res.error.one_line() if res.error else "no plan"
         return rec
     rec.update(spline_t_end_s=res.refinement.law.t_end_s, spline_solve_s=res.refinement.solve_time_s)
+    p2p_rec = res.record("p2p")
+    if p2p_rec is not None and p2p_rec.status != "skipped":
+        rec["p2p_stage_wall_s"] = p2p_rec.wall_s
     pl = res.planner or {}
     rec["planner"] = {k: pl.get(k) for k in ("kept", "why", "p2p_t_end_s", "p2p_solve_time_s", "p2p_rounds")}
     if pl.get("joints"):
@@ -157,8 +161,11 @@ def markdown(records: list[dict], wall_s: float) -> str:
                        f"{_t(v, 'p2p_t_end_s', 'p2p_solve_s')} | {_change(v)} | {ok} | {jt} |")
     solves = [x["p2p_solve_s"] for r in records for x in (r["waypoints"], r["volumes"]) if "p2p_solve_s" in x]
     if solves:
+        walls = [x["p2p_stage_wall_s"] for r in records for x in (r["waypoints"], r["volumes"]) if "p2p_stage_wall_s" in x]
         out += ["", f"Point-to-point solve time: median {np.median(solves):.2f} s, max {max(solves):.2f} s over "
-                    f"{len(solves)} plans (target <= 3 s each)."]
+                    f"{len(solves)} plans (target <= 3 s each). The p2p stage's wall time (builds, the first "
+                    f"compile of each model's interval function, checks, joint IK): median {np.median(walls):.1f} s, "
+                    f"max {max(walls):.1f} s."]
     out += ["", f"Whole run: {wall_s:.0f} s wall.", ""]
     return "\n".join(out)
 

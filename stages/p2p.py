@@ -43,6 +43,8 @@ logger = logging.getLogger(__name__)
 ROLLOUT_SUBSTEPS = 4
 """RK4 sub-steps per interval when the start's sloshing states are simulated."""
 N_KIN = 12  # r, rd, rdd, theta, thd, thdd
+WARM_MU_INIT, WARM_MULT_PUSH = 1.0e-4, 0.1
+"""IPOPT's barrier start and bound push from a warm start (as in stages.refine)."""
 MIN_PER_PHASE, MAX_PER_PHASE = 10, 50
 """Intervals per leg from a scene: its n_intervals shared by the legs, within these."""
 
@@ -74,7 +76,10 @@ class PointToPointOptions:
     max_wall_time_s: float | None = None  # per solve (IPOPT's max_wall_time)
     tolerance: float = 1.0e-8
     rk4_substeps: int = 1  # RK4 steps of the sloshing states per interval
-    expand: bool = True  # the NLP in CasADi's SX (faster evaluation)
+    expand: bool = False  # the NLP in CasADi's SX: about as fast per iteration, 25x slower to build (Path 2)
+    warm_barrier: bool = True
+    jit: bool = False  # the interval function and its derivatives compiled to C (needs gcc; cached on disk;
+    # the first compile of a model and container size takes a minute or more, later builds reuse it)
 
     @classmethod
     def from_scene(cls, scene: Any, n_legs: int) -> "PointToPointOptions":
@@ -86,7 +91,8 @@ class PointToPointOptions:
                    z_min_m=m.z_min_m, z_max_m=m.z_max_m, tray_velocity_m_s=lim.tray_velocity_m_s,
                    tray_acceleration_m_s2=lim.tray_acceleration_m_s2, yaw_rate_rad_s=lim.yaw_rate_rad_s,
                    yaw_acceleration_rad_s2=lim.yaw_acceleration_rad_s2, rest_s=scene.slosh.rest_s,
-                   switch_to_verify_model=opt.switch_to_verify_model, max_rounds=opt.max_rounds)
+                   switch_to_verify_model=opt.switch_to_verify_model, max_rounds=opt.max_rounds,
+                   jit=getattr(opt, "jit", "auto") == "on")
 
     def __post_init__(self) -> None:
         if self.model not in OCP_MODELS:
@@ -214,18 +220,19 @@ def _chain(z: Any, u: Any, tau: Any) -> tuple[list[Any], list[Any], list[Any], A
 
 
 def _transcription(model: slosh.SloshModel, c: slosh.SloshConstants, scaling: SloshScaling, offsets: np.ndarray,
-                   u_ref: np.ndarray, substeps: int, n_intervals: int) -> tuple[Any, Any]:
+                   u_ref: np.ndarray, substeps: int, n_intervals: int, jit: bool = False) -> tuple[Any, Any]:
     """(step(z, u_scaled, h) -> next node state, rollout mapaccum of the sloshing states): the
     kinematics exactly, the sloshing states by `substeps` classical RK4 steps per interval."""
     import casadi as ca
 
     nc = offsets.shape[0]
     z, uh, h = ca.SX.sym("z", N_KIN + 4 * nc), ca.SX.sym("u", 4), ca.SX.sym("h")
+    off = ca.SX.sym("offsets", 2 * nc)  # an input, so one compiled step serves every row of the same containers
     u = uh * u_ref
 
     def slosh_rhs(zs: Any, tau: Any) -> Any:
         _, _, rdd, th, thd, thdd = _chain(z, u, tau)
-        exc = [slosh.container_acceleration(offsets[i, 0], offsets[i, 1], rdd, th, thd, thdd, ops=slosh.CASADI)
+        exc = [slosh.container_acceleration(off[2 * i], off[2 * i + 1], rdd, th, thd, thdd, ops=slosh.CASADI)
                + (th, thd, thdd) for i in range(nc)]
         return ca.vertcat(*scaled_rhs(model, c, scaling, zs, exc))
 
@@ -241,12 +248,39 @@ def _transcription(model: slosh.SloshModel, c: slosh.SloshConstants, scaling: Sl
         return zs
 
     r1, rd1, rdd1, th1, thd1, thdd1 = _chain(z, u, h)
-    step = ca.Function("p2p_step", [z, uh, h], [ca.vertcat(*r1, *rd1, *rdd1, th1, thd1, thdd1, rk4(substeps))])
+    step = ca.Function("p2p_step", [z, uh, h, off], [ca.vertcat(*r1, *rd1, *rdd1, th1, thd1, thdd1, rk4(substeps))])
+    if jit:
+        step = _compiled_step(step)
+    off_dm = ca.DM(np.asarray(offsets, dtype=float).ravel())
+    zm, um, hm = ca.MX.sym("z", z.numel()), ca.MX.sym("u", 4), ca.MX.sym("h")
+    interval = ca.Function("p2p_interval", [zm, um, hm], [step(zm, um, hm, off_dm)])
     zs_in, kin_in = ca.SX.sym("zs", 4 * nc), ca.SX.sym("kin", N_KIN)
-    roll = ca.Function("p2p_roll", [z, uh, h], [rk4(max(substeps, ROLLOUT_SUBSTEPS))])
+    roll = ca.Function("p2p_roll", [z, uh, h, off], [rk4(max(substeps, ROLLOUT_SUBSTEPS))])
     rollout = ca.Function("p2p_rollout_step", [zs_in, ca.vertcat(kin_in, uh, h)],
-                          [roll(ca.vertcat(kin_in, zs_in), uh, h)]).mapaccum("p2p_rollout", n_intervals)
-    return step, rollout
+                          [roll(ca.vertcat(kin_in, zs_in), uh, h, off_dm)]).mapaccum("p2p_rollout", n_intervals)
+    return interval, rollout
+
+
+def _compiled_step(step: Any) -> Any:
+    """The interval function with the derivatives IPOPT's Jacobian and Hessian take from it
+    (jac_, fwd1_, adj1_, jac_adj1_) compiled to C (disk cache,
+    `sloshplan.jit`): the exact Hessian of the RK4 step dominates IPOPT's time in CasADi's virtual
+    machine (Path 2, 4 containers, NL: 8.8 s of 11 s). Falls back to `step` without a compiler."""
+    import casadi as ca
+
+    from sloshplan.jit import compiled_library
+
+    adj = step.reverse(1)
+    cg = ca.CodeGenerator("sloshplan_p2p", {"with_header": False})
+    for f in (step, step.jacobian(), step.forward(1), adj, adj.jacobian()):
+        cg.add(f)
+    try:
+        library, hit = compiled_library(cg.dump(), "sloshplan_p2p")
+    except RuntimeError as exc:
+        logger.warning("point-to-point step not compiled (%s); using the CasADi virtual machine", exc)
+        return step
+    logger.debug("point-to-point step: %s (cache hit %s)", library, hit)
+    return ca.external(step.name(), str(library))
 
 
 def _node_rows(model: slosh.SloshModel, c: slosh.SloshConstants, scaling: SloshScaling, options: PointToPointOptions,
@@ -308,6 +342,9 @@ def _ipopt_options(options: PointToPointOptions) -> dict[str, Any]:
     opts = {"print_time": False, "ipopt.print_level": 0, "ipopt.sb": "yes", "ipopt.max_iter": options.max_iterations,
             "ipopt.tol": options.tolerance, "ipopt.mu_strategy": "adaptive", "ipopt.linear_solver": "mumps",
             "expand": bool(options.expand)}
+    if options.warm_barrier:  # every start is a plan or a previous optimum: a small barrier parameter
+        opts.update({"ipopt.warm_start_init_point": "yes", "ipopt.mu_init": WARM_MU_INIT,
+                     "ipopt.warm_start_mult_bound_push": WARM_MULT_PUSH})
     if options.max_wall_time_s is not None:
         opts["ipopt.max_wall_time"] = float(options.max_wall_time_s)
     return opts
@@ -348,7 +385,7 @@ def build_point_to_point(waypoints_m: np.ndarray, theta_rad: tuple[float, float]
     scaling = SloshScaling.of(model, c, limits)
     u_ref = np.array([options.jerk_max_m_s3] * 3 + [options.jerk_max_rad_s3])
     step, rollout = _transcription(model, c, scaling, np.asarray(tray.offsets_m)[list(constrained)], u_ref,
-                                   options.rk4_substeps, N)
+                                   options.rk4_substeps, N, options.jit)
     node_fun, residual_fun, lbn, ubn = _node_rows(model, c, scaling, options, nc)
 
     # The NLP: T per leg, states at the N + 1 nodes, jerk per interval.
