@@ -133,6 +133,7 @@ def test_ocp_node_heights_agree_with_dense_simulation(trajectory_1a):
         assert np.max(np.abs(eta_ocp - eta_sim)) <= OCP_VS_CONTINUOUS_REL * scene.slosh.eta_limit_m
 
 
+@pytest.mark.slow
 def test_a_failed_check_tightens_the_limit(trajectory_1a):
     """Planned with NL, checked against the envelope of NL and L_p (vortex included): the first
     plan fails, the next round plans under a tighter limit and passes."""
@@ -152,6 +153,7 @@ def test_bad_waypoints_and_options_are_refused():
         PointToPointOptions(model="Lvd")
 
 
+@pytest.mark.slow
 def test_an_lp_plan_failing_the_nl_check_is_replanned_with_nl():
     """Trajectory 1A, 6 containers: the L_p plan breaks the NL limit (the tray turns faster than
     L_p can feel); the next round plans with NL from it and passes, shorter than tightening L_p."""
@@ -176,6 +178,7 @@ def test_an_lp_plan_failing_the_nl_check_is_replanned_with_nl():
     assert switched.motion.t_end_s < tightened.motion.t_end_s
 
 
+@pytest.mark.slow
 def test_way_volumes_are_no_slower_and_are_kept(trajectory_1a):
     """A 5 cm way-volume around the waypoint (thesis sec. 4.3): the leg ends inside it, the plan
     is no longer than through the exact point, and a vanishing volume gives the waypoint's plan."""

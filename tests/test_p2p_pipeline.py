@@ -166,3 +166,23 @@ def test_a_waypoint_out_of_reach_names_its_index(tmp_path):
     assert res.error is not None and res.error.exit_code == 3
     assert "motion.points_m[1]" in res.error.one_line()
     assert sorted(p.name for p in (tmp_path / "out").iterdir()) == ["report.json"]
+
+
+def test_compiled_interval_gives_the_same_plan():
+    """optimizer.jit on: the interval function and its derivatives compiled to C give the plan of
+    CasADi's virtual machine (one container, the straight move through its midpoint)."""
+    import shutil
+    from dataclasses import replace
+
+    from sloshplan.stages.p2p import PointToPointOptions, build_point_to_point, solve_point_to_point
+    from test_p2p import straight_start
+
+    if shutil.which("gcc") is None:
+        pytest.skip("no C compiler")
+    tray, c = TrayLayout.row(1, 0.09), slosh.container_constants(0.035, 0.040)
+    points = np.array([[0.0, 0.0, 0.0], [0.1, 0.02, 0.0], [0.2, 0.0, 0.0]])
+    opts = PointToPointOptions(model="L", verify_model="L", n_per_phase=10)
+    plans = [solve_point_to_point(build_point_to_point(points, (0.0, 0.5), tray, c, SloshLimits(0.005), o),
+                                  straight_start())[0] for o in (opts, replace(opts, jit=True))]
+    assert plans[1].t_end_s == pytest.approx(plans[0].t_end_s, rel=1e-6)
+    np.testing.assert_allclose(plans[1].kin_nodes, plans[0].kin_nodes, atol=1e-6)
