@@ -321,6 +321,10 @@ def _plan_p2p(scene: Any, art: Mapping[str, Any]) -> Any:
         else:
             radii = [float(r) for r in sizes]
     opts = PointToPointOptions.from_scene(scene, pts.shape[0] - 1)
+    history = art["refinement"].history
+    if opts.switch_to_verify_model and history and history[-1].get("model") in (opts.verify_model,):
+        # refine already re-planned with the checker's model on this scene: start there (one round less)
+        opts = replace(opts, model=str(history[-1]["model"]))
     start = PathMotion(art["path"], art["refinement"].law)
     maps = check = None
     if art.get("robot") is not None:
