@@ -1,25 +1,31 @@
 """Point-to-point planning through assigned waypoints or way-volumes (thesis ch. 4, secs. 4.2,
-4.3; eqs. 4.1-4.4).
+4.3; eqs. 4.1-4.4; eq. 5.7 for the robot).
 
 No path is given: the optimizer shapes the tray's path r(t), theta(t) and its timing together,
-through the waypoints r_j (or anywhere within a radius of each, the way-volumes), from rest at
-r_0 to rest at r_end. A first stage of chapter 4: the free tray only (no robot kinematics, as in
-the thesis' chapter 4) and no command-line entry yet.
+through the waypoints r_j (or anywhere inside a sphere or an axis-aligned box around each, the
+way-volumes), from rest at r_0 to rest at r_end. The pipeline runs it as the `p2p` stage
+(`motion.optimize_path`), started from the refined spline plan.
 
 Formulation (one phase per leg between waypoints, each with its own free duration T_k and
-n_per_phase equal intervals; IPOPT, CasADi's virtual machine):
+n_per_phase equal intervals; IPOPT):
 - state z = [r, rd, rdd (3 each), theta, thd, thdd, (x, y, xd, yd) of each constrained container],
   control u = [d3r/dt3 (3), d3theta/dt3], piecewise constant; the kinematic chain is the exact
-  cubic of constant jerk, the sloshing states one classical RK4 step of the model in
-  `stages.slosh` per interval (the physics is the same code the path-constrained OCP uses);
+  cubic of constant jerk, the sloshing states `rk4_substeps` classical RK4 steps of the model in
+  `stages.slosh` per interval (`_transcription`; optionally compiled to C with its derivatives);
 - cost sum(T_k) + k_r h sum |u_r|^2 + k_theta h sum u_theta^2 (4.3a);
-- rest at both ends (4.3c, 4.3d), r = r_j at the end of leg j (4.3h; for a way-volume
-  |r - r_j| <= rho_j), |u| <= u_max (4.3g),
-  optional height band (4.3i) and tray speed, acceleration, yaw rate and yaw acceleration bounds;
+- rest at both ends (4.3c, 4.3d), r = r_j at the end of leg j (4.3h; a sphere: |r - r_j| <= rho_j,
+  a box: |r - r_j| <= h_j per axis), |u| <= u_max (4.3g), optional height band (4.3i), tray speed,
+  acceleration, yaw rate and yaw acceleration bounds, and (g + r_z'') / g >= lift_ratio_min: below
+  -g the liquid models turn unstable and a plan that uses it departs from any check (`_node_rows`);
 - sloshing height <= limit at every node (4.3e); after the stop, the model's free-energy bound on
-  the residual (4.3f), as in `stages.refine`.
-`plan_point_to_point` sequences build, solve and the continuous-time check of every container
-(`stages.verify`), tightening the OCP's limit by limit / peak until the check passes.
+  the residual (4.3f), as in `stages.refine` (the rows are `stages.slosh_ocp`'s);
+- robot scenes (`n_joints` > 0): joint rates |A_k [rd; thd]| <= 1 at every node, A_k the inverse
+  tray Jacobian at an IK solution of node k (tray upright) over the joint velocity limits, given
+  at solve time and re-linearized by `run_rounds` while the check along the motion finds a rate
+  over its limit (5.7j-k, linearized).
+`plan_point_to_point` builds and runs the rounds (`run_rounds`): solve, the continuous-time check
+of every container (`stages.verify`), the checker's model once, then the limit tightened by
+limit / peak until the check passes.
 """
 
 from __future__ import annotations
