@@ -35,6 +35,8 @@ BAD_INPUT = {
     "overlapping.yaml": "tray.row.pitch_m",
     "coincident_points.yaml": "motion.points_m",
     "fill_above_wall.yaml": "fill_height_m",
+    "volume_holds_start.yaml": "motion.points_m[1]",
+    "optimize_fixed_path.yaml": "motion.optimize_path",
 }
 
 
