@@ -166,7 +166,22 @@ def markdown(records: list[dict], wall_s: float) -> str:
                     f"{len(solves)} plans (target <= 3 s each). The p2p stage's wall time (builds, the first "
                     f"compile of each model's interval function, checks, joint IK): median {np.median(walls):.1f} s, "
                     f"max {max(walls):.1f} s."]
-    out += ["", f"Whole run: {wall_s:.0f} s wall.", ""]
+    out += ["", f"Whole run: {wall_s:.0f} s wall.", "", "Notes:", "",
+            "- The OCP keeps (g + r_z'') / g >= 0.5 at its nodes. Without it, through Path 2 the optimizer "
+            "pulled the tray down at 2 g, where the linear and nonlinear models turn unstable, and the "
+            "continuous check found 0.1-0.5 m against the OCP's 15 mm at its nodes. With it the node "
+            "values and the check agree to about 1 %, and one tightening round absorbs the rest.",
+            "- A '-' with a reason means that case made no plan. On the Comau, experiment_2's top corner "
+            "(points_m[7] = [0.6508, 0.5, 1.7176]) has no upright pose, so the waypoint case is refused "
+            "(exit 3, naming the point). The assigned path cuts that corner by 25 mm, and the 50 mm "
+            "volume lets the optimizer do the same.",
+            "- Robot rows: joint velocity limits as IK-linearized rows at the nodes, re-linearized while "
+            "the check along the motion finds a rate over its limit; the kept plan passed the export's "
+            "500 Hz joint re-check (the peak column).",
+            "- Solve times are IPOPT's own, per plan and over all its rounds, with `optimizer.jit: on`. "
+            "They were measured on a 2-core machine that four sessions shared (load average about 6). "
+            "The compile of each model's interval function happens once and is not counted in them, "
+            "but it is counted in the stage wall time.", ""]
     return "\n".join(out)
 
 
@@ -174,7 +189,17 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("-o", "--output", default=str(ROOT / "docs" / "P2P.md"))
     ap.add_argument("--scenes", nargs="*", default=SCENES + ROBOT_SCENES)
+    ap.add_argument("--from-records", help="rebuild the Markdown from a log of this script's printed records")
     args = ap.parse_args()
+    if args.from_records:
+        import ast
+
+        lines = Path(args.from_records).read_text().splitlines()
+        records = [ast.literal_eval(line) for line in lines if line.startswith("{'scene'")]
+        wall = sum(x.get("wall_s", 0.0) for r in records for x in (r["assigned"], r["waypoints"], r["volumes"]))
+        Path(args.output).write_text(markdown(records, wall))
+        print(f"wrote {args.output} from {len(records)} records")
+        return
     t0 = time.perf_counter()
     records = []
     for name in args.scenes:
