@@ -83,6 +83,13 @@ class PipelineResult:
     def law(self) -> Any:
         return self.refinement.law if self.refinement is not None else None
 
+    @property
+    def t_end_s(self) -> float | None:
+        """Duration of the plan to export: the point-to-point motion if it was kept, else the law's."""
+        if self.p2p is not None:
+            return float(self.p2p.motion.t_end_s)
+        return float(self.refinement.law.t_end_s) if self.refinement is not None else None
+
     def record(self, name: str) -> StageRecord | None:
         return next((r for r in self.records if r.name == name), None)
 

@@ -477,8 +477,12 @@ def solve_point_to_point(problem: PointToPointProblem, start: TrayMotion | np.nd
     """
     w0 = start if isinstance(start, np.ndarray) else initial_vector(problem, start)
     t0 = time.perf_counter()
-    sol = problem.solver(x0=w0, lbx=problem.lbx, ubx=problem.ubx, lbg=problem.lbg, ubg=problem.ubg,
-                         p=_parameters(problem, eta_scale, joint_maps))
+    try:
+        sol = problem.solver(x0=w0, lbx=problem.lbx, ubx=problem.ubx, lbg=problem.lbg, ubg=problem.ubg,
+                             p=_parameters(problem, eta_scale, joint_maps))
+    except RuntimeError as exc:  # CasADi reports evaluation errors (NaN in a derivative, ...) this way
+        raise SolverError("the point-to-point OCP stopped with an evaluation error", solver="ipopt",
+                          status=str(exc).strip().splitlines()[-1][:200]) from None
     wall = time.perf_counter() - t0
     stats = problem.solver.stats()
     status = str(stats.get("return_status"))

@@ -87,7 +87,7 @@ def test_free_tray_plan_is_optimized_kept_and_exported(tmp_path):
     report = json.loads((tmp_path / "out" / "report.json").read_text())
     planner = report["planner"]
     assert planner["kept"] == "point-to-point", planner["why"]
-    assert report["t_end_s"] == pytest.approx(planner["p2p_t_end_s"])
+    assert report["t_end_s"] == pytest.approx(planner["p2p_t_end_s"]) == pytest.approx(res.t_end_s)
     assert planner["p2p_t_end_s"] < planner["spline_t_end_s"]
     assert report["verify"]["passed"]
     end_leg = res.p2p.motion.state(res.p2p.motion.waypoint_times_s()[:1]).r_m[0]
