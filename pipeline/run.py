@@ -259,8 +259,11 @@ def check_points_reachable(robot: Any, scene: Any) -> None:
         if size is not None:
             half = np.full(3, size) if isinstance(size, float) else np.asarray(size, dtype=float)
             candidates += [p + sign * half[a] * np.eye(3)[a] for a in range(3) for sign in (-1.0, 1.0)]
-        if not any(robot.ik_solve(c, float(yaw[i]), q0).converged and robot.limit_violation(
-                robot.ik_solve(c, float(yaw[i]), q0).q_rad) is None for c in candidates for q0 in seeds):
+        def upright(c: Any, q0: Any) -> bool:
+            res = robot.ik_solve(c, float(yaw[i]), q0)
+            return bool(res.converged) and robot.limit_violation(res.q_rad) is None
+
+        if not any(upright(c, q0) for c in candidates for q0 in seeds):
             what = "its volume" if size is not None else "the point"
             raise UnreachableError(f"motion.points_m[{i}]: no upright pose of the robot reaches {what} "
                                    f"({np.round(p, 4).tolist()} m)", s=float(chord[i] / max(chord[-1], 1e-300)))
