@@ -109,7 +109,7 @@ def run_scene(name: str) -> dict:
 def _t(rec: dict, key: str, solve: str) -> str:
     if key not in rec:
         why = rec.get("error") or (rec.get("planner") or {}).get("why") or "-"
-        return f"- ({why[:60]})"
+        return f"- ({why[:100]})"
     return f"{rec[key]:.3f} / {rec[solve]:.2f}"
 
 
@@ -179,7 +179,8 @@ def markdown(records: list[dict], wall_s: float) -> str:
             "the check along the motion finds a rate over its limit; the kept plan passed the export's "
             "500 Hz joint re-check (the peak column).",
             "- Solve times are IPOPT's own, per plan and over all its rounds, with `optimizer.jit: on`. "
-            "They were measured on a 2-core machine that four sessions shared (load average about 6). "
+            "They were measured on a 2-core machine shared with other sessions, so they move with its "
+            "load: an earlier run under a load average of about 6 took two to three times as long. "
             "The compile of each model's interval function happens once and is not counted in them, "
             "but it is counted in the stage wall time.", ""]
     return "\n".join(out)
