@@ -77,6 +77,7 @@ class PointToPointOptions:
     rest_s: float = 3.0
     switch_to_verify_model: bool = True  # a plan failing the check is re-planned with its model
     max_rounds: int = 6
+    first_margin: float = OCP_LIMIT_MARGIN  # the first round plans to this fraction of the limits
     n_joints: int = 0  # > 0: joint-rate rows |A_k [rd; thd]| <= 1 per node, A_k given at solve time
     max_iterations: int = 2000
     max_wall_time_s: float | None = None  # per solve (IPOPT's max_wall_time)
@@ -560,7 +561,7 @@ def run_rounds(build: Callable[[PointToPointOptions], PointToPointProblem], opti
     from sloshplan.stages.verify import verify
 
     problem = build(options)
-    scale, w_start, total, factor = OCP_LIMIT_MARGIN, start, 0.0, 1.0
+    scale, w_start, total, factor = options.first_margin, start, 0.0, 1.0
     maps = None if joint_maps is None else joint_maps(start, node_times(problem, start), factor)
     model = options.model
     history: list[dict[str, Any]] = []
