@@ -1,0 +1,188 @@
+"""Point-to-point as a scene mode (motion.optimize_path): the scene keys and their errors, the
+pipeline keeping the shorter verified plan, and its export checked again from the files."""
+
+from __future__ import annotations
+
+import copy
+from pathlib import Path
+import json
+
+import numpy as np
+import pytest
+
+from sloshplan.errors import SceneError
+from sloshplan.pipeline.run import plan_and_export
+from sloshplan.pipeline.scene import parse_scene
+from sloshplan.stages import slosh
+from sloshplan.stages.artifacts import SloshLimits, TrayLayout
+from sloshplan.stages.motion import read_motion_csv
+from sloshplan.stages.verify import verify
+
+RESAMPLED_REL = 1e-3  # the exported 500 Hz samples re-splined vs the planned motion's peak
+
+BASE = {
+    "name": "p2p-small",
+    "tray": {"row": {"count": 2, "pitch_m": 0.12}},
+    "container": {"radius_m": 0.049, "fill_height_m": 0.08},
+    "motion": {"kind": "volumes", "points_m": [[0.0, 0.0, 1.2], [0.25, 0.15, 1.3], [0.5, 0.0, 1.2]],
+               "volume_radius_m": 0.05, "theta_rad": [0.0, 1.0], "optimize_path": True},
+    "slosh": {"eta_limit_m": 0.015},
+    "optimizer": {"model": "NL", "n_intervals": 30},
+    "export": {"plots": False},
+}
+
+
+def scene_dict(**motion):
+    raw = copy.deepcopy(BASE)
+    raw["motion"].update(motion)
+    return {k: v for k, v in raw.items()}
+
+
+def motion_without(raw, *keys):
+    for k in keys:
+        raw["motion"].pop(k, None)
+    return raw
+
+
+@pytest.mark.parametrize("change, key", [
+    (dict(kind="path", control_points_m=[[0, 0, 1.2], [0.5, 0, 1.2]], points_m=None, volume_radius_m=None),
+     "motion.optimize_path"),
+    (dict(volume_radius_m=0.32), "motion.points_m[1]"),  # the ball holds the start point
+    (dict(volume_radius_m=None, volume_half_extents_m=[[0.3, 0.2, 0.2]]), "motion.points_m[1]"),
+    (dict(volume_radius_m=None, volume_radii_m=[0.05, 0.05]), "motion.volume_radii_m"),
+    (dict(volume_radii_m=[0.05]), "motion.volume_radii_m"),  # two ways at once
+    (dict(z_min_m=1.25), "motion.points_m[0]"),
+    (dict(z_min_m=1.3, z_max_m=1.1), "motion.z_max_m"),
+])
+def test_bad_point_to_point_keys_name_the_key(change, key):
+    raw = scene_dict(**change)
+    raw["motion"] = {k: v for k, v in raw["motion"].items() if v is not None}
+    with pytest.raises(SceneError) as err:
+        parse_scene(raw)
+    assert err.value.details.get("key") == key or str(err.value).startswith(key), str(err.value)
+
+
+def test_z_band_needs_optimize_path():
+    with pytest.raises(SceneError, match="motion.z_min_m"):
+        parse_scene(scene_dict(optimize_path=False, z_min_m=1.0))
+
+
+def test_boxes_and_radii_parse_to_volumes():
+    boxes = parse_scene(motion_without(scene_dict(volume_half_extents_m=[[0.05, 0.04, 0.03]]), "volume_radius_m"))
+    assert boxes.motion.volume_boxes_or_balls() == [([0.25, 0.15, 1.3], [0.05, 0.04, 0.03])]
+    radii = parse_scene(motion_without(scene_dict(volume_radii_m=[0.07]), "volume_radius_m"))
+    assert radii.motion.volume_boxes_or_balls() == [([0.25, 0.15, 1.3], 0.07)]
+
+
+def test_free_tray_plan_is_optimized_kept_and_exported(tmp_path):
+    """Through a 5 cm box: the point-to-point plan is kept, shorter than the spline plan, passes
+    its leg end inside the box, and the exported tray.csv re-checked with NL meets the limit."""
+    import yaml
+
+    raw = motion_without(scene_dict(volume_half_extents_m=[[0.05, 0.05, 0.05]]), "volume_radius_m")
+    path = tmp_path / "scene.yaml"
+    path.write_text(yaml.safe_dump(raw))
+    res = plan_and_export(path, tmp_path / "out")
+    assert res.ok, res.error
+    report = json.loads((tmp_path / "out" / "report.json").read_text())
+    planner = report["planner"]
+    assert planner["kept"] == "point-to-point", planner["why"]
+    assert report["t_end_s"] == pytest.approx(planner["p2p_t_end_s"]) == pytest.approx(res.t_end_s)
+    assert planner["p2p_t_end_s"] < planner["spline_t_end_s"]
+    assert report["verify"]["passed"]
+    end_leg = res.p2p.motion.state(res.p2p.motion.waypoint_times_s()[:1]).r_m[0]
+    assert np.all(np.abs(end_leg - np.array([0.25, 0.15, 1.3])) <= 0.05 * (1 + 1e-6))
+    exported = read_motion_csv(tmp_path / "out" / "tray.csv")
+    assert exported.t_end_s == pytest.approx(res.p2p.motion.t_end_s, abs=1e-9)
+    c = slosh.container_constants(0.049, 0.08)
+    ver = verify(exported, TrayLayout.row(2, 0.12), c, SloshLimits(0.015), model="NL")
+    assert ver.eta_max_m <= 0.015 * (1 + RESAMPLED_REL)
+    assert {"/path/optimized", "/volumes"} <= set(report["export"]["mcap_messages"])
+
+
+def test_joint_rate_rows_bound_the_mapped_rate():
+    """A one-'joint' map qd = rd_x / v_max on the straight 0.2 m move: the OCP's peak x speed
+    drops to v_max (at the nodes and, for this constant-jerk motion, between them) and the
+    move takes longer than under the jerk bound alone."""
+    from sloshplan.stages.p2p import PointToPointOptions, build_point_to_point, node_times, solve_point_to_point
+    from test_p2p import straight_start
+
+    tray, c = TrayLayout.row(1, 0.09), slosh.container_constants(0.035, 0.040)
+    points = np.array([[0.0, 0.0, 0.0], [0.1, 0.0, 0.0], [0.2, 0.0, 0.0]])
+    free = PointToPointOptions(model="L", verify_model="L", n_per_phase=20, lift_ratio_min=None)
+    prob = build_point_to_point(points, (0.0, 0.0), tray, c, SloshLimits(1.0), free)
+    unbounded, _ = solve_point_to_point(prob, straight_start())
+    v_peak = float(np.max(unbounded.state(np.linspace(0, unbounded.t_end_s, 2001)).rd_m_s[:, 0]))
+    v_max = 0.6 * v_peak
+    from dataclasses import replace
+    prob1 = build_point_to_point(points, (0.0, 0.0), tray, c, SloshLimits(1.0), replace(free, n_joints=1))
+    maps = np.zeros((prob1.n_intervals + 1, 1, 4))
+    maps[:, 0, 0] = 1.0 / v_max
+    bounded, _ = solve_point_to_point(prob1, straight_start(), joint_maps=maps)
+    fine = bounded.state(np.linspace(0, bounded.t_end_s, 4001)).rd_m_s[:, 0]
+    assert np.max(np.abs(bounded.state(bounded.t_nodes_s).rd_m_s[:, 0])) <= v_max * (1 + 1e-6)
+    assert np.max(np.abs(fine)) <= v_max * (1 + 1e-3)
+    assert bounded.t_end_s > unbounded.t_end_s * 1.05
+    assert node_times(prob1, bounded).size == prob1.n_intervals + 1
+    with pytest.raises(ValueError, match="joint_maps"):
+        solve_point_to_point(prob1, straight_start())
+
+
+@pytest.mark.slow
+def test_robot_plan_is_optimized_within_the_joint_limits(tmp_path):
+    """The small Comau scene's path as three waypoints: the point-to-point plan is kept only if its
+    500 Hz joint re-check passes; either way the exported plan passes it and names what it kept."""
+    import yaml
+
+    raw = yaml.safe_load((Path(__file__).parent / "pipeline_scenes" / "small_robot.yaml").read_text())
+    ctrl = np.asarray(raw["motion"]["control_points_m"])
+    raw["motion"] = {"kind": "waypoints", "points_m": [ctrl[0].tolist(), ctrl[2].tolist(), ctrl[4].tolist()],
+                     "theta_rad": raw["motion"]["theta_rad"], "optimize_path": True}
+    raw["optimizer"]["n_intervals"] = 30
+    raw["export"]["plots"] = False
+    path = tmp_path / "robot.yaml"
+    path.write_text(yaml.safe_dump(raw))
+    res = plan_and_export(path, tmp_path / "out")
+    assert res.ok, res.error
+    report = json.loads((tmp_path / "out" / "report.json").read_text())
+    assert report["planner"]["kept"] == "point-to-point", report["planner"]["why"]
+    assert report["t_end_s"] < report["planner"]["spline_t_end_s"]
+    assert max(report["export"]["joint_peaks"]["qd_ratio_max"]) <= 1.0 + 1e-6
+    assert report["planner"]["joints"]["sigma_min"] >= 1e-2
+
+
+def test_a_waypoint_out_of_reach_names_its_index(tmp_path):
+    """A robot scene whose second waypoint is 3 m away: exit 3 naming motion.points_m[1], only
+    report.json written."""
+    import yaml
+
+    raw = yaml.safe_load((Path(__file__).parent / "pipeline_scenes" / "small_robot.yaml").read_text())
+    ctrl = np.asarray(raw["motion"]["control_points_m"])
+    raw["motion"] = {"kind": "waypoints", "points_m": [ctrl[0].tolist(), [3.0, 0.0, 1.2], ctrl[4].tolist()],
+                     "theta_rad": raw["motion"]["theta_rad"], "optimize_path": True}
+    path = tmp_path / "far.yaml"
+    path.write_text(yaml.safe_dump(raw))
+    res = plan_and_export(path, tmp_path / "out")
+    assert res.error is not None and res.error.exit_code == 3
+    assert "motion.points_m[1]" in res.error.one_line()
+    assert sorted(p.name for p in (tmp_path / "out").iterdir()) == ["report.json"]
+
+
+def test_compiled_interval_gives_the_same_plan():
+    """optimizer.jit on: the interval function and its derivatives compiled to C give the plan of
+    CasADi's virtual machine (one container, the straight move through its midpoint)."""
+    import shutil
+    from dataclasses import replace
+
+    from sloshplan.stages.p2p import PointToPointOptions, build_point_to_point, solve_point_to_point
+    from test_p2p import straight_start
+
+    if shutil.which("gcc") is None:
+        pytest.skip("no C compiler")
+    tray, c = TrayLayout.row(1, 0.09), slosh.container_constants(0.035, 0.040)
+    points = np.array([[0.0, 0.0, 0.0], [0.1, 0.02, 0.0], [0.2, 0.0, 0.0]])
+    opts = PointToPointOptions(model="L", verify_model="L", n_per_phase=10)
+    plans = [solve_point_to_point(build_point_to_point(points, (0.0, 0.5), tray, c, SloshLimits(0.005), o),
+                                  straight_start())[0] for o in (opts, replace(opts, jit=True))]
+    assert plans[1].t_end_s == pytest.approx(plans[0].t_end_s, rel=1e-6)
+    np.testing.assert_allclose(plans[1].kin_nodes, plans[0].kin_nodes, atol=1e-6)
