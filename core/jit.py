@@ -16,6 +16,10 @@ from typing import Any, Callable, Iterator
 
 logger = logging.getLogger(__name__)
 
+COMPILE_BUDGET_SHARE = 0.5
+"""A compile may take this share of what is left of the run's time budget; past it the run goes
+on without the library (CasADi's virtual machine) and the compile finishes in the background."""
+
 
 @lru_cache(maxsize=1)
 def jit_directory() -> str:
@@ -114,28 +118,40 @@ def _cached_library(tag: str, digest: str, make_source: Callable[[], str], compi
 
 
 def _build_library(source: str, tag: str, library: "Path", compiler: str, flags: tuple[str, ...]) -> None:
-    """Compile `source` in a private temporary folder, then rename the result to `library`."""
+    """Compile `source` in a private temporary folder, then rename the result to `library`.
+
+    A compile may take COMPILE_BUDGET_SHARE of what is left of the run's time budget: past it this
+    raises RuntimeError (the caller solves on CasADi's virtual machine instead) but the compiler
+    goes on, detached, and puts the library in place when it is done, so that the next run of the
+    problem finds it.
+    """
     import os
+    import shlex
     import subprocess
 
-    work = tempfile.mkdtemp(prefix="build-", dir=library.parent)
-    try:
-        c_file, so_file = os.path.join(work, f"{tag}.c"), os.path.join(work, f"{tag}.so")
-        with open(c_file, "w") as fh:
-            fh.write(source)
-        from sloshplan import budget
+    from sloshplan import budget
 
-        left = budget.remaining_s()  # a compile may not outlast the run's time budget
-        try:
-            proc = subprocess.run([compiler, *flags, "-shared", "-fPIC", "-o", so_file, c_file, "-lm"],
-                                  capture_output=True, text=True, timeout=left if left < float("inf") else None)
-        except subprocess.TimeoutExpired:
-            raise RuntimeError(f"{compiler} did not finish within the run's time budget") from None
-        if proc.returncode != 0:
-            raise RuntimeError(f"{compiler} failed: {proc.stderr.strip().splitlines()[:1]}")
-        os.replace(so_file, library)  # atomic: concurrent runs never load a partial library
-    finally:
-        shutil.rmtree(work, ignore_errors=True)
+    work = tempfile.mkdtemp(prefix="build-", dir=library.parent)
+    c_file, so_file = os.path.join(work, f"{tag}.c"), os.path.join(work, f"{tag}.so")
+    with open(c_file, "w") as fh:
+        fh.write(source)
+    compile_cmd = " ".join(shlex.quote(a) for a in [compiler, *flags, "-shared", "-fPIC", "-o", so_file, c_file, "-lm"])
+    # The shell renames the result into place (atomic: no process ever loads a partial library)
+    # and removes the build folder, whether or not this process is still there to see it.
+    script = (f"{compile_cmd} 2> {shlex.quote(os.path.join(work, 'stderr'))} && mv {shlex.quote(so_file)} "
+              f"{shlex.quote(str(library))}; status=$?; cat {shlex.quote(os.path.join(work, 'stderr'))} >&2; "
+              f"rm -rf {shlex.quote(work)}; exit $status")
+    proc = subprocess.Popen(["sh", "-c", script], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                            start_new_session=True)
+    left = COMPILE_BUDGET_SHARE * budget.remaining_s()
+    try:
+        _, err = proc.communicate(timeout=left if left < float("inf") else None)
+    except subprocess.TimeoutExpired:
+        logger.warning("compiling %s did not finish within the run's time budget; it goes on in the background "
+                       "(later runs of this problem load it)", tag)
+        raise RuntimeError(f"{compiler} did not finish within the run's time budget") from None
+    if proc.returncode != 0 or not library.exists():
+        raise RuntimeError(f"{compiler} failed: {(err or '').strip().splitlines()[:1]}")
 
 
 @contextlib.contextmanager
