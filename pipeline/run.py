@@ -207,7 +207,8 @@ def run(scene: Any, *, until: str | None = None, progress: Progress | None = Non
         return PipelineResult(scene=scene, records=tuple(records), **{**art, **extra})
 
     with budget.activate(scene_budget(scene)):
-        return _run_stages(scene, until, base_dir, stage, finish, records, art, warm=warm, baselines=baselines)
+        return _run_stages(scene, until, base_dir, stage, finish, records, art, warm=warm, baselines=baselines,
+                           progress=progress)
 
 
 def scene_budget(scene: Any) -> budget.Budget:
@@ -220,7 +221,7 @@ def scene_budget(scene: Any) -> budget.Budget:
 
 def _run_stages(scene: Any, until: str | None, base_dir: Path | None, stage: Callable[..., Any],
                 finish: Callable[..., PipelineResult], records: list[StageRecord], art: dict[str, Any], *,
-                warm: Any = None, baselines: bool = True) -> PipelineResult:
+                warm: Any = None, baselines: bool = True, progress: Progress | None = None) -> PipelineResult:
     """The stage sequence of `run` (inside the run's budget)."""
     try:
         from sloshplan.stages.path import build_path
