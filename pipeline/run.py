@@ -480,6 +480,8 @@ def make_plan(result: PipelineResult, *, extra: Mapping[str, Any] | None = None)
         raise ValueError("make_plan needs a run that reached the refine stage without error")
     scene, ref, p2p = result.scene, result.refinement, result.p2p
     planner = {"planner": dict(result.planner)} if result.planner is not None else {}
+    timing = ({"t_end_s": result.timing.t_end_s, "source": result.timing.source} if result.timing is not None
+              else {"skipped": "warm-started from the previous plan"})
     if p2p is not None:
         return Plan(scene_name=scene.name, path=result.path, law=ref.law, verification=p2p.verification,
                     tray=scene.tray_layout(), options=export_options(scene), container=scene.container_spec(),
@@ -488,17 +490,14 @@ def make_plan(result: PipelineResult, *, extra: Mapping[str, Any] | None = None)
                     rounds=ref.rounds + p2p.rounds, history=tuple(ref.history) + tuple(p2p.history),
                     start_time_ns=result.start_time_ns, tray_motion=p2p.motion,
                     volumes=tuple((tuple(c), s) for c, s in scene.motion.volume_boxes_or_balls()),
-                    extra={"timing": {"t_end_s": result.timing.t_end_s, "source": result.timing.source},
-                           **planner, **(extra or {})})
+                    extra={"timing": timing, **planner, **(extra or {})})
     return Plan(scene_name=scene.name, path=result.path, law=ref.law, verification=ref.verification,
                 tray=scene.tray_layout(), options=export_options(scene), container=scene.container_spec(),
                 robot=result.robot, robot_path=result.robot_path,
                 stages=tuple(r.as_dict() for r in result.records), solve_time_s=ref.solve_time_s,
                 rounds=ref.rounds, history=tuple(ref.history), baselines=dict(ref.baselines or {}),
                 start_time_ns=result.start_time_ns,
-                extra={"timing": ({"t_end_s": result.timing.t_end_s, "source": result.timing.source}
-                                  if result.timing is not None else {"skipped": "warm-started from the previous plan"}),
-                       **planner, **(extra or {})},
+                extra={"timing": timing, **planner, **(extra or {})},
                 friction=getattr(ref, "friction", None))
 
 
