@@ -109,8 +109,10 @@ class Robot:
     @property
     def q_mid_rad(self) -> np.ndarray:
         """Middle of the joint ranges (0 for unlimited joints)."""
-        lo, hi = self.q_min_rad, self.q_max_rad
-        mid = np.where(np.isfinite(lo) & np.isfinite(hi), 0.5 * (lo + hi), 0.0)
+        lo, hi = np.asarray(self.q_min_rad, float), np.asarray(self.q_max_rad, float)
+        finite = np.isfinite(lo) & np.isfinite(hi)
+        mid = np.zeros_like(lo)
+        mid[finite] = 0.5 * (lo[finite] + hi[finite])  # (-inf + inf would warn and give NaN)
         return mid
 
     def _q(self, q_rad) -> np.ndarray:
