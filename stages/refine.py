@@ -988,10 +988,6 @@ def warm_start(problem: RefinementProblem, law: TimeLaw, *, eta_scale: float = 1
 # ---------------------------------------------------------------------------------------------
 
 
-TIME_LIMIT_STATUSES = ("run time budget exhausted", "max_solve_s exceeded")
-"""Statuses of a round stopped by its time limit: no fallback to IPOPT, the run stops (exit 3)."""
-
-
 def _time_limit_key(options: RefineOptions, limit_s: float) -> str:
     """Which key set a solve's limit: optimizer.max_solve_s, or the run's budget if it ends first."""
     b = budget.current()
