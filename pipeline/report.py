@@ -82,6 +82,8 @@ def summary_rows(result: Any) -> list[tuple[str, str]]:
             how = {"compiled": "compiled to C for a new problem shape (once; later runs of this shape load it)",
                    "loaded": "loaded (compiled by an earlier run)", "in memory": "in memory",
                    "virtual machine": "CasADi virtual machine (not compiled)"}.get(build["ocp_build"], build["ocp_build"])
+            if build["ocp_build"] == "virtual machine" and "time budget" in str(build.get("ocp_jit_error") or ""):
+                how += "; its C compile did not fit the run's time budget and goes on in the background"
             rows.append(("OCP problem", f"{how}, {build.get('ocp_build_wall_s', 0.0):.2f} s"))
     rows += _joint_rows(result)
     if getattr(result, "planner", None):

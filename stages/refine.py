@@ -733,6 +733,7 @@ def compiled_ocp(shape: PathOcpShape, options: RefineOptions) -> tuple[CompiledO
                                   status="not compiled") from exc
             logger.warning("OCP not compiled (%s); using the CasADi virtual machine", exc)
             nlp = _vm_nlp(shape)
+            nlp = replace(nlp, diagnostics={**nlp.diagnostics, "jit_error": str(exc)})
         _NLPS[(shape, jit)] = nlp
     key = (shape, jit, options.max_iterations, options.tolerance, options.warm_barrier, options.mu_init,
            options.expand, options.structured_derivatives, options.max_solve_s)
@@ -836,7 +837,7 @@ def build_summary(problem: RefinementProblem) -> dict[str, Any]:
     d = problem.build_diagnostics
     how = ("in memory" if d.get("in_memory") else "compiled" if d.get("compiled")
            else "virtual machine" if d.get("virtual_machine") else "loaded")
-    return {"ocp_build": how, "ocp_build_wall_s": float(problem.build_wall_s),
+    return {"ocp_build": how, "ocp_build_wall_s": float(problem.build_wall_s), "ocp_jit_error": d.get("jit_error"),
             "ocp_library": d.get("jit_library"), "ocp_shape_solver": problem.solver_name}
 
 
