@@ -197,10 +197,10 @@ def markdown(r: dict[str, Any]) -> str:
         f"{_f(first['cold_scene_wall_s'])} s with an empty cache, {_f(first['warm_scene_wall_s'])} s warm: "
         f"**{_f(first['compile_cost_s'])} s** to compile its OCP. The warm-up batch (empty cache but that "
         f"scene's, 2 workers) took {warm['wall_s']:.1f} s and left {r['compiled_shapes']} compiled libraries "
-        f"in the cache for {r['scenes']} scenes: today's OCP builds the scene's path and tray into its "
-        "expressions, so every scene (and every OCP model a scene switches to) is its own shape, and the "
-        "cache pays off on re-plans of the same scenes (the timed runs below the warm-up), not across "
-        "variants.", "",
+        f"in the cache for {r['scenes']} scenes: the OCP is compiled per problem shape (transcription, "
+        "solver, N, constrained containers, model, rows on), the path, tray, liquid and limits being "
+        "parameters, so variants of one shape load the same library and a fresh worker compiles each "
+        "shape it meets at most once (the file lock lets one worker compile while the others wait).", "",
         "The timed batches run one after the other on a machine shared with other jobs; the load "
         "average (1 min) says how busy it was. A load above about 2 on 2 cores means the second worker "
         "had no free core and the ratio tells more about the neighbours than about the batch. The CPU "
