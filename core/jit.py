@@ -106,30 +106,67 @@ def _cached_library(tag: str, digest: str, make_source: Callable[[], str], compi
         return library, True
     if shutil.which(compiler) is None:
         raise RuntimeError(f"no C compiler {compiler!r} on PATH")
+    _refuse_second_overrun(tag)
     directory.mkdir(parents=True, exist_ok=True)
-    with _exclusive_lock(directory / f"{tag}_{digest}.lock"):
-        if library.exists():  # built by another process while this one waited for the lock
-            return library, True
-        source = make_source()
-        logger.info("compiling %s (%d kB of C) into %s; later runs of the same problem reuse it", tag,
-                    len(source) // 1024, directory)
-        _build_library(source, tag, library, compiler, flags)
+    try:
+        with _exclusive_lock(directory / f"{tag}_{digest}.lock", _wait_limit_s()) as lock_fd:
+            if library.exists():  # built by another process while this one waited for the lock
+                return library, True
+            source = make_source()
+            logger.info("compiling %s (%d kB of C) into %s; later runs of the same problem reuse it", tag,
+                        len(source) // 1024, directory)
+            _build_library(source, tag, library, compiler, flags, lock_fd)
+    except CompileTimeout:
+        _note_overrun()
+        raise
     return library, False
 
 
-def _build_library(source: str, tag: str, library: "Path", compiler: str, flags: tuple[str, ...]) -> None:
+class CompileTimeout(RuntimeError):
+    """A compile, or the wait for another process' compile, did not fit the run's time budget."""
+
+
+_OVERRUN_IN: list[Any] = []
+"""The run budget (`budget.current()`) in which a compile did not fit: one background compile
+per run, the run's later problems (a fallback solver, a model switch) go to the virtual machine."""
+
+
+def _refuse_second_overrun(tag: str) -> None:
+    from sloshplan import budget
+
+    if _OVERRUN_IN and _OVERRUN_IN[0] is budget.current():
+        raise RuntimeError(f"not compiling {tag}: an earlier compile of this run did not fit its time budget")
+
+
+def _note_overrun() -> None:
+    from sloshplan import budget
+
+    if budget.current().max_run_s is not None:  # outside a run there is nothing to protect
+        _OVERRUN_IN[:] = [budget.current()]
+
+
+def _wait_limit_s() -> float:
+    """How long a compile (or the wait for another process' compile) may take: a share of what
+    is left of the run's time budget (inf without a budget)."""
+    from sloshplan import budget
+
+    return max(COMPILE_BUDGET_SHARE * budget.remaining_s(), 0.0)
+
+
+def _build_library(source: str, tag: str, library: "Path", compiler: str, flags: tuple[str, ...],
+                   lock_fd: int | None = None) -> None:
     """Compile `source` in a private temporary folder, then rename the result to `library`.
 
     A compile may take COMPILE_BUDGET_SHARE of what is left of the run's time budget: past it this
     raises RuntimeError (the caller solves on CasADi's virtual machine instead) but the compiler
     goes on, detached, and puts the library in place when it is done, so that the next run of the
-    problem finds it.
+    problem finds it. The compiler inherits the library's lock (`lock_fd`) and holds it until it
+    is done, so another process asking for the library meanwhile waits for this build (within
+    its own budget) instead of starting a second compile of it.
     """
     import os
     import shlex
     import subprocess
-
-    from sloshplan import budget
 
     work = tempfile.mkdtemp(prefix="build-", dir=library.parent)
     c_file, so_file = os.path.join(work, f"{tag}.c"), os.path.join(work, f"{tag}.so")
@@ -142,32 +179,49 @@ def _build_library(source: str, tag: str, library: "Path", compiler: str, flags:
               f"{shlex.quote(str(library))}; status=$?; cat {shlex.quote(os.path.join(work, 'stderr'))} >&2; "
               f"rm -rf {shlex.quote(work)}; exit $status")
     proc = subprocess.Popen(["sh", "-c", script], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
-                            start_new_session=True)
-    left = COMPILE_BUDGET_SHARE * budget.remaining_s()
+                            start_new_session=True, pass_fds=() if lock_fd is None else (lock_fd,))
+    left = _wait_limit_s()
     try:
         _, err = proc.communicate(timeout=left if left < float("inf") else None)
     except subprocess.TimeoutExpired:
         logger.warning("compiling %s did not finish within the run's time budget; it goes on in the background "
                        "(later runs of this problem load it)", tag)
-        raise RuntimeError(f"{compiler} did not finish within the run's time budget") from None
+        raise CompileTimeout(f"{compiler} did not finish within the run's time budget") from None
     if proc.returncode != 0 or not library.exists():
         raise RuntimeError(f"{compiler} failed: {(err or '').strip().splitlines()[:1]}")
 
 
-@contextlib.contextmanager
-def _exclusive_lock(path: "Path") -> Iterator[None]:
-    """Hold an exclusive advisory lock on `path` (fcntl.flock; a no-op where there is no fcntl).
+LOCK_POLL_S = 0.05
+"""How often a process waiting for another one's compile looks at the lock again (s)."""
 
-    The lock file stays (it is empty); the OS drops the lock when the holder exits or crashes.
+
+@contextlib.contextmanager
+def _exclusive_lock(path: "Path", wait_s: float = float("inf")) -> Iterator[int | None]:
+    """Hold an exclusive advisory lock on `path` (fcntl.flock; a no-op where there is no fcntl),
+    waiting at most `wait_s` for it; yields the locked file descriptor (None without fcntl).
+
+    Raises RuntimeError when another process (or the compiler it left running) holds the lock
+    longer. The lock file stays (it is empty); the OS drops the lock when every holder of the
+    descriptor (this process, a detached compiler) has exited or crashed.
     """
+    import time
+
     try:
         import fcntl
     except ImportError:  # not POSIX: write-then-rename alone still keeps the cache consistent
-        yield
+        yield None
         return
+    deadline = time.monotonic() + wait_s
     with open(path, "a") as fh:
-        fcntl.flock(fh.fileno(), fcntl.LOCK_EX)
-        try:
-            yield
-        finally:
-            fcntl.flock(fh.fileno(), fcntl.LOCK_UN)
+        while True:
+            try:
+                fcntl.flock(fh.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+                break
+            except BlockingIOError:
+                if time.monotonic() >= deadline:
+                    raise CompileTimeout(f"another process is still compiling {path.stem} (waited {wait_s:.1f} s "
+                                       "of the run's time budget)") from None
+                time.sleep(LOCK_POLL_S)
+        # No explicit LOCK_UN: it would release the lock of a detached compiler that inherited
+        # the descriptor too; closing this process' copy releases it once that one is gone.
+        yield fh.fileno()

@@ -644,18 +644,17 @@ def _save_bounds(path: Path, nlp: NlpFunctions) -> None:
     os.replace(tmp, path)  # atomic: a concurrent run never reads a partial file
 
 
-def _library_nlp(shape: PathOcpShape) -> _ShapeNlp:
+def _library_nlp(shape: PathOcpShape, built: dict[str, Any]) -> _ShapeNlp:
     """The shape's library from the disk cache, generated and compiled first if it is not there
-    (raises RuntimeError when it cannot be compiled)."""
+    (raises RuntimeError when it cannot be compiled; `built` then holds the NLP if it was built,
+    for the virtual machine to take over)."""
     import casadi as ca
 
     from sloshplan.jit import keyed_library
 
-    built: dict[str, Any] = {}
-
     def source() -> str:
         nlp, warm = shape_nlp(shape)
-        built["nlp"] = nlp
+        built["nlp"], built["warm"] = nlp, warm
         cg = ca.CodeGenerator("sloshplan_ocp", {"with_header": False})
         for fn in (*nlp.functions, *warm.functions):
             cg.add(fn)
@@ -674,8 +673,8 @@ def _library_nlp(shape: PathOcpShape) -> _ShapeNlp:
     return _ShapeNlp(shape, str(library), None, warm, bounds, diag)
 
 
-def _vm_nlp(shape: PathOcpShape) -> _ShapeNlp:
-    nlp, warm = shape_nlp(shape)
+def _vm_nlp(shape: PathOcpShape, built: dict[str, Any] | None = None) -> _ShapeNlp:
+    nlp, warm = (built["nlp"], built["warm"]) if built and "nlp" in built else shape_nlp(shape)
     bounds = {"lbx": nlp.lbx, "ubx": nlp.ubx, "lbg": nlp.lbg, "ubg": nlp.ubg, "index": np.zeros(0, np.int64)}
     return _ShapeNlp(shape, None, nlp, warm, bounds, {"jit_cache_hit": False, "compiled": False,
                                                          "virtual_machine": True})
@@ -725,14 +724,15 @@ def compiled_ocp(shape: PathOcpShape, options: RefineOptions) -> tuple[CompiledO
     nlp = _NLPS.get((shape, jit))
     in_memory = nlp is not None
     if nlp is None:
+        built: dict[str, Any] = {}
         try:
-            nlp = _library_nlp(shape) if jit else _vm_nlp(shape)
+            nlp = _library_nlp(shape, built) if jit else _vm_nlp(shape)
         except RuntimeError as exc:
             if shape.solver == "fatrop":
                 raise SolverError(f"FATROP needs the OCP compiled to C ({exc})", solver="fatrop",
                                   status="not compiled") from exc
             logger.warning("OCP not compiled (%s); using the CasADi virtual machine", exc)
-            nlp = _vm_nlp(shape)
+            nlp = _vm_nlp(shape, built)
             nlp = replace(nlp, diagnostics={**nlp.diagnostics, "jit_error": str(exc)})
         _NLPS[(shape, jit)] = nlp
     key = (shape, jit, options.max_iterations, options.tolerance, options.warm_barrier, options.mu_init,

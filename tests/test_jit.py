@@ -11,7 +11,7 @@ from sloshplan import budget, jit
 
 pytestmark = pytest.mark.skipif(__import__("shutil").which("gcc") is None, reason="needs a C compiler")
 
-BACKGROUND_WAIT_S = 60.0
+BACKGROUND_WAIT_S = 240.0  # gcc on a loaded 2-core machine
 
 
 def test_keyed_library_never_generates_the_source_on_a_hit(tmp_path, monkeypatch):
@@ -33,7 +33,7 @@ def test_keyed_library_never_generates_the_source_on_a_hit(tmp_path, monkeypatch
 def test_a_compile_past_the_budget_finishes_in_the_background(tmp_path, monkeypatch):
     monkeypatch.setenv("SLOSHPLAN_CACHE_DIR", str(tmp_path))
     # Enough C that gcc needs longer than the few milliseconds left in the budget.
-    body = "\n".join(f"double f{i}(double x) {{ return x * {i}.5 + {i}; }}" for i in range(20000))
+    body = "\n".join(f"double f{i}(double x) {{ return x * {i}.5 + {i}; }}" for i in range(4000))
     monkeypatch.setattr(budget, "remaining_s", lambda: 0.01)  # the run's budget nearly used up
     with pytest.raises(RuntimeError, match="time budget"):
         jit.compiled_library(body, "slow")
@@ -46,3 +46,46 @@ def test_a_compile_past_the_budget_finishes_in_the_background(tmp_path, monkeypa
     lib, hit = jit.compiled_library(body, "slow")
     assert hit and lib.exists()
     assert not list(tmp_path.glob("build-*"))  # its build folder is gone
+
+
+def test_a_background_compile_keeps_the_lock_and_a_second_run_does_not_compile_again(tmp_path, monkeypatch):
+    """While the compiler a timed-out run left behind is still working, another run asking for the
+    same library waits for it within its own budget share, then goes on without it (RuntimeError,
+    the caller's VM fallback); it never starts a second compile of the same library."""
+    monkeypatch.setenv("SLOSHPLAN_CACHE_DIR", str(tmp_path))
+    body = "\n".join(f"double g{i}(double x) {{ return x * {i}.25 - {i}; }}" for i in range(8000))
+    calls = []
+
+    def source() -> str:
+        calls.append(1)
+        return body
+
+    monkeypatch.setattr(budget, "remaining_s", lambda: 0.01)
+    with pytest.raises(RuntimeError, match="time budget"):
+        jit.keyed_library("held", "shape", source)
+    assert calls == [1]
+    monkeypatch.setattr(budget, "remaining_s", lambda: 0.2)  # 0.1 s of wait for the lock
+    t0 = time.monotonic()
+    with pytest.raises(RuntimeError, match="still compiling"):
+        jit.keyed_library("held", "shape", source)
+    assert calls == [1] and time.monotonic() - t0 < BACKGROUND_WAIT_S
+    monkeypatch.setattr(budget, "remaining_s", lambda: float("inf"))
+    lib, hit = jit.keyed_library("held", "shape", source)  # waits for the detached compile
+    assert hit and lib.exists() and calls == [1]
+
+
+def test_after_one_compile_overran_the_run_compiles_nothing_else(tmp_path, monkeypatch):
+    """One background compile per run: a later problem of the same run (a fallback solver, a
+    model switch) goes straight to the virtual machine instead of waiting for gcc again; a new
+    run (another budget) compiles again."""
+    monkeypatch.setenv("SLOSHPLAN_CACHE_DIR", str(tmp_path))
+    body = "\n".join(f"double h{i}(double x) {{ return x * {i}.75 + 1; }}" for i in range(4000))
+    with budget.activate(budget.Budget(max_run_s=600.0)):
+        monkeypatch.setattr(budget, "remaining_s", lambda: 0.01)  # this run's budget nearly used up
+        with pytest.raises(jit.CompileTimeout):
+            jit.keyed_library("first", "shape", lambda: body)
+        with pytest.raises(RuntimeError, match="earlier compile of this run"):
+            jit.keyed_library("second", "shape", lambda: "int two(void) { return 2; }\n")
+    monkeypatch.setattr(budget, "remaining_s", lambda: float("inf"))
+    lib, hit = jit.keyed_library("second", "shape", lambda: "int two(void) { return 2; }\n")
+    assert not hit and lib.exists()

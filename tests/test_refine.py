@@ -276,3 +276,32 @@ def test_friction_rows_hold_and_bind_on_a_fast_turn(count, binding):
         law_free = solve_refinement(build_refinement(path, None, tray, c, SloshLimits(0.05), free),
                                     initial_law("poly5", 3.0))
         assert law_free.t_end_s < 0.95 * law.t_end_s
+
+
+def test_a_compile_past_the_budget_falls_back_to_the_vm_with_the_nlp_built_once(tmp_path, monkeypatch):
+    """The run's budget cuts the compile short: the same optimum on CasADi's virtual machine, the
+    NLP that was generated for the compiler reused (not built a second time), and the jit error
+    in the build diagnostics."""
+    import shutil
+
+    from sloshplan import budget
+    from sloshplan.stages import refine as refine_module
+
+    if shutil.which("gcc") is None:
+        pytest.skip("no C compiler")
+    monkeypatch.setenv("SLOSHPLAN_CACHE_DIR", str(tmp_path))
+    tray, c = TrayLayout.row(2, 0.09), slosh.container_constants(0.035, 0.040)
+    args = (arc_path(), None, tray, c, SloshLimits(0.015))
+    guess = initial_law("poly5", 3.0)
+    vm = solve_refinement(build_refinement(*args, RefineOptions(n_intervals=40, jit="off")), guess)
+    refine_module.clear_compiled()
+    builds = []
+    real_shape_nlp = refine_module.shape_nlp
+    monkeypatch.setattr(refine_module, "shape_nlp", lambda shape: builds.append(1) or real_shape_nlp(shape))
+    monkeypatch.setattr(budget, "remaining_s", lambda: 0.02)  # 10 ms for gcc: never enough
+    prob = build_refinement(*args, RefineOptions(n_intervals=40, jit="on"))
+    monkeypatch.undo()
+    refine_module.clear_compiled()
+    assert builds == [1]
+    assert "time budget" in prob.build_diagnostics["jit_error"]
+    assert solve_refinement(prob, guess).t_end_s == pytest.approx(vm.t_end_s, rel=1e-9)
