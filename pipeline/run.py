@@ -19,6 +19,7 @@ from typing import Any, Callable, Mapping
 
 from sloshplan import budget
 from sloshplan.errors import BudgetError, SloshplanError, VerificationError
+from sloshplan.robot.joint_rows import JointRows
 from sloshplan.stages.artifacts import _frozen_mapping
 
 logger = logging.getLogger(__name__)
@@ -443,6 +444,13 @@ def _joint_rate_model(robot: Any, q0: Any) -> tuple[Any, Any]:
         return float(np.max(np.abs(js.qd_rad_s) / vmax))
 
     return maps, check
+
+
+def joint_row_model(robot: Any, q0: Any) -> JointRows:
+    """The point-to-point OCP's joint rows of a robot (`stages.p2p` JointRowModel): position,
+    velocity and acceleration rows per node, linearized along the motion with IK seeded at `q0`
+    (the start pose's joints), checked at JOINT_CHECK_HZ (robot.joint_rows)."""
+    return JointRows(robot, q0, check_rate_hz=JOINT_CHECK_HZ)
 
 
 def p2p_joint_check(robot: Any, robot_path: Any, motion: Any, rate_hz: float) -> dict[str, Any]:

@@ -206,3 +206,13 @@ def test_ik_failure_is_unreachable(comau, move, model):
         model.check(far)
     with pytest.raises(UnreachableError):
         model.rows(far, np.linspace(0.0, 2.0, 11), 1.0)
+
+
+def test_pipeline_builds_the_model(comau):
+    from sloshplan.pipeline.run import JOINT_CHECK_HZ, joint_row_model
+
+    model = joint_row_model(comau, SEED)
+    assert isinstance(model, JointRows) and model.check_rate_hz == JOINT_CHECK_HZ and model.taylor
+    assert model.n_rows == 3 * comau.n_joints
+    with pytest.raises(ValueError):  # frozen, read-only
+        model.q0_rad[0] = 1.0
