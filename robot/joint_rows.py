@@ -205,12 +205,13 @@ class JointRows:
             raise ValueError(f"factor must be positive (got {factor})")
         t = np.asarray(t_nodes_s, dtype=float)
         p, v, a, twist, accel = _tray_vectors(motion.state(t))
-        Q = self._ik_along(t, p)
+        Q, J = self._ik_along(t, p)
         K, nj = Q.shape
-        J, qd, qdd = self._kinematics(Q, twist, accel)
+        _, qd, qdd = self._kinematics(Q, twist, accel, J)
         M = self._rate_map(Q, J)
         if self.taylor:
-            dp_qd, dp_qdd, dv_qdd = self._derivatives(Q, J, M, qd, twist, accel)
+            dp_qd, dp_qdd, dv_qdd = (self._analytic_derivatives(Q, J, M, qd, qdd) if self._square
+                                     else self._derivatives(Q, J, M, qd, twist, accel))
         else:
             dp_qd = dp_qdd = dv_qdd = np.zeros((K, nj, 4))
         A = np.zeros((K, 3 * nj, N_KIN))
@@ -251,8 +252,8 @@ class JointRows:
         rates from the tray Jacobian (the export's `motion_joint_samples`)."""
         t = np.asarray(t_s, dtype=float)
         p, _, _, twist, accel = _tray_vectors(motion.state(t))
-        q = self._ik_along(t, p)
-        J, qd, qdd = self._kinematics(q, twist, accel)
+        q, J = self._ik_along(t, p)
+        _, qd, qdd = self._kinematics(q, twist, accel, J)
         return q, qd, qdd, J
 
     def normalized(self, q: np.ndarray, qd: np.ndarray, qdd: np.ndarray, factor: float = 1.0) -> np.ndarray:
@@ -266,23 +267,30 @@ class JointRows:
         finite = np.isfinite(self.limit)
         return np.where(finite, 1.0 / (factor * np.where(finite, self.limit, 1.0)), 0.0)
 
-    def _ik_along(self, t: np.ndarray, p: np.ndarray) -> np.ndarray:
-        """IK at each pose p = [r; theta], seeded by the previous one (the first by q0)."""
+    def _ik_along(self, t: np.ndarray, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(q (K, nj), J (K, 6, nj)): IK at each pose p = [r; theta], the first seeded by q0, the
+        next ones by the previous q moved by M dp (6 joints; fewer Newton steps) or the previous q."""
         robot = self.robot
         q = np.empty((t.size, robot.n_joints))
-        q_prev = np.asarray(self.q0_rad)
+        J = np.empty((t.size, 6, robot.n_joints))
+        q_prev, seed = np.asarray(self.q0_rad), np.asarray(self.q0_rad)
         dt = np.diff(t, prepend=t[:1])
         vmax = float(np.max(robot.qd_max_rad_s))  # (a joint without a rate limit: no jump test)
         allowed = IK_STEP_TOL_RAD + (2.0 * vmax * dt if math.isfinite(vmax) else np.where(dt > 0, math.inf, 0.0))
+        dp = np.zeros(6)
         for k in range(t.size):
-            res = robot.ik_solve(p[k, :3], float(p[k, 3]), q_prev)
-            if not res.converged or np.max(np.abs(res.q_rad - q_prev)) > allowed[k]:
+            res = robot.ik_solve(p[k, :3], float(p[k, 3]), seed)
+            step = float(np.max(np.abs(res.q_rad - q_prev)))
+            if not res.converged or step > allowed[k]:
                 raise UnreachableError(f"IK along the motion failed at t = {t[k]:.4f} s (pose error "
                                        f"{res.error_norm:.3g}, converged {res.converged}, joint step "
-                                       f"{np.max(np.abs(res.q_rad - q_prev)):.3g} rad)",
-                                       sigma_min=robot.sigma_min(res.q_rad), t_s=float(t[k]))
-            q[k] = q_prev = res.q_rad
-        return q
+                                       f"{step:.3g} rad)", sigma_min=robot.sigma_min(res.q_rad), t_s=float(t[k]))
+            q[k] = seed = q_prev = res.q_rad
+            J[k] = robot.tray_jacobian(q_prev)
+            if k + 1 < t.size and self._square:
+                dp[list(TWIST_ROWS)] = p[k + 1] - p[k]
+                seed = q_prev + np.linalg.solve(J[k], dp)
+        return q, J
 
     @property
     def _square(self) -> bool:
@@ -293,11 +301,12 @@ class JointRows:
         """(K, 6) dJ/dt qd at each (q, qd)."""
         return np.stack([self.robot.tray_bias_acceleration(q, v) for q, v in zip(Q, qd)])
 
-    def _kinematics(self, Q: np.ndarray, twist: np.ndarray,
-                    accel: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(J (K, 6, nj), qd, qdd (K, nj)) of the tray twist and acceleration at each q."""
+    def _kinematics(self, Q: np.ndarray, twist: np.ndarray, accel: np.ndarray,
+                    J: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(J (K, 6, nj), qd, qdd (K, nj)) of the tray twist and acceleration at each q (J: the
+        tray Jacobians there, if known)."""
         robot = self.robot
-        J = np.stack([robot.tray_jacobian(q) for q in Q])
+        J = np.stack([robot.tray_jacobian(q) for q in Q]) if J is None else J
         if self._square:
             qd = np.linalg.solve(J, twist[..., None])[..., 0]
             qdd = np.linalg.solve(J, (accel - self._bias(Q, qd))[..., None])[..., 0]
@@ -312,6 +321,17 @@ class JointRows:
         if self._square:
             return np.linalg.solve(J, np.broadcast_to(E, (J.shape[0], 6, 4)))
         return np.stack([np.column_stack([self.robot.joint_velocity(q, E[:, i]) for i in range(4)]) for q in Q])
+
+    def _analytic_derivatives(self, Q: np.ndarray, J: np.ndarray, M: np.ndarray, qd: np.ndarray,
+                              qdd: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(dqd/dp, dqdd/dp, dqdd/dv), each (K, nj, 4), 6 joints: differentiating J qd = V and
+        A(q, qd, qdd) = A_tray along q' = M (dq/dp) with V, A_tray fixed, and along qd' = M."""
+        parts = [self.robot.tray_rate_derivatives(q, v, a)[1:] for q, v, a in zip(Q, qd, qdd)]
+        V_dq, A_dq, A_dqd = (np.stack(x) for x in zip(*parts))
+        dp_qd = -np.linalg.solve(J, V_dq @ M)
+        dp_qdd = -np.linalg.solve(J, A_dq @ M + A_dqd @ dp_qd)
+        dv_qdd = -np.linalg.solve(J, A_dqd @ M)
+        return dp_qd, dp_qdd, dv_qdd
 
     def _derivatives(self, Q: np.ndarray, J: np.ndarray, M: np.ndarray, qd: np.ndarray, twist: np.ndarray,
                      accel: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -48,6 +48,11 @@ def _log3(R: np.ndarray) -> np.ndarray:
     return np.asarray(pin.log3(np.asarray(R, dtype=float)))
 
 
+def _skew(w: np.ndarray) -> np.ndarray:
+    """[w]x: _skew(w) @ x = w x x."""
+    return np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
+
+
 @dataclass(frozen=True)
 class IKResult:
     q_rad: np.ndarray
@@ -154,6 +159,42 @@ class Robot:
         acc = pin.getFrameClassicalAcceleration(self.model, self.data, self.tray_frame_id,
                                                 pin.ReferenceFrame.LOCAL_WORLD_ALIGNED)
         return np.concatenate([np.array(acc.linear), np.array(acc.angular)])
+
+    def tray_rate_derivatives(self, q_rad, qd_rad_s, qdd_rad_s2) -> tuple[np.ndarray, np.ndarray, np.ndarray,
+                                                                            np.ndarray]:
+        """(J, dV/dq, dA/dq, dA/dqd), each (6, n), world axes, of the tray twist V = J qd and its
+        classical acceleration A = J qdd + dJ/dt qd ([v; omega], [a; alpha] of O' as in
+        `tray_jacobian` / `tray_bias_acceleration`) at (q, qd, qdd).
+
+        From pinocchio's kinematic derivatives in the local frame, rotated to the world axes with
+        the rotation's own variation (d(R x)/dq_j = omega_j x R x); pinocchio's LOCAL_WORLD_ALIGNED
+        partials are not the partials of the world-axes quantities."""
+        pin = self._pin
+        q = self._q(q_rad)
+        v, a = np.asarray(qd_rad_s, dtype=float), np.asarray(qdd_rad_s2, dtype=float)
+        model, data, f, local = self.model, self.data, self.tray_frame_id, pin.ReferenceFrame.LOCAL
+        pin.computeForwardKinematicsDerivatives(model, data, q, v, a)
+        pin.updateFramePlacement(model, data, f)
+        v_dq, a_dq, a_dv, J_loc = (np.asarray(m) for m in pin.getFrameAccelerationDerivatives(model, data, f, local))
+        vel = pin.getFrameVelocity(model, data, f, local)
+        acc = pin.getFrameClassicalAcceleration(model, data, f, local)
+        w_x, vl_x = _skew(np.asarray(vel.angular)), _skew(np.asarray(vel.linear))
+        # classical = spatial + omega x v: its partials (local axes)
+        c_dq = np.vstack([a_dq[:3] + w_x @ v_dq[:3] - vl_x @ v_dq[3:], a_dq[3:]])
+        c_dv = np.vstack([a_dv[:3] + w_x @ J_loc[:3] - vl_x @ J_loc[3:], a_dv[3:]])
+        R = np.asarray(data.oMf[f].rotation)
+
+        def world(X: np.ndarray) -> np.ndarray:
+            return np.vstack([R @ X[:3], R @ X[3:]])
+
+        J = world(J_loc)
+        w_ang = J[3:]
+
+        def turning(lin: Any, ang: Any) -> np.ndarray:  # d(R x)/dq for x = [lin; ang] (local)
+            return np.vstack([_skew(R @ np.asarray(lin)) @ w_ang, _skew(R @ np.asarray(ang)) @ w_ang])
+
+        return (J, world(v_dq) - turning(vel.linear, vel.angular), world(c_dq) - turning(acc.linear, acc.angular),
+                world(c_dv))
 
     def sigma_min(self, q_rad) -> float:
         """Smallest singular value of the tray Jacobian (mixed m / rad units)."""

@@ -216,3 +216,27 @@ def test_pipeline_builds_the_model(comau):
     assert model.n_rows == 3 * comau.n_joints
     with pytest.raises(ValueError):  # frozen, read-only
         model.q0_rad[0] = 1.0
+
+
+RATE_DERIV_RTOL = 1e-7  # analytic partials vs central differences (step 1e-6 rad)
+
+
+def test_tray_rate_derivatives_match_finite_differences(comau):
+    """Robot.tray_rate_derivatives: the partials of V = J qd and A = J qdd + dJ/dt qd (world axes)."""
+    rng = np.random.default_rng(4)
+    q, qd, qdd = SEED + 0.1 * rng.normal(size=6), rng.normal(size=6), rng.normal(size=6)
+
+    def V(x):
+        return comau.tray_jacobian(x) @ qd
+
+    def A(x, v):
+        return comau.tray_jacobian(x) @ qdd + comau.tray_bias_acceleration(x, v)
+
+    J, V_dq, A_dq, A_dqd = comau.tray_rate_derivatives(q, qd, qdd)
+    h, E = 1e-6, np.eye(6)
+    fd = [np.column_stack([(f(q + h * E[j]) - f(q - h * E[j])) / (2 * h) for j in range(6)])
+          for f in (V, lambda x: A(x, qd))]
+    fd_v = np.column_stack([(A(q, qd + h * E[j]) - A(q, qd - h * E[j])) / (2 * h) for j in range(6)])
+    np.testing.assert_allclose(J, comau.tray_jacobian(q), atol=1e-14)
+    for got, want in ((V_dq, fd[0]), (A_dq, fd[1]), (A_dqd, fd_v)):
+        np.testing.assert_allclose(got, want, rtol=0, atol=RATE_DERIV_RTOL * np.abs(want).max())
