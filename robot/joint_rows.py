@@ -15,8 +15,9 @@ divided by its limit times `factor`:
 A joint whose limit is infinite (continuous joint, no qdd limit) gets a zero row (A = 0, b = 0).
 
 The linearization (instead of symbolic forward kinematics in the OCP). With p = [r; theta],
-v = [rd; thd], a = [rdd; thdd] and the twist / acceleration [v; 0; 0; thd] the upright tray
-moves with, the exact joint quantities are functions of the node state alone:
+v = [rd; thd], a = [rdd; thdd] and the upright tray's twist V = [rd; 0; 0; thd] and classical
+acceleration A_tray = [rdd; 0; 0; thdd], the exact joint quantities are functions of the node
+state alone:
 
     q = IK(p)
     qd = M(q) v,                        M = (J^-1)[:, (vx, vy, vz, wz)]   (6 joints)
@@ -31,16 +32,18 @@ reference motion, warm-started node to node):
 
 so at the reference node the rows are the exact normalized q, qd, qdd, and a node state delta
 away gives an error O(delta^2). Exact: the rows' value at the reference, the a-columns (qdd is
-affine in a), the v-columns of the velocity rows. First order: the p-columns (through q(p),
-J(q) and the bias) and the v-columns of the acceleration rows (the bias is quadratic in v). The
-derivatives along p are central differences of the exact qd, qdd in joint space along the
-columns of M (= dq/dp; step POSE_STEP), those along v central differences with the step
-RATE_STEP, exact for a quadratic. With `taylor=False` the coupling terms Dp_qd, Dp_qdd,
-Dv_qdd are left out (Jacobian frozen at the reference, bias J^-1 dJ/dt qd of the reference in
-b): exact at the reference too, but O(delta) off it where the tray moves.
+affine in a), the v-columns of the velocity rows (qd is linear in v). First order: the p-columns
+(through q(p), J(q) and the bias) and the v-columns of the acceleration rows (the bias is
+quadratic in v). 6 joints: the derivatives are analytic, from differentiating J(q) qd = V and
+J qdd + dJ/dt qd = A_tray along q' = M (`Robot.tray_rate_derivatives`, pinocchio's kinematic
+derivatives). With `taylor=False` the coupling terms Dp_qd, Dp_qdd, Dv_qdd are left out
+(Jacobian frozen at the reference, the reference's bias -J^-1 dJ/dt qd in b): exact at the
+reference too, but O(delta) off it wherever the tray moves.
 
 Redundant arms (more than 6 joints) use the robot's nearest-posture resolution
-(`Robot.joint_velocity` / `joint_acceleration`) in place of J^-1; the same expansion holds.
+(`Robot.joint_velocity` / `joint_acceleration`) in place of J^-1 and central differences for the
+derivatives (along p in joint space, q +- POSE_STEP M[:, i]; along v with RATE_STEP): the same
+expansion, some 25x slower per node.
 
 The robot package does not import the stages: motions are duck-typed (`t_end_s`,
 `state(t_s)` with the `stages.artifacts.TrayState` fields).
@@ -78,16 +81,6 @@ CHECK_RATE_HZ = 100.0
 IK_STEP_TOL_RAD = 0.05
 #: Two sample times closer than this are the same sample (s), as `stages.export.TIME_EPS_S`.
 TIME_EPS_S = 1.0e-9
-
-
-class _State(Protocol):
-    t_s: np.ndarray
-    r_m: np.ndarray
-    rd_m_s: np.ndarray
-    rdd_m_s2: np.ndarray
-    theta_rad: np.ndarray
-    thd_rad_s: np.ndarray
-    thdd_rad_s2: np.ndarray
 
 
 class _Motion(Protocol):

@@ -240,3 +240,38 @@ def test_tray_rate_derivatives_match_finite_differences(comau):
     np.testing.assert_allclose(J, comau.tray_jacobian(q), atol=1e-14)
     for got, want in ((V_dq, fd[0]), (A_dq, fd[1]), (A_dqd, fd_v)):
         np.testing.assert_allclose(got, want, rtol=0, atol=RATE_DERIV_RTOL * np.abs(want).max())
+
+
+PANDA_REST = np.array([0.0, -0.3, 0.0, -2.2, 0.0, 1.9, 0.785])  # as tests/test_robot_urdf.py
+
+
+def test_redundant_arm_rows_are_first_order_accurate():
+    """A 7-joint arm (the nearest-posture resolution, derivatives by central differences): exact
+    at the reference, O(delta^2) off it; the exact values are the robot's own IK and rates."""
+    from sloshplan.errors import SceneError
+    from sloshplan.robot.urdf import resolve_model_path
+
+    try:
+        resolve_model_path("example-robot-data:panda")
+    except SceneError:
+        pytest.skip("example-robot-data is not installed")
+    limits = {f"panda_joint{i}": {"has_acceleration_limits": True, "max_acceleration": 10.0} for i in range(1, 8)}
+    panda = load_robot("example-robot-data:panda", tip_frame="panda_hand", tool_xyz_m=(0.0, 0.0, 0.1),
+                       tool_rpy_rad=(np.pi, 0.0, 0.0), q_rest_rad=PANDA_REST, joint_limits=limits)
+    p0, R0 = panda.tray_pose(PANDA_REST)
+    yaw0 = float(np.arctan2(R0[1, 0], R0[0, 0]))
+    model = JointRows(panda, panda.ik(p0, yaw0, PANDA_REST))
+    move = QuinticMove(p0, np.array([0.1, 0.15, -0.05]), yaw0, 0.3, 1.5)
+    t = np.linspace(0.2, 1.3, 4)
+    A, b = model.rows(move, t, 1.0)
+    kin = kin_of(move, t)
+    assert A.shape == (4, 21, 12)
+    assert np.max(np.abs(evaluate(A, b, kin) - model.normalized(*model.joint_states(move, t)[:3]))) <= ROWS_AT_REF_TOL
+    direction = np.random.default_rng(0).normal(size=kin.shape) * PERTURBATION
+    err = []
+    for d in (1.0, 0.5):
+        kp = kin + d * direction
+        exact = model.normalized(*model.joint_states(NodeStates(t, kp), t)[:3])
+        err.append(np.abs(evaluate(A, b, kp) - exact).reshape(t.size, 3, -1).max(axis=(0, 2)))
+    ratio = err[0] / err[1]
+    assert np.all((ratio > ORDER_RATIO[0]) & (ratio < ORDER_RATIO[1])), ratio
