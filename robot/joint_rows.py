@@ -319,8 +319,7 @@ class JointRows:
                               qdd: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(dqd/dp, dqdd/dp, dqdd/dv), each (K, nj, 4), 6 joints: differentiating J qd = V and
         A(q, qd, qdd) = A_tray along q' = M (dq/dp) with V, A_tray fixed, and along qd' = M."""
-        parts = [self.robot.tray_rate_derivatives(q, v, a)[1:] for q, v, a in zip(Q, qd, qdd)]
-        V_dq, A_dq, A_dqd = (np.stack(x) for x in zip(*parts))
+        _, V_dq, A_dq, A_dqd = self.robot.tray_rate_derivatives(Q, qd, qdd)
         dp_qd = -np.linalg.solve(J, V_dq @ M)
         dp_qdd = -np.linalg.solve(J, A_dq @ M + A_dqd @ dp_qd)
         dv_qdd = -np.linalg.solve(J, A_dqd @ M)

@@ -48,9 +48,14 @@ def _log3(R: np.ndarray) -> np.ndarray:
     return np.asarray(pin.log3(np.asarray(R, dtype=float)))
 
 
-def _skew(w: np.ndarray) -> np.ndarray:
-    """[w]x: _skew(w) @ x = w x x."""
-    return np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
+_LEVI_CIVITA = np.zeros((3, 3, 3))
+_LEVI_CIVITA[0, 1, 2] = _LEVI_CIVITA[1, 2, 0] = _LEVI_CIVITA[2, 0, 1] = 1.0
+_LEVI_CIVITA[0, 2, 1] = _LEVI_CIVITA[2, 1, 0] = _LEVI_CIVITA[1, 0, 2] = -1.0
+
+
+def _cross(w: np.ndarray, X: np.ndarray) -> np.ndarray:
+    """w (K, 3) x each column of X (K, 3, n)."""
+    return np.einsum("ijk,Kj,Kkn->Kin", _LEVI_CIVITA, w, X)
 
 
 @dataclass(frozen=True)
@@ -162,39 +167,40 @@ class Robot:
 
     def tray_rate_derivatives(self, q_rad, qd_rad_s, qdd_rad_s2) -> tuple[np.ndarray, np.ndarray, np.ndarray,
                                                                             np.ndarray]:
-        """(J, dV/dq, dA/dq, dA/dqd), each (6, n), world axes, of the tray twist V = J qd and its
-        classical acceleration A = J qdd + dJ/dt qd ([v; omega], [a; alpha] of O' as in
-        `tray_jacobian` / `tray_bias_acceleration`) at (q, qd, qdd).
+        """(J, dV/dq, dA/dq, dA/dqd), each (..., 6, n), world axes, of the tray twist V = J qd and
+        its classical acceleration A = J qdd + dJ/dt qd ([v; omega], [a; alpha] of O' as in
+        `tray_jacobian` / `tray_bias_acceleration`) at (q, qd, qdd), each (n,) or (K, n).
 
         From pinocchio's kinematic derivatives in the local frame, rotated to the world axes with
         the rotation's own variation (d(R x)/dq_j = omega_j x R x); pinocchio's LOCAL_WORLD_ALIGNED
         partials are not the partials of the world-axes quantities."""
         pin = self._pin
-        q = self._q(q_rad)
-        v, a = np.asarray(qd_rad_s, dtype=float), np.asarray(qdd_rad_s2, dtype=float)
+        Q, V, A = (np.atleast_2d(np.asarray(x, dtype=float)) for x in (q_rad, qd_rad_s, qdd_rad_s2))
+        K, n = Q.shape
         model, data, f, local = self.model, self.data, self.tray_frame_id, pin.ReferenceFrame.LOCAL
-        pin.computeForwardKinematicsDerivatives(model, data, q, v, a)
-        pin.updateFramePlacement(model, data, f)
-        v_dq, a_dq, a_dv, J_loc = (np.asarray(m) for m in pin.getFrameAccelerationDerivatives(model, data, f, local))
-        vel = pin.getFrameVelocity(model, data, f, local)
-        acc = pin.getFrameClassicalAcceleration(model, data, f, local)
-        w_x, vl_x = _skew(np.asarray(vel.angular)), _skew(np.asarray(vel.linear))
+        parts = np.empty((K, 4, 6, n))  # J, dV/dq, dA/dq (spatial), dA/dqd (spatial), local axes
+        twist, accel, R = np.empty((K, 6)), np.empty((K, 6)), np.empty((K, 3, 3))
+        for k in range(K):
+            pin.computeForwardKinematicsDerivatives(model, data, self._q(Q[k]), V[k], A[k])
+            pin.updateFramePlacement(model, data, f)
+            v_dq, a_dq, a_dv, J_loc = pin.getFrameAccelerationDerivatives(model, data, f, local)
+            parts[k, 0], parts[k, 1], parts[k, 2], parts[k, 3] = J_loc, v_dq, a_dq, a_dv
+            twist[k] = pin.getFrameVelocity(model, data, f, local).vector
+            accel[k] = pin.getFrameClassicalAcceleration(model, data, f, local).vector
+            R[k] = data.oMf[f].rotation
         # classical = spatial + omega x v: its partials (local axes)
-        c_dq = np.vstack([a_dq[:3] + w_x @ v_dq[:3] - vl_x @ v_dq[3:], a_dq[3:]])
-        c_dv = np.vstack([a_dv[:3] + w_x @ J_loc[:3] - vl_x @ J_loc[3:], a_dv[3:]])
-        R = np.asarray(data.oMf[f].rotation)
-
-        def world(X: np.ndarray) -> np.ndarray:
-            return np.vstack([R @ X[:3], R @ X[3:]])
-
-        J = world(J_loc)
-        w_ang = J[3:]
-
-        def turning(lin: Any, ang: Any) -> np.ndarray:  # d(R x)/dq for x = [lin; ang] (local)
-            return np.vstack([_skew(R @ np.asarray(lin)) @ w_ang, _skew(R @ np.asarray(ang)) @ w_ang])
-
-        return (J, world(v_dq) - turning(vel.linear, vel.angular), world(c_dq) - turning(acc.linear, acc.angular),
-                world(c_dv))
+        w, vl = twist[:, 3:], twist[:, :3]
+        for dst, src in ((2, 1), (3, 0)):
+            parts[:, dst, :3] += _cross(w, parts[:, src, :3]) - _cross(vl, parts[:, src, 3:])
+        out = np.einsum("kab,kpbn->kpan", R, parts.reshape(K, 8, 3, n)).reshape(K, 4, 6, n)  # world axes
+        w_ang = out[:, 0, 3:]
+        for dst, x in ((1, twist), (2, accel)):  # d(R x)/dq_j = omega_j x (R x)
+            xw = np.einsum("kab,kpb->kpa", R, x.reshape(K, 2, 3))
+            out[:, dst, :3] -= _cross(xw[:, 0], w_ang)
+            out[:, dst, 3:] -= _cross(xw[:, 1], w_ang)
+        if np.ndim(q_rad) == 1:
+            out = out[0]
+        return out[..., 0, :, :], out[..., 1, :, :], out[..., 2, :, :], out[..., 3, :, :]
 
     def sigma_min(self, q_rad) -> float:
         """Smallest singular value of the tray Jacobian (mixed m / rad units)."""
