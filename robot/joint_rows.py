@@ -13,6 +13,8 @@ divided by its limit times `factor`:
     acceleration  qdd_j / (factor * qdd_max_j)
 
 A joint whose limit is infinite (continuous joint, no qdd limit) gets a zero row (A = 0, b = 0).
+`factor` may also be three numbers, one per kind (position, velocity, acceleration): a tightened
+position range can exclude a start or goal pose near a range end, which a rate factor cannot.
 
 The linearization (instead of symbolic forward kinematics in the OCP). With p = [r; theta],
 v = [rd; thd], a = [rdd; thdd] and the upright tray's twist V = [rd; 0; 0; thd] and classical
@@ -54,7 +56,7 @@ from __future__ import annotations
 import logging
 import math
 from dataclasses import dataclass, field
-from typing import Any, Protocol
+from typing import Any, Protocol, Sequence
 
 import numpy as np
 
@@ -191,11 +193,12 @@ class JointRows:
 
     # --- the protocol ----------------------------------------------------------------------
 
-    def rows(self, motion: _Motion, t_nodes_s: np.ndarray, factor: float) -> tuple[np.ndarray, np.ndarray]:
+    def rows(self, motion: _Motion, t_nodes_s: np.ndarray,
+             factor: float | Sequence[float]) -> tuple[np.ndarray, np.ndarray]:
         """(A (N+1, m, 12), b (N+1, m)): the rows linearized along `motion` at `t_nodes_s`, limits
-        scaled by `factor` (0 < factor). Raises UnreachableError where IK fails."""
-        if not (math.isfinite(factor) and factor > 0):
-            raise ValueError(f"factor must be positive (got {factor})")
+        scaled by `factor` (> 0; or one per kind: position, velocity, acceleration). Raises
+        UnreachableError where IK fails."""
+        inv = self._inverse_scale(factor)
         t = np.asarray(t_nodes_s, dtype=float)
         p, v, a, twist, accel = _tray_vectors(motion.state(t))
         Q, J = self._ik_along(t, p)
@@ -217,7 +220,6 @@ class JointRows:
         kin_ref[:, POSE_COLS], kin_ref[:, RATE_COLS], kin_ref[:, ACCEL_COLS] = p, v, a
         exact = np.concatenate([Q, qd, qdd], axis=1)
         b = exact - np.einsum("kmc,kc->km", A, kin_ref) - self.offset
-        inv = self._inverse_scale(factor)
         return A * inv[None, :, None], b * inv[None, :]
 
     def check(self, motion: _Motion) -> float:
@@ -249,16 +251,22 @@ class JointRows:
         _, qd, qdd = self._kinematics(q, twist, accel, J)
         return q, qd, qdd, J
 
-    def normalized(self, q: np.ndarray, qd: np.ndarray, qdd: np.ndarray, factor: float = 1.0) -> np.ndarray:
+    def normalized(self, q: np.ndarray, qd: np.ndarray, qdd: np.ndarray,
+                   factor: float | Sequence[float] = 1.0) -> np.ndarray:
         """(K, m): the exact quantities the rows approximate, [(q - q_mid) / half, qd / qd_max,
         qdd / qdd_max] / factor (0 where the limit is infinite)."""
         return (np.concatenate([q, qd, qdd], axis=1) - self.offset) * self._inverse_scale(factor)
 
     # --- internals -------------------------------------------------------------------------
 
-    def _inverse_scale(self, factor: float) -> np.ndarray:
+    def _inverse_scale(self, factor: float | Sequence[float]) -> np.ndarray:
+        """(m,) 1 / (factor * limit), 0 where the limit is infinite."""
+        f = np.broadcast_to(np.asarray(factor, dtype=float), (3,))
+        if not np.all(np.isfinite(f) & (f > 0)):
+            raise ValueError(f"factor must be positive (got {factor})")
+        per_row = np.repeat(f, self.n_rows // 3)
         finite = np.isfinite(self.limit)
-        return np.where(finite, 1.0 / (factor * np.where(finite, self.limit, 1.0)), 0.0)
+        return np.where(finite, 1.0 / (per_row * np.where(finite, self.limit, 1.0)), 0.0)
 
     def _ik_along(self, t: np.ndarray, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(q (K, nj), J (K, 6, nj)): IK at each pose p = [r; theta], the first seeded by q0, the

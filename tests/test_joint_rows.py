@@ -4,6 +4,7 @@ Comau, checked against the export's IK-based joint samples (stages.export.motion
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Protocol, runtime_checkable
 
 import numpy as np
 import pytest
@@ -174,8 +175,12 @@ def test_factor_scales_the_rows_as_one_over_factor(move, model):
     A2, b2 = model.rows(move, t, 0.5)
     np.testing.assert_allclose(A2, 2.0 * A1, rtol=FACTOR_TOL, atol=0.0)
     np.testing.assert_allclose(b2, 2.0 * b1, rtol=FACTOR_TOL, atol=FACTOR_TOL)
-    with pytest.raises(ValueError):
-        model.rows(move, t, 0.0)
+    A3, b3 = model.rows(move, t, (1.0, 0.5, 0.25))  # one factor per kind
+    np.testing.assert_allclose(A3, A1 * np.repeat([1.0, 2.0, 4.0], 6)[None, :, None], rtol=FACTOR_TOL, atol=0.0)
+    np.testing.assert_allclose(b3, b1 * np.repeat([1.0, 2.0, 4.0], 6)[None, :], rtol=FACTOR_TOL, atol=FACTOR_TOL)
+    for bad in (0.0, -1.0, float("nan"), (1.0, 0.0, 1.0)):
+        with pytest.raises(ValueError):
+            model.rows(move, t, bad)
 
 
 def test_check_agrees_with_the_export_recheck(comau, move, model):
@@ -208,11 +213,23 @@ def test_ik_failure_is_unreachable(comau, move, model):
         model.rows(far, np.linspace(0.0, 2.0, 11), 1.0)
 
 
+@runtime_checkable
+class JointRowModel(Protocol):
+    """The OCP side's protocol (stages.p2p), as the issue gives it."""
+
+    n_rows: int
+
+    def rows(self, motion, t_nodes_s: np.ndarray, factor: float) -> tuple[np.ndarray, np.ndarray]: ...
+
+    def check(self, motion) -> float: ...
+
+
 def test_pipeline_builds_the_model(comau):
     from sloshplan.pipeline.run import JOINT_CHECK_HZ, joint_row_model
 
     model = joint_row_model(comau, SEED)
     assert isinstance(model, JointRows) and model.check_rate_hz == JOINT_CHECK_HZ and model.taylor
+    assert isinstance(model, JointRowModel)
     assert model.n_rows == 3 * comau.n_joints
     with pytest.raises(ValueError):  # frozen, read-only
         model.q0_rad[0] = 1.0
