@@ -220,7 +220,10 @@ class JointRows:
         kin_ref[:, POSE_COLS], kin_ref[:, RATE_COLS], kin_ref[:, ACCEL_COLS] = p, v, a
         exact = np.concatenate([Q, qd, qdd], axis=1)
         b = exact - np.einsum("kmc,kc->km", A, kin_ref) - self.offset
-        return A * inv[None, :, None], b * inv[None, :]
+        A, b = A * inv[None, :, None], b * inv[None, :]
+        logger.debug("joint rows on %d nodes (factor %s): largest |row| at the reference %.4f", K, factor,
+                     float(np.max(np.abs(exact - self.offset) * inv, initial=0.0)))
+        return A, b
 
     def check(self, motion: _Motion) -> float:
         """The largest of |q - q_mid| / half-range, |qd| / qd_max, |qdd| / qdd_max along `motion`
