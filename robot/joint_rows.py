@@ -157,8 +157,9 @@ def _limit_scales(robot: Any) -> tuple[np.ndarray, np.ndarray]:
     nj = int(robot.n_joints)
     lo, hi = np.asarray(robot.q_min_rad, float), np.asarray(robot.q_max_rad, float)
     bounded = np.isfinite(lo) & np.isfinite(hi)
-    mid = np.where(bounded, 0.5 * (np.where(bounded, lo, 0.0) + np.where(bounded, hi, 0.0)), 0.0)
-    half = np.where(bounded, 0.5 * (np.where(bounded, hi, 0.0) - np.where(bounded, lo, 0.0)), np.inf)
+    lo, hi = np.where(bounded, lo, 0.0), np.where(bounded, hi, 0.0)  # (no inf - inf)
+    mid = 0.5 * (lo + hi)
+    half = np.where(bounded, 0.5 * (hi - lo), np.inf)
     vmax = np.asarray(robot.qd_max_rad_s, float)
     amax = np.full(nj, np.inf) if robot.qdd_max_rad_s2 is None else np.asarray(robot.qdd_max_rad_s2, float)
     offset = np.concatenate([mid, np.zeros(2 * nj)])
@@ -168,10 +169,12 @@ def _limit_scales(robot: Any) -> tuple[np.ndarray, np.ndarray]:
     return offset, limit
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class JointRows:
     """The point-to-point OCP's joint rows (`stages.p2p` `JointRowModel`) of a robot carrying the
-    tray, IK seeded at `q0_rad` (the start pose's joints). See the module docstring for the rows."""
+    tray, IK seeded at `q0_rad` (the start pose's joints). See the module docstring for the rows.
+
+    Calls use the robot's pinocchio data: one thread per robot."""
 
     robot: Any
     q0_rad: np.ndarray
