@@ -1,13 +1,21 @@
-"""Transcriptions of a one-phase jerk-chain OCP into an NLP, for IPOPT's and FATROP's layouts.
+"""Transcriptions of a jerk-chain OCP into an NLP, for IPOPT's and FATROP's layouts.
 
-A phase has N equal intervals of length h = T / N over a free final time T, node states z_k
-(nx), one control u_k per interval and, for collocation, nm midpoint states per interval. The
-problem supplies its pieces as CasADi functions of (..., P), P the parameter vector:
+A problem has n_phases phases in sequence, each with its own free duration T_p and M equal
+intervals of length h = T_p / M (N = n_phases M intervals in all), node states z_k (nx, continuous
+across phase boundaries), nu controls u_k per interval and, for collocation, nm midpoint states
+per interval. The problem supplies its pieces as CasADi functions of (..., P), P the parameter
+vector shared by every interval:
 
 - `step(z, u, h, P)`: the state at the end of an interval (explicit, for shooting);
 - `collocation(z, z1, u, h, zm, P)`: Hermite-Simpson defects (= 0) and midpoint rows (<= 0);
-- `node(z, P)`: rows at every node, bounds `node_lb`/`node_ub`;
-- `residual(z, P)`: rows <= 0 at the last node.
+- `node(z, P)`: rows at every node, bounds `node_lb`/`node_ub`; with `n_node_params` > 0,
+  `node(z, P, k_k)`, k_k that node's own parameters (e.g. linearized joint rows);
+- `residual(z, P)`: rows <= 0 at the last node;
+- `boundary(z, q_e, P)` (optional): rows at the end of each phase but the last, q_e that end's
+  own parameters (a waypoint, a radius), bounds given per end at build time.
+
+The NLP's parameter vector is [P, q_1 .. q_{n_phases-1}, k_0 .. k_N]; for one phase without node
+parameters it is P.
 
 `HermiteSimpson` and `RK4Shooting` are the two strategies: both yield the interval function the
 NLP chains. `IpoptNlp` lays the NLP out canonically as w = [T, X, U, M]; `FatropNlp` stage by
@@ -50,6 +58,35 @@ class PhaseFunctions:
     jerk_integral: bool  # cost k * integral(u^2) dt, else k * mean(u^2)
     bounded_jerk: bool  # |u| <= 1 (scaled) when a jerk bound is given
     n_slosh: int  # sloshing states per node (the midpoint states of Hermite-Simpson)
+    nu: int = 1  # controls per interval (P[jerk_coef_index + j] weighs control j)
+    n_phases: int = 1  # n_intervals = n_phases * intervals per phase
+    boundary: Any = None  # rows at the inner phase ends, boundary(z, q_e, P)
+    n_boundary_params: int = 0  # size of q_e
+    n_node_params: int = 0  # size of k_k (node(z, P, k_k) when > 0)
+
+    @property
+    def per_phase(self) -> int:
+        """Intervals per phase."""
+        return self.n_intervals // self.n_phases
+
+    @property
+    def n_boundary_rows(self) -> int:
+        return 0 if self.boundary is None else int(self.boundary.numel_out(0))
+
+    @property
+    def n_ends(self) -> int:
+        """Inner phase ends (the nodes per_phase, 2 per_phase, ...)."""
+        return self.n_phases - 1
+
+    @property
+    def n_nlp_params(self) -> int:
+        """Size of the NLP's parameter vector [P, q (per inner end), k (per node)]."""
+        return (self.n_params + self.n_boundary_params * self.n_ends
+                + self.n_node_params * (self.n_intervals + 1))
+
+    def __post_init__(self) -> None:
+        if self.n_phases < 1 or self.n_intervals % self.n_phases:
+            raise ValueError(f"transcription: {self.n_intervals} intervals in {self.n_phases} equal phases")
 
 
 class HermiteSimpson:
@@ -80,7 +117,7 @@ class RK4Shooting:
         import casadi as ca
 
         z, z1 = ca.SX.sym("z", ph.nx), ca.SX.sym("z1", ph.nx)
-        u, h, P = ca.SX.sym("u"), ca.SX.sym("h"), ca.SX.sym("P", ph.n_params)
+        u, h, P = ca.SX.sym("u", ph.nu), ca.SX.sym("h"), ca.SX.sym("P", ph.n_params)
         return ca.Function("shooting", [z, z1, u, h, ca.SX.sym("zm0", 0), P], [ph.step(z, u, h, P) - z1])
 
     def interval_bounds(self, ph: PhaseFunctions) -> tuple[np.ndarray, np.ndarray]:
@@ -98,23 +135,45 @@ def get_transcription(name: str) -> HermiteSimpson | RK4Shooting:
 
 def canonical_bounds(ph: PhaseFunctions, n_mid: int, lbX: np.ndarray, ubX: np.ndarray
                      ) -> tuple[np.ndarray, np.ndarray]:
-    """Bounds of w = [T, X, U, M] from the node-state bounds (nx, N + 1)."""
-    N, inf = ph.n_intervals, np.inf
+    """Bounds of w = [T (n_phases), X, U (nu, N), M] from the node-state bounds (nx, N + 1)."""
+    N, inf, nT = ph.n_intervals, np.inf, ph.n_phases
     u_bound = 1.0 if ph.bounded_jerk else inf
-    lbx = np.concatenate([[T_BOUNDS_S[0]], lbX.ravel(order="F"), -u_bound * np.ones(N), -inf * np.ones(n_mid * N)])
-    ubx = np.concatenate([[T_BOUNDS_S[1]], ubX.ravel(order="F"), u_bound * np.ones(N), inf * np.ones(n_mid * N)])
+    nU = ph.nu * N
+    lbx = np.concatenate([np.full(nT, T_BOUNDS_S[0]), lbX.ravel(order="F"), -u_bound * np.ones(nU),
+                          -inf * np.ones(n_mid * N)])
+    ubx = np.concatenate([np.full(nT, T_BOUNDS_S[1]), ubX.ravel(order="F"), u_bound * np.ones(nU),
+                          inf * np.ones(n_mid * N)])
     return lbx, ubx
 
 
 def _jerk_cost(ph: PhaseFunctions, vT: Any, vu: Any, P: Any) -> Any:
-    """One interval's share of k (integral u^2 dt | mean u^2), u scaled."""
-    jc, N = P[ph.jerk_coef_index], ph.n_intervals
-    return jc * vT / N * vu**2 if ph.jerk_integral else jc / N * vu**2
+    """One interval's share of sum_j k_j (integral u_j^2 dt | mean u_j^2), u scaled."""
+    M, N = ph.per_phase, ph.n_intervals
+    total = None
+    for j in range(ph.nu):
+        jc, uj = P[ph.jerk_coef_index + j], (vu[j] if ph.nu > 1 else vu)
+        term = jc * vT / M * uj**2 if ph.jerk_integral else jc / N * uj**2
+        total = term if total is None else total + term
+    return total
 
 
 def _interval_cost(ph: PhaseFunctions, vT: Any, vu: Any, P: Any) -> Any:
     """One interval's share of the cost T + jerk term."""
-    return vT / ph.n_intervals + _jerk_cost(ph, vT, vu, P)
+    return vT / ph.per_phase + _jerk_cost(ph, vT, vu, P)
+
+
+def constraint_bounds(ph: PhaseFunctions, strategy: "HermiteSimpson | RK4Shooting",
+                      lbB: np.ndarray | None = None, ubB: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Bounds of the canonical rows [defects, node rows, residual, boundary rows (nb, n_ends) F-order]."""
+    N, n_res, nb = ph.n_intervals, ph.residual.numel_out(0), ph.n_boundary_rows
+    lb_int, ub_int = strategy.interval_bounds(ph)
+    if nb and (lbB is None or ubB is None or np.shape(lbB) != (nb, ph.n_ends) or np.shape(ubB) != (nb, ph.n_ends)):
+        raise ValueError(f"transcription: boundary bounds ({nb}, {ph.n_ends}) needed")
+    lbb = np.zeros(0) if not nb else np.asarray(lbB, float).ravel(order="F")
+    ubb = np.zeros(0) if not nb else np.asarray(ubB, float).ravel(order="F")
+    lbg = np.concatenate([np.tile(lb_int, N), np.tile(ph.node_lb, N + 1), -np.inf * np.ones(n_res), lbb])
+    ubg = np.concatenate([np.tile(ub_int, N), np.tile(ph.node_ub, N + 1), np.zeros(n_res), ubb])
+    return lbg, ubg
 
 
 @dataclass(frozen=True)
@@ -133,25 +192,94 @@ class NlpFunctions:
         return next(f for f in self.functions if f.name() == name)
 
 
-def ipopt_nlp(ph: PhaseFunctions, strategy: HermiteSimpson | RK4Shooting, lbX: np.ndarray, ubX: np.ndarray
-              ) -> NlpFunctions:
-    """The canonical layout w = [T, X, U, M] with block-assembled derivatives (IPOPT)."""
+@dataclass(frozen=True)
+class _Vars:
+    """The canonical NLP's symbols and their reshaped views."""
+
+    w: Any
+    p: Any
+    P: Any  # the shared parameters (p itself without per-end or per-node parameters)
+    T: Any
+    X: Any
+    U: Any
+    Uv: Any
+    M: Any
+    H: Any  # h of every interval (1, N)
+    TI: Any  # T of every interval's phase (1, N)
+    Q: Any  # per-end parameters (nq, n_ends)
+    K: Any  # per-node parameters (nk, N + 1)
+
+    @classmethod
+    def of(cls, ph: PhaseFunctions, nm: int) -> "_Vars":
+        import casadi as ca
+
+        N, nx, nu, nT, Mp = ph.n_intervals, ph.nx, ph.nu, ph.n_phases, ph.per_phase
+        T, Xv, Uv, Mv = ca.MX.sym("T", nT), ca.MX.sym("X", nx * (N + 1)), ca.MX.sym("U", nu * N), ca.MX.sym("M", nm * N)
+        p = ca.MX.sym("p", ph.n_nlp_params)
+        plain = ph.n_nlp_params == ph.n_params
+        P = p if plain else p[:ph.n_params]
+        nq, ne, nk = ph.n_boundary_params, ph.n_ends, ph.n_node_params
+        q0 = ph.n_params
+        Q = ca.reshape(p[q0:q0 + nq * ne], nq, ne) if nq * ne else ca.MX(nq, ne)
+        K = ca.reshape(p[q0 + nq * ne:], nk, N + 1) if nk else ca.MX(0, N + 1)
+        if nT == 1:
+            TI, H = ca.repmat(T, 1, N), ca.repmat(T / N, 1, N)
+        else:
+            TI = ca.reshape(ca.repmat(ca.reshape(T, 1, nT), Mp, 1), 1, N)
+            H = TI / Mp
+        X, U = ca.reshape(Xv, nx, N + 1), ca.reshape(Uv, nu, N)
+        M = ca.reshape(Mv, nm, N) if nm else ca.MX(0, N)
+        return cls(ca.vertcat(T, Xv, Uv, Mv), p, P, T, X, U, Uv, M, H, TI, Q, K)
+
+
+def _ends(ph: PhaseFunctions) -> list[int]:
+    """Node indices of the inner phase ends."""
+    return [ph.per_phase * (e + 1) for e in range(ph.n_ends)]
+
+
+def _node_rows(ph: PhaseFunctions, v: _Vars) -> Any:
     import casadi as ca
 
-    N, nx, nm = ph.n_intervals, ph.nx, strategy.n_mid(ph)
+    N = ph.n_intervals
+    if ph.n_node_params:
+        return ph.node.map(N + 1)(v.X, ca.repmat(v.P, 1, N + 1), v.K)
+    return ph.node.map(N + 1)(v.X, ca.repmat(v.P, 1, N + 1))
+
+
+def _cost(ph: PhaseFunctions, v: _Vars) -> Any:
+    """sum_p T_p + sum_j k_j (T_p / M | 1 / N) sum over phase p of u_j^2 (scaled)."""
+    import casadi as ca
+
+    N, Mp = ph.n_intervals, ph.per_phase
+    if ph.n_phases == 1 and ph.nu == 1:
+        jc = v.P[ph.jerk_coef_index]
+        return v.T + jc * (v.T / N if ph.jerk_integral else 1.0 / N) * ca.sumsqr(v.Uv)
+    f = ca.sum1(v.T)
+    for q in range(ph.n_phases):
+        weight = v.T[q] / Mp if ph.jerk_integral else 1.0 / N
+        for j in range(ph.nu):
+            f = f + v.P[ph.jerk_coef_index + j] * weight * ca.sumsqr(v.U[j, q * Mp:(q + 1) * Mp])
+    return f
+
+
+def ipopt_nlp(ph: PhaseFunctions, strategy: HermiteSimpson | RK4Shooting, lbX: np.ndarray, ubX: np.ndarray,
+              lbB: np.ndarray | None = None, ubB: np.ndarray | None = None) -> NlpFunctions:
+    """The canonical layout w = [T, X, U, M] with block-assembled derivatives (IPOPT); lbB/ubB
+    (nb, n_ends): the bounds of the boundary rows at each inner phase end."""
+    import casadi as ca
+
+    N, nm = ph.n_intervals, strategy.n_mid(ph)
     interval = strategy.interval(ph)
-    T, Xv, Uv, Mv = ca.MX.sym("T"), ca.MX.sym("X", nx * (N + 1)), ca.MX.sym("U", N), ca.MX.sym("M", nm * N)
-    p = ca.MX.sym("p", ph.n_params)
-    X, U = ca.reshape(Xv, nx, N + 1), ca.reshape(Uv, 1, N)
-    M = ca.reshape(Mv, nm, N) if nm else ca.MX(0, N)
-    hT = T / N
-    defects = interval.map(N)(X[:, :N], X[:, 1:], U, ca.repmat(hT, 1, N), M, ca.repmat(p, 1, N))
-    g_nodes = ph.node.map(N + 1)(X, ca.repmat(p, 1, N + 1))
-    g_all = ca.vertcat(ca.vec(defects), ca.vec(g_nodes), ph.residual(X[:, N], p))
-    w = ca.vertcat(T, Xv, Uv, Mv)
-    jc = p[ph.jerk_coef_index]
-    f = T + jc * (hT if ph.jerk_integral else 1.0 / N) * ca.sumsqr(Uv)
-    jac, hess = _canonical_derivatives(ph, interval, nm, w, p, g_all, T, X, U, M)
+    v = _Vars.of(ph, nm)
+    X, p, w = v.X, v.p, v.w
+    defects = interval.map(N)(X[:, :N], X[:, 1:], v.U, v.H, v.M, ca.repmat(v.P, 1, N))
+    rows = [ca.vec(defects), ca.vec(_node_rows(ph, v)), ph.residual(X[:, N], v.P)]
+    if ph.boundary is not None:
+        ends = _ends(ph)
+        rows.append(ca.vec(ph.boundary.map(len(ends))(X[:, ends], v.Q, ca.repmat(v.P, 1, len(ends)))))
+    g_all = ca.vertcat(*rows)
+    f = _cost(ph, v)
+    jac, hess = _canonical_derivatives(ph, interval, nm, v, g_all)
     lam_f, lam_g = ca.MX.sym("lam_f"), ca.MX.sym("lam_g", g_all.numel())
     grad_f = ca.gradient(f, w)
     grad_lag = lam_f * grad_f + ca.mtimes(jac.T, lam_g)
@@ -167,57 +295,94 @@ def ipopt_nlp(ph: PhaseFunctions, strategy: HermiteSimpson | RK4Shooting, lbX: n
         ca.Function("nlp_hess_l", [w, p, lam_f, lam_g], [hess(lam_f, lam_g)], ["x", "p", "lam_f", "lam_g"],
                     ["triu_hess_gamma_x_x"]),
     )
-    lb_int, ub_int = strategy.interval_bounds(ph)
-    lbg = np.concatenate([np.tile(lb_int, N), np.tile(ph.node_lb, N + 1), -np.inf * np.ones(ph.residual.numel_out(0))])
-    ubg = np.concatenate([np.tile(ub_int, N), np.tile(ph.node_ub, N + 1), np.zeros(ph.residual.numel_out(0))])
+    lbg, ubg = constraint_bounds(ph, strategy, lbB, ubB)
     lbx, ubx = canonical_bounds(ph, nm, lbX, ubX)
     return NlpFunctions(functions, lbg, ubg, lbx, ubx, None, nm)
 
 
-def _canonical_derivatives(ph: PhaseFunctions, interval: Any, nm: int, w: Any, p: Any, g_all: Any,
-                           T: Any, X: Any, U: Any, M: Any) -> tuple[Any, Any]:
+@dataclass(frozen=True)
+class _Piece:
+    """One row function's local derivatives: Jacobian and Hessian nonzeros as mappable functions
+    of (z, extra..., P[, lam]), their patterns, and its row count."""
+
+    jac: Any
+    hess: Any
+    jr: np.ndarray
+    jc: np.ndarray
+    hr: np.ndarray
+    hc: np.ndarray
+    n_rows: int
+
+    @classmethod
+    def of(cls, name: str, fun: Any, zp: Any, extra: tuple[Any, ...], ps: Any, extra_first: bool) -> "_Piece":
+        import casadi as ca
+
+        args = (zp, *extra, ps) if extra_first else (zp, ps, *extra)
+        g = fun(*args)
+        lam = ca.SX.sym(f"lam_{name}", g.numel())
+        j, jr, jc, h, hr, hc = local_derivatives(g, zp, lam)
+        return cls(ca.Function(f"{name}_jac", list(args), [j]), ca.Function(f"{name}_hess", [*args, lam], [h]),
+                   jr, jc, hr, hc, int(g.numel()))
+
+
+def _canonical_derivatives(ph: PhaseFunctions, interval: Any, nm: int, vs: _Vars, g_all: Any) -> tuple[Any, Any]:
     """Constraint Jacobian and a Lagrangian-Hessian maker assembled from per-interval and per-node
     blocks (differentiating each small piece once is far cheaper than the whole NLP)."""
     import casadi as ca
 
-    N, nx = ph.n_intervals, ph.nx
-    v = ca.SX.sym("v", 1 + 2 * nx + 1 + nm)
-    vT, vz, vz1, vu, vm = v[0], v[1:1 + nx], v[1 + nx:1 + 2 * nx], v[1 + 2 * nx], v[2 + 2 * nx:]
+    N, nx, nu, nT = ph.n_intervals, ph.nx, ph.nu, ph.n_phases
+    T, X, U, M, p = vs.T, vs.X, vs.U, vs.M, vs.P
+    v = ca.SX.sym("v", 1 + 2 * nx + nu + nm)
+    vT, vz, vz1, vm = v[0], v[1:1 + nx], v[1 + nx:1 + 2 * nx], v[1 + 2 * nx + nu:]
+    vu = v[1 + 2 * nx] if nu == 1 else v[1 + 2 * nx:1 + 2 * nx + nu]
     ps = ca.SX.sym("P", ph.n_params)
-    d = interval(vz, vz1, vu, vT / N, vm, ps)
+    d = interval(vz, vz1, vu, vT / ph.per_phase, vm, ps)
     lam_d, sig = ca.SX.sym("lam_d", d.numel()), ca.SX.sym("sigma")
     jd, jdr, jdc, hd, hdr, hdc = local_derivatives(d, v, lam_d, sig * _interval_cost(ph, vT, vu, ps))
     zp = ca.SX.sym("z", nx)
-    gn, gr = ph.node(zp, ps), ph.residual(zp, ps)
-    lam_n, lam_r = ca.SX.sym("lam_n", gn.numel()), ca.SX.sym("lam_r", gr.numel())
-    jn, jnr, jnc, hn, hnr, hnc = local_derivatives(gn, zp, lam_n)
-    jr, jrr, jrc, hr, hrr, hrc = local_derivatives(gr, zp, lam_r)
-    nd, nn = d.numel(), gn.numel()
-    xcol = lambda k: 1 + nx * k + np.arange(nx)  # noqa: E731  (global indices of node k)
-    ucol, mcol = 1 + nx * (N + 1), 1 + nx * (N + 1) + N
-    idx = [np.concatenate([[0], xcol(k), xcol(k + 1), [ucol + k], mcol + nm * k + np.arange(nm)]) for k in range(N)]
-    J_rows = np.concatenate([k * nd + jdr for k in range(N)] + [N * nd + k * nn + jnr for k in range(N + 1)]
-                            + [N * nd + (N + 1) * nn + jrr])
-    J_cols = np.concatenate([idx[k][jdc] for k in range(N)] + [xcol(k)[jnc] for k in range(N + 1)] + [xcol(N)[jrc]])
-    H_rows = np.concatenate([idx[k][hdr] for k in range(N)] + [xcol(k)[hnr] for k in range(N + 1)] + [xcol(N)[hrr]])
-    H_cols = np.concatenate([idx[k][hdc] for k in range(N)] + [xcol(k)[hnc] for k in range(N + 1)] + [xcol(N)[hrc]])
-    n_w, n_g = int(w.numel()), int(g_all.numel())
-    V = ca.vertcat(ca.repmat(T, 1, N), X[:, :N], X[:, 1:], U, M)
+    kp, qp = ca.SX.sym("k", ph.n_node_params), ca.SX.sym("q", ph.n_boundary_params)
+    node = _Piece.of("node", ph.node, zp, (kp,) if ph.n_node_params else (), ps, False)
+    res = _Piece.of("residual", ph.residual, zp, (), ps, False)
+    bnd = _Piece.of("boundary", ph.boundary, zp, (qp,), ps, True) if ph.boundary is not None else None
+    ends = _ends(ph)
+    nd, nn, nr = d.numel(), node.n_rows, res.n_rows
+    xcol = lambda k: nT + nx * k + np.arange(nx)  # noqa: E731  (global indices of node k)
+    ucol, mcol = nT + nx * (N + 1), nT + nx * (N + 1) + nu * N
+    Mp = ph.per_phase
+    idx = [np.concatenate([[k // Mp], xcol(k), xcol(k + 1), ucol + nu * k + np.arange(nu), mcol + nm * k + np.arange(nm)])
+           for k in range(N)]
+    b0 = N * nd + (N + 1) * nn + nr
+    J_rows = [k * nd + jdr for k in range(N)] + [N * nd + k * nn + node.jr for k in range(N + 1)] + [N * nd + (N + 1) * nn + res.jr]
+    J_cols = [idx[k][jdc] for k in range(N)] + [xcol(k)[node.jc] for k in range(N + 1)] + [xcol(N)[res.jc]]
+    H_rows = [idx[k][hdr] for k in range(N)] + [xcol(k)[node.hr] for k in range(N + 1)] + [xcol(N)[res.hr]]
+    H_cols = [idx[k][hdc] for k in range(N)] + [xcol(k)[node.hc] for k in range(N + 1)] + [xcol(N)[res.hc]]
+    if bnd is not None:
+        J_rows += [b0 + e * bnd.n_rows + bnd.jr for e in range(len(ends))]
+        J_cols += [xcol(k)[bnd.jc] for k in ends]
+        H_rows += [xcol(k)[bnd.hr] for k in ends]
+        H_cols += [xcol(k)[bnd.hc] for k in ends]
+    n_w, n_g = int(vs.w.numel()), int(g_all.numel())
+    V = ca.vertcat(vs.TI, X[:, :N], X[:, 1:], U, M)
     P, PN = ca.repmat(p, 1, N + 1), ca.repmat(p, 1, N)
+    node_in = (X, P, vs.K) if ph.n_node_params else (X, P)
+    XE, PE = X[:, ends], ca.repmat(p, 1, len(ends))
     JD = ca.Function("interval_jac", [v, ps], [jd]).map(N)(V, PN)
-    JN = ca.Function("node_jac", [zp, ps], [jn]).map(N + 1)(X, P)
-    JR = ca.Function("residual_jac", [zp, ps], [jr])(X[:, N], p)
-    jac = assemble(n_g, n_w, J_rows, J_cols, ca.vertcat(ca.vec(JD), ca.vec(JN), JR))
+    blocks = [ca.vec(JD), ca.vec(node.jac.map(N + 1)(*node_in)), res.jac(X[:, N], p)]
+    if bnd is not None:
+        blocks.append(ca.vec(bnd.jac.map(len(ends))(XE, vs.Q, PE)))
+    jac = assemble(n_g, n_w, np.concatenate(J_rows), np.concatenate(J_cols), ca.vertcat(*blocks))
     fh_int = ca.Function("interval_hess", [v, ps, lam_d, sig], [hd]).map(N)
-    fh_node = ca.Function("node_hess", [zp, ps, lam_n], [hn]).map(N + 1)
-    fh_res = ca.Function("residual_hess", [zp, ps, lam_r], [hr])
+    fh_node = node.hess.map(N + 1)
 
     def hess(lam_f: Any, lam_g: Any) -> Any:
         LD = ca.reshape(lam_g[:N * nd], nd, N)
         LN = ca.reshape(lam_g[N * nd:N * nd + (N + 1) * nn], nn, N + 1)
-        values = ca.vertcat(ca.vec(fh_int(V, PN, LD, ca.repmat(lam_f, 1, N))), ca.vec(fh_node(X, P, LN)),
-                            fh_res(X[:, N], p, lam_g[N * nd + (N + 1) * nn:]))
-        return assemble(n_w, n_w, H_rows, H_cols, values)
+        values = [ca.vec(fh_int(V, PN, LD, ca.repmat(lam_f, 1, N))), ca.vec(fh_node(*node_in, LN)),
+                  res.hess(X[:, N], p, lam_g[N * nd + (N + 1) * nn:b0])]
+        if bnd is not None:
+            LB = ca.reshape(lam_g[b0:], bnd.n_rows, len(ends))
+            values.append(ca.vec(bnd.hess.map(len(ends))(XE, vs.Q, PE, LB)))
+        return assemble(n_w, n_w, np.concatenate(H_rows), np.concatenate(H_cols), ca.vertcat(*values))
 
     return jac, hess
 
@@ -231,6 +396,9 @@ def fatrop_nlp(ph: PhaseFunctions, strategy: HermiteSimpson | RK4Shooting, lbX: 
     Constraints come as [gap_k, path_k] per stage, then [path_N, residual]."""
     import casadi as ca
 
+    if ph.n_phases != 1 or ph.nu != 1 or ph.boundary is not None or ph.n_node_params:
+        raise ValueError("FATROP's stagewise layout takes one phase with one control and no per-node "
+                         "or boundary parameters")
     N, nx = ph.n_intervals, ph.nx
     hermite = strategy.name == "hermite-simpson"
     nm = strategy.n_mid(ph)
@@ -326,4 +494,4 @@ def _stagewise_functions(ph: PhaseFunctions, f: dict[str, Any], nb: int, nxs: in
 
 
 __all__ = ["TRANSCRIPTIONS", "PhaseFunctions", "HermiteSimpson", "RK4Shooting", "get_transcription",
-           "canonical_bounds", "NlpFunctions", "ipopt_nlp", "fatrop_nlp"]
+           "canonical_bounds", "constraint_bounds", "NlpFunctions", "ipopt_nlp", "fatrop_nlp"]
