@@ -407,42 +407,58 @@ def _plan_p2p(scene: Any, art: Mapping[str, Any]) -> Any:
         # refine already re-planned with the checker's model on this scene: start there (one round less)
         opts = replace(opts, model=str(history[-1]["model"]))
     start = PathMotion(art["path"], art["refinement"].law)
-    maps = check = None
+    rows = None
     if art.get("robot") is not None:
-        opts = replace(opts, n_joints=art["robot"].n_joints)
-        maps, check = _joint_rate_model(art["robot"], np.asarray(art["robot_path"].q_at(0.0)))
+        rows = _joint_rate_model(art["robot"], np.asarray(art["robot_path"].q_at(0.0)))
     return plan_point_to_point(pts, (float(m.theta_rad[0]), float(m.theta_rad[1])), scene.tray_layout(),
                                _container_constants(scene), scene.slosh_limits(), opts, start=start,
-                               volume_radii_m=radii, volume_half_extents_m=half, joint_maps=maps, joint_check=check)
+                               volume_radii_m=radii, volume_half_extents_m=half, joint_rows=rows)
 
 
 JOINT_CHECK_HZ = 100.0
 """Rate of the joint-rate check between point-to-point rounds (the export re-checks at its rate)."""
 
 
-def _joint_rate_model(robot: Any, q0: Any) -> tuple[Any, Any]:
-    """(joint_maps, joint_check) of `stages.p2p.run_rounds` for a robot: IK at the node poses, the
-    tray Jacobian's inverse on [v; omega_z] (tray upright: the IK keeps R = Rz(theta)) over the
-    joint velocity limits, and the peak |qd| / qd_max along a motion."""
-    import numpy as np
+@dataclass(frozen=True)
+class _JointRateRows:
+    """Joint velocity rows of the point-to-point OCP (`stages.p2p.JointRowModel`): IK at the node
+    poses, the tray Jacobian's inverse on [v; omega_z] (tray upright: the IK keeps R = Rz(theta))
+    over factor times the joint velocity limits, in the rd and thd columns (b = 0); the check is
+    the peak |qd| / qd_max along a motion at JOINT_CHECK_HZ."""
 
-    from sloshplan.stages.export import motion_joint_samples, time_grid
+    robot: Any
+    q0: Any
 
-    vmax = np.asarray(robot.qd_max_rad_s, dtype=float)
+    @property
+    def n_rows(self) -> int:
+        return int(self.robot.n_joints)
 
-    def maps(motion: Any, t_nodes: Any, factor: float) -> Any:
-        js = motion_joint_samples(robot, motion, np.asarray(t_nodes), q0)
-        out = np.empty((js.q_rad.shape[0], robot.n_joints, 4))
+    def rows(self, motion: Any, t_nodes_s: Any, factor: float) -> tuple[Any, Any]:
+        import numpy as np
+
+        from sloshplan.stages.export import motion_joint_samples
+
+        vmax = np.asarray(self.robot.qd_max_rad_s, dtype=float)
+        js = motion_joint_samples(self.robot, motion, np.asarray(t_nodes_s), self.q0)
+        A = np.zeros((js.q_rad.shape[0], self.n_rows, 12))
         for k, q in enumerate(js.q_rad):
-            jinv = np.linalg.inv(robot.tray_jacobian(q))
-            out[k] = jinv[:, [0, 1, 2, 5]] / (factor * vmax)[:, None]
-        return out
+            jinv = np.linalg.inv(self.robot.tray_jacobian(q))
+            A[k][:, [3, 4, 5, 10]] = jinv[:, [0, 1, 2, 5]] / (factor * vmax)[:, None]
+        return A, np.zeros(A.shape[:2])
 
-    def check(motion: Any) -> float:
-        js = motion_joint_samples(robot, motion, time_grid(motion.t_end_s, JOINT_CHECK_HZ), q0)
+    def check(self, motion: Any) -> float:
+        import numpy as np
+
+        from sloshplan.stages.export import motion_joint_samples, time_grid
+
+        vmax = np.asarray(self.robot.qd_max_rad_s, dtype=float)
+        js = motion_joint_samples(self.robot, motion, time_grid(motion.t_end_s, JOINT_CHECK_HZ), self.q0)
         return float(np.max(np.abs(js.qd_rad_s) / vmax))
 
-    return maps, check
+
+def _joint_rate_model(robot: Any, q0: Any) -> _JointRateRows:
+    """The robot's joint rows of the point-to-point OCP (velocity limits only)."""
+    return _JointRateRows(robot, q0)
 
 
 def p2p_joint_check(robot: Any, robot_path: Any, motion: Any, rate_hz: float) -> dict[str, Any]:

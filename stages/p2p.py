@@ -6,53 +6,74 @@ through the waypoints r_j (or anywhere inside a sphere or an axis-aligned box ar
 way-volumes), from rest at r_0 to rest at r_end. The pipeline runs it as the `p2p` stage
 (`motion.optimize_path`), started from the refined spline plan.
 
-Formulation (one phase per leg between waypoints, each with its own free duration T_k and
-n_per_phase equal intervals; IPOPT):
+The problem is composed on the shared OCP layer (`stages.ocp`): one phase per leg between
+waypoints, each with its own free duration T_k and n_per_phase equal intervals;
 - state z = [r, rd, rdd (3 each), theta, thd, thdd, (x, y, xd, yd) of each constrained container],
-  control u = [d3r/dt3 (3), d3theta/dt3], piecewise constant; the kinematic chain is the exact
-  cubic of constant jerk, the sloshing states `rk4_substeps` classical RK4 steps of the model in
-  `stages.slosh` per interval (`_transcription`; optionally compiled to C with its derivatives);
+  controls u = [d3r/dt3 (3), d3theta/dt3], piecewise constant (`chain`: the exact cubic of
+  constant jerk); the sloshing states by Hermite-Simpson collocation (the default: the rows hold
+  between the nodes as the check sees them) or `rk4_substeps` classical RK4 steps per interval;
 - cost sum(T_k) + k_r h sum |u_r|^2 + k_theta h sum u_theta^2 (4.3a);
-- rest at both ends (4.3c, 4.3d), r = r_j at the end of leg j (4.3h; a sphere: |r - r_j| <= rho_j,
-  a box: |r - r_j| <= h_j per axis), |u| <= u_max (4.3g), optional height band (4.3i), tray speed,
-  acceleration, yaw rate and yaw acceleration bounds, and (g + r_z'') / g >= lift_ratio_min: below
-  -g the liquid models turn unstable and a plan that uses it departs from any check (`_node_rows`);
+- rest at both ends (4.3c, 4.3d); at the end of each inner leg the boundary rows (4.3h):
+  r - r_j = 0 (a waypoint), |r - r_j|^2 <= rho_j^2 (a sphere) or |r - r_j| <= h_j per axis (a box),
+  r_j and rho_j parameters and the kind in the rows' bounds, so every kind shares one problem;
+  |u| <= u_max (4.3g), optional height band (4.3i), tray speed, acceleration, yaw rate and yaw
+  acceleration bounds, and (g + r_z'') / g >= lift_ratio_min (below -g the liquid models turn
+  unstable and a plan that uses it departs from any check);
 - sloshing height <= limit at every node (4.3e); after the stop, the model's free-energy bound on
   the residual (4.3f), as in `stages.refine` (the rows are `stages.slosh_ocp`'s);
-- robot scenes (`n_joints` > 0): joint rates |A_k [rd; thd]| <= 1 at every node, A_k the inverse
-  tray Jacobian at an IK solution of node k (tray upright) over the joint velocity limits, given
-  at solve time and re-linearized by `run_rounds` while the check along the motion finds a rate
-  over its limit (5.7j-k, linearized).
-`plan_point_to_point` builds and runs the rounds (`run_rounds`): solve, the continuous-time check
-of every container (`stages.verify`), the checker's model once, then the limit tightened by
-limit / peak until the check passes.
+- robot scenes: general linear joint rows lb <= A_k kin_k + b_k <= ub per node (`JointRowModel`,
+  e.g. joint rates through the inverse tray Jacobian at an IK solution over the limits), A_k and
+  b_k parameters given at solve time; the rounds re-linearize them (the second check) while the
+  model's check along the motion finds a ratio over 1 (5.7j-k, linearized).
+Everything that differs between two scenes of one shape (waypoints, radii, container offsets and
+constants, the limit scale, tray limits, the joint rows) is a parameter: the NLP is compiled once
+per shape (`optimizer.jit`, the disk cache of `sloshplan.jit`). `plan_point_to_point` runs the
+shared rounds (`stages.ocp.rounds.run_rounds`): solve, the continuous-time check of every
+container (`stages.verify`), the checker's model once, the limit tightened by limit / peak, and
+the joint rows re-linearized until both checks pass.
 """
 
 from __future__ import annotations
 
+import hashlib
 import logging
+import os
+import shutil
 import time
 from dataclasses import dataclass, field, replace
-from typing import Any, Callable, Mapping, Sequence
+from functools import lru_cache
+from pathlib import Path
+from typing import Any, Mapping, Protocol, Sequence
 
 import numpy as np
 
 from sloshplan.arrays import freeze_fields
-from sloshplan.errors import SolverError, VerificationError
+from sloshplan.errors import SolverError
 from sloshplan.stages import slosh
 from sloshplan.stages.artifacts import SloshLimits, TrayLayout, TrayMotion, TrayState, Verification
-from sloshplan.stages.slosh_ocp import (OCP_LIMIT_MARGIN, OCP_MODELS, TIGHTEN_SAFETY, SloshScaling, height_rows,
-                                        residual_rows, scaled_rhs, tightening)
+from sloshplan.stages.ocp.layout import Layout
+from sloshplan.stages.ocp.params import ParamLayout
+from sloshplan.stages.ocp.rounds import RoundRecord, run_rounds
+from sloshplan.stages.ocp.solvers import NlpsolAdapter
+from sloshplan.stages.ocp.transcription import (TRANSCRIPTIONS, NlpFunctions, PhaseFunctions, canonical_bounds,
+                                                constraint_bounds, get_transcription, ipopt_nlp)
+from sloshplan.stages.slosh_ocp import OCP_LIMIT_MARGIN, OCP_MODELS, SloshScaling, height_rows, residual_rows, scaled_rhs
 
 logger = logging.getLogger(__name__)
 
 ROLLOUT_SUBSTEPS = 4
 """RK4 sub-steps per interval when the start's sloshing states are simulated."""
 N_KIN = 12  # r, rd, rdd, theta, thd, thdd
+N_U = 4  # d3r/dt3 (3), d3theta/dt3
+N_END_PARAMS = 4  # per inner leg end: r_j (3), rho_j
 WARM_MU_INIT, WARM_MULT_PUSH = 1.0e-4, 0.1
 """IPOPT's barrier start and bound push from a warm start (as in stages.refine)."""
 MIN_PER_PHASE, MAX_PER_PHASE = 10, 50
 """Intervals per leg from a scene: its n_intervals shared by the legs, within these."""
+JOINT_SAFETY = 0.98
+"""Each joint re-linearization round scales the joint rows' bound by (1 / checked peak ratio) times this."""
+JIT_ENV = "SLOSHPLAN_OCP_JIT"
+MUMPS_PIVOT_ORDER = 0
 
 
 @dataclass(frozen=True)
@@ -78,15 +99,13 @@ class PointToPointOptions:
     switch_to_verify_model: bool = True  # a plan failing the check is re-planned with its model
     max_rounds: int = 6
     first_margin: float = OCP_LIMIT_MARGIN  # the first round plans to this fraction of the limits
-    n_joints: int = 0  # > 0: joint-rate rows |A_k [rd; thd]| <= 1 per node, A_k given at solve time
     max_iterations: int = 2000
     max_wall_time_s: float | None = None  # per solve (IPOPT's max_wall_time)
     tolerance: float = 1.0e-8
-    rk4_substeps: int = 1  # RK4 steps of the sloshing states per interval
-    expand: bool = False  # the NLP in CasADi's SX: about as fast per iteration, 25x slower to build (Path 2)
+    transcription: str = "hermite-simpson"  # or rk4 (multiple shooting, rk4_substeps steps per interval)
+    rk4_substeps: int = 1
     warm_barrier: bool = True
-    jit: bool = False  # the interval function and its derivatives compiled to C (needs gcc; cached on disk;
-    # the first compile of a model and container size takes a minute or more, later builds reuse it)
+    jit: str = "auto"  # the NLP compiled to C per shape (disk cache): auto | on | off (True / False: on / off)
 
     @classmethod
     def from_scene(cls, scene: Any, n_legs: int) -> "PointToPointOptions":
@@ -99,15 +118,39 @@ class PointToPointOptions:
                    tray_acceleration_m_s2=lim.tray_acceleration_m_s2, yaw_rate_rad_s=lim.yaw_rate_rad_s,
                    yaw_acceleration_rad_s2=lim.yaw_acceleration_rad_s2, rest_s=scene.slosh.rest_s,
                    switch_to_verify_model=opt.switch_to_verify_model, max_rounds=opt.max_rounds,
-                   jit=getattr(opt, "jit", "auto") == "on")
+                   jit=getattr(opt, "jit", "auto"))
 
     def __post_init__(self) -> None:
+        if isinstance(self.jit, bool):
+            object.__setattr__(self, "jit", "on" if self.jit else "off")
         if self.model not in OCP_MODELS:
             raise ValueError(f"p2p model: {self.model!r} is not one of {', '.join(OCP_MODELS)}")
         if self.n_per_phase < 4:
             raise ValueError("p2p n_per_phase: at least 4")
         if self.jerk_max_m_s3 <= 0 or self.jerk_max_rad_s3 <= 0:
             raise ValueError("p2p jerk bounds must be > 0")
+        if self.transcription not in TRANSCRIPTIONS:
+            raise ValueError(f"p2p transcription: {self.transcription!r} is not one of {', '.join(TRANSCRIPTIONS)}")
+        if self.jit not in ("auto", "on", "off"):
+            raise ValueError(f"p2p jit: {self.jit!r} is not one of auto, on, off")
+
+    @property
+    def u_ref(self) -> np.ndarray:
+        """The jerk scale of the controls: the bounds (m/s^3, m/s^3, m/s^3, rad/s^3)."""
+        return np.array([self.jerk_max_m_s3] * 3 + [self.jerk_max_rad_s3])
+
+
+def chain(p: Any, v: Any, a: Any, j: Any, tau: Any) -> tuple[Any, Any, Any]:
+    """The exact cubic of constant jerk j from (p, v, a) after tau: (position, velocity,
+    acceleration). Plain arithmetic: NumPy arrays and CasADi expressions alike."""
+    return (p + v * tau + a * tau**2 / 2 + j * tau**3 / 6, v + a * tau + j * tau**2 / 2, a + j * tau)
+
+
+def kin_chain(z: Any, u: Any, tau: Any) -> tuple[Any, Any, Any, Any, Any, Any]:
+    """(r, rd, rdd, theta, thd, thdd) after tau from the chain states z[:12] under jerk u (4)."""
+    r, rd, rdd = chain(z[0:3], z[3:6], z[6:9], u[0:3], tau)
+    th, thd, thdd = chain(z[9], z[10], z[11], u[3], tau)
+    return r, rd, rdd, th, thd, thdd
 
 
 @dataclass(frozen=True)
@@ -143,52 +186,12 @@ class JerkMotion:
         i = np.clip(np.searchsorted(self.t_nodes_s, t, side="right") - 1, 0, self.jerk.shape[0] - 1)
         tau = (t - self.t_nodes_s[i])[:, None]
         z, u = self.kin_nodes[i], self.jerk[i]
-        at_rest = (np.asarray(t_s) < self.t_nodes_s[0]) | (np.asarray(t_s) > self.t_nodes_s[-1])
-
-        def chain(p, v, a, j):
-            pos = p + v * tau + a * tau**2 / 2 + j * tau**3 / 6
-            vel = v + a * tau + j * tau**2 / 2
-            acc = a + j * tau
-            return pos, np.where(at_rest[:, None], 0.0, vel), np.where(at_rest[:, None], 0.0, acc)
-
-        r, rd, rdd = chain(z[:, 0:3], z[:, 3:6], z[:, 6:9], u[:, 0:3])
-        th, thd, thdd = chain(z[:, 9:10], z[:, 10:11], z[:, 11:12], u[:, 3:4])
+        at_rest = ((np.asarray(t_s) < self.t_nodes_s[0]) | (np.asarray(t_s) > self.t_nodes_s[-1]))[:, None]
+        r, rd, rdd = chain(z[:, 0:3], z[:, 3:6], z[:, 6:9], u[:, 0:3], tau)
+        th, thd, thdd = chain(z[:, 9:10], z[:, 10:11], z[:, 11:12], u[:, 3:4], tau)
+        rd, rdd, thd, thdd = (np.where(at_rest, 0.0, x) for x in (rd, rdd, thd, thdd))
         return TrayState(t_s=np.asarray(t_s, float), r_m=r, rd_m_s=rd, rdd_m_s2=rdd, theta_rad=th[:, 0],
                          thd_rad_s=thd[:, 0], thdd_rad_s2=thdd[:, 0])
-
-
-@dataclass(frozen=True)
-class PointToPointProblem:
-    """A built point-to-point OCP: the solver, its bounds, the layout and the scaling."""
-
-    waypoints_m: np.ndarray  # (n_p + 2, 3): start, waypoints, goal
-    theta_rad: tuple[float, float]
-    tray: TrayLayout
-    constants: slosh.SloshConstants
-    limits: SloshLimits
-    options: PointToPointOptions
-    constrained: tuple[int, ...]
-    solver: Any
-    rollout: Any
-    lbx: np.ndarray
-    ubx: np.ndarray
-    lbg: np.ndarray
-    ubg: np.ndarray
-    rho_ref_m: float
-    build_wall_s: float
-    volumes: Any = None  # Volumes
-
-    @property
-    def n_legs(self) -> int:
-        return self.waypoints_m.shape[0] - 1
-
-    @property
-    def n_states(self) -> int:
-        return N_KIN + 4 * len(self.constrained)
-
-    @property
-    def n_intervals(self) -> int:
-        return self.n_legs * self.options.n_per_phase
 
 
 @dataclass(frozen=True)
@@ -215,140 +218,347 @@ class Volumes:
         return [j + 1 for j in range(self.radii_m.size) if self.radii_m[j] > 0]
 
 
-def _chain(z: Any, u: Any, tau: Any) -> tuple[list[Any], list[Any], list[Any], Any, Any, Any]:
-    """The exact constant-jerk cubic from node state z over tau (CasADi expressions)."""
-    r = [z[k] + z[3 + k] * tau + z[6 + k] * tau**2 / 2 + u[k] * tau**3 / 6 for k in range(3)]
-    rd = [z[3 + k] + z[6 + k] * tau + u[k] * tau**2 / 2 for k in range(3)]
-    rdd = [z[6 + k] + u[k] * tau for k in range(3)]
-    th = z[9] + z[10] * tau + z[11] * tau**2 / 2 + u[3] * tau**3 / 6
-    thd = z[10] + z[11] * tau + u[3] * tau**2 / 2
-    thdd = z[11] + u[3] * tau
-    return r, rd, rdd, th, thd, thdd
+class JointRowModel(Protocol):
+    """The robot's rows of the point-to-point OCP: lb <= A_k kin_k + b_k <= ub with bounds [-1, 1]
+    per node k, kin_k the 12 chain states [r, rd, rdd, theta, thd, thdd] of node k (a row for an
+    infinite limit has zero A and b)."""
+
+    n_rows: int
+
+    def rows(self, motion: TrayMotion, t_nodes_s: np.ndarray, factor: float) -> tuple[np.ndarray, np.ndarray]:
+        """(A (N + 1, n_rows, 12), b (N + 1, n_rows)) linearized on `motion` at the node times,
+        the limits scaled by `factor` (<= 1: tighter)."""
+
+    def check(self, motion: TrayMotion) -> float:
+        """The largest ratio to a limit along `motion` (continuous, at the model's check rate)."""
 
 
-def _transcription(model: slosh.SloshModel, c: slosh.SloshConstants, scaling: SloshScaling, offsets: np.ndarray,
-                   u_ref: np.ndarray, substeps: int, n_intervals: int, jit: bool = False) -> tuple[Any, Any]:
-    """(step(z, u_scaled, h) -> next node state, rollout mapaccum of the sloshing states): the
-    kinematics exactly, the sloshing states by `substeps` classical RK4 steps per interval."""
+# ---------------------------------------------------------------------------------------------
+# The problem's shape and its parameters
+# ---------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class P2pShape:
+    """Everything the symbolic point-to-point OCP depends on; scenes of one shape share one
+    compiled problem (waypoints, volumes, containers' place and size, limits are parameters)."""
+
+    model: str
+    transcription: str
+    n_legs: int
+    n_per_phase: int
+    n_containers: int
+    rk4_substeps: int
+    tray_velocity: bool
+    tray_acceleration: bool
+    yaw_rate: bool
+    yaw_acceleration: bool
+    lift_ratio: bool
+    n_joint_rows: int
+    nl_w: int
+
+    @property
+    def nx(self) -> int:
+        return N_KIN + 4 * self.n_containers
+
+    @property
+    def n_intervals(self) -> int:
+        return self.n_legs * self.n_per_phase
+
+    @property
+    def layout(self) -> Layout:
+        n_mid = 4 * self.n_containers if self.transcription == "hermite-simpson" else 0
+        return Layout(self.n_intervals, self.nx, N_KIN, n_mid, nu=N_U, n_phases=self.n_legs)
+
+    @property
+    def params(self) -> ParamLayout:
+        return ParamLayout((("eta_scale", 1), ("jerk_coef", N_U), ("u_ref", N_U), ("offsets", 2 * self.n_containers),
+                            ("constants", 9), ("scaling", 5), ("tray_limits", 4), ("lift_ratio", 1)))
+
+    @property
+    def n_node_params(self) -> int:
+        return self.n_joint_rows * (N_KIN + 1)
+
+
+def p2p_shape(options: PointToPointOptions, n_legs: int, n_containers: int, constants: slosh.SloshConstants,
+              n_joint_rows: int) -> P2pShape:
+    return P2pShape(model=slosh.get_model(options.model).name, transcription=options.transcription, n_legs=n_legs,
+                    n_per_phase=options.n_per_phase, n_containers=n_containers,
+                    rk4_substeps=options.rk4_substeps if options.transcription == "rk4" else 1,
+                    tray_velocity=options.tray_velocity_m_s is not None,
+                    tray_acceleration=options.tray_acceleration_m_s2 is not None,
+                    yaw_rate=options.yaw_rate_rad_s is not None,
+                    yaw_acceleration=options.yaw_acceleration_rad_s2 is not None,
+                    lift_ratio=options.lift_ratio_min is not None, n_joint_rows=int(n_joint_rows),
+                    nl_w=int(constants.w))
+
+
+def shared_params(shape: P2pShape, options: PointToPointOptions, offsets_m: np.ndarray, c: slosh.SloshConstants,
+                  sc: SloshScaling) -> np.ndarray:
+    """The shared parameter vector P of one scene (eta_scale 1)."""
+    u_ref = options.u_ref
+    weights = np.array([options.jerk_weight_r] * 3 + [options.jerk_weight_theta])
+    lims = (options.tray_velocity_m_s, options.tray_acceleration_m_s2, options.yaw_rate_rad_s,
+            options.yaw_acceleration_rad_s2)
+    return shape.params.pack({
+        "eta_scale": 1.0, "jerk_coef": weights * u_ref**2, "u_ref": u_ref,
+        "offsets": np.asarray(offsets_m, float).ravel(),
+        "constants": [c.radius_m, c.fill_height_m, c.nu_kin_m2_s, c.g_m_s2, c.omega_rad_s, c.mass_ratio, c.zeta,
+                      c.c_shape, c.alpha],
+        "scaling": [sc.eta_ref_m, sc.limit_over_ref, sc.rho_ref_m, sc.xd_ref_m_s, sc.residual_over_limit],
+        "tray_limits": [1.0 if v is None else v for v in lims],
+        "lift_ratio": 0.0 if options.lift_ratio_min is None else options.lift_ratio_min,
+    })
+
+
+# ---------------------------------------------------------------------------------------------
+# The symbolic problem of a shape
+# ---------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class _Symbols:
+    """P as CasADi symbols and what the physics reads from it."""
+
+    P: Any
+    blocks: Mapping[str, Any]
+    constants: slosh.SloshConstants
+    scaling: SloshScaling
+
+    @classmethod
+    def of(cls, shape: P2pShape) -> "_Symbols":
+        import casadi as ca
+
+        P = ca.SX.sym("P", shape.params.size)
+        B = shape.params.split(P)
+        k, g = B["constants"], B["scaling"]
+        c = slosh.SloshConstants(radius_m=k[0], fill_height_m=k[1], nu_kin_m2_s=k[2], g_m_s2=k[3], omega_rad_s=k[4],
+                                 mass_ratio=k[5], zeta=k[6], c_shape=k[7], alpha=k[8], w=shape.nl_w)
+        return cls(P, B, c, SloshScaling(g[0], g[1], g[2], g[3], g[4]))
+
+    def rhs(self, shape: P2pShape, zs: Any, rdd: Any, th: Any, thd: Any, thdd: Any) -> Any:
+        """d/dt of the scaled sloshing states under the tray's (rdd, th, thd, thdd)."""
+        import casadi as ca
+
+        off = self.blocks["offsets"]
+        acc = [rdd[0], rdd[1], rdd[2]]
+        exc = [slosh.container_acceleration(off[2 * i], off[2 * i + 1], acc, th, thd, thdd, ops=slosh.CASADI)
+               + (th, thd, thdd) for i in range(shape.n_containers)]
+        return ca.vertcat(*scaled_rhs(slosh.get_model(shape.model), self.constants, self.scaling, zs, exc))
+
+    def rhs_at(self, shape: P2pShape, zs: Any, z: Any, u: Any, tau: Any) -> Any:
+        _, _, rdd, th, thd, thdd = kin_chain(z, u, tau)
+        return self.rhs(shape, zs, rdd, th, thd, thdd)
+
+
+def _rk4(shape: P2pShape, sym: _Symbols, z: Any, u: Any, h: Any, substeps: int) -> Any:
+    """Sloshing states after one interval: `substeps` classical RK4 steps, the chain exact."""
+    zs, hs = z[N_KIN:], h / substeps
+    for j in range(substeps):
+        ta = j * hs
+        k1 = sym.rhs_at(shape, zs, z, u, ta)
+        k2 = sym.rhs_at(shape, zs + hs / 2 * k1, z, u, ta + hs / 2)
+        k3 = sym.rhs_at(shape, zs + hs / 2 * k2, z, u, ta + hs / 2)
+        k4 = sym.rhs_at(shape, zs + hs * k3, z, u, ta + hs)
+        zs = zs + hs / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+    return zs
+
+
+def _node_function(shape: P2pShape, sym: _Symbols) -> tuple[Any, np.ndarray, np.ndarray]:
+    """All node rows g(z, P[, k]) and their bounds: sloshing height, tray kinematics (squared
+    magnitude over the squared bound), the lift ratio, the linear joint rows A_k kin + b_k."""
     import casadi as ca
 
-    nc = offsets.shape[0]
-    z, uh, h = ca.SX.sym("z", N_KIN + 4 * nc), ca.SX.sym("u", 4), ca.SX.sym("h")
-    off = ca.SX.sym("offsets", 2 * nc)  # an input, so one compiled step serves every row of the same containers
-    u = uh * u_ref
+    zn, B = ca.SX.sym("zn", shape.nx), sym.blocks
+    model = slosh.get_model(shape.model)
+    rows = [row for _, row in height_rows(model, sym.constants, sym.scaling, zn[N_KIN:], zn[10], B["eta_scale"][0],
+                                          shape.n_containers)]
+    lb, ub = [-np.inf] * len(rows), [0.0] * len(rows)
+    lim = B["tray_limits"]
+    for flag, expr, k in ((shape.tray_velocity, ca.sumsqr(zn[3:6]), 0), (shape.tray_acceleration, ca.sumsqr(zn[6:9]), 1),
+                          (shape.yaw_rate, zn[10] ** 2, 2), (shape.yaw_acceleration, zn[11] ** 2, 3)):
+        if flag:
+            rows.append(expr / lim[k] ** 2)
+            lb.append(-np.inf)
+            ub.append(1.0)
+    if shape.lift_ratio:  # (g + az) / g >= ratio
+        rows.append(B["lift_ratio"][0] - (slosh.G_M_S2 + zn[8]) / slosh.G_M_S2)
+        lb.append(-np.inf)
+        ub.append(0.0)
+    m = shape.n_joint_rows
+    inputs = [zn, sym.P]
+    if m:
+        kp = ca.SX.sym("k", shape.n_node_params)
+        A = ca.reshape(kp[:m * N_KIN], m, N_KIN)
+        rows.append(ca.mtimes(A, zn[:N_KIN]) + kp[m * N_KIN:])
+        lb += [-1.0] * m
+        ub += [1.0] * m
+        inputs.append(kp)
+    return ca.Function("p2p_nodes", inputs, [ca.vertcat(*rows)]), np.array(lb), np.array(ub)
 
-    def slosh_rhs(zs: Any, tau: Any) -> Any:
-        _, _, rdd, th, thd, thdd = _chain(z, u, tau)
-        exc = [slosh.container_acceleration(off[2 * i], off[2 * i + 1], rdd, th, thd, thdd, ops=slosh.CASADI)
-               + (th, thd, thdd) for i in range(nc)]
-        return ca.vertcat(*scaled_rhs(model, c, scaling, zs, exc))
 
-    def rk4(n_sub: int) -> Any:
-        zs, hs = z[N_KIN:], h / n_sub
-        for j in range(n_sub):
-            ta = j * hs
-            k1 = slosh_rhs(zs, ta)
-            k2 = slosh_rhs(zs + hs / 2 * k1, ta + hs / 2)
-            k3 = slosh_rhs(zs + hs / 2 * k2, ta + hs / 2)
-            k4 = slosh_rhs(zs + hs * k3, ta + hs)
-            zs = zs + hs / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
-        return zs
+def _boundary_function(shape: P2pShape) -> Any:
+    """Rows at an inner leg end, q = [r_j (3), rho_j]: r - r_j (a waypoint: = 0; a box: within
+    +-h_j) and |r - r_j|^2 / rho_j^2 (a sphere: <= 1); the kind is in the bounds."""
+    import casadi as ca
 
-    r1, rd1, rdd1, th1, thd1, thdd1 = _chain(z, u, h)
-    step = ca.Function("p2p_step", [z, uh, h, off], [ca.vertcat(*r1, *rd1, *rdd1, th1, thd1, thdd1, rk4(substeps))])
+    z, q, P = ca.SX.sym("z", shape.nx), ca.SX.sym("q", N_END_PARAMS), ca.SX.sym("P", shape.params.size)
+    d = z[0:3] - q[0:3]
+    return ca.Function("p2p_leg_end", [z, q, P], [ca.vertcat(d, ca.sumsqr(d) / q[3] ** 2)])
+
+
+def _phase(shape: P2pShape) -> tuple[PhaseFunctions, Any]:
+    """The transcription pieces of a shape (see stages.ocp.transcription) and the rollout of the
+    start's sloshing states."""
+    import casadi as ca
+
+    sym = _Symbols.of(shape)
+    nx, nc, P = shape.nx, shape.n_containers, sym.P
+    z, z1, zm = ca.SX.sym("z", nx), ca.SX.sym("z1", nx), ca.SX.sym("zm", 4 * nc)
+    uh, h = ca.SX.sym("u_scaled", N_U), ca.SX.sym("h")
+    u = uh * sym.blocks["u_ref"]
+    chain1 = ca.vertcat(*kin_chain(z, u, h))
+    step = ca.Function("step", [z, uh, h, P], [ca.vertcat(chain1, _rk4(shape, sym, z, u, h, shape.rk4_substeps))])
+    f0 = sym.rhs(shape, z[N_KIN:], z[6:9], z[9], z[10], z[11])
+    f1 = sym.rhs(shape, z1[N_KIN:], z1[6:9], z1[9], z1[10], z1[11])
+    fm = sym.rhs_at(shape, zm, z, u, h / 2)
+    defect = ca.vertcat(z1[:N_KIN] - chain1, z1[N_KIN:] - z[N_KIN:] - h / 6 * (f0 + 4 * fm + f1),
+                        zm - (z[N_KIN:] + z1[N_KIN:]) / 2 - h / 8 * (f0 - f1))
+    collocation = ca.Function("hermite_simpson", [z, z1, uh, h, zm, P], [defect])
+    node, lbn, ubn = _node_function(shape, sym)
+    zr = ca.SX.sym("zr", nx)
+    residual = ca.Function("residual_bound", [zr, P], [ca.vertcat(*residual_rows(
+        slosh.get_model(shape.model), sym.constants, sym.scaling, zr[N_KIN:], sym.blocks["eta_scale"][0], nc))])
+    ph = PhaseFunctions(n_intervals=shape.n_intervals, nx=nx, n_params=shape.params.size, step=step,
+                        collocation=collocation, n_eq_rows=int(defect.numel()), n_mid_rows=0, node=node,
+                        node_lb=lbn, node_ub=ubn, residual=residual,
+                        jerk_coef_index=shape.params.offsets()["jerk_coef"].start, jerk_integral=True,
+                        bounded_jerk=True, n_slosh=4 * nc, nu=N_U, n_phases=shape.n_legs,
+                        boundary=_boundary_function(shape) if shape.n_legs > 1 else None,
+                        n_boundary_params=N_END_PARAMS if shape.n_legs > 1 else 0,
+                        n_node_params=shape.n_node_params)
+    return ph, _rollout(shape, sym, z, uh, h)
+
+
+def _rollout(shape: P2pShape, sym: _Symbols, z: Any, uh: Any, h: Any) -> Any:
+    """p2p_rollout(zs0, [kin (12), u_scaled (4), h] per interval (17, N), P) -> the sloshing states
+    (4 nc, N) at the interval ends under a prescribed motion (ROLLOUT_SUBSTEPS RK4 steps each)."""
+    import casadi as ca
+
+    nc, N = shape.n_containers, shape.n_intervals
+    zs_in, kin = ca.SX.sym("zs", 4 * nc), ca.SX.sym("kin", N_KIN)
+    nxt = _rk4(shape, sym, ca.vertcat(kin, zs_in), uh * sym.blocks["u_ref"], h, ROLLOUT_SUBSTEPS)
+    one = ca.Function("p2p_rollout_step", [zs_in, ca.vertcat(kin, uh, h), sym.P], [nxt])
+    zs0, inputs, Pm = ca.MX.sym("zs0", 4 * nc), ca.MX.sym("inputs", N_KIN + N_U + 1, N), ca.MX.sym("p", shape.params.size)
+    return ca.Function("p2p_rollout", [zs0, inputs, Pm], [one.mapaccum("p2p_rollout_acc", N)(zs0, inputs,
+                                                                                              ca.repmat(Pm, 1, N))])
+
+
+# ---------------------------------------------------------------------------------------------
+# Compiled once per shape: in this process (memory) and across runs (the disk cache)
+# ---------------------------------------------------------------------------------------------
+
+
+_CODE_FILES = ("p2p.py", "slosh.py", "slosh_ocp.py", "ocp/transcription.py", "ocp/derivatives.py", "ocp/params.py")
+
+
+@lru_cache(maxsize=1)
+def code_version() -> str:
+    """Hash of the sources the generated problem depends on (a new version never loads an old library)."""
+    root = Path(__file__).resolve().parent
+    digest = hashlib.sha256()
+    for name in _CODE_FILES:
+        digest.update((root / name).read_bytes())
+    return digest.hexdigest()[:16]
+
+
+def _jit_enabled(options: PointToPointOptions) -> bool:
+    """Compile? options.jit on/off, or auto: on unless SLOSHPLAN_OCP_JIT=0 (tests use the VM); and a C compiler."""
+    if options.jit != "auto":
+        on = options.jit == "on"
+    else:
+        on = os.environ.get(JIT_ENV, "1").strip().lower() not in ("0", "off", "false", "no")
+    return on and shutil.which("gcc") is not None
+
+
+@dataclass(frozen=True)
+class _ShapeNlp:
+    """A shape's NLP, obtained once per process: its library (or, on the virtual machine, its
+    functions), its phase pieces (for the bounds) and the rollout."""
+
+    shape: P2pShape
+    phase: PhaseFunctions
+    library: str | None
+    nlp: NlpFunctions | None
+    rollout: Any
+    diagnostics: Mapping[str, Any]
+
+
+def _library_nlp(shape: P2pShape, ph: PhaseFunctions) -> _ShapeNlp:
+    """The shape's library from the disk cache, generated and compiled first if it is not there
+    (raises RuntimeError when it cannot be compiled)."""
+    import casadi as ca
+
+    from sloshplan.jit import keyed_library
+
+    def source() -> str:
+        nlp = _symbolic_nlp(shape, ph)
+        cg = ca.CodeGenerator("sloshplan_p2p", {"with_header": False})
+        for fn in (*nlp.functions, _phase(shape)[1]):
+            cg.add(fn)
+        return cg.dump()
+
+    t0 = time.perf_counter()
+    library, hit = keyed_library("sloshplan_p2p_ipopt", f"{shape!r} code {code_version()}", source)
+    diag = {"jit_cache_hit": hit, "jit_wall_s": time.perf_counter() - t0, "jit_library": str(library),
+            "compiled": not hit}
+    return _ShapeNlp(shape, ph, str(library), None, ca.external("p2p_rollout", str(library)), diag)
+
+
+def _symbolic_nlp(shape: P2pShape, ph: PhaseFunctions) -> NlpFunctions:
+    """The canonical NLP of a shape (bounds: placeholders; every scene gives its own)."""
+    N, nx, nb = shape.n_intervals, shape.nx, ph.n_boundary_rows
+    free = np.full((nb, ph.n_ends), np.inf) if nb else None
+    return ipopt_nlp(ph, get_transcription(shape.transcription), -np.inf * np.ones((nx, N + 1)),
+                     np.inf * np.ones((nx, N + 1)), None if free is None else -free, free)
+
+
+_NLPS: dict[tuple[P2pShape, bool], _ShapeNlp] = {}
+_SOLVERS: dict[tuple[Any, ...], Any] = {}
+
+
+def clear_compiled() -> None:
+    """Forget every problem this process built or loaded (as a new process would start)."""
+    _NLPS.clear()
+    _SOLVERS.clear()
+
+
+def _shape_nlp(shape: P2pShape, options: PointToPointOptions) -> tuple[_ShapeNlp, bool]:
+    """The shape's NLP, once per process (compiled when options.jit allows, else the VM); whether
+    it was already in memory."""
+    jit = _jit_enabled(options)
+    nlp = _NLPS.get((shape, jit))
+    if nlp is not None:
+        return nlp, True
+    ph, rollout = _phase(shape)
+    nlp = None
     if jit:
-        step = _compiled_step(step)
-    off_dm = ca.DM(np.asarray(offsets, dtype=float).ravel())
-    zm, um, hm = ca.MX.sym("z", z.numel()), ca.MX.sym("u", 4), ca.MX.sym("h")
-    interval = ca.Function("p2p_interval", [zm, um, hm], [step(zm, um, hm, off_dm)])
-    zs_in, kin_in = ca.SX.sym("zs", 4 * nc), ca.SX.sym("kin", N_KIN)
-    roll = ca.Function("p2p_roll", [z, uh, h, off], [rk4(max(substeps, ROLLOUT_SUBSTEPS))])
-    rollout = ca.Function("p2p_rollout_step", [zs_in, ca.vertcat(kin_in, uh, h)],
-                          [roll(ca.vertcat(kin_in, zs_in), uh, h, off_dm)]).mapaccum("p2p_rollout", n_intervals)
-    return interval, rollout
-
-
-def _compiled_step(step: Any) -> Any:
-    """The interval function with the derivatives IPOPT's Jacobian and Hessian take from it
-    (jac_, fwd1_, adj1_, jac_adj1_) compiled to C (disk cache,
-    `sloshplan.jit`): the exact Hessian of the RK4 step dominates IPOPT's time in CasADi's virtual
-    machine (Path 2, 4 containers, NL: 8.8 s of 11 s). Falls back to `step` without a compiler."""
-    import casadi as ca
-
-    from sloshplan.jit import compiled_library
-
-    adj = step.reverse(1)
-    cg = ca.CodeGenerator("sloshplan_p2p", {"with_header": False})
-    for f in (step, step.jacobian(), step.forward(1), adj, adj.jacobian()):
-        cg.add(f)
-    try:
-        library, hit = compiled_library(cg.dump(), "sloshplan_p2p")
-    except RuntimeError as exc:
-        logger.warning("point-to-point step not compiled (%s); using the CasADi virtual machine", exc)
-        return step
-    logger.debug("point-to-point step: %s (cache hit %s)", library, hit)
-    return ca.external(step.name(), str(library))
-
-
-def _node_rows(model: slosh.SloshModel, c: slosh.SloshConstants, scaling: SloshScaling, options: PointToPointOptions,
-               nc: int) -> tuple[Any, Any, list[float], list[float]]:
-    """(rows at every node, residual rows at the end, their lower and upper bounds): sloshing
-    height, tray speed / acceleration / yaw rate bounds, the lift ratio."""
-    import casadi as ca
-
-    zn, p_scale = ca.SX.sym("zn", N_KIN + 4 * nc), ca.SX.sym("eta_scale")
-    rows = [row for _, row in height_rows(model, c, scaling, zn[N_KIN:], zn[10], p_scale, nc)]
-    lbn, ubn = [-ca.inf] * len(rows), [0.0] * len(rows)
-    for value, expr in ((options.tray_velocity_m_s, ca.sumsqr(zn[3:6])),
-                        (options.tray_acceleration_m_s2, ca.sumsqr(zn[6:9])),
-                        (options.yaw_rate_rad_s, zn[10] ** 2), (options.yaw_acceleration_rad_s2, zn[11] ** 2)):
-        if value is not None:  # squared magnitude over the squared bound <= 1
-            rows.append(expr / value**2)
-            lbn.append(-ca.inf)
-            ubn.append(1.0)
-    if options.lift_ratio_min is not None:  # (g + az) / g >= ratio
-        rows.append(options.lift_ratio_min - (slosh.G_M_S2 + zn[8]) / slosh.G_M_S2)
-        lbn.append(-ca.inf)
-        ubn.append(0.0)
-    node_fun = ca.Function("p2p_nodes", [zn, p_scale], [ca.vertcat(*rows)])
-    residual_fun = ca.Function("p2p_residual", [zn, p_scale],
-                               [ca.vertcat(*residual_rows(model, c, scaling, zn[N_KIN:], p_scale, nc))])
-    return node_fun, residual_fun, lbn, ubn
-
-
-def _state_bounds(pts: np.ndarray, theta_rad: tuple[float, float], volumes: Volumes, options: PointToPointOptions,
-                  nx: int) -> tuple[np.ndarray, np.ndarray]:
-    """Bounds of the node states (nx, N + 1): rest at both ends, the leg ends at their waypoints
-    (or in their boxes), the height band."""
-    n_legs, M = pts.shape[0] - 1, options.n_per_phase
-    N = n_legs * M
-    lbX, ubX = -np.inf * np.ones((nx, N + 1)), np.inf * np.ones((nx, N + 1))
-    if options.z_min_m is not None:
-        lbX[2, :] = options.z_min_m
-    if options.z_max_m is not None:
-        ubX[2, :] = options.z_max_m
-    for k in (0, N):  # rest at both ends: pose given, derivatives 0 (sloshing at rest at t = 0)
-        lbX[3:9, k] = ubX[3:9, k] = 0.0
-        lbX[10:12, k] = ubX[10:12, k] = 0.0
-    lbX[9, 0], ubX[9, 0] = theta_rad[0], theta_rad[0]
-    lbX[9, N], ubX[9, N] = theta_rad[1], theta_rad[1]
-    lbX[N_KIN:, 0] = ubX[N_KIN:, 0] = 0.0
-    lbX[0:3, 0] = ubX[0:3, 0] = pts[0]
-    spheres = volumes.spheres()
-    for j in range(1, n_legs + 1):  # the end of leg j is waypoint j (the goal for the last)
-        if j in spheres:
-            continue
-        lbX[0:3, j * M], ubX[0:3, j * M] = pts[j], pts[j]
-        if volumes.half_extents_m is not None and j < n_legs:
-            lbX[0:3, j * M] = pts[j] - volumes.half_extents_m[j - 1]
-            ubX[0:3, j * M] = pts[j] + volumes.half_extents_m[j - 1]
-    return lbX, ubX
+        try:
+            nlp = _library_nlp(shape, ph)
+        except RuntimeError as exc:
+            logger.warning("point-to-point OCP not compiled (%s); using the CasADi virtual machine", exc)
+            nlp = _ShapeNlp(shape, ph, None, _symbolic_nlp(shape, ph), rollout,
+                            {"compiled": False, "virtual_machine": True, "jit_error": str(exc)})
+    if nlp is None:
+        nlp = _ShapeNlp(shape, ph, None, _symbolic_nlp(shape, ph), rollout, {"compiled": False, "virtual_machine": True})
+    _NLPS[(shape, jit)] = nlp
+    return nlp, False
 
 
 def _ipopt_options(options: PointToPointOptions) -> dict[str, Any]:
     opts = {"print_time": False, "ipopt.print_level": 0, "ipopt.sb": "yes", "ipopt.max_iter": options.max_iterations,
             "ipopt.tol": options.tolerance, "ipopt.mu_strategy": "adaptive", "ipopt.linear_solver": "mumps",
-            "expand": bool(options.expand)}
+            "ipopt.mumps_pivot_order": MUMPS_PIVOT_ORDER}
     if options.warm_barrier:  # every start is a plan or a previous optimum: a small barrier parameter
         opts.update({"ipopt.warm_start_init_point": "yes", "ipopt.mu_init": WARM_MU_INIT,
                      "ipopt.warm_start_mult_bound_push": WARM_MULT_PUSH})
@@ -357,74 +567,172 @@ def _ipopt_options(options: PointToPointOptions) -> dict[str, Any]:
     return opts
 
 
-def _joint_rate_fun(nx: int, nj: int) -> Any:
-    """(node state, vec of A (nj, 4)) -> A [rd; thd]: joint rates over their limits, IK-linearized."""
+def _nlpsol(nlp: _ShapeNlp, options: PointToPointOptions) -> Any:
+    """An IPOPT nlpsol of the shape's NLP with these options (cached: nothing is generated)."""
     import casadi as ca
 
-    z, a = ca.SX.sym("z", nx), ca.SX.sym("a", 4 * nj)
-    return ca.Function("p2p_joint_rates", [z, a], [ca.mtimes(ca.reshape(a, nj, 4), ca.vertcat(z[3:6], z[10]))])
+    key = (nlp.shape, nlp.library, options.max_iterations, options.tolerance, options.warm_barrier,
+           options.max_wall_time_s)
+    if key in _SOLVERS:
+        return _SOLVERS[key]
+    opts = _ipopt_options(options)
+    if nlp.library is not None:
+        function = ca.nlpsol("p2p", "ipopt", nlp.library, opts)
+    else:
+        fn = nlp.nlp
+        w, p = ca.MX.sym("w", fn.lbx.size), ca.MX.sym("p", nlp.phase.n_nlp_params)
+        f, g = fn.get("nlp")(w, p)
+        opts.update({"jac_g": fn.get("nlp_jac_g"), "hess_lag": fn.get("nlp_hess_l")})
+        function = ca.nlpsol("p2p", "ipopt", {"x": w, "f": f, "g": g, "p": p}, opts)
+    _SOLVERS[key] = function
+    return function
+
+
+# ---------------------------------------------------------------------------------------------
+# The problem: a compiled shape and one scene's numbers
+# ---------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class PointToPointProblem:
+    """A point-to-point OCP ready to solve: the shape's solver and this scene's numbers."""
+
+    waypoints_m: np.ndarray  # (n_p + 2, 3): start, waypoints, goal
+    theta_rad: tuple[float, float]
+    tray: TrayLayout
+    constants: slosh.SloshConstants
+    limits: SloshLimits
+    options: PointToPointOptions
+    constrained: tuple[int, ...]
+    shape: P2pShape
+    adapter: NlpsolAdapter
+    rollout: Any
+    shared: np.ndarray  # P at eta_scale 1
+    ends: np.ndarray  # (4, n_legs - 1): [r_j, rho_j] per inner leg end
+    scaling: SloshScaling
+    volumes: "Volumes"
+    build_wall_s: float
+    build_diagnostics: Mapping[str, Any] = field(default_factory=dict)
+
+    @property
+    def layout(self) -> Layout:
+        return self.shape.layout
+
+    @property
+    def n_legs(self) -> int:
+        return self.shape.n_legs
+
+    @property
+    def n_states(self) -> int:
+        return self.shape.nx
+
+    @property
+    def n_intervals(self) -> int:
+        return self.shape.n_intervals
+
+    @property
+    def rho_ref_m(self) -> float:
+        return self.scaling.rho_ref_m
+
+    @property
+    def solver(self) -> Any:
+        return self.adapter.function
+
+    def params(self, eta_scale: float = 1.0, joint_rows: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
+        """The NLP's parameter vector [P, leg ends, joint rows per node] at this limit scale."""
+        P = self.shared.copy()
+        P[0] = eta_scale
+        m, N = self.shape.n_joint_rows, self.n_intervals
+        parts = [P, self.ends.ravel(order="F")]
+        if m:
+            if joint_rows is None:
+                raise ValueError(f"joint_rows: (A ({N + 1}, {m}, 12), b ({N + 1}, {m})) needed ({m} joint rows)")
+            A, b = (np.asarray(x, float) for x in joint_rows)
+            if A.shape != (N + 1, m, N_KIN) or b.shape != (N + 1, m):
+                raise ValueError(f"joint_rows: A {A.shape} / b {b.shape} for ({N + 1}, {m}, 12) / ({N + 1}, {m})")
+            K = np.concatenate([np.transpose(A, (0, 2, 1)).reshape(N + 1, -1), b], axis=1)  # A column-major
+            parts.append(K.ravel())
+        return np.concatenate(parts)
+
+
+def _state_bounds(pts: np.ndarray, theta_rad: tuple[float, float], options: PointToPointOptions,
+                  shape: P2pShape) -> tuple[np.ndarray, np.ndarray]:
+    """Bounds of the node states (nx, N + 1): rest at both ends at the start and the goal, the
+    height band (the inner leg ends are boundary rows)."""
+    nx, N = shape.nx, shape.n_intervals
+    lbX, ubX = -np.inf * np.ones((nx, N + 1)), np.inf * np.ones((nx, N + 1))
+    if options.z_min_m is not None:
+        lbX[2, :] = options.z_min_m
+    if options.z_max_m is not None:
+        ubX[2, :] = options.z_max_m
+    for k in (0, N):  # rest at both ends: pose given, derivatives 0 (sloshing at rest at t = 0)
+        lbX[3:9, k] = ubX[3:9, k] = 0.0
+        lbX[10:12, k] = ubX[10:12, k] = 0.0
+    lbX[9, 0] = ubX[9, 0] = theta_rad[0]
+    lbX[9, N] = ubX[9, N] = theta_rad[1]
+    lbX[N_KIN:, 0] = ubX[N_KIN:, 0] = 0.0
+    lbX[0:3, 0] = ubX[0:3, 0] = pts[0]
+    lbX[0:3, N] = ubX[0:3, N] = pts[-1]
+    return lbX, ubX
+
+
+def _leg_end_rows(pts: np.ndarray, volumes: "Volumes") -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(q (4, n_ends), lbB, ubB (4, n_ends)) of the inner leg ends: a waypoint (r - r_j = 0), a
+    sphere (|r - r_j|^2 / rho_j^2 <= 1) or a box (|r - r_j| <= h_j per axis)."""
+    n_ends = pts.shape[0] - 2
+    q = np.vstack([pts[1:-1].T, np.ones((1, n_ends))])
+    lbB, ubB = -np.inf * np.ones((4, n_ends)), np.inf * np.ones((4, n_ends))
+    for e in range(n_ends):
+        if volumes.radii_m[e] > 0:
+            q[3, e] = volumes.radii_m[e]
+            ubB[3, e] = 1.0
+        elif volumes.half_extents_m is not None:
+            lbB[0:3, e], ubB[0:3, e] = -volumes.half_extents_m[e], volumes.half_extents_m[e]
+        else:
+            lbB[0:3, e] = ubB[0:3, e] = 0.0
+    return q, lbB, ubB
 
 
 def build_point_to_point(waypoints_m: np.ndarray, theta_rad: tuple[float, float], tray: TrayLayout,
                          constants: slosh.SloshConstants, limits: SloshLimits,
                          options: PointToPointOptions,
                          volume_radii_m: Sequence[float] | None = None,
-                         volume_half_extents_m: np.ndarray | None = None) -> PointToPointProblem:
-    """Build the CasADi NLP (no solving) through `waypoints_m` = [start, r_1 .. r_np, goal] (m).
+                         volume_half_extents_m: np.ndarray | None = None, *,
+                         n_joint_rows: int = 0) -> PointToPointProblem:
+    """The OCP (no solving) through `waypoints_m` = [start, r_1 .. r_np, goal] (m): its shape's
+    solver (built, loaded or compiled once per shape and process) and this scene's numbers.
 
     `volume_radii_m` (one per inner waypoint, m): way-volumes (thesis sec. 4.3), the leg ends
     anywhere within that distance of its waypoint (0: exactly through it).
     `volume_half_extents_m` ((n_p, 3), m): axis-aligned boxes around the waypoints instead.
+    `n_joint_rows` > 0: that many linear joint rows per node (`JointRowModel`), given at solve time.
     """
-    import casadi as ca
-
     t0 = time.perf_counter()
     pts = np.asarray(waypoints_m, dtype=float)
     if pts.ndim != 2 or pts.shape[1] != 3 or pts.shape[0] < 2:
         raise ValueError("waypoints_m: (n, 3) with n >= 2 (start, ..., goal)")
     volumes = Volumes.of(pts.shape[0] - 2, volume_radii_m, volume_half_extents_m)
-    model, c = slosh.get_model(options.model), constants
     constrained = tuple(options.constrained) if options.constrained is not None else tray.outermost_indices()
-    nc = len(constrained)
-    nx = N_KIN + 4 * nc
-    n_legs, M = pts.shape[0] - 1, options.n_per_phase
-    N = n_legs * M
-    scaling = SloshScaling.of(model, c, limits)
-    u_ref = np.array([options.jerk_max_m_s3] * 3 + [options.jerk_max_rad_s3])
-    step, rollout = _transcription(model, c, scaling, np.asarray(tray.offsets_m)[list(constrained)], u_ref,
-                                   options.rk4_substeps, N, options.jit)
-    node_fun, residual_fun, lbn, ubn = _node_rows(model, c, scaling, options, nc)
-
-    # The NLP: T per leg, states at the N + 1 nodes, jerk per interval.
-    nj = options.n_joints
-    Tl, Xv, Uv = ca.MX.sym("T", n_legs), ca.MX.sym("X", nx * (N + 1)), ca.MX.sym("U", 4 * N)
-    pv = ca.MX.sym("p", 1 + 4 * nj * (N + 1))  # the limit scale, then the joint-rate maps A_k
-    p = pv[0]
-    X, U = ca.reshape(Xv, nx, N + 1), ca.reshape(Uv, 4, N)
-    H = ca.reshape(ca.repmat(ca.reshape(Tl / M, 1, n_legs), M, 1), 1, N)  # h of every interval
-    defects = step.map(N)(X[:, :N], U, H) - X[:, 1:]
-    g_nodes = node_fun.map(N + 1)(X, ca.repmat(p, 1, N + 1))
-    spheres = volumes.spheres()
-    g_vol = [ca.sumsqr(X[0:3, j * M] - ca.DM(pts[j])) / volumes.radii_m[j - 1] ** 2 for j in spheres]
-    g_joint = [ca.vec(_joint_rate_fun(nx, nj).map(N + 1)(X, ca.reshape(pv[1:], 4 * nj, N + 1)))] if nj else []
-    g_all = ca.vertcat(ca.vec(defects), ca.vec(g_nodes), residual_fun(X[:, N], p), *g_vol, *g_joint)
-    weights = np.array([options.jerk_weight_r] * 3 + [options.jerk_weight_theta]) * u_ref**2
-    cost = ca.sum1(Tl) + ca.sum2(H * ca.mtimes(ca.DM(weights).T, U**2))
-    w = ca.vertcat(Tl, Xv, Uv)
-    lbg = np.concatenate([np.zeros(nx * N), np.tile(lbn, N + 1), -np.inf * np.ones(nc), -np.inf * np.ones(len(spheres))])
-    ubg = np.concatenate([np.zeros(nx * N), np.tile(ubn, N + 1), np.zeros(nc), np.ones(len(spheres))])
-    lbg = np.concatenate([lbg, -np.ones(nj * (N + 1))])
-    ubg = np.concatenate([ubg, np.ones(nj * (N + 1))])
-    lbX, ubX = _state_bounds(pts, theta_rad, volumes, options, nx)
-    lbx = np.concatenate([1e-3 * np.ones(n_legs), lbX.ravel(order="F"), -np.ones(4 * N)])
-    ubx = np.concatenate([1e3 * np.ones(n_legs), ubX.ravel(order="F"), np.ones(4 * N)])
-    solver = ca.nlpsol("p2p", "ipopt", {"x": w, "f": cost, "g": g_all, "p": pv}, _ipopt_options(options))
+    if any(i < 0 or i >= tray.count for i in constrained):
+        raise ValueError(f"constrained containers {constrained} outside 0..{tray.count - 1}")
+    shape = p2p_shape(options, pts.shape[0] - 1, len(constrained), constants, n_joint_rows)
+    sc = SloshScaling.of(slosh.get_model(options.model), constants, limits)
+    shared = shared_params(shape, options, np.asarray(tray.offsets_m)[list(constrained)], constants, sc)
+    nlp, in_memory = _shape_nlp(shape, options)
+    q, lbB, ubB = _leg_end_rows(pts, volumes)
+    strategy = get_transcription(shape.transcription)
+    lbg, ubg = constraint_bounds(nlp.phase, strategy, lbB if shape.n_legs > 1 else None,
+                                 ubB if shape.n_legs > 1 else None)
+    lbx, ubx = canonical_bounds(nlp.phase, strategy.n_mid(nlp.phase), *_state_bounds(pts, theta_rad, options, shape))
+    adapter = NlpsolAdapter("ipopt", _nlpsol(nlp, options), lbx, ubx, lbg, ubg)
     wall = time.perf_counter() - t0
-    logger.debug("built point-to-point OCP: %d variables, %d constraints in %.3f s", w.numel(), lbg.size, wall)
-    return PointToPointProblem(
-        waypoints_m=pts, theta_rad=(float(theta_rad[0]), float(theta_rad[1])), tray=tray, constants=c,
-        limits=limits, options=options, constrained=constrained, solver=solver, rollout=rollout,
-        lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg, rho_ref_m=scaling.rho_ref_m, build_wall_s=wall, volumes=volumes)
+    diag = {"build_wall_s": wall, "in_memory": in_memory, **nlp.diagnostics}
+    if in_memory:
+        diag["jit_cache_hit"] = True
+    logger.debug("point-to-point OCP: %d variables, %d constraints in %.3f s (%s)", lbx.size, lbg.size, wall,
+                 "in memory" if in_memory else "built")
+    return PointToPointProblem(pts, (float(theta_rad[0]), float(theta_rad[1])), tray, constants, limits, options,
+                               constrained, shape, adapter, nlp.rollout, shared, q, sc, volumes, wall, diag)
 
 
 def _leg_end_times(problem: PointToPointProblem, motion: TrayMotion, n_dense: int = 4001) -> np.ndarray:
@@ -440,70 +748,149 @@ def _leg_end_times(problem: PointToPointProblem, motion: TrayMotion, n_dense: in
     return np.maximum.accumulate(np.asarray(ends) + 1e-6 * np.arange(len(ends)))
 
 
+def node_times(problem: PointToPointProblem, motion: TrayMotion) -> np.ndarray:
+    """The NLP's node times for `motion`: its own nodes for a solution, the start's split otherwise (s)."""
+    if isinstance(motion, JerkMotion) and motion.t_nodes_s.size == problem.n_intervals + 1:
+        return np.asarray(motion.t_nodes_s)
+    M, ends = problem.options.n_per_phase, _leg_end_times(problem, motion)
+    starts = np.concatenate([[0.0], ends[:-1]])
+    return np.concatenate([np.linspace(a, b, M + 1)[:-1] for a, b in zip(starts, ends)] + [[ends[-1]]])
+
+
 def initial_vector(problem: PointToPointProblem, motion: TrayMotion) -> np.ndarray:
     """An NLP start from any tray motion through (near) the waypoints: its node states on each
-    leg's grid, its jerk, and the model's sloshing response to it."""
-    M, N, nc = problem.options.n_per_phase, problem.n_intervals, len(problem.constrained)
-    ends = _leg_end_times(problem, motion)
-    starts = np.concatenate([[0.0], ends[:-1]])
-    t_nodes = np.concatenate([np.linspace(a, b, M + 1)[:-1] for a, b in zip(starts, ends)] + [[ends[-1]]])
+    leg's grid, its jerk, the model's sloshing response to it (midpoints: the node average)."""
+    nc = len(problem.constrained)
+    t_nodes = node_times(problem, motion)
+    ends = t_nodes[problem.options.n_per_phase::problem.options.n_per_phase]
     st = motion.state(t_nodes)
     kin = np.column_stack([st.r_m, st.rd_m_s, st.rdd_m_s2, st.theta_rad, st.thd_rad_s, st.thdd_rad_s2])
     h = np.diff(t_nodes)
-    u_ref = np.array([problem.options.jerk_max_m_s3] * 3 + [problem.options.jerk_max_rad_s3])
     jerk = np.column_stack([np.diff(kin[:, 6:9], axis=0), np.diff(kin[:, 11])]) / h[:, None]
-    uh = np.clip(jerk / u_ref, -1.0, 1.0)
-    zs = np.asarray(problem.rollout(np.zeros(4 * nc), np.vstack([kin[:-1].T, uh.T, h[None, :]])))
+    uh = np.clip(jerk / problem.options.u_ref, -1.0, 1.0)
+    zs = np.asarray(problem.rollout(np.zeros(4 * nc), np.vstack([kin[:-1].T, uh.T, h[None, :]]), problem.shared))
     X = np.vstack([kin.T, np.hstack([np.zeros((4 * nc, 1)), zs])])
-    return np.concatenate([ends - starts, X.ravel(order="F"), uh.T.ravel(order="F")])
+    lay = problem.layout
+    return lay.pack(np.diff(np.concatenate([[0.0], ends])), X, uh.T, lay.midpoint_average(X))
 
 
-def _unpack(problem: PointToPointProblem, w: np.ndarray) -> JerkMotion:
-    n_legs, M, N, nx = problem.n_legs, problem.options.n_per_phase, problem.n_intervals, problem.n_states
-    T = w[:n_legs]
-    X = w[n_legs:n_legs + nx * (N + 1)].reshape((nx, N + 1), order="F")
-    U = w[n_legs + nx * (N + 1):].reshape((4, N), order="F")
-    u_ref = np.array([problem.options.jerk_max_m_s3] * 3 + [problem.options.jerk_max_rad_s3])
-    h = np.repeat(T / M, M)
-    t_nodes = np.concatenate([[0.0], np.cumsum(h)])
-    return JerkMotion(t_nodes, X[:N_KIN].T, (U * u_ref[:, None]).T,
+def motion_of(problem: PointToPointProblem, w: np.ndarray) -> JerkMotion:
+    """The tray motion of a canonical vector."""
+    T, X, U, _ = problem.layout.unpack(w)
+    T = np.atleast_1d(T)
+    t_nodes = np.concatenate([[0.0], np.cumsum(np.repeat(T / problem.options.n_per_phase, problem.options.n_per_phase))])
+    return JerkMotion(t_nodes, X[:N_KIN].T, (U * problem.options.u_ref[:, None]).T,
                       diagnostics={"leg_durations_s": T.tolist(), "leg_end_times_s": np.cumsum(T).tolist()})
 
 
-def solve_point_to_point(problem: PointToPointProblem, start: TrayMotion | np.ndarray, *,
-                         eta_scale: float = 1.0, joint_maps: np.ndarray | None = None) -> tuple[JerkMotion, np.ndarray]:
-    """Solve from a tray motion (or an NLP vector); the motion and the optimal vector.
+def solve_point_to_point(problem: PointToPointProblem, start: TrayMotion | np.ndarray, *, eta_scale: float = 1.0,
+                         joint_rows: tuple[np.ndarray, np.ndarray] | None = None) -> tuple[JerkMotion, np.ndarray]:
+    """Solve from a tray motion (or a canonical vector); the motion and the optimal vector.
 
     Raises SolverError with IPOPT's status when it does not succeed.
     """
-    w0 = start if isinstance(start, np.ndarray) else initial_vector(problem, start)
-    t0 = time.perf_counter()
+    params = problem.params(eta_scale, joint_rows)
+    w0 = np.asarray(start, float) if isinstance(start, np.ndarray) else initial_vector(problem, start)
     try:
-        sol = problem.solver(x0=w0, lbx=problem.lbx, ubx=problem.ubx, lbg=problem.lbg, ubg=problem.ubg,
-                             p=_parameters(problem, eta_scale, joint_maps))
+        out = problem.adapter.solve(w0, params)
     except RuntimeError as exc:  # CasADi reports evaluation errors (NaN in a derivative, ...) this way
         raise SolverError("the point-to-point OCP stopped with an evaluation error", solver="ipopt",
                           status=str(exc).strip().splitlines()[-1][:200]) from None
-    wall = time.perf_counter() - t0
-    stats = problem.solver.stats()
-    status = str(stats.get("return_status"))
-    if not stats.get("success", False):
-        raise SolverError("the point-to-point OCP did not converge", solver="ipopt", status=status,
-                          iterations=int(stats.get("iter_count", -1)))
-    w = np.asarray(sol["x"]).ravel()
-    motion = _unpack(problem, w)
-    diag = dict(motion.diagnostics, status=status, iterations=int(stats.get("iter_count", -1)),
-                solve_time_s=wall, eta_scale=eta_scale, model=problem.options.model)
-    return replace(motion, diagnostics=diag), w
+    if not out.success:
+        raise SolverError("the point-to-point OCP did not converge", solver=out.solver, status=out.status,
+                          iterations=out.iterations)
+    motion = motion_of(problem, np.asarray(out.w))
+    diag = dict(motion.diagnostics, status=out.status, iterations=out.iterations, solve_time_s=out.wall_s,
+                eta_scale=eta_scale, model=problem.options.model, transcription=problem.shape.transcription,
+                solver=out.solver)
+    return replace(motion, diagnostics=diag), np.asarray(out.w)
 
 
-def _parameters(problem: PointToPointProblem, eta_scale: float, joint_maps: np.ndarray | None) -> np.ndarray:
-    nj = problem.options.n_joints
-    if nj == 0:
-        return np.array([eta_scale])
-    if joint_maps is None or joint_maps.shape != (problem.n_intervals + 1, nj, 4):
-        raise ValueError(f"joint_maps: ({problem.n_intervals + 1}, {nj}, 4) needed (n_joints = {nj})")
-    return np.concatenate([[eta_scale], np.transpose(joint_maps, (0, 2, 1)).reshape(-1)])
+# ---------------------------------------------------------------------------------------------
+# The rounds: the shared loop of stages.ocp.rounds
+# ---------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class JointRowCheck:
+    """The joint rows' continuous check of one plan (the rounds' second check)."""
+
+    worst_ratio: float
+    motion: Any
+    factor: float
+    name: str = "joints"
+    worst_row: str = "joint limit ratio"
+
+    @property
+    def passed(self) -> bool:
+        return self.worst_ratio <= 1.0
+
+    def summary(self) -> dict[str, Any]:
+        return {"worst_ratio": self.worst_ratio, "factor": self.factor}
+
+
+@dataclass(frozen=True)
+class _P2pRounds:
+    """The point-to-point OCP as the rounds loop sees it (stages.ocp.rounds.RoundsProblem)."""
+
+    problem: PointToPointProblem
+    joint_model: JointRowModel | None = None
+    factor: float = 1.0
+    joint_rows: tuple[np.ndarray, np.ndarray] | None = None
+
+    @property
+    def model_name(self) -> str:
+        return self.problem.options.model
+
+    @property
+    def solver_name(self) -> str:
+        return "ipopt"
+
+    @property
+    def second_margin(self) -> float | None:
+        return None if self.joint_model is None else self.factor
+
+    def solve(self, start: Any, eta_scale: float) -> tuple[JerkMotion, np.ndarray, dict[str, Any]]:
+        motion, w = solve_point_to_point(self.problem, start, eta_scale=eta_scale, joint_rows=self.joint_rows)
+        d = motion.diagnostics
+        return motion, w, {"solver": d["solver"], "status": d["status"], "iterations": d["iterations"],
+                           "solve_time_s": d["solve_time_s"]}
+
+    def check(self, motion: JerkMotion) -> Verification:
+        from sloshplan.stages.verify import verify
+
+        p = self.problem
+        return verify(motion, p.tray, p.constants, p.limits, model=p.options.verify_model, rest_s=p.options.rest_s)
+
+    def with_model(self, model: str) -> "_P2pRounds":
+        p = self.problem
+        problem = build_point_to_point(p.waypoints_m, p.theta_rad, p.tray, p.constants, p.limits,
+                                       replace(p.options, model=model), p.volumes.radii_m, p.volumes.half_extents_m,
+                                       n_joint_rows=p.shape.n_joint_rows)
+        return replace(self, problem=problem)
+
+    def with_fallback_solver(self) -> None:
+        return None
+
+    def second_check(self, motion: JerkMotion) -> JointRowCheck | None:
+        if self.joint_model is None:
+            return None
+        return JointRowCheck(float(self.joint_model.check(motion)), motion, self.factor)
+
+    def tightened_for(self, check: JointRowCheck) -> "_P2pRounds":
+        """A joint limit broke along the motion: its rows re-linearized on that motion under a bound
+        scaled by JOINT_SAFETY / ratio (parameters: nothing is rebuilt)."""
+        factor = self.factor * JOINT_SAFETY / check.worst_ratio
+        logger.info("joint ratio %.4f > 1 along the motion; re-linearizing the joint rows (factor %.4f)",
+                    check.worst_ratio, factor)
+        rows = self.joint_model.rows(check.motion, node_times(self.problem, check.motion), factor)
+        return replace(self, factor=factor, joint_rows=rows)
+
+    def carry(self, start: Any, target: "_P2pRounds") -> Any:
+        if not isinstance(start, np.ndarray):
+            return start
+        ratio = self.problem.rho_ref_m / target.problem.rho_ref_m
+        return target.problem.layout.carry_over(np.asarray(start, float), self.problem.layout, ratio)
 
 
 @dataclass(frozen=True)
@@ -514,101 +901,29 @@ class PointToPointResult:
     verification: Verification
     rounds: int
     solve_time_s: float
-    history: tuple[Mapping[str, Any], ...]
+    history: tuple[RoundRecord, ...]
+    build: Mapping[str, Any] = field(default_factory=dict)
 
 
 def plan_point_to_point(waypoints_m: np.ndarray, theta_rad: tuple[float, float], tray: TrayLayout,
                         constants: slosh.SloshConstants, limits: SloshLimits, options: PointToPointOptions,
                         *, start: TrayMotion, volume_radii_m: Sequence[float] | None = None,
-                        volume_half_extents_m: np.ndarray | None = None, joint_maps: JointMaps | None = None,
-                        joint_check: JointCheck | None = None) -> PointToPointResult:
+                        volume_half_extents_m: np.ndarray | None = None,
+                        joint_rows: JointRowModel | None = None) -> PointToPointResult:
     """Shortest motion through the waypoints (or their way-volumes: spheres `volume_radii_m` or
     boxes `volume_half_extents_m`) whose checked sloshing meets the limits (all containers), from
-    `start` (any tray motion through the waypoints, e.g. a path plan)."""
-    def build(opts: PointToPointOptions) -> PointToPointProblem:
-        return build_point_to_point(waypoints_m, theta_rad, tray, constants, limits, opts, volume_radii_m,
-                                    volume_half_extents_m)
-
-    return run_rounds(build, options, start, joint_maps, joint_check)
-
-
-def node_times(problem: PointToPointProblem, motion: TrayMotion) -> np.ndarray:
-    """The NLP's node times for `motion`: its own nodes for a solution, the start's split otherwise (s)."""
-    if isinstance(motion, JerkMotion) and motion.t_nodes_s.size == problem.n_intervals + 1:
-        return np.asarray(motion.t_nodes_s)
-    M, ends = problem.options.n_per_phase, _leg_end_times(problem, motion)
-    starts = np.concatenate([[0.0], ends[:-1]])
-    return np.concatenate([np.linspace(a, b, M + 1)[:-1] for a, b in zip(starts, ends)] + [[ends[-1]]])
-
-
-JointMaps = Callable[[TrayMotion, np.ndarray, float], np.ndarray]
-"""joint_maps(motion, node times, factor) -> A (N + 1, n_joints, 4): joint rates per [rd; thd] over
-factor * their limits, linearized on `motion` at those times."""
-JointCheck = Callable[[TrayMotion], float]
-"""joint_check(motion) -> the largest joint rate over its limit along it (raises if it cannot say)."""
-JOINT_SAFETY = 0.98
-"""Each joint re-linearization round scales the joint-rate bound by (1 / checked peak ratio) times this."""
-
-
-def run_rounds(build: Callable[[PointToPointOptions], PointToPointProblem], options: PointToPointOptions,
-               start: TrayMotion, joint_maps: JointMaps | None = None,
-               joint_check: JointCheck | None = None) -> PointToPointResult:
-    """Solve, check every container in continuous time (`stages.verify`), and re-plan until the
-    check passes: with the checker's model once (if it differs), then under a limit tightened by
-    limit / peak. With `joint_maps` (robot scenes) the joint-rate rows are linearized on the start,
-    then, while `joint_check` finds a rate over its limit, re-linearized on the last solution under
-    a bound scaled by 1 / ratio. Raises VerificationError after `options.max_rounds` rounds."""
-    from sloshplan.stages.verify import verify
-
-    problem = build(options)
-    scale, w_start, total, factor = options.first_margin, start, 0.0, 1.0
-    maps = None if joint_maps is None else joint_maps(start, node_times(problem, start), factor)
-    model = options.model
-    history: list[dict[str, Any]] = []
-    for rnd in range(1, options.max_rounds + 1):
-        motion, w = solve_point_to_point(problem, w_start, eta_scale=scale, joint_maps=maps)
-        total += motion.diagnostics["solve_time_s"]
-        ver = verify(motion, problem.tray, problem.constants, problem.limits, model=options.verify_model,
-                     rest_s=options.rest_s)
-        history.append({"round": rnd, "model": model, "eta_scale": scale, "t_end_s": motion.t_end_s,
-                        "iterations": motion.diagnostics["iterations"], "solve_time_s": motion.diagnostics["solve_time_s"],
-                        "eta_max_m": ver.eta_max_m, "eta_residual_max_m": ver.eta_residual_max_m, "passed": ver.passed})
-        logger.info("p2p round %d: T = %.4f s, peak %.3f mm, passed %s", rnd, motion.t_end_s,
-                    ver.eta_max_m * 1e3, ver.passed)
-        if ver.passed and joint_check is not None:
-            ratio = joint_check(motion)
-            history[-1].update(joint_rate_ratio=ratio, joint_factor=factor)
-            if ratio > 1.0:
-                factor *= JOINT_SAFETY / ratio
-                maps = joint_maps(motion, node_times(problem, motion), factor)
-                w_start = w
-                continue
-        if ver.passed:
-            return PointToPointResult(motion, ver, rnd, total, tuple(history))
-        if options.switch_to_verify_model and model != options.verify_model and options.verify_model in OCP_MODELS:
-            # As in stages.refine: the OCP's model and the checker disagree (an L_p plan may spin
-            # the tray, which L_p does not feel); re-plan with the checker's model from here.
-            model = options.verify_model
-            previous = problem
-            problem = build(replace(options, model=model))
-            w_start = _rescaled(previous, problem, w)
-            continue
-        scale *= tightening(ver) * TIGHTEN_SAFETY
-        w_start = w
-    raise VerificationError(f"the point-to-point plan still fails the check after {options.max_rounds} rounds "
-                            f"(peak {ver.eta_max_m * 1e3:.2f} mm, limit {ver.eta_limit_m * 1e3:.2f} mm)",
-                            verification=ver, history=history)
-
-
-def _rescaled(old: PointToPointProblem, new: PointToPointProblem, w: np.ndarray) -> np.ndarray:
-    """An optimum of `old` as a start for `new` (same layout), the sloshing states rescaled to the
-    new model's height gain."""
-    n_legs, N, nx = old.n_legs, old.n_intervals, old.n_states
-    out = w.copy()
-    X = out[n_legs:n_legs + nx * (N + 1)].reshape((nx, N + 1), order="F")
-    X[N_KIN:] *= old.rho_ref_m / new.rho_ref_m
-    out[n_legs:n_legs + nx * (N + 1)] = X.ravel(order="F")
-    return out
+    `start` (any tray motion through the waypoints, e.g. a path plan). With `joint_rows` (robot
+    scenes) its rows are linearized on the start, then re-linearized while its check fails.
+    Raises VerificationError after `options.max_rounds` rounds, SolverError when a round fails."""
+    m = 0 if joint_rows is None else int(joint_rows.n_rows)
+    problem = build_point_to_point(waypoints_m, theta_rad, tray, constants, limits, options, volume_radii_m,
+                                   volume_half_extents_m, n_joint_rows=m)
+    rows = None if joint_rows is None else joint_rows.rows(start, node_times(problem, start), 1.0)
+    out = run_rounds(_P2pRounds(problem, joint_rows, 1.0, rows), start, start_name="start motion",
+                     verify_model=options.verify_model, max_rounds=options.max_rounds,
+                     switch_to_verify_model=options.switch_to_verify_model, first_scale=options.first_margin)
+    build = {"p2p_build_wall_s": problem.build_wall_s, **{f"p2p_{k}": v for k, v in problem.build_diagnostics.items()}}
+    return PointToPointResult(out.plan, out.verification, len(out.records), out.solve_time_s, out.records, build)
 
 
 def bang_bang_time_s(distance_m: float, jerk_max_m_s3: float) -> float:
@@ -616,6 +931,7 @@ def bang_bang_time_s(distance_m: float, jerk_max_m_s3: float) -> float:
     return (32.0 * distance_m / jerk_max_m_s3) ** (1.0 / 3.0)
 
 
-__all__ = ["PointToPointOptions", "Volumes", "run_rounds", "PointToPointProblem", "PointToPointResult", "JerkMotion",
-           "build_point_to_point", "solve_point_to_point", "plan_point_to_point", "initial_vector",
-           "bang_bang_time_s"]
+__all__ = ["PointToPointOptions", "Volumes", "JointRowModel", "JointRowCheck", "PointToPointProblem",
+           "PointToPointResult", "JerkMotion", "P2pShape", "chain", "kin_chain", "build_point_to_point",
+           "solve_point_to_point", "plan_point_to_point", "initial_vector", "node_times", "motion_of",
+           "clear_compiled", "bang_bang_time_s"]

@@ -122,8 +122,9 @@ def test_ocp_node_heights_agree_with_dense_simulation(trajectory_1a):
     opts = PointToPointOptions(model="NL", verify_model="NL", n_per_phase=75)
     problem = build_point_to_point(points, theta, scene.tray_layout(), c, scene.slosh_limits(), opts)
     motion, w = solve_point_to_point(problem, start, eta_scale=0.995)
-    N, nx, n_legs = problem.n_intervals, problem.n_states, problem.n_legs
-    X = w[n_legs:n_legs + nx * (N + 1)].reshape((nx, N + 1), order="F")
+    T, X, U, _ = problem.layout.unpack(w)
+    np.testing.assert_allclose(np.cumsum(T), motion.waypoint_times_s(), rtol=1e-12)
+    assert U.shape == (4, problem.n_intervals)
     model = slosh.get_model("NL")
     sim = simulate(motion, scene.tray_layout(), c, model="NL", rest_s=0.5)
     for col, container in enumerate(problem.constrained):

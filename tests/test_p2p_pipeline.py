@@ -114,17 +114,16 @@ def test_joint_rate_rows_bound_the_mapped_rate():
     unbounded, _ = solve_point_to_point(prob, straight_start())
     v_peak = float(np.max(unbounded.state(np.linspace(0, unbounded.t_end_s, 2001)).rd_m_s[:, 0]))
     v_max = 0.6 * v_peak
-    from dataclasses import replace
-    prob1 = build_point_to_point(points, (0.0, 0.0), tray, c, SloshLimits(1.0), replace(free, n_joints=1))
-    maps = np.zeros((prob1.n_intervals + 1, 1, 4))
-    maps[:, 0, 0] = 1.0 / v_max
-    bounded, _ = solve_point_to_point(prob1, straight_start(), joint_maps=maps)
+    prob1 = build_point_to_point(points, (0.0, 0.0), tray, c, SloshLimits(1.0), free, n_joint_rows=1)
+    A = np.zeros((prob1.n_intervals + 1, 1, 12))
+    A[:, 0, 3] = 1.0 / v_max  # the rd_x column of [r, rd, rdd, theta, thd, thdd]
+    bounded, _ = solve_point_to_point(prob1, straight_start(), joint_rows=(A, np.zeros((prob1.n_intervals + 1, 1))))
     fine = bounded.state(np.linspace(0, bounded.t_end_s, 4001)).rd_m_s[:, 0]
     assert np.max(np.abs(bounded.state(bounded.t_nodes_s).rd_m_s[:, 0])) <= v_max * (1 + 1e-6)
     assert np.max(np.abs(fine)) <= v_max * (1 + 1e-3)
     assert bounded.t_end_s > unbounded.t_end_s * 1.05
     assert node_times(prob1, bounded).size == prob1.n_intervals + 1
-    with pytest.raises(ValueError, match="joint_maps"):
+    with pytest.raises(ValueError, match="joint_rows"):
         solve_point_to_point(prob1, straight_start())
 
 

@@ -1,7 +1,7 @@
 """One rounds loop for every sloshing OCP: solve, check in continuous time, and while the check
 fails re-plan with the checker's model (once), then tighten the OCP's limit by limit / peak. A
-problem may carry a second continuous check (the friction rows of loosely placed containers): a
-plan failing it is re-planned with that check's own tightening.
+problem may carry a second continuous check (the friction rows of loosely placed containers, the
+joint rows of a robot): a plan failing it is re-planned with that check's own tightening.
 
 A problem plugs in through `RoundsProblem`; what happened in each round is a frozen `RoundRecord`
 (also readable as a mapping, so reports serialize it as it is). Events: a model switch, a
@@ -40,11 +40,16 @@ class RoundRecord(Mapping):
     eta_max_m: float
     eta_residual_max_m: float
     passed: bool
-    event: str  # what follows: "passed", "switch model", "tighten", "tighten friction"
-    friction_ratio_max: float | None = None  # the second check's worst ratio (None: no such check)
+    event: str  # what follows: "passed", "switch model", "tighten", "tighten <second check's name>"
+    friction_ratio_max: float | None = None  # the friction check's worst ratio (None: no such check)
     friction_row: str | None = None
     friction_passed: bool | None = None
     friction_margin: float | None = None
+    second_name: str | None = None  # the second check ("friction", "joints"; None: no such check)
+    second_ratio_max: float | None = None
+    second_row: str | None = None
+    second_passed: bool | None = None
+    second_margin: float | None = None  # the problem's margin (friction) or factor (joints) of the round
 
     def __getitem__(self, key: str) -> Any:
         if key not in self._names():
@@ -85,7 +90,8 @@ class RoundsProblem(Protocol):
     def with_fallback_solver(self) -> "RoundsProblem | None": ...
 
     def second_check(self, plan: Plan) -> Any:
-        """The friction check (an object with passed, worst_ratio, worst_row), or None."""
+        """The second check (an object with passed, worst_ratio, worst_row, optionally name
+        (default "friction") and summary()), or None."""
 
     def tightened_for(self, check: Any) -> "RoundsProblem":
         """The problem re-built with the second check's margin tightened by its excess."""
@@ -135,11 +141,21 @@ def _solve_with_fallback(problem: RoundsProblem, start: Any, scale: float, rnd: 
             raise _in_round(exc2, rnd) from None
 
 
+def _second_name(second: Any) -> str:
+    return str(getattr(second, "name", "friction"))
+
+
 def _record(rnd: int, start_name: str, problem: RoundsProblem, scale: float, plan: Plan, info: dict[str, Any],
             fallback: str | None, ver: Verification, second: Any, event: str) -> RoundRecord:
-    extra = {} if second is None else {"friction_ratio_max": second.worst_ratio, "friction_row": second.worst_row,
-                                       "friction_passed": second.passed,
-                                       "friction_margin": getattr(problem, "friction_margin", None)}
+    extra: dict[str, Any] = {}
+    if second is not None:
+        name = _second_name(second)
+        margin = getattr(problem, "friction_margin" if name == "friction" else "second_margin", None)
+        extra = {"second_name": name, "second_ratio_max": second.worst_ratio, "second_row": second.worst_row,
+                 "second_passed": second.passed, "second_margin": margin}
+        if name == "friction":
+            extra.update(friction_ratio_max=second.worst_ratio, friction_row=second.worst_row,
+                         friction_passed=second.passed, friction_margin=margin)
     return RoundRecord(round=rnd, start=start_name, model=problem.model_name, eta_scale=scale, t_end_s=plan.t_end_s,
                        solver=info["solver"], fallback_from=fallback, status=info["status"],
                        iterations=info["iterations"], solve_time_s=info["solve_time_s"], eta_max_m=ver.eta_max_m,
@@ -165,7 +181,7 @@ def run_rounds(problem: RoundsProblem, start: Any, *, start_name: str, verify_mo
         switch = (not ver.passed and switch_to_verify_model and problem.model_name != verify_model
                   and verify_model in OCP_MODELS)
         if second is not None and not second.passed:
-            event = "tighten friction"
+            event = f"tighten {_second_name(second)}"
         else:
             event = "passed" if ver.passed else ("switch model" if switch else "tighten")
         records.append(_record(rnd, start_name, problem, scale, plan, info, fallback, ver, second, event))
@@ -173,7 +189,7 @@ def run_rounds(problem: RoundsProblem, start: Any, *, start_name: str, verify_mo
                     ver.eta_max_m * 1e3, event)
         if event == "passed":
             return RoundsOutcome(plan, ver, tuple(records), total, problem, second)
-        if event == "tighten friction":
+        if second is not None and event == f"tighten {_second_name(second)}":
             target = problem.tightened_for(second)
             start, problem = problem.carry(w, target), target
             if not ver.passed:
@@ -191,8 +207,8 @@ def run_rounds(problem: RoundsProblem, start: Any, *, start_name: str, verify_mo
     history = [dict(r) for r in records]
     if ver.passed:
         raise VerificationError(
-            f"the friction check still fails after {max_rounds} rounds ({second.worst_row} ratio "
-            f"{second.worst_ratio:.6f} > 1)", verification=ver, history=history, friction=second.summary())
+            f"the {_second_name(second)} check still fails after {max_rounds} rounds ({second.worst_row} ratio "
+            f"{second.worst_ratio:.6f} > 1)", verification=ver, history=history, **{_second_name(second): second.summary()})
     raise VerificationError(
         f"the {verify_model} check still fails after {max_rounds} rounds "
         f"(peak {ver.eta_max_m * 1e3:.2f} mm, residual {ver.eta_residual_max_m * 1e3:.2f} mm, "
