@@ -4,6 +4,7 @@ compiled once per shape whose scene data are parameters (issue 10)."""
 from __future__ import annotations
 
 import shutil
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -143,3 +144,103 @@ def test_the_disk_library_is_keyed_by_shape(tray_and_constants, tmp_path, monkey
     assert compiled_law.t_end_s == pytest.approx(alone_law.t_end_s, rel=SAME_OPTIMUM_REL)
     first_law = solve_refinement(first, guess, smooth_alternatives=False)
     assert abs(first_law.t_end_s - compiled_law.t_end_s) > DIFFERENT_PLAN_S
+
+
+# ---------------------------------------------------------------------------------------------
+# The layer's phases and vector controls (issue 10 item 1, issue 11)
+# ---------------------------------------------------------------------------------------------
+
+NLP_FIXTURE = Path(__file__).parent / "fixtures" / "refine_nlp_452ee43.npz"
+"""refine's NLP before the layer took phases and vector controls (commit 452ee43; written by
+evaluating that commit's `shape_nlp` on the seeded point below)."""
+SAME_NLP_REL = 1e-13
+DENSE_AD_REL = 1e-9  # block-assembled derivatives vs CasADi's AD of the whole NLP
+
+
+def _refine_point(transcription: str) -> dict[str, np.ndarray]:
+    """refine's NLP (N = 20, NL, two containers) on the fixture's seeded point."""
+    tray, c = TrayLayout.row(2, 0.09), slosh.container_constants(0.035, 0.040)
+    opts = RefineOptions(model="NL", n_intervals=20, transcription=transcription, tray_velocity_m_s=1.0)
+    d = scene_data(arc(), None, tray, c, SloshLimits(0.015), opts, (0, 1), "ipopt")
+    nlp, _ = refine_mod.shape_nlp(d.shape)
+    rng = np.random.default_rng(3)
+    w = rng.uniform(0.1, 1.0, nlp.lbx.size)
+    lam = rng.standard_normal(nlp.lbg.size)
+    f, g = nlp.get("nlp")(w, d.params)
+    _, J = nlp.get("nlp_jac_g")(w, d.params)
+    H = nlp.get("nlp_hess_l")(w, d.params, 1.3, lam)
+    _, gf = nlp.get("nlp_grad_f")(w, d.params)
+    out = {"f": np.array([float(f)]), "g": np.asarray(g).ravel(), "gf": np.asarray(gf).ravel(),
+           "lbx": nlp.lbx, "ubx": nlp.ubx, "lbg": nlp.lbg, "ubg": nlp.ubg}
+    for name, M in (("J", J), ("H", H)):
+        r, cidx = M.sparsity().get_triplet()
+        out.update({f"{name}_rows": np.array(r), f"{name}_cols": np.array(cidx), f"{name}_vals": np.array(M.nonzeros()),
+                    f"{name}_shape": np.array(M.shape)})
+    return out
+
+
+@pytest.mark.parametrize("transcription", ["hermite-simpson", "rk4"])
+def test_one_phase_with_one_control_is_the_nlp_refine_built_before(transcription):
+    """The generalized layer, one phase and one control: refine's NLP has the variables, rows,
+    bounds, values, Jacobian and Hessian (same patterns) of the layer before phases existed."""
+    ref = np.load(NLP_FIXTURE)
+    now = _refine_point(transcription)
+    for key, value in now.items():
+        old = ref[f"{transcription}:{key}"]
+        assert value.shape == old.shape, key
+        if key.endswith(("_rows", "_cols", "_shape")) or key.startswith(("lb", "ub")):
+            np.testing.assert_array_equal(value, old, err_msg=key)
+        else:
+            np.testing.assert_allclose(value, old, rtol=SAME_NLP_REL, atol=0.0, err_msg=key)
+
+
+def test_layout_of_phases_and_vector_controls():
+    lay = Layout(n_intervals=6, nx=5, n_chain=3, n_mid=2, nu=4, n_phases=3)
+    rng = np.random.default_rng(1)
+    T, X, U, M = rng.uniform(1, 2, 3), rng.standard_normal((5, 7)), rng.standard_normal((4, 6)), rng.standard_normal((2, 6))
+    w = lay.pack(T, X, U, M)
+    assert w.size == lay.size == 3 + 5 * 7 + 4 * 6 + 2 * 6
+    np.testing.assert_array_equal(w[:3], T)
+    np.testing.assert_array_equal(w[3 + 35:3 + 35 + 4], U[:, 0])  # the controls of one interval together
+    T2, X2, U2, M2 = lay.unpack(w)
+    for a, b in ((T2, T), (X2, X), (U2, U), (M2, M)):
+        np.testing.assert_array_equal(a, b)
+    with pytest.raises(ValueError):
+        lay.pack(T[:2], X, U, M)
+    with pytest.raises(ValueError, match="equal phases"):
+        Layout(7, 5, 3, 0, nu=1, n_phases=3)
+
+
+def _dense_reference(nlp, w0, p0, lam_f, lam):
+    """Jacobian and upper Lagrangian Hessian by CasADi's AD of the NLP's (f, g) as a whole."""
+    import casadi as ca
+
+    w, p = ca.MX.sym("w", w0.size), ca.MX.sym("p", p0.size)
+    f, g = nlp.get("nlp")(w, p)
+    J = ca.Function("J", [w, p], [ca.jacobian(g, w)])(w0, p0)
+    H = ca.Function("H", [w, p], [ca.triu(ca.hessian(lam_f * f + ca.dot(ca.DM(lam), g), w)[0])])(w0, p0)
+    return np.asarray(J.full()), np.asarray(H.full())
+
+
+def test_phases_vector_controls_and_end_rows_have_exact_block_derivatives():
+    """The point-to-point NLP (3 legs, 4 controls, a waypoint, a sphere, joint rows per node):
+    the layer's block-assembled Jacobian and Hessian equal AD of the whole NLP."""
+    from sloshplan.stages import p2p
+
+    tray, c = TrayLayout.row(2, 0.09), slosh.container_constants(0.035, 0.040)
+    pts = np.array([[0.0, 0.0, 0.0], [0.1, 0.02, 0.0], [0.2, 0.0, 0.01], [0.3, 0.0, 0.0]])
+    opts = p2p.PointToPointOptions(model="NL", n_per_phase=4, tray_velocity_m_s=1.0, jit="off")
+    prob = p2p.build_point_to_point(pts, (0.0, 0.3), tray, c, SloshLimits(0.015), opts, [0.0, 0.02], n_joint_rows=2)
+    nlp = p2p._shape_nlp(prob.shape, opts)[0].nlp
+    rng = np.random.default_rng(7)
+    N = prob.n_intervals
+    rows = (rng.standard_normal((N + 1, 2, 12)), rng.standard_normal((N + 1, 2)))
+    p0 = prob.params(0.9, rows)
+    w0 = rng.uniform(0.1, 1.0, prob.layout.size)
+    lam = rng.standard_normal(prob.adapter.lbg.size)
+    J_ref, H_ref = _dense_reference(nlp, w0, p0, 1.3, lam)
+    _, J = nlp.get("nlp_jac_g")(w0, p0)
+    H = nlp.get("nlp_hess_l")(w0, p0, 1.3, lam)
+    np.testing.assert_allclose(J.full(), J_ref, rtol=DENSE_AD_REL, atol=DENSE_AD_REL * np.max(np.abs(J_ref)))
+    np.testing.assert_allclose(H.full(), H_ref, rtol=DENSE_AD_REL, atol=DENSE_AD_REL * np.max(np.abs(H_ref)))
+    assert prob.adapter.lbg.size == nlp.lbg.size and prob.adapter.lbx.size == prob.layout.size
