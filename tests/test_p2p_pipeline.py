@@ -16,6 +16,7 @@ from sloshplan.pipeline.scene import parse_scene
 from sloshplan.stages import slosh
 from sloshplan.stages.artifacts import SloshLimits, TrayLayout
 from sloshplan.stages.motion import read_motion_csv
+from sloshplan.stages.p2p import bang_bang_time_s
 from sloshplan.stages.verify import verify
 
 RESAMPLED_REL = 1e-3  # the exported 500 Hz samples re-splined vs the planned motion's peak
@@ -167,21 +168,55 @@ def test_a_waypoint_out_of_reach_names_its_index(tmp_path):
     assert sorted(p.name for p in (tmp_path / "out").iterdir()) == ["report.json"]
 
 
-def test_compiled_interval_gives_the_same_plan():
-    """optimizer.jit on: the interval function and its derivatives compiled to C give the plan of
-    CasADi's virtual machine (one container, the straight move through its midpoint)."""
+def test_compiled_nlp_is_keyed_by_shape_and_gives_the_plan_of_the_virtual_machine(tmp_path, monkeypatch):
+    """optimizer.jit on: the NLP compiled to C gives the plan of CasADi's virtual machine, and a
+    second problem of the same shape (other waypoints, a sphere instead of a point, other
+    containers and limits) in a new process loads that library instead of compiling one."""
     import shutil
     from dataclasses import replace
 
-    from sloshplan.stages.p2p import PointToPointOptions, build_point_to_point, solve_point_to_point
+    from sloshplan.stages import p2p
     from test_p2p import straight_start
 
     if shutil.which("gcc") is None:
         pytest.skip("no C compiler")
+    monkeypatch.setenv("SLOSHPLAN_CACHE_DIR", str(tmp_path))
+    p2p.clear_compiled()
     tray, c = TrayLayout.row(1, 0.09), slosh.container_constants(0.035, 0.040)
     points = np.array([[0.0, 0.0, 0.0], [0.1, 0.02, 0.0], [0.2, 0.0, 0.0]])
-    opts = PointToPointOptions(model="L", verify_model="L", n_per_phase=10)
-    plans = [solve_point_to_point(build_point_to_point(points, (0.0, 0.5), tray, c, SloshLimits(0.005), o),
-                                  straight_start())[0] for o in (opts, replace(opts, jit=True))]
+    opts = p2p.PointToPointOptions(model="L", verify_model="L", n_per_phase=6, jit="on")
+    compiled = p2p.build_point_to_point(points, (0.0, 0.5), tray, c, SloshLimits(0.005), opts)
+    assert compiled.build_diagnostics["compiled"] and not compiled.build_diagnostics["jit_cache_hit"]
+    vm = p2p.build_point_to_point(points, (0.0, 0.5), tray, c, SloshLimits(0.005), replace(opts, jit="off"))
+    plans = [p2p.solve_point_to_point(prob, straight_start())[0] for prob in (vm, compiled)]
     assert plans[1].t_end_s == pytest.approx(plans[0].t_end_s, rel=1e-6)
     np.testing.assert_allclose(plans[1].kin_nodes, plans[0].kin_nodes, atol=1e-6)
+    p2p.clear_compiled()  # as a new process would start
+    other = p2p.build_point_to_point(points * 1.2 + [0.0, 0.0, 0.3], (0.2, -0.4), TrayLayout.row(1, 0.12),
+                                     slosh.container_constants(0.045, 0.05), SloshLimits(0.008), opts,
+                                     volume_radii_m=[0.01])
+    assert other.shape == compiled.shape
+    assert other.build_diagnostics["jit_cache_hit"] and not other.build_diagnostics["compiled"]
+    moved, _ = p2p.solve_point_to_point(other, straight_start(0.24))
+    assert moved.t_end_s != pytest.approx(plans[1].t_end_s, rel=1e-3)
+    p2p.clear_compiled()
+
+
+def test_hermite_simpson_and_rk4_give_the_same_plan_on_a_fine_grid():
+    """Both transcriptions of the point-to-point OCP converge to the same optimum as the grid
+    refines (the straight move with a turning tray, sloshing binding): within 1 % at 20 intervals
+    per leg, and the Hermite-Simpson plan passes the continuous check."""
+    from sloshplan.stages.p2p import PointToPointOptions, plan_point_to_point
+    from test_p2p import straight_start
+
+    tray, c = TrayLayout.row(2, 0.09), slosh.container_constants(0.035, 0.040)
+    points = np.array([[0.0, 0.0, 0.0], [0.1, 0.02, 0.0], [0.2, 0.0, 0.0]])
+    res = {tr: plan_point_to_point(points, (0.0, 0.5), tray, c, SloshLimits(0.004),
+                                   PointToPointOptions(model="NL", n_per_phase=20, transcription=tr),
+                                   start=straight_start())
+           for tr in ("hermite-simpson", "rk4")}
+    hs, rk4 = res["hermite-simpson"], res["rk4"]
+    assert hs.verification.passed and rk4.verification.passed
+    assert hs.motion.diagnostics["transcription"] == "hermite-simpson"
+    assert hs.motion.t_end_s == pytest.approx(rk4.motion.t_end_s, rel=0.01)
+    assert hs.motion.t_end_s > 1.05 * bang_bang_time_s(0.2, 200.0)  # the sloshing limit binds
