@@ -362,7 +362,8 @@ def p2p_stage(scene: Any, art: dict[str, Any], records: list[StageRecord], progr
         res = _plan_p2p(scene, art)
         planner.update(p2p_t_end_s=res.motion.t_end_s, p2p_solve_time_s=res.solve_time_s, p2p_rounds=res.rounds,
                        p2p_history=list(res.history), leg_durations_s=res.motion.diagnostics.get("leg_durations_s"),
-                       passage_times="free (each leg's duration optimized)")
+                       passage_times="free (each leg's duration optimized)",
+                       **{k: v for k, v in res.build.items() if isinstance(v, (int, float, str, bool))})
         if res.motion.t_end_s >= spline_t:
             planner.update(kept="spline", why=f"the point-to-point plan ({res.motion.t_end_s:.4f} s) is not "
                                               f"shorter than the spline plan ({spline_t:.4f} s)")

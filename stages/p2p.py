@@ -49,6 +49,7 @@ import numpy as np
 
 from sloshplan.arrays import freeze_fields
 from sloshplan.errors import SolverError
+from sloshplan.jit import keyed_library
 from sloshplan.stages import slosh
 from sloshplan.stages.artifacts import SloshLimits, TrayLayout, TrayMotion, TrayState, Verification
 from sloshplan.stages.ocp.layout import Layout
@@ -57,6 +58,7 @@ from sloshplan.stages.ocp.rounds import RoundRecord, run_rounds
 from sloshplan.stages.ocp.solvers import NlpsolAdapter
 from sloshplan.stages.ocp.transcription import (TRANSCRIPTIONS, NlpFunctions, PhaseFunctions, canonical_bounds,
                                                 constraint_bounds, get_transcription, ipopt_nlp)
+from sloshplan.stages.verify import verify
 from sloshplan.stages.slosh_ocp import OCP_LIMIT_MARGIN, OCP_MODELS, SloshScaling, height_rows, residual_rows, scaled_rhs
 
 logger = logging.getLogger(__name__)
@@ -499,8 +501,6 @@ def _library_nlp(shape: P2pShape, ph: PhaseFunctions) -> _ShapeNlp:
     (raises RuntimeError when it cannot be compiled)."""
     import casadi as ca
 
-    from sloshplan.jit import keyed_library
-
     def source() -> str:
         nlp = _symbolic_nlp(shape, ph)
         cg = ca.CodeGenerator("sloshplan_p2p", {"with_header": False})
@@ -857,8 +857,6 @@ class _P2pRounds:
                            "solve_time_s": d["solve_time_s"]}
 
     def check(self, motion: JerkMotion) -> Verification:
-        from sloshplan.stages.verify import verify
-
         p = self.problem
         return verify(motion, p.tray, p.constants, p.limits, model=p.options.verify_model, rest_s=p.options.rest_s)
 
