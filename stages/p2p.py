@@ -496,7 +496,7 @@ class _ShapeNlp:
     diagnostics: Mapping[str, Any]
 
 
-def _library_nlp(shape: P2pShape, ph: PhaseFunctions) -> _ShapeNlp:
+def _library_nlp(shape: P2pShape, ph: PhaseFunctions, rollout: Any) -> _ShapeNlp:
     """The shape's library from the disk cache, generated and compiled first if it is not there
     (raises RuntimeError when it cannot be compiled)."""
     import casadi as ca
@@ -504,7 +504,7 @@ def _library_nlp(shape: P2pShape, ph: PhaseFunctions) -> _ShapeNlp:
     def source() -> str:
         nlp = _symbolic_nlp(shape, ph)
         cg = ca.CodeGenerator("sloshplan_p2p", {"with_header": False})
-        for fn in (*nlp.functions, _phase(shape)[1]):
+        for fn in (*nlp.functions, rollout):
             cg.add(fn)
         return cg.dump()
 
@@ -544,7 +544,7 @@ def _shape_nlp(shape: P2pShape, options: PointToPointOptions) -> tuple[_ShapeNlp
     nlp = None
     if jit:
         try:
-            nlp = _library_nlp(shape, ph)
+            nlp = _library_nlp(shape, ph, rollout)
         except RuntimeError as exc:
             logger.warning("point-to-point OCP not compiled (%s); using the CasADi virtual machine", exc)
             nlp = _ShapeNlp(shape, ph, None, _symbolic_nlp(shape, ph), rollout,
