@@ -68,7 +68,7 @@ def point_scene(raw: dict, kind: str) -> dict:
                      "optimize_path": True}
     if kind == "volumes":
         out["motion"]["volume_radius_m"] = VOLUME_RADIUS_M
-    out.setdefault("optimizer", {})["jit"] = "on"  # the p2p step compiled to C (refine compiles with "auto" too)
+    out.setdefault("optimizer", {})["jit"] = "on"  # the p2p NLP compiled to C per shape (refine compiles with "auto" too)
     return out
 
 
@@ -164,7 +164,7 @@ def markdown(records: list[dict], wall_s: float) -> str:
         walls = [x["p2p_stage_wall_s"] for r in records for x in (r["waypoints"], r["volumes"]) if "p2p_stage_wall_s" in x]
         out += ["", f"Point-to-point solve time: median {np.median(solves):.2f} s, max {max(solves):.2f} s over "
                     f"{len(solves)} plans (target <= 3 s each). The p2p stage's wall time (builds, the first "
-                    f"compile of each model's interval function, checks, joint IK): median {np.median(walls):.1f} s, "
+                    f"compile of each problem shape's NLP, checks, joint IK): median {np.median(walls):.1f} s, "
                     f"max {max(walls):.1f} s."]
     out += ["", f"Whole run: {wall_s:.0f} s wall.", "", "Notes:", "",
             "- The OCP keeps (g + r_z'') / g >= 0.5 at its nodes. Without it, through Path 2 the optimizer "
@@ -181,7 +181,7 @@ def markdown(records: list[dict], wall_s: float) -> str:
             "- Solve times are IPOPT's own, per plan and over all its rounds, with `optimizer.jit: on`. "
             "They were measured on a 2-core machine shared with other sessions, so they move with its "
             "load: an earlier run under a load average of about 6 took two to three times as long. "
-            "The compile of each model's interval function happens once and is not counted in them, "
+            "The compile of each problem shape's NLP happens once and is not counted in them, "
             "but it is counted in the stage wall time.", ""]
     return "\n".join(out)
 
