@@ -68,7 +68,7 @@ def point_scene(raw: dict, kind: str) -> dict:
                      "optimize_path": True}
     if kind == "volumes":
         out["motion"]["volume_radius_m"] = VOLUME_RADIUS_M
-    out.setdefault("optimizer", {})["jit"] = "on"  # the p2p NLP compiled to C per shape (refine compiles with "auto" too)
+    out.setdefault("optimizer", {})["jit"] = "on"  # the p2p NLP compiled to C per shape (refine: "auto" too)
     return out
 
 

@@ -59,7 +59,8 @@ from sloshplan.stages.ocp.solvers import NlpsolAdapter
 from sloshplan.stages.ocp.transcription import (TRANSCRIPTIONS, NlpFunctions, PhaseFunctions, canonical_bounds,
                                                 constraint_bounds, get_transcription, ipopt_nlp)
 from sloshplan.stages.verify import verify
-from sloshplan.stages.slosh_ocp import OCP_LIMIT_MARGIN, OCP_MODELS, SloshScaling, height_rows, residual_rows, scaled_rhs
+from sloshplan.stages.slosh_ocp import (OCP_LIMIT_MARGIN, OCP_MODELS, SloshScaling, height_rows, residual_rows,
+                                        scaled_rhs)
 
 logger = logging.getLogger(__name__)
 
@@ -377,7 +378,8 @@ def _node_function(shape: P2pShape, sym: _Symbols) -> tuple[Any, np.ndarray, np.
                                           shape.n_containers)]
     lb, ub = [-np.inf] * len(rows), [0.0] * len(rows)
     lim = B["tray_limits"]
-    for flag, expr, k in ((shape.tray_velocity, ca.sumsqr(zn[3:6]), 0), (shape.tray_acceleration, ca.sumsqr(zn[6:9]), 1),
+    for flag, expr, k in ((shape.tray_velocity, ca.sumsqr(zn[3:6]), 0),
+                          (shape.tray_acceleration, ca.sumsqr(zn[6:9]), 1),
                           (shape.yaw_rate, zn[10] ** 2, 2), (shape.yaw_acceleration, zn[11] ** 2, 3)):
         if flag:
             rows.append(expr / lim[k] ** 2)
@@ -451,7 +453,8 @@ def _rollout(shape: P2pShape, sym: _Symbols, z: Any, uh: Any, h: Any) -> Any:
     zs_in, kin = ca.SX.sym("zs", 4 * nc), ca.SX.sym("kin", N_KIN)
     nxt = _rk4(shape, sym, ca.vertcat(kin, zs_in), uh * sym.blocks["u_ref"], h, ROLLOUT_SUBSTEPS)
     one = ca.Function("p2p_rollout_step", [zs_in, ca.vertcat(kin, uh, h), sym.P], [nxt])
-    zs0, inputs, Pm = ca.MX.sym("zs0", 4 * nc), ca.MX.sym("inputs", N_KIN + N_U + 1, N), ca.MX.sym("p", shape.params.size)
+    zs0, inputs = ca.MX.sym("zs0", 4 * nc), ca.MX.sym("inputs", N_KIN + N_U + 1, N)
+    Pm = ca.MX.sym("p", shape.params.size)
     return ca.Function("p2p_rollout", [zs0, inputs, Pm], [one.mapaccum("p2p_rollout_acc", N)(zs0, inputs,
                                                                                               ca.repmat(Pm, 1, N))])
 
@@ -550,7 +553,8 @@ def _shape_nlp(shape: P2pShape, options: PointToPointOptions) -> tuple[_ShapeNlp
             nlp = _ShapeNlp(shape, ph, None, _symbolic_nlp(shape, ph), rollout,
                             {"compiled": False, "virtual_machine": True, "jit_error": str(exc)})
     if nlp is None:
-        nlp = _ShapeNlp(shape, ph, None, _symbolic_nlp(shape, ph), rollout, {"compiled": False, "virtual_machine": True})
+        nlp = _ShapeNlp(shape, ph, None, _symbolic_nlp(shape, ph), rollout,
+                        {"compiled": False, "virtual_machine": True})
     _NLPS[(shape, jit)] = nlp
     return nlp, False
 
@@ -778,7 +782,8 @@ def motion_of(problem: PointToPointProblem, w: np.ndarray) -> JerkMotion:
     """The tray motion of a canonical vector."""
     T, X, U, _ = problem.layout.unpack(w)
     T = np.atleast_1d(T)
-    t_nodes = np.concatenate([[0.0], np.cumsum(np.repeat(T / problem.options.n_per_phase, problem.options.n_per_phase))])
+    M = problem.options.n_per_phase
+    t_nodes = np.concatenate([[0.0], np.cumsum(np.repeat(T / M, M))])
     return JerkMotion(t_nodes, X[:N_KIN].T, (U * problem.options.u_ref[:, None]).T,
                       diagnostics={"leg_durations_s": T.tolist(), "leg_end_times_s": np.cumsum(T).tolist()})
 

@@ -197,7 +197,8 @@ def test_one_phase_with_one_control_is_the_nlp_refine_built_before(transcription
 def test_layout_of_phases_and_vector_controls():
     lay = Layout(n_intervals=6, nx=5, n_chain=3, n_mid=2, nu=4, n_phases=3)
     rng = np.random.default_rng(1)
-    T, X, U, M = rng.uniform(1, 2, 3), rng.standard_normal((5, 7)), rng.standard_normal((4, 6)), rng.standard_normal((2, 6))
+    T, X = rng.uniform(1, 2, 3), rng.standard_normal((5, 7))
+    U, M = rng.standard_normal((4, 6)), rng.standard_normal((2, 6))
     w = lay.pack(T, X, U, M)
     assert w.size == lay.size == 3 + 5 * 7 + 4 * 6 + 2 * 6
     np.testing.assert_array_equal(w[:3], T)

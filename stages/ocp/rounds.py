@@ -208,7 +208,8 @@ def run_rounds(problem: RoundsProblem, start: Any, *, start_name: str, verify_mo
     if ver.passed:
         raise VerificationError(
             f"the {_second_name(second)} check still fails after {max_rounds} rounds ({second.worst_row} ratio "
-            f"{second.worst_ratio:.6f} > 1)", verification=ver, history=history, **{_second_name(second): second.summary()})
+            f"{second.worst_ratio:.6f} > 1)", verification=ver, history=history,
+            **{_second_name(second): second.summary()})
     raise VerificationError(
         f"the {verify_model} check still fails after {max_rounds} rounds "
         f"(peak {ver.eta_max_m * 1e3:.2f} mm, residual {ver.eta_residual_max_m * 1e3:.2f} mm, "

@@ -349,10 +349,11 @@ def _canonical_derivatives(ph: PhaseFunctions, interval: Any, nm: int, vs: _Vars
     xcol = lambda k: nT + nx * k + np.arange(nx)  # noqa: E731  (global indices of node k)
     ucol, mcol = nT + nx * (N + 1), nT + nx * (N + 1) + nu * N
     Mp = ph.per_phase
-    idx = [np.concatenate([[k // Mp], xcol(k), xcol(k + 1), ucol + nu * k + np.arange(nu), mcol + nm * k + np.arange(nm)])
-           for k in range(N)]
+    idx = [np.concatenate([[k // Mp], xcol(k), xcol(k + 1), ucol + nu * k + np.arange(nu),
+                           mcol + nm * k + np.arange(nm)]) for k in range(N)]
     b0 = N * nd + (N + 1) * nn + nr
-    J_rows = [k * nd + jdr for k in range(N)] + [N * nd + k * nn + node.jr for k in range(N + 1)] + [N * nd + (N + 1) * nn + res.jr]
+    J_rows = ([k * nd + jdr for k in range(N)] + [N * nd + k * nn + node.jr for k in range(N + 1)]
+              + [N * nd + (N + 1) * nn + res.jr])
     J_cols = [idx[k][jdc] for k in range(N)] + [xcol(k)[node.jc] for k in range(N + 1)] + [xcol(N)[res.jc]]
     H_rows = [idx[k][hdr] for k in range(N)] + [xcol(k)[node.hr] for k in range(N + 1)] + [xcol(N)[res.hr]]
     H_cols = [idx[k][hdc] for k in range(N)] + [xcol(k)[node.hc] for k in range(N + 1)] + [xcol(N)[res.hc]]
