@@ -411,7 +411,7 @@ def _plan_p2p(scene: Any, art: Mapping[str, Any]) -> Any:
     start = PathMotion(art["path"], art["refinement"].law)
     rows = None
     if art.get("robot") is not None:
-        rows = _joint_rate_model(art["robot"], np.asarray(art["robot_path"].q_at(0.0)))
+        rows = joint_row_model(art["robot"], np.asarray(art["robot_path"].q_at(0.0)))
     return plan_point_to_point(pts, (float(m.theta_rad[0]), float(m.theta_rad[1])), scene.tray_layout(),
                                _container_constants(scene), scene.slosh_limits(), opts, start=start,
                                volume_radii_m=radii, volume_half_extents_m=half, joint_rows=rows)
@@ -419,48 +419,6 @@ def _plan_p2p(scene: Any, art: Mapping[str, Any]) -> Any:
 
 JOINT_CHECK_HZ = 100.0
 """Rate of the joint-rate check between point-to-point rounds (the export re-checks at its rate)."""
-
-
-@dataclass(frozen=True)
-class _JointRateRows:
-    """Joint velocity rows of the point-to-point OCP (`stages.p2p.JointRowModel`): IK at the node
-    poses, the tray Jacobian's inverse on [v; omega_z] (tray upright: the IK keeps R = Rz(theta))
-    over factor times the joint velocity limits, in the rd and thd columns (b = 0); the check is
-    the peak |qd| / qd_max along a motion at JOINT_CHECK_HZ."""
-
-    robot: Any
-    q0: Any
-
-    @property
-    def n_rows(self) -> int:
-        return int(self.robot.n_joints)
-
-    def rows(self, motion: Any, t_nodes_s: Any, factor: float) -> tuple[Any, Any]:
-        import numpy as np
-
-        from sloshplan.stages.export import motion_joint_samples
-
-        vmax = np.asarray(self.robot.qd_max_rad_s, dtype=float)
-        js = motion_joint_samples(self.robot, motion, np.asarray(t_nodes_s), self.q0)
-        A = np.zeros((js.q_rad.shape[0], self.n_rows, 12))
-        for k, q in enumerate(js.q_rad):
-            jinv = np.linalg.inv(self.robot.tray_jacobian(q))
-            A[k][:, [3, 4, 5, 10]] = jinv[:, [0, 1, 2, 5]] / (factor * vmax)[:, None]
-        return A, np.zeros(A.shape[:2])
-
-    def check(self, motion: Any) -> float:
-        import numpy as np
-
-        from sloshplan.stages.export import motion_joint_samples, time_grid
-
-        vmax = np.asarray(self.robot.qd_max_rad_s, dtype=float)
-        js = motion_joint_samples(self.robot, motion, time_grid(motion.t_end_s, JOINT_CHECK_HZ), self.q0)
-        return float(np.max(np.abs(js.qd_rad_s) / vmax))
-
-
-def _joint_rate_model(robot: Any, q0: Any) -> _JointRateRows:
-    """The robot's joint rows of the point-to-point OCP (velocity limits only)."""
-    return _JointRateRows(robot, q0)
 
 
 def joint_row_model(robot: Any, q0: Any) -> JointRows:

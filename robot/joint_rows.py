@@ -228,6 +228,14 @@ class JointRows:
                      float(np.max(np.abs(exact - self.offset) * inv, initial=0.0)))
         return A, b
 
+    kinds = ("position", "velocity", "acceleration")  # the row blocks, in order
+
+    def ratios(self, motion: _Motion) -> tuple[float, float, float]:
+        """The largest position, velocity and acceleration ratios along `motion` (exact IK every
+        1 / check_rate_hz s; raises UnreachableError where it fails)."""
+        peaks = self.peaks(motion)
+        return peaks.position, peaks.velocity, peaks.acceleration
+
     def check(self, motion: _Motion) -> float:
         """The largest of |q - q_mid| / half-range, |qd| / qd_max, |qdd| / qdd_max along `motion`
         (IK every 1 / check_rate_hz s; raises UnreachableError where it fails)."""

@@ -227,13 +227,16 @@ class JointRowModel(Protocol):
     infinite limit has zero A and b)."""
 
     n_rows: int
+    kinds: tuple[str, ...]  # the kinds of limit the rows hold (e.g. position, velocity, acceleration)
 
-    def rows(self, motion: TrayMotion, t_nodes_s: np.ndarray, factor: float) -> tuple[np.ndarray, np.ndarray]:
+    def rows(self, motion: TrayMotion, t_nodes_s: np.ndarray, factor: Sequence[float]
+             ) -> tuple[np.ndarray, np.ndarray]:
         """(A (N + 1, n_rows, 12), b (N + 1, n_rows)) linearized on `motion` at the node times,
-        the limits scaled by `factor` (<= 1: tighter)."""
+        the limits of each kind scaled by its `factor` (<= 1: tighter)."""
 
-    def check(self, motion: TrayMotion) -> float:
-        """The largest ratio to a limit along `motion` (continuous, at the model's check rate)."""
+    def ratios(self, motion: TrayMotion) -> tuple[float, ...]:
+        """The largest ratio to a limit along `motion`, one per kind (continuous, at the model's
+        check rate)."""
 
 
 # ---------------------------------------------------------------------------------------------
@@ -820,18 +823,32 @@ def solve_point_to_point(problem: PointToPointProblem, start: TrayMotion | np.nd
 class JointRowCheck:
     """The joint rows' continuous check of one plan (the rounds' second check)."""
 
-    worst_ratio: float
+    ratios: tuple[float, ...]  # per kind of limit (JointRowModel.kinds)
+    kinds: tuple[str, ...]
     motion: Any
-    factor: float
+    factor: tuple[float, ...]
     name: str = "joints"
-    worst_row: str = "joint limit ratio"
+
+    @property
+    def worst_ratio(self) -> float:
+        return max(self.ratios)
+
+    @property
+    def worst_row(self) -> str:
+        return f"joint {self.kinds[int(np.argmax(self.ratios))]} ratio"
 
     @property
     def passed(self) -> bool:
         return self.worst_ratio <= 1.0
 
+    def tightened(self) -> tuple[float, ...]:
+        """The factors of the next round: a kind over its limit scaled by JOINT_SAFETY / ratio,
+        the others kept (tightening a joint range that holds would only cost time)."""
+        return tuple(f * JOINT_SAFETY / r if r > 1.0 else f for f, r in zip(self.factor, self.ratios))
+
     def summary(self) -> dict[str, Any]:
-        return {"worst_ratio": self.worst_ratio, "factor": self.factor}
+        return {"worst_ratio": self.worst_ratio, "ratios": dict(zip(self.kinds, self.ratios)),
+                "factor": dict(zip(self.kinds, self.factor))}
 
 
 @dataclass(frozen=True)
@@ -840,7 +857,7 @@ class _P2pRounds:
 
     problem: PointToPointProblem
     joint_model: JointRowModel | None = None
-    factor: float = 1.0
+    factor: tuple[float, ...] = ()  # per kind of joint limit (JointRowModel.kinds)
     joint_rows: tuple[np.ndarray, np.ndarray] | None = None
 
     @property
@@ -853,7 +870,7 @@ class _P2pRounds:
 
     @property
     def second_margin(self) -> float | None:
-        return None if self.joint_model is None else self.factor
+        return None if self.joint_model is None else min(self.factor)
 
     def solve(self, start: Any, eta_scale: float) -> tuple[JerkMotion, np.ndarray, dict[str, Any]]:
         motion, w = solve_point_to_point(self.problem, start, eta_scale=eta_scale, joint_rows=self.joint_rows)
@@ -878,14 +895,15 @@ class _P2pRounds:
     def second_check(self, motion: JerkMotion) -> JointRowCheck | None:
         if self.joint_model is None:
             return None
-        return JointRowCheck(float(self.joint_model.check(motion)), motion, self.factor)
+        ratios = tuple(float(r) for r in self.joint_model.ratios(motion))
+        return JointRowCheck(ratios, tuple(self.joint_model.kinds), motion, self.factor)
 
     def tightened_for(self, check: JointRowCheck) -> "_P2pRounds":
         """A joint limit broke along the motion: its rows re-linearized on that motion under a bound
         scaled by JOINT_SAFETY / ratio (parameters: nothing is rebuilt)."""
-        factor = self.factor * JOINT_SAFETY / check.worst_ratio
-        logger.info("joint ratio %.4f > 1 along the motion; re-linearizing the joint rows (factor %.4f)",
-                    check.worst_ratio, factor)
+        factor = check.tightened()
+        logger.info("%s %.4f > 1 along the motion; re-linearizing the joint rows (factors %s)",
+                    check.worst_row, check.worst_ratio, np.round(factor, 4).tolist())
         rows = self.joint_model.rows(check.motion, node_times(self.problem, check.motion), factor)
         return replace(self, factor=factor, joint_rows=rows)
 
@@ -921,8 +939,9 @@ def plan_point_to_point(waypoints_m: np.ndarray, theta_rad: tuple[float, float],
     m = 0 if joint_rows is None else int(joint_rows.n_rows)
     problem = build_point_to_point(waypoints_m, theta_rad, tray, constants, limits, options, volume_radii_m,
                                    volume_half_extents_m, n_joint_rows=m)
-    rows = None if joint_rows is None else joint_rows.rows(start, node_times(problem, start), 1.0)
-    out = run_rounds(_P2pRounds(problem, joint_rows, 1.0, rows), start, start_name="start motion",
+    factor = () if joint_rows is None else (1.0,) * len(joint_rows.kinds)
+    rows = None if joint_rows is None else joint_rows.rows(start, node_times(problem, start), factor)
+    out = run_rounds(_P2pRounds(problem, joint_rows, factor, rows), start, start_name="start motion",
                      verify_model=options.verify_model, max_rounds=options.max_rounds,
                      switch_to_verify_model=options.switch_to_verify_model, first_scale=options.first_margin)
     build = {"p2p_build_wall_s": problem.build_wall_s, **{f"p2p_{k}": v for k, v in problem.build_diagnostics.items()}}

@@ -151,6 +151,49 @@ def test_robot_plan_is_optimized_within_the_joint_limits(tmp_path):
     assert report["planner"]["joints"]["sigma_min"] >= 1e-2
 
 
+ROBOT_QDD_MAX_RAD_S2 = 12.0
+"""A joint acceleration limit below the ~17 rad/s^2 the small robot's point-to-point plan reaches
+without it (so the acceleration rows must bind)."""
+
+
+@pytest.mark.slow
+def test_robot_plan_holds_a_binding_joint_acceleration_limit(tmp_path):
+    """Joint acceleration limits on every joint (eq. 5.7k): the point-to-point plan is kept, the
+    export's 500 Hz re-check finds every joint within its acceleration limit, and the rounds
+    re-linearized the rows because the first, linearized plan broke it."""
+    import yaml
+
+    raw = yaml.safe_load((Path(__file__).parent / "pipeline_scenes" / "small_robot.yaml").read_text())
+    ctrl = np.asarray(raw["motion"]["control_points_m"])
+    raw["motion"] = {"kind": "waypoints", "points_m": [ctrl[0].tolist(), ctrl[2].tolist(), ctrl[4].tolist()],
+                     "theta_rad": raw["motion"]["theta_rad"], "optimize_path": True}
+    raw["robot"]["joint_limits"] = {f"joint_{j}": {"has_acceleration_limits": True,
+                                                   "max_acceleration": ROBOT_QDD_MAX_RAD_S2} for j in range(1, 7)}
+    raw["optimizer"]["n_intervals"] = 30
+    raw["export"]["plots"] = False
+    path = tmp_path / "robot_qdd.yaml"
+    path.write_text(yaml.safe_dump(raw))
+    res = plan_and_export(path, tmp_path / "out")
+    assert res.ok, res.error
+    report = json.loads((tmp_path / "out" / "report.json").read_text())
+    planner = report["planner"]
+    assert planner["kept"] == "point-to-point", planner["why"]
+    peaks = report["export"]["joint_peaks"]
+    assert max(peaks["qdd_ratio_max"]) <= 1.0 + 1e-6 and max(peaks["qd_ratio_max"]) <= 1.0 + 1e-6
+    rows = [h["second_row"] for h in planner["p2p_history"]]
+    assert "joint acceleration ratio" in rows
+    assert any(h["event"] == "tighten joints" for h in planner["p2p_history"])
+
+
+def test_joint_checks_tighten_only_the_kind_over_its_limit():
+    from sloshplan.stages.p2p import JOINT_SAFETY, JointRowCheck
+
+    check = JointRowCheck((0.8, 1.25, 0.5), ("position", "velocity", "acceleration"), None, (1.0, 0.9, 1.0))
+    assert not check.passed and check.worst_ratio == 1.25 and check.worst_row == "joint velocity ratio"
+    assert check.tightened() == pytest.approx((1.0, 0.9 * JOINT_SAFETY / 1.25, 1.0))
+    assert JointRowCheck((0.99, 1.0), ("a", "b"), None, (1.0, 1.0)).passed
+
+
 def test_a_waypoint_out_of_reach_names_its_index(tmp_path):
     """A robot scene whose second waypoint is 3 m away: exit 3 naming motion.points_m[1], only
     report.json written."""
