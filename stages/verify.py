@@ -9,8 +9,10 @@ Two integrators share the same right-hand side (`slosh.state_derivative`):
 - ``"rk4"`` (default): fixed-step classical Runge-Kutta at ``sample_hz``, one CasADi function per
   (model, constants, container count) built once and iterated with ``Function.mapaccum``; the
   error is estimated by step doubling (the same run at half the rate, compared peak by peak).
-  Large runs (containers x steps >= 50 000) compile the step with the C compiler (CasADi JIT,
-  about 1 s once per process, then about 4x faster); env SLOSHPLAN_CASADI_JIT=0/1 forces it.
+  Large runs (containers x steps >= 50 000), and the checks a planner asked to keep compiled
+  (`keep_compiled`: a re-plan checks the same containers again), compile the step with the C
+  compiler into the disk cache (about 1 s once per model, constants and container count, then
+  about 3x faster); env SLOSHPLAN_CASADI_JIT=0/1 forces it.
 - ``"adaptive"``: scipy ``solve_ivp`` DOP853 (rtol 1e-10, atol 1e-13) on the NumPy right-hand
   side, dense output sampled at ``sample_hz``: the reference.
 """
@@ -60,6 +62,7 @@ JIT_MIN_CONTAINER_STEPS = 50_000
 """auto: compile the RK4 step when containers x steps reaches this (the compile costs about 1 s)."""
 JIT_COMPILER = "gcc"
 JIT_FLAGS = ["-O2"]
+JIT_TAG = "sloshplan_verify_rk4"
 
 
 @dataclass(frozen=True)
@@ -153,13 +156,33 @@ def _compiler_available() -> bool:
     return shutil.which(JIT_COMPILER) is not None
 
 
-def jit_wanted(n: int, steps: int) -> bool:
-    """Compile the RK4 step to machine code? Env SLOSHPLAN_CASADI_JIT = auto (default) | 0 | 1."""
+_KEPT_COMPILED: set[tuple[str, SloshConstants, int]] = set()
+"""(model, constants, container count) whose RK4 step a planner asked to keep compiled."""
+
+
+def keep_compiled(model_name: str, constants: SloshConstants, n: int) -> bool:
+    """Compile the RK4 step of this check now (disk cache) and use it for every later check of
+    it in this process, whatever its length (unless SLOSHPLAN_CASADI_JIT=0). For a planner that
+    checks the same containers again and again. Returns whether the step is compiled."""
+    names = ENVELOPE_MODELS if model_name.lower() == ENVELOPE else (slosh.get_model(model_name).name,)
+    if os.environ.get(JIT_ENV, "auto").strip().lower() in ("0", "off", "false", "no") or not _compiler_available():
+        return False
+    for name in names:
+        _KEPT_COMPILED.add((name, constants, n))
+        rk4_step_function(name, constants, n, True)
+    return True
+
+
+def jit_wanted(n: int, steps: int, model_name: str | None = None, constants: SloshConstants | None = None) -> bool:
+    """Compile the RK4 step to machine code? Env SLOSHPLAN_CASADI_JIT = auto (default) | 0 | 1;
+    auto: long runs, and the checks `keep_compiled` names."""
     mode = os.environ.get(JIT_ENV, "auto").strip().lower()
     if mode in ("0", "off", "false", "no"):
         return False
     if mode in ("1", "on", "true", "yes"):
         return _compiler_available()
+    if (model_name, constants, n) in _KEPT_COMPILED:
+        return True
     return n * steps >= JIT_MIN_CONTAINER_STEPS and _compiler_available()
 
 
@@ -167,8 +190,9 @@ def jit_wanted(n: int, steps: int) -> bool:
 def rk4_step_function(model_name: str, constants: SloshConstants, n: int, jit: bool = False):
     """CasADi Function step(x, [u(t); u(t + h/2); u(t + h)], h) -> x(t + h), classical RK4.
 
-    ``jit``: compile it with the system C compiler (about 1 s once, then about 4x faster); falls
-    back to CasADi's virtual machine if compiling fails.
+    ``jit``: compiled with the system C compiler into the disk cache (sloshplan.jit: once per
+    model, constants and container count; later processes load it); falls back to CasADi's
+    virtual machine if compiling fails.
     """
     import casadi as ca
 
@@ -183,16 +207,18 @@ def rk4_step_function(model_name: str, constants: SloshConstants, n: int, jit: b
     k3 = f(x + 0.5 * h * k2, um)
     k4 = f(x + h * k3, u1)
     x_next = x + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
-    args = (f"rk4_{f.name()}", [x, uu, h], [x_next], ["x", "uu", "h"], ["x_next"])
+    step = ca.Function(f"rk4_{f.name()}", [x, uu, h], [x_next], ["x", "uu", "h"], ["x_next"], {"cse": True})
     if jit:
         try:
-            from sloshplan.jit import casadi_jit_options
+            from sloshplan.jit import compile_functions
 
-            return ca.Function(*args, {"cse": True, **casadi_jit_options(JIT_COMPILER, JIT_FLAGS)})
+            (compiled,), diag = compile_functions([step], JIT_TAG, compiler=JIT_COMPILER, flags=tuple(JIT_FLAGS))
+            logger.debug("RK4 step of the sloshing check: %s", diag)
+            return compiled
         except RuntimeError as exc:  # no working compiler: the virtual machine is only slower
-            logger.warning("CasADi JIT compilation failed, using the virtual machine: %s",
+            logger.warning("compiling the sloshing check failed, using the virtual machine: %s",
                            str(exc).splitlines()[0] if str(exc) else exc.__class__.__name__)
-    return ca.Function(*args, {"cse": True})
+    return step
 
 
 @lru_cache(maxsize=64)
@@ -342,7 +368,7 @@ def simulate(motion: TrayMotion, tray: TrayLayout, constants: SloshConstants, *,
     diagnostics: dict[str, Any] = {"integrator": integrator, "model": m.name, "containers": n,
                                    "sample_hz": float(sample_hz), "steps": int(steps)}
     if integrator == "rk4":
-        jit = jit_wanted(n, steps)
+        jit = jit_wanted(n, steps, m.name, constants)
         diagnostics["jit"] = jit
         flat = _integrate_rk4(m.name, constants, n, x0.ravel(), nodes, dt, jit)
         states = flat.reshape(steps + 1, n, m.n_states)

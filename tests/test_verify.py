@@ -167,3 +167,26 @@ def test_jit_and_virtual_machine_agree(motion, monkeypatch):
     jit = simulate(motion, tray, C_ROW, model="NL", rest_s=0.5)
     assert vm.diagnostics["jit"] is False and jit.diagnostics["jit"] is True
     assert np.max(np.abs(vm.eta_m - jit.eta_m)) <= 1e-12
+
+
+def test_a_kept_compiled_check_is_compiled_whatever_its_length(motion, monkeypatch):
+    """`keep_compiled` (what a Planner asks for): a short check of those containers runs the
+    compiled step, with the virtual machine's numbers; other checks still decide by length."""
+    import shutil
+
+    from sloshplan.stages import verify as verify_module
+
+    if shutil.which(verify_module.JIT_COMPILER) is None:
+        pytest.skip("no C compiler")
+    tray = TrayLayout.row(3, 0.09)
+    monkeypatch.setenv(verify_module.JIT_ENV, "auto")
+    monkeypatch.setattr(verify_module, "_KEPT_COMPILED", set())
+    vm = simulate(motion, tray, C_ROW, model="NL", rest_s=0.5)
+    assert vm.diagnostics["jit"] is False
+    assert verify_module.keep_compiled("NL", C_ROW, tray.count)
+    kept = simulate(motion, tray, C_ROW, model="NL", rest_s=0.5)
+    assert kept.diagnostics["jit"] is True
+    assert np.max(np.abs(vm.eta_m - kept.eta_m)) <= 1e-12
+    assert simulate(motion, TrayLayout.row(2, 0.09), C_ROW, model="NL", rest_s=0.5).diagnostics["jit"] is False
+    monkeypatch.setenv(verify_module.JIT_ENV, "0")
+    assert not verify_module.keep_compiled("NL", C_ROW, tray.count)
