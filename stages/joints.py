@@ -148,6 +148,29 @@ def _start(robot: Robot, path: GeometricPath, q_seed_rad, sigma_min_limit: float
     return best, ("scene q_seed_rad" if q_seed_rad is not None else "middle of the joint ranges")
 
 
+class _GridTargets:
+    """r(s), theta(s), r'(s) of the path, evaluated once for the whole grid (one spline call each
+    instead of one per sample); points between grid samples (step halvings) are evaluated alone."""
+
+    def __init__(self, path: GeometricPath, s_grid: np.ndarray) -> None:
+        self._path = path
+        self._index = {float(s): i for i, s in enumerate(s_grid)}
+        self._r = path.position_m(s_grid)
+        self._theta = path.theta_rad(s_grid)
+        self._d1 = path.derivative(s_grid, 1)
+        self.d2r = path.derivative(s_grid, 2)
+
+    def target(self, s: float) -> tuple[np.ndarray, float, np.ndarray]:
+        i = self._index.get(float(s))
+        if i is None:
+            return self._path.position_m(s), float(self._path.theta_rad(s)), self._path.derivative(s, 1)
+        return self._r[i], float(self._theta[i]), self._d1[i]
+
+    def d1(self, s: float) -> np.ndarray:
+        i = self._index.get(float(s))
+        return self._path.derivative(s, 1) if i is None else self._d1[i]
+
+
 def follow_path(path: GeometricPath, robot: Robot, *, q_seed_rad=None, n_samples: int = 201,
                 sigma_min_limit: float = SIGMA_MIN_LIMIT) -> RobotPath:
     """Joint path q(s), q'(s), q''(s) (rad per unit s) on a uniform grid of n_samples in [0, 1]."""
@@ -156,9 +179,8 @@ def follow_path(path: GeometricPath, robot: Robot, *, q_seed_rad=None, n_samples
     s_grid = np.linspace(0.0, 1.0, n_samples)
     dth = path.dtheta_ds_rad
     names = robot.joint_names
-
-    def target(s: float):
-        return path.position_m(s), float(path.theta_rad(s)), path.derivative(s, 1)
+    on_grid = _GridTargets(path, s_grid)
+    target, tangent_r = on_grid.target, on_grid.d1
 
     q0, seed_kind = _start(robot, path, q_seed_rad, sigma_min_limit)
     nj = robot.n_joints
@@ -166,13 +188,12 @@ def follow_path(path: GeometricPath, robot: Robot, *, q_seed_rad=None, n_samples
     dq = np.zeros((n_samples, nj))
     sig = np.zeros(n_samples)
     q[0] = q0
-    dq[0], sig[0], _ = _tangent(robot, q0, path.derivative(0.0, 1), dth)
+    dq[0], sig[0], v0 = _tangent(robot, q0, tangent_r(0.0), dth)
     stats = {"halvings": 0, "max_jump_rad": 0.0, "max_ik_error": 0.0, "null_curvature_min": np.inf}
 
     def check(s: float, qs: np.ndarray, sg: float, v: np.ndarray) -> None:
         _check_sample(robot, s, qs, sg, v, sigma_min_limit, stats)
 
-    _, _, v0 = _tangent(robot, q0, path.derivative(0.0, 1), dth)
     check(0.0, q0, sig[0], v0)
 
     def advance(sa: float, qa: np.ndarray, dqa: np.ndarray, sb: float, depth: int) -> np.ndarray:
@@ -195,16 +216,16 @@ def follow_path(path: GeometricPath, robot: Robot, *, q_seed_rad=None, n_samples
         stats["halvings"] += 1
         sm = 0.5 * (sa + sb)
         qm = advance(sa, qa, dqa, sm, depth + 1)
-        dqm, sgm, vm = _tangent(robot, qm, path.derivative(sm, 1), dth)
+        dqm, sgm, vm = _tangent(robot, qm, tangent_r(sm), dth)
         check(sm, qm, sgm, vm)
         return advance(sm, qm, dqm, sb, depth + 1)
 
     for i in range(1, n_samples):
         q[i] = advance(s_grid[i - 1], q[i - 1], dq[i - 1], s_grid[i], 0)
-        dq[i], sig[i], v = _tangent(robot, q[i], path.derivative(s_grid[i], 1), dth)
+        dq[i], sig[i], v = _tangent(robot, q[i], tangent_r(s_grid[i]), dth)
         check(float(s_grid[i]), q[i], sig[i], v)
 
-    d2r = path.derivative(s_grid, 2)
+    d2r = on_grid.d2r
     d2q = np.array([_second(robot, q[i], dq[i], d2r[i]) for i in range(n_samples)])
     margin = np.minimum(q - robot.q_min_rad, robot.q_max_rad - q)
     k = int(np.argmin(sig))
