@@ -8,7 +8,8 @@
 
 A re-plan builds the new path (the last control point, or the last point, moved to `goal_m`),
 follows it with the IK, and solves the sloshing OCP from the previous plan's optimum: the problem
-has the same shape, so nothing is compiled and the toppra stage is skipped. What it returns has
+has the same shape, so nothing is compiled and the toppra stage is skipped. The continuous-time
+check's RK4 step is compiled once (disk cache) when the planner is made, since every re-plan runs it. What it returns has
 passed the same continuous-time check of every container as `sloshplan run`; a failure is
 reported like `run` does (`result.error`, with the same exit code).
 """
@@ -24,8 +25,9 @@ from typing import Any, Sequence
 import numpy as np
 
 from sloshplan.errors import SceneError
-from sloshplan.pipeline.run import PipelineResult, make_plan, run
+from sloshplan.pipeline.run import PipelineResult, _container_constants, make_plan, run
 from sloshplan.pipeline.scene import load_scene, parse_scene
+from sloshplan.stages import verify
 
 logger = logging.getLogger(__name__)
 
@@ -85,6 +87,7 @@ class Planner:
         self._base_dir = base_dir
         self._baselines = baselines
         self._last: PlanResult | None = None
+        self._keep_check_compiled(scene)
 
     @classmethod
     def from_scene(cls, path: str | Path, *, baselines: bool = False) -> "Planner":
@@ -113,6 +116,13 @@ class Planner:
         if result.ok:
             self._scene = scene
         return result
+
+    @staticmethod
+    def _keep_check_compiled(scene: Any) -> None:
+        """Compile the sloshing check of the scene's containers now (the disk cache: once per
+        container and liquid), for the first plan and every re-plan (without a C compiler it stays
+        on CasADi's virtual machine, only slower)."""
+        verify.keep_compiled(scene.slosh.verify_model, _container_constants(scene), scene.tray_layout().count)
 
     def _run(self, scene: Any, *, warm: Any) -> PlanResult:
         t0 = time.perf_counter()
