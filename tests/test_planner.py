@@ -13,7 +13,9 @@ from sloshplan.pipeline.planner import moved_goal
 from sloshplan.pipeline.run import run
 
 SMALL_ROBOT = Path(__file__).resolve().parent / "pipeline_scenes" / "small_robot.yaml"
-SAME_PLAN_REL = 2e-3  # a re-plan from the previous optimum vs a plan from scratch (same local optimum)
+SAME_T_END_REL = 1e-6
+"""A re-plan from the previous optimum ends where a plan from scratch of the moved scene ends (the
+same local optimum, both solved to the scene's tolerance; measured on matrix_arc: 2e-8)."""
 
 
 @pytest.fixture(scope="module")
@@ -33,7 +35,8 @@ def test_plan_then_replan_a_moved_goal(planner_and_first, tmp_path):
     assert moved.pipeline.refinement.history[0]["start"] == "previous plan"
     np.testing.assert_allclose(planner.scene.motion.control_points_m[-1], goal)
     scratch = run(moved_goal(first.scene, goal), base_dir=SMALL_ROBOT.parent)
-    assert moved.t_end_s == pytest.approx(scratch.law.t_end_s, rel=SAME_PLAN_REL)
+    assert scratch.ok and scratch.verification.passed
+    assert moved.t_end_s == pytest.approx(scratch.law.t_end_s, rel=SAME_T_END_REL)
     out = moved.export(tmp_path / "moved")
     assert (out / "report.json").exists() and (out / "joints.csv").exists()
 

@@ -25,6 +25,9 @@ FD_STEP = 1e-6
 FD_REL = 1e-5  # central differences of the compiled functions vs their own derivatives
 SAME_NLP_REL = 1e-6  # FATROP and IPOPT on the very same NLP: same optimum
 N_SMALL = 12
+WARM_SAME_T_END_REL = 1e-9
+"""A re-plan from the previous optimum vs a plan from scratch of the moved path, both to the
+scene's tolerance: measured 8e-13 (a re-plan stopped at 1e-6, as before: 2.7e-8)."""
 
 # A small arch in the y-z plane with a quarter turn of yaw: every excitation term is non-zero.
 ARCH_CONTROL_POINTS_M = np.array([[0.0, 0.0, 0.0], [0.0, 0.05, 0.12], [0.05, 0.2, 0.2], [0.1, 0.35, 0.12],
@@ -158,3 +161,20 @@ def test_unknown_solver_or_transcription_names_the_choices():
         RefineOptions(solver="snopt")
     with pytest.raises(ValueError, match="hermite-simpson, rk4"):
         RefineOptions(transcription="euler")
+
+
+def test_a_warm_started_fatrop_plan_ends_where_a_cold_one_does(compiled):
+    """A re-plan (refine from the previous plan's optimum, its goal moved 2 cm) and a plan from
+    scratch of the moved path: the same verified t_end (the re-plan stops at the same tolerance)."""
+    tray, c = two_containers()
+    limits = SloshLimits(0.015)
+    options = replace(compiled, transcription="rk4", solver="fatrop", jerk_weight_s6=1.0e-2)
+    first = refine(arch_path(), None, tray, c, limits, options, guess=initial_law("poly5", 2.0))
+    moved_points = ARCH_CONTROL_POINTS_M + np.outer(np.arange(5) == 4, [0.02, 0.0, 0.0])
+    moved = GeometricPath(clamped_uniform_knots(5, 3), moved_points, 3, 0.0, np.pi / 2)
+    warm = refine(moved, None, tray, c, limits, options, guess=None, warm=first.warm)
+    cold = refine(moved, None, tray, c, limits, options, guess=initial_law("poly5", 2.0))
+    assert warm.history[0]["start"] == "previous plan" and warm.history[0]["solver"] == "fatrop"
+    assert warm.verification.passed and cold.verification.passed
+    assert [h["eta_scale"] for h in warm.history][-1] == pytest.approx(cold.history[-1]["eta_scale"])
+    assert warm.law.t_end_s == pytest.approx(cold.law.t_end_s, rel=WARM_SAME_T_END_REL)
