@@ -4,6 +4,7 @@ and `Planner.replan` over a series of goal moves (issue 10). Ratios within one p
 from __future__ import annotations
 
 import logging
+import os
 import statistics
 import time
 from pathlib import Path
@@ -56,33 +57,55 @@ def _moves(n: int, seed: int = 0) -> list[np.ndarray]:
     return out
 
 
+def _breakdown(r: Any) -> dict[str, float | None]:
+    """Where one re-plan's wall went (s): IK (joints stage), OCP solves, NL check, friction check
+    (of the last round), the rest."""
+    ref = r.pipeline.refinement
+    stages = {x.name: x.wall_s for x in r.pipeline.records}
+    check = None if r.verification is None else r.verification.diagnostics.get("wall_s")
+    friction = None if ref is None or ref.friction is None else ref.friction.diagnostics.get("wall_s")
+    parts = {"ik_s": stages.get("joints"), "solve_s": r.solve_time_s, "nl_check_s": check, "friction_s": friction}
+    parts["other_s"] = r.wall_s - sum(v for v in parts.values() if v is not None)
+    return parts
+
+
+def _replan_row(r: Any, move_m: float) -> dict[str, Any]:
+    ref = r.pipeline.refinement
+    return {"move_m": move_m, "ok": r.ok, "wall_s": r.wall_s, "solve_time_s": r.solve_time_s, "t_end_s": r.t_end_s,
+            "passed": bool(r.verification.passed) if r.verification is not None else False,
+            "iterations": [h["iterations"] for h in ref.history] if ref is not None else None,
+            "stages_s": {x.name: x.wall_s for x in r.pipeline.records}, "breakdown_s": _breakdown(r),
+            "error": None if r.ok else r.error.one_line()}
+
+
+def _median(rows: Sequence[Mapping[str, Any]], get: Callable[[Mapping[str, Any]], Any]) -> float | None:
+    values = [v for v in map(get, rows) if v is not None]
+    return statistics.median(values) if values else None
+
+
 def bench_replanner(scene_file: Path, *, moves: int = REPLAN_MOVES) -> dict[str, Any]:
-    """`Planner.plan` once, then `replan` over `moves` goal moves: walls, solves, iterations, checks."""
+    """`Planner.plan` once, then `replan` over `moves` goal moves: walls, solves, iterations, checks,
+    where the wall went, and the machine's load averages (1, 5, 15 min) before and after."""
     from sloshplan.pipeline.planner import Planner
 
+    load_before = os.getloadavg() if hasattr(os, "getloadavg") else None
     t0 = time.perf_counter()
     planner = Planner.from_scene(scene_file)
     first = planner.plan()
     first_wall = time.perf_counter() - t0
     goal0 = _goal(planner.scene)
-    rows = []
-    for d in _moves(moves):
-        r = planner.replan(goal0 + d)
-        ref = r.pipeline.refinement
-        rows.append({"move_m": float(np.linalg.norm(d)), "ok": r.ok, "wall_s": r.wall_s,
-                     "solve_time_s": r.solve_time_s, "t_end_s": r.t_end_s,
-                     "passed": bool(r.verification.passed) if r.verification is not None else False,
-                     "iterations": [h["iterations"] for h in ref.history] if ref is not None else None,
-                     "stages_s": {x.name: x.wall_s for x in r.pipeline.records},
-                     "error": None if r.ok else r.error.one_line()})
+    rows = [_replan_row(planner.replan(goal0 + d), float(np.linalg.norm(d))) for d in _moves(moves)]
     ok = [r for r in rows if r["ok"]]
     build = (first.pipeline.refinement.build or {}) if first.ok else {}
+    parts = ("ik_s", "solve_s", "nl_check_s", "friction_s", "other_s")
     return {"scene": scene_file.stem, "first_plan_wall_s": first_wall, "first_t_end_s": first.t_end_s,
             "first_ocp_build": build.get("ocp_build"), "first_ocp_build_wall_s": build.get("ocp_build_wall_s"),
             "moves": rows, "all_verified": bool(rows) and all(r["passed"] for r in rows),
-            "median_wall_s": statistics.median(r["wall_s"] for r in ok) if ok else None,
-            "median_solve_s": statistics.median(r["solve_time_s"] for r in ok) if ok else None,
-            "median_iterations": statistics.median(sum(r["iterations"]) for r in ok) if ok else None}
+            "median_wall_s": _median(ok, lambda r: r["wall_s"]),
+            "median_solve_s": _median(ok, lambda r: r["solve_time_s"]),
+            "median_iterations": _median(ok, lambda r: sum(r["iterations"])),
+            "median_breakdown_s": {p: _median(ok, lambda r, p=p: r["breakdown_s"][p]) for p in parts},
+            "load_average": {"before": load_before, "after": os.getloadavg() if hasattr(os, "getloadavg") else None}}
 
 
 def _f(v: Any, spec: str = ".3f") -> str:
@@ -109,6 +132,17 @@ def moved_goal_markdown(records: Sequence[Mapping[str, Any]]) -> list[str]:
     return out + [""]
 
 
+def _breakdown_lines(rep: Mapping[str, Any]) -> list[str]:
+    med = rep.get("median_breakdown_s") or {}
+    if not med:
+        return []
+    load = rep.get("load_average") or {}
+    loads = "; ".join(f"{k} {', '.join(f'{x:.2f}' for x in v)}" for k, v in load.items() if v)
+    return [f"Median per part (s): IK {_f(med.get('ik_s'))}, OCP solve {_f(med.get('solve_s'))}, NL check "
+            f"{_f(med.get('nl_check_s'))}, friction check {_f(med.get('friction_s'))}, the rest "
+            f"{_f(med.get('other_s'))}" + (f" (load average 1/5/15 min: {loads})." if loads else "."), ""]
+
+
 def replanner_markdown(rep: Mapping[str, Any] | None) -> list[str]:
     if not rep:
         return []
@@ -118,6 +152,7 @@ def replanner_markdown(rep: Mapping[str, Any] | None) -> list[str]:
            f"Re-plans: median wall {_f(rep['median_wall_s'])} s (IK, OCP from the previous optimum, continuous "
            f"NL check of every container), median OCP solve {_f(rep['median_solve_s'])} s, median iterations "
            f"{_f(rep['median_iterations'], '.0f')}; every plan verified: {rep['all_verified']}.", "",
+           *_breakdown_lines(rep),
            "| move (cm) | wall (s) | OCP solve (s) | iterations | t_end (s) | verified |", "|---|---|---|---|---|---|"]
     for r in rep["moves"]:
         out.append(f"| {100 * r['move_m']:.1f} | {_f(r['wall_s'])} | {_f(r['solve_time_s'])} | "
@@ -126,4 +161,24 @@ def replanner_markdown(rep: Mapping[str, Any] | None) -> list[str]:
     return out + [""]
 
 
-__all__ = ["moved_goal_record", "bench_replanner", "moved_goal_markdown", "replanner_markdown"]
+def main(argv: Sequence[str] | None = None) -> int:
+    """Only the re-plan bench: `python -m sloshplan.pipeline.bench_replan [scene.yaml]` (default
+    matrix_arc) prints its table."""
+    import argparse
+
+    from sloshplan.pipeline.bench import REPLAN_SCENE, SCENES_DIR
+
+    ap = argparse.ArgumentParser(prog="python -m sloshplan.pipeline.bench_replan")
+    ap.add_argument("scene", nargs="?", type=Path, default=SCENES_DIR / f"{REPLAN_SCENE}.yaml")
+    ap.add_argument("--moves", type=int, default=REPLAN_MOVES)
+    args = ap.parse_args(argv)
+    rep = bench_replanner(args.scene, moves=args.moves)
+    print("\n".join(replanner_markdown(rep)))
+    return 0 if rep["all_verified"] else 1
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
+
+
+__all__ = ["moved_goal_record", "bench_replanner", "moved_goal_markdown", "replanner_markdown", "main"]

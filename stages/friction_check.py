@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import logging
 import math
+import time
 from dataclasses import dataclass, field
 from typing import Any, Mapping
 
@@ -136,6 +137,7 @@ def check_friction(motion: TrayMotion, tray: TrayLayout, radius_m: float, spec: 
     """Evaluate every friction row of every container on the dense motion (see module doc)."""
     if not sample_hz >= MIN_SAMPLE_HZ:
         raise ValueError(f"sample_hz must be >= {MIN_SAMPLE_HZ:g} Hz")
+    wall0 = time.perf_counter()
     offsets = np.asarray(tray.offsets_m, dtype=float)
     n = offsets.shape[0]
     samples = float(motion.t_end_s) * sample_hz
@@ -159,7 +161,8 @@ def check_friction(motion: TrayMotion, tray: TrayLayout, radius_m: float, spec: 
             ratio_max={r: float(ratios[k[j], i, j]) for j, r in enumerate(slosh.FRICTION_ROWS)},
             t_max_s={r: float(t[k[j]]) for j, r in enumerate(slosh.FRICTION_ROWS)}))
     out = FrictionCheck(sample_hz=float(sample_hz), containers=tuple(containers), t_s=t, ratios=ratios,
-                        diagnostics={"samples": int(t.size), "ocp_margin": spec.margin})
+                        diagnostics={"samples": int(t.size), "ocp_margin": spec.margin,
+                                     "wall_s": time.perf_counter() - wall0})
     logger.info("friction check: worst %s ratio %.6f (%s)", out.worst_row, out.worst_ratio,
                 "passed" if out.passed else "FAILED")
     return out

@@ -55,3 +55,18 @@ def test_an_unreachable_goal_is_reported_like_run(planner_and_first):
     result = planner.replan([5.0, 5.0, 5.0])
     assert not result.ok and result.error.exit_code == 3
     assert planner.scene is before  # a failed re-plan keeps the last scene
+
+
+def test_the_replan_bench_table_says_where_the_wall_went():
+    from sloshplan.pipeline.bench_replan import replanner_markdown
+
+    row = {"move_m": 0.02, "ok": True, "wall_s": 0.3, "solve_time_s": 0.2, "t_end_s": 1.8, "passed": True,
+           "iterations": [12], "error": None}
+    rep = {"scene": "matrix_arc", "moves": [row], "first_plan_wall_s": 5.0, "first_t_end_s": 1.8,
+           "median_wall_s": 0.3, "median_solve_s": 0.2, "median_iterations": 12, "all_verified": True,
+           "median_breakdown_s": {"ik_s": 0.03, "solve_s": 0.2, "nl_check_s": 0.05, "friction_s": 0.005,
+                                  "other_s": 0.015},
+           "load_average": {"before": (1.0, 1.5, 2.0), "after": None}}
+    text = "\n".join(replanner_markdown(rep))
+    assert "IK 0.030, OCP solve 0.200, NL check 0.050, friction check 0.005, the rest 0.015" in text
+    assert "before 1.00, 1.50, 2.00" in text and "| 2.0 | 0.300 | 0.200 | 12 | 1.8000 | True |" in text
