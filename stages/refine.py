@@ -70,12 +70,14 @@ barrier; the reference scenes need at most 47."""
 RATIO_SAMPLES_PER_INTERVAL = 4
 """The warm start checks the kinematic rows at this many samples per OCP interval."""
 REPLAN_MU_INIT = 1.0e-7
-"""A plan started from a previous optimum (a re-plan) begins with this barrier parameter, at the
-scene's own tolerance (1e-8), so that it ends where a plan from scratch of the same scene ends:
-matrix_arc with its goal moved 1-5 cm, FATROP 21 -> 13 iterations, t_end within 2e-8 relative of
-the cold solve (at tolerance 1e-6, as before: 11 iterations but t_end 1.6e-5 relative longer;
-mu 1e-5 ... 1e-9: 12-14 iterations; the sloshing states re-simulated along the moved path as the
-start: 18-21). The plan is checked in continuous time as any other."""
+FATROP_REPLAN_MU_INIT = 1.0e-9
+"""A plan started from a previous optimum (a re-plan) begins with this barrier parameter (IPOPT,
+FATROP), at the scene's own tolerance (1e-8), so that it ends where a plan from scratch of the same
+scene ends. matrix_arc with its goal moved 1-5 cm, FATROP: 21-28 iterations cold; warm at mu 1e-7
+11-20, at mu 1e-9 10-19, t_end within 1.3e-8 relative of the cold solve (stopped at tolerance 1e-6,
+as before: 9-17 iterations but t_end 1.1e-5 to 2.1e-5 relative longer; a smaller bound push, or
+the sloshing states re-simulated along the moved path as the start: 18-21 iterations). The plan
+is checked in continuous time as any other."""
 GUESS_MARGIN = 0.9
 """The time-scaled warm start is stretched until its peak is this fraction of the OCP limit."""
 MUMPS_PIVOT_ORDER = 0
@@ -1126,7 +1128,9 @@ def refine(path: GeometricPath, robot_path: RobotPath | None, tray: TrayLayout,
     from that plan's optimum, with its model and limit scale, instead of `guess`.
     """
     if warm is not None:
-        warm_options = replace(options, model=warm.model, mu_init=options.mu_init or REPLAN_MU_INIT)
+        fatrop = options.solver == "fatrop" and _jit_enabled(options) and shutil.which("gcc") is not None
+        mu = FATROP_REPLAN_MU_INIT if fatrop else REPLAN_MU_INIT  # as resolve_solver, without its warning
+        warm_options = replace(options, model=warm.model, mu_init=options.mu_init or mu)
         problem = build_refinement(path, robot_path, tray, constants, limits, warm_options)
         if warm.w.size == problem.layout.size:
             return _refine_from(problem, np.asarray(warm.w), "previous plan", first_scale=warm.eta_scale)
