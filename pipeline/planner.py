@@ -28,6 +28,7 @@ from sloshplan.errors import SceneError
 from sloshplan.pipeline.run import PipelineResult, _container_constants, make_plan, run
 from sloshplan.pipeline.scene import load_scene, parse_scene
 from sloshplan.stages import verify
+from sloshplan.stages.refine import RefineOptions, prepare_replan
 
 logger = logging.getLogger(__name__)
 
@@ -103,8 +104,12 @@ class Planner:
         return self._last
 
     def plan(self) -> PlanResult:
-        """Plan the current scene from scratch (toppra, then the OCP)."""
-        return self._run(self._scene, warm=None)
+        """Plan the current scene from scratch (toppra, then the OCP); then set up the solver the
+        re-plans will use."""
+        result = self._run(self._scene, warm=None)
+        if result.ok:
+            self._prepare_replan(result)
+        return result
 
     def replan(self, goal_m: Sequence[float]) -> PlanResult:
         """Move the goal (the last control point, or the last point) to `goal_m` (m) and plan again
@@ -116,6 +121,14 @@ class Planner:
         if result.ok:
             self._scene = scene
         return result
+
+    @staticmethod
+    def _prepare_replan(result: PlanResult) -> None:
+        pipe, scene = result.pipeline, result.pipeline.scene
+        if pipe.refinement is None or pipe.refinement.warm is None:
+            return
+        prepare_replan(pipe.path, pipe.robot_path, scene.tray_layout(), _container_constants(scene),
+                       scene.slosh_limits(), RefineOptions.from_scene(scene), pipe.refinement.warm)
 
     @staticmethod
     def _keep_check_compiled(scene: Any) -> None:

@@ -1116,6 +1116,22 @@ def _verify(problem: RefinementProblem, law: TimeLaw) -> Verification:
                   model=problem.options.verify_model, rest_s=problem.options.rest_s)
 
 
+def replan_options(options: RefineOptions, warm: WarmStart) -> RefineOptions:
+    """The options a plan started from `warm` solves with: its model, and the re-plan barrier
+    (FATROP_REPLAN_MU_INIT, REPLAN_MU_INIT for IPOPT) unless options.mu_init sets one."""
+    fatrop = options.solver == "fatrop" and _jit_enabled(options) and shutil.which("gcc") is not None
+    mu = FATROP_REPLAN_MU_INIT if fatrop else REPLAN_MU_INIT  # as resolve_solver, without its warning
+    return replace(options, model=warm.model, mu_init=options.mu_init or mu)
+
+
+def prepare_replan(path: GeometricPath, robot_path: RobotPath | None, tray: TrayLayout,
+                   constants: slosh.SloshConstants, limits: SloshLimits, options: RefineOptions,
+                   warm: WarmStart) -> None:
+    """Set up now the solver a re-plan from `warm` will use (its options differ from a cold plan's;
+    creating it costs about as much as a re-plan's solve), so the first re-plan does not wait for it."""
+    build_refinement(path, robot_path, tray, constants, limits, replan_options(options, warm))
+
+
 def refine(path: GeometricPath, robot_path: RobotPath | None, tray: TrayLayout,
            constants: slosh.SloshConstants, limits: SloshLimits, options: RefineOptions, *,
            guess: TimeLaw | None, warm: WarmStart | None = None) -> RefinementResult:
@@ -1128,10 +1144,7 @@ def refine(path: GeometricPath, robot_path: RobotPath | None, tray: TrayLayout,
     from that plan's optimum, with its model and limit scale, instead of `guess`.
     """
     if warm is not None:
-        fatrop = options.solver == "fatrop" and _jit_enabled(options) and shutil.which("gcc") is not None
-        mu = FATROP_REPLAN_MU_INIT if fatrop else REPLAN_MU_INIT  # as resolve_solver, without its warning
-        warm_options = replace(options, model=warm.model, mu_init=options.mu_init or mu)
-        problem = build_refinement(path, robot_path, tray, constants, limits, warm_options)
+        problem = build_refinement(path, robot_path, tray, constants, limits, replan_options(options, warm))
         if warm.w.size == problem.layout.size:
             return _refine_from(problem, np.asarray(warm.w), "previous plan", first_scale=warm.eta_scale)
         logger.info("the previous plan has another layout; starting from the guess")
