@@ -70,11 +70,14 @@ barrier; the reference scenes need at most 47."""
 RATIO_SAMPLES_PER_INTERVAL = 4
 """The warm start checks the kinematic rows at this many samples per OCP interval."""
 REPLAN_MU_INIT = 1.0e-7
-REPLAN_TOLERANCE = 1.0e-6
-"""A plan started from a previous optimum (a re-plan) begins with this barrier parameter and stops
-at this tolerance (1e-8 otherwise): matrix_arc with its goal moved 2 cm, FATROP 21 -> 11 iterations,
-t_end 3e-5 longer (mu 1e-6 at tol 1e-8: 14 iterations; a smaller bound push: worse). The plan is
-checked in continuous time as any other."""
+FATROP_REPLAN_MU_INIT = 1.0e-9
+"""A plan started from a previous optimum (a re-plan) begins with this barrier parameter (IPOPT,
+FATROP), at the scene's own tolerance (1e-8), so that it ends where a plan from scratch of the same
+scene ends. matrix_arc with its goal moved 1-5 cm, FATROP: 21-28 iterations cold; warm at mu 1e-7
+11-20, at mu 1e-9 10-19, t_end within 1.3e-8 relative of the cold solve (stopped at tolerance 1e-6,
+as before: 9-17 iterations but t_end 1.1e-5 to 2.1e-5 relative longer; a smaller bound push, or
+the sloshing states re-simulated along the moved path as the start: 18-21 iterations). The plan
+is checked in continuous time as any other."""
 GUESS_MARGIN = 0.9
 """The time-scaled warm start is stretched until its peak is this fraction of the OCP limit."""
 MUMPS_PIVOT_ORDER = 0
@@ -1113,6 +1116,22 @@ def _verify(problem: RefinementProblem, law: TimeLaw) -> Verification:
                   model=problem.options.verify_model, rest_s=problem.options.rest_s)
 
 
+def replan_options(options: RefineOptions, warm: WarmStart) -> RefineOptions:
+    """The options a plan started from `warm` solves with: its model, and the re-plan barrier
+    (FATROP_REPLAN_MU_INIT, REPLAN_MU_INIT for IPOPT) unless options.mu_init sets one."""
+    fatrop = options.solver == "fatrop" and _jit_enabled(options) and shutil.which("gcc") is not None
+    mu = FATROP_REPLAN_MU_INIT if fatrop else REPLAN_MU_INIT  # as resolve_solver, without its warning
+    return replace(options, model=warm.model, mu_init=options.mu_init or mu)
+
+
+def prepare_replan(path: GeometricPath, robot_path: RobotPath | None, tray: TrayLayout,
+                   constants: slosh.SloshConstants, limits: SloshLimits, options: RefineOptions,
+                   warm: WarmStart) -> None:
+    """Set up now the solver a re-plan from `warm` will use (its options differ from a cold plan's;
+    creating it costs about as much as a re-plan's solve), so the first re-plan does not wait for it."""
+    build_refinement(path, robot_path, tray, constants, limits, replan_options(options, warm))
+
+
 def refine(path: GeometricPath, robot_path: RobotPath | None, tray: TrayLayout,
            constants: slosh.SloshConstants, limits: SloshLimits, options: RefineOptions, *,
            guess: TimeLaw | None, warm: WarmStart | None = None) -> RefinementResult:
@@ -1125,9 +1144,7 @@ def refine(path: GeometricPath, robot_path: RobotPath | None, tray: TrayLayout,
     from that plan's optimum, with its model and limit scale, instead of `guess`.
     """
     if warm is not None:
-        warm_options = replace(options, model=warm.model, mu_init=options.mu_init or REPLAN_MU_INIT,
-                               tolerance=max(options.tolerance, REPLAN_TOLERANCE))
-        problem = build_refinement(path, robot_path, tray, constants, limits, warm_options)
+        problem = build_refinement(path, robot_path, tray, constants, limits, replan_options(options, warm))
         if warm.w.size == problem.layout.size:
             return _refine_from(problem, np.asarray(warm.w), "previous plan", first_scale=warm.eta_scale)
         logger.info("the previous plan has another layout; starting from the guess")
