@@ -59,8 +59,9 @@ from sloshplan.stages.ocp.solvers import NlpsolAdapter
 from sloshplan.stages.ocp.transcription import (TRANSCRIPTIONS, NlpFunctions, PhaseFunctions, canonical_bounds,
                                                 constraint_bounds, get_transcription, ipopt_nlp)
 from sloshplan.stages.verify import verify
-from sloshplan.stages.slosh_ocp import (OCP_LIMIT_MARGIN, OCP_MODELS, SloshScaling, height_rows, residual_rows,
-                                        scaled_rhs)
+from sloshplan.stages.slosh_ocp import (CONSTANTS_BLOCK, OCP_LIMIT_MARGIN, OCP_MODELS, SCALING_BLOCK, SloshScaling,
+                                        constants_block, constants_from_block, height_rows, residual_rows,
+                                        scaled_rhs, scaling_block, scaling_from_block)
 
 logger = logging.getLogger(__name__)
 
@@ -279,7 +280,7 @@ class P2pShape:
     @property
     def params(self) -> ParamLayout:
         return ParamLayout((("eta_scale", 1), ("jerk_coef", N_U), ("u_ref", N_U), ("offsets", 2 * self.n_containers),
-                            ("constants", 9), ("scaling", 5), ("tray_limits", 4), ("lift_ratio", 1)))
+                            ("constants", CONSTANTS_BLOCK), ("scaling", SCALING_BLOCK), ("tray_limits", 4), ("lift_ratio", 1)))
 
     @property
     def n_node_params(self) -> int:
@@ -309,9 +310,7 @@ def shared_params(shape: P2pShape, options: PointToPointOptions, offsets_m: np.n
     return shape.params.pack({
         "eta_scale": 1.0, "jerk_coef": weights * u_ref**2, "u_ref": u_ref,
         "offsets": np.asarray(offsets_m, float).ravel(),
-        "constants": [c.radius_m, c.fill_height_m, c.nu_kin_m2_s, c.g_m_s2, c.omega_rad_s, c.mass_ratio, c.zeta,
-                      c.c_shape, c.alpha],
-        "scaling": [sc.eta_ref_m, sc.limit_over_ref, sc.rho_ref_m, sc.xd_ref_m_s, sc.residual_over_limit],
+        "constants": constants_block(c), "scaling": scaling_block(sc),
         "tray_limits": [1.0 if v is None else v for v in lims],
         "lift_ratio": 0.0 if options.lift_ratio_min is None else options.lift_ratio_min,
     })
@@ -337,10 +336,7 @@ class _Symbols:
 
         P = ca.SX.sym("P", shape.params.size)
         B = shape.params.split(P)
-        k, g = B["constants"], B["scaling"]
-        c = slosh.SloshConstants(radius_m=k[0], fill_height_m=k[1], nu_kin_m2_s=k[2], g_m_s2=k[3], omega_rad_s=k[4],
-                                 mass_ratio=k[5], zeta=k[6], c_shape=k[7], alpha=k[8], w=shape.nl_w)
-        return cls(P, B, c, SloshScaling(g[0], g[1], g[2], g[3], g[4]))
+        return cls(P, B, constants_from_block(B["constants"], shape.nl_w), scaling_from_block(B["scaling"]))
 
     def rhs(self, shape: P2pShape, zs: Any, rdd: Any, th: Any, thd: Any, thdd: Any) -> Any:
         """d/dt of the scaled sloshing states under the tray's (rdd, th, thd, thdd)."""

@@ -51,7 +51,9 @@ from sloshplan.stages.ocp.rounds import run_rounds
 from sloshplan.stages.ocp.solvers import SOLVERS, NlpsolAdapter, SolveOutcome
 from sloshplan.stages.ocp.transcription import (TRANSCRIPTIONS, NlpFunctions, PhaseFunctions, fatrop_nlp,
                                                 get_transcription, ipopt_nlp)
-from sloshplan.stages.slosh_ocp import OCP_LIMIT_MARGIN, OCP_MODELS, SloshScaling, height_rows, residual_rows, scaled_rhs
+from sloshplan.stages.slosh_ocp import (CONSTANTS_BLOCK, OCP_LIMIT_MARGIN, OCP_MODELS, SCALING_BLOCK, SloshScaling,
+                                        constants_block, constants_from_block, height_rows, residual_rows,
+                                        scaled_rhs, scaling_block, scaling_from_block)
 from sloshplan.stages.artifacts import (GeometricPath, PathMotion, RobotPath, SloshLimits, TimeLaw,
                                         TrayLayout, Verification)
 
@@ -232,7 +234,7 @@ class PathOcpShape:
         nj = self.n_joints
         return ParamLayout((
             ("eta_scale", 1), ("jerk_coef", 1), ("u_ref", 1), ("path", self.path_series.n_params), ("theta", 2),
-            ("offsets", 2 * self.n_containers), ("constants", 9), ("scaling", 5), ("tray_limits", 4),
+            ("offsets", 2 * self.n_containers), ("constants", CONSTANTS_BLOCK), ("scaling", SCALING_BLOCK), ("tray_limits", 4),
             ("friction", 4), ("qd_max", nj), ("qdd_max", nj if self.d2q_series else 0),
             ("dq", self.dq_series.n_params if self.dq_series else 0),
             ("d2q", self.d2q_series.n_params if self.d2q_series else 0),
@@ -283,9 +285,7 @@ def scene_data(path: GeometricPath, robot_path: RobotPath | None, tray: TrayLayo
         "eta_scale": 1.0, "jerk_coef": options.jerk_weight_s6 * u_ref**2, "u_ref": u_ref, "path": d1.params,
         "theta": [path.theta_start_rad, path.dtheta_ds_rad],
         "offsets": np.asarray(tray.offsets_m)[list(constrained)].T.ravel(order="F"),
-        "constants": [c.radius_m, c.fill_height_m, c.nu_kin_m2_s, c.g_m_s2, c.omega_rad_s, c.mass_ratio, c.zeta,
-                      c.c_shape, c.alpha],
-        "scaling": [sc.eta_ref_m, sc.limit_over_ref, sc.rho_ref_m, sc.xd_ref_m_s, sc.residual_over_limit],
+        "constants": constants_block(c), "scaling": scaling_block(sc),
         "tray_limits": [v if v is not None else inf for v in (options.tray_velocity_m_s, options.tray_acceleration_m_s2,
                                                               options.yaw_rate_rad_s, options.yaw_acceleration_rad_s2)],
         "friction": [fr.mu, fr.com_height_m, fr.twist_inertia_ratio, fr.margin] if fr else [0.0, 1.0, 0.5, 1.0],
@@ -316,11 +316,7 @@ class _Symbols:
 
         P = ca.SX.sym("P", shape.params.size)
         B = shape.params.split(P)
-        k = B["constants"]
-        c = slosh.SloshConstants(radius_m=k[0], fill_height_m=k[1], nu_kin_m2_s=k[2], g_m_s2=k[3], omega_rad_s=k[4],
-                                 mass_ratio=k[5], zeta=k[6], c_shape=k[7], alpha=k[8], w=shape.nl_w)
-        g = B["scaling"]
-        return cls(P, B, c, SloshScaling(g[0], g[1], g[2], g[3], g[4]))
+        return cls(P, B, constants_from_block(B["constants"], shape.nl_w), scaling_from_block(B["scaling"]))
 
     def path_derivatives(self, shape: PathOcpShape, s: Any) -> tuple[Any, Any]:
         """r'(s), r''(s) (3-vectors) from the path block."""

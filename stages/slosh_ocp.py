@@ -44,6 +44,32 @@ class SloshScaling:
                    limits.residual_limit_m / limits.eta_limit_m)
 
 
+CONSTANTS_BLOCK, SCALING_BLOCK = 9, 5
+"""Sizes of the container constants' and the scaling's parameter blocks (`constants_block`,
+`scaling_block`), shared by every sloshing OCP."""
+
+
+def constants_block(c: slosh.SloshConstants) -> list[float]:
+    """The constants as an OCP parameter block: R, h, nu, g, omega, mass ratio, zeta, c_shape, alpha."""
+    return [c.radius_m, c.fill_height_m, c.nu_kin_m2_s, c.g_m_s2, c.omega_rad_s, c.mass_ratio, c.zeta, c.c_shape,
+            c.alpha]
+
+
+def constants_from_block(k: Any, w: float) -> slosh.SloshConstants:
+    """The constants read back from their block (CasADi symbols or numbers); `w` is the NL model's
+    structural exponent, a shape choice rather than a parameter."""
+    return slosh.SloshConstants(radius_m=k[0], fill_height_m=k[1], nu_kin_m2_s=k[2], g_m_s2=k[3], omega_rad_s=k[4],
+                                mass_ratio=k[5], zeta=k[6], c_shape=k[7], alpha=k[8], w=w)
+
+
+def scaling_block(sc: SloshScaling) -> list[float]:
+    return [sc.eta_ref_m, sc.limit_over_ref, sc.rho_ref_m, sc.xd_ref_m_s, sc.residual_over_limit]
+
+
+def scaling_from_block(g: Any) -> SloshScaling:
+    return SloshScaling(g[0], g[1], g[2], g[3], g[4])
+
+
 def scaled_rhs(model: slosh.SloshModel, c: slosh.SloshConstants, sc: SloshScaling, zs: Any,
                excitation: Sequence[tuple[Any, ...]]) -> list[Any]:
     """d/dt of the scaled states of every container; excitation[i] = (ax, ay, az, th, thd, thdd)."""

@@ -128,21 +128,28 @@ def test_joint_rate_rows_bound_the_mapped_rate():
         solve_point_to_point(prob1, straight_start())
 
 
-@pytest.mark.slow
-def test_robot_plan_is_optimized_within_the_joint_limits(tmp_path):
-    """The small Comau scene's path as three waypoints: the point-to-point plan is kept only if its
-    500 Hz joint re-check passes; either way the exported plan passes it and names what it kept."""
+def small_robot_waypoints(tmp_path: Path, **robot: object) -> Path:
+    """The small Comau scene's path as three waypoints with optimize_path (N = 30, no plots), the
+    robot's keys updated by `robot`; written to tmp_path."""
     import yaml
 
     raw = yaml.safe_load((Path(__file__).parent / "pipeline_scenes" / "small_robot.yaml").read_text())
     ctrl = np.asarray(raw["motion"]["control_points_m"])
     raw["motion"] = {"kind": "waypoints", "points_m": [ctrl[0].tolist(), ctrl[2].tolist(), ctrl[4].tolist()],
                      "theta_rad": raw["motion"]["theta_rad"], "optimize_path": True}
+    raw["robot"].update(robot)
     raw["optimizer"]["n_intervals"] = 30
     raw["export"]["plots"] = False
     path = tmp_path / "robot.yaml"
     path.write_text(yaml.safe_dump(raw))
-    res = plan_and_export(path, tmp_path / "out")
+    return path
+
+
+@pytest.mark.slow
+def test_robot_plan_is_optimized_within_the_joint_limits(tmp_path):
+    """The small Comau scene's path as three waypoints: the point-to-point plan is kept only if its
+    500 Hz joint re-check passes; either way the exported plan passes it and names what it kept."""
+    res = plan_and_export(small_robot_waypoints(tmp_path), tmp_path / "out")
     assert res.ok, res.error
     report = json.loads((tmp_path / "out" / "report.json").read_text())
     assert report["planner"]["kept"] == "point-to-point", report["planner"]["why"]
@@ -161,19 +168,9 @@ def test_robot_plan_holds_a_binding_joint_acceleration_limit(tmp_path):
     """Joint acceleration limits on every joint (eq. 5.7k): the point-to-point plan is kept, the
     export's 500 Hz re-check finds every joint within its acceleration limit, and the rounds
     re-linearized the rows because the first, linearized plan broke it."""
-    import yaml
-
-    raw = yaml.safe_load((Path(__file__).parent / "pipeline_scenes" / "small_robot.yaml").read_text())
-    ctrl = np.asarray(raw["motion"]["control_points_m"])
-    raw["motion"] = {"kind": "waypoints", "points_m": [ctrl[0].tolist(), ctrl[2].tolist(), ctrl[4].tolist()],
-                     "theta_rad": raw["motion"]["theta_rad"], "optimize_path": True}
-    raw["robot"]["joint_limits"] = {f"joint_{j}": {"has_acceleration_limits": True,
-                                                   "max_acceleration": ROBOT_QDD_MAX_RAD_S2} for j in range(1, 7)}
-    raw["optimizer"]["n_intervals"] = 30
-    raw["export"]["plots"] = False
-    path = tmp_path / "robot_qdd.yaml"
-    path.write_text(yaml.safe_dump(raw))
-    res = plan_and_export(path, tmp_path / "out")
+    limits = {f"joint_{j}": {"has_acceleration_limits": True, "max_acceleration": ROBOT_QDD_MAX_RAD_S2}
+              for j in range(1, 7)}
+    res = plan_and_export(small_robot_waypoints(tmp_path, joint_limits=limits), tmp_path / "out")
     assert res.ok, res.error
     report = json.loads((tmp_path / "out" / "report.json").read_text())
     planner = report["planner"]
