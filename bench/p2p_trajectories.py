@@ -146,7 +146,7 @@ def markdown(records: list[dict], wall_s: float) -> str:
                    f"| {_change(v)} | {ok} | {th}; {th_solve} |")
     robots = [r for r in records if r["scene"] in ROBOT_SCENES]
     if robots:
-        out += ["", "## On the Comau SMART-SiX (joint velocity limits in the OCP, the export's 500 Hz joint re-check)", "",
+        out += ["", "## On the Comau SMART-SiX (joint position, velocity and acceleration rows in the OCP, the export's 500 Hz joint re-check)", "",
                 "| scene | assigned path | spline, waypoints | optimized, waypoints | change | spline, volumes "
                 "| optimized, volumes | change | NL ok (wp / vol) | peak qd / qd_max, sigma_min (wp; vol) |",
                 "|---|---|---|---|---|---|---|---|---|---|"]
@@ -175,9 +175,11 @@ def markdown(records: list[dict], wall_s: float) -> str:
             "(points_m[7] = [0.6508, 0.5, 1.7176]) has no upright pose, so the waypoint case is refused "
             "(exit 3, naming the point). The assigned path cuts that corner by 25 mm, and the 50 mm "
             "volume lets the optimizer do the same.",
-            "- Robot rows: joint velocity limits as IK-linearized rows at the nodes, re-linearized while "
-            "the check along the motion finds a rate over its limit; the kept plan passed the export's "
-            "500 Hz joint re-check (the peak column).",
+            "- Robot rows: joint position, velocity and acceleration rows at the nodes, first-order in "
+            "the pose around IK solutions of the last motion, re-linearized (the kind over its limit "
+            "tightened) while the check along the motion finds a ratio over 1; the kept plan passed the "
+            "export's 500 Hz joint re-check (the peak column). The Comau's URDF has no acceleration "
+            "limits, so its acceleration rows are empty here (tests/test_p2p_pipeline.py binds them).",
             "- Solve times are IPOPT's own, per plan and over all its rounds, with `optimizer.jit: on`. "
             "They were measured on a 2-core machine shared with other sessions, so they move with its "
             "load: an earlier run under a load average of about 6 took two to three times as long. "
