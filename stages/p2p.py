@@ -60,8 +60,8 @@ from sloshplan.stages.ocp.transcription import (TRANSCRIPTIONS, NlpFunctions, Ph
                                                 constraint_bounds, get_transcription, ipopt_nlp)
 from sloshplan.stages.verify import verify
 from sloshplan.stages.slosh_ocp import (CONSTANTS_BLOCK, OCP_LIMIT_MARGIN, OCP_MODELS, SCALING_BLOCK, SloshScaling,
-                                        constants_block, constants_from_block, height_rows, residual_rows,
-                                        scaled_rhs, scaling_block, scaling_from_block)
+                                        SymbolicParams, constants_block, height_rows, residual_rows,
+                                        scaled_rhs, scaling_block)
 
 logger = logging.getLogger(__name__)
 
@@ -322,21 +322,8 @@ def shared_params(shape: P2pShape, options: PointToPointOptions, offsets_m: np.n
 
 
 @dataclass(frozen=True)
-class _Symbols:
-    """P as CasADi symbols and what the physics reads from it."""
-
-    P: Any
-    blocks: Mapping[str, Any]
-    constants: slosh.SloshConstants
-    scaling: SloshScaling
-
-    @classmethod
-    def of(cls, shape: P2pShape) -> "_Symbols":
-        import casadi as ca
-
-        P = ca.SX.sym("P", shape.params.size)
-        B = shape.params.split(P)
-        return cls(P, B, constants_from_block(B["constants"], shape.nl_w), scaling_from_block(B["scaling"]))
+class _Symbols(SymbolicParams):
+    """The point-to-point shape's parameter symbols and the physics read from them."""
 
     def rhs(self, shape: P2pShape, zs: Any, rdd: Any, th: Any, thd: Any, thdd: Any) -> Any:
         """d/dt of the scaled sloshing states under the tray's (rdd, th, thd, thdd)."""

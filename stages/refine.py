@@ -52,8 +52,8 @@ from sloshplan.stages.ocp.solvers import SOLVERS, NlpsolAdapter, SolveOutcome
 from sloshplan.stages.ocp.transcription import (TRANSCRIPTIONS, NlpFunctions, PhaseFunctions, fatrop_nlp,
                                                 get_transcription, ipopt_nlp)
 from sloshplan.stages.slosh_ocp import (CONSTANTS_BLOCK, OCP_LIMIT_MARGIN, OCP_MODELS, SCALING_BLOCK, SloshScaling,
-                                        constants_block, constants_from_block, height_rows, residual_rows,
-                                        scaled_rhs, scaling_block, scaling_from_block)
+                                        SymbolicParams, constants_block, height_rows, residual_rows,
+                                        scaled_rhs, scaling_block)
 from sloshplan.stages.artifacts import (GeometricPath, PathMotion, RobotPath, SloshLimits, TimeLaw,
                                         TrayLayout, Verification)
 
@@ -302,21 +302,8 @@ def scene_data(path: GeometricPath, robot_path: RobotPath | None, tray: TrayLayo
 
 
 @dataclass(frozen=True)
-class _Symbols:
-    """The parameter vector's blocks as CasADi symbols, and what the physics reads from them."""
-
-    P: Any
-    blocks: Mapping[str, Any]
-    constants: slosh.SloshConstants
-    scaling: SloshScaling
-
-    @classmethod
-    def of(cls, shape: PathOcpShape) -> "_Symbols":
-        import casadi as ca
-
-        P = ca.SX.sym("P", shape.params.size)
-        B = shape.params.split(P)
-        return cls(P, B, constants_from_block(B["constants"], shape.nl_w), scaling_from_block(B["scaling"]))
+class _Symbols(SymbolicParams):
+    """The path OCP shape's parameter symbols and the physics read from them."""
 
     def path_derivatives(self, shape: PathOcpShape, s: Any) -> tuple[Any, Any]:
         """r'(s), r''(s) (3-vectors) from the path block."""

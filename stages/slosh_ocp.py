@@ -10,7 +10,7 @@ free energy at T); the physics itself is `stages.slosh`.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any, Sequence
+from typing import Any, Mapping, Sequence
 
 from sloshplan.stages import slosh
 from sloshplan.stages.artifacts import SloshLimits, Verification
@@ -68,6 +68,25 @@ def scaling_block(sc: SloshScaling) -> list[float]:
 
 def scaling_from_block(g: Any) -> SloshScaling:
     return SloshScaling(g[0], g[1], g[2], g[3], g[4])
+
+
+@dataclass(frozen=True)
+class SymbolicParams:
+    """A sloshing OCP's parameter vector P as CasADi symbols, its blocks by name, and the container
+    constants and state scaling read from their blocks (for any shape with `params` and `nl_w`)."""
+
+    P: Any
+    blocks: Mapping[str, Any]
+    constants: slosh.SloshConstants
+    scaling: SloshScaling
+
+    @classmethod
+    def of(cls, shape: Any) -> Any:
+        import casadi as ca
+
+        P = ca.SX.sym("P", shape.params.size)
+        B = shape.params.split(P)
+        return cls(P, B, constants_from_block(B["constants"], shape.nl_w), scaling_from_block(B["scaling"]))
 
 
 def scaled_rhs(model: slosh.SloshModel, c: slosh.SloshConstants, sc: SloshScaling, zs: Any,

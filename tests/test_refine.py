@@ -162,6 +162,15 @@ def test_options_name_valid_choices():
         RefineOptions(solver="bogus")
 
 
+def small_arc_on_the_vm():
+    """(refine's positional arguments, a guess, the plan on CasADi's virtual machine) of two
+    containers on the arc, N = 40: the reference of the compile tests."""
+    tray, c = TrayLayout.row(2, 0.09), slosh.container_constants(0.035, 0.040)
+    args = (arc_path(), None, tray, c, SloshLimits(0.015))
+    guess = initial_law("poly5", 3.0)
+    return args, guess, solve_refinement(build_refinement(*args, RefineOptions(n_intervals=40, jit="off")), guess)
+
+
 def test_compiled_derivatives_match_the_virtual_machine(tmp_path, monkeypatch):
     """optimizer.jit: the C-compiled derivatives give the same optimum, and are cached on disk."""
     import shutil
@@ -169,10 +178,7 @@ def test_compiled_derivatives_match_the_virtual_machine(tmp_path, monkeypatch):
     if shutil.which("gcc") is None:
         pytest.skip("no C compiler")
     monkeypatch.setenv("SLOSHPLAN_CACHE_DIR", str(tmp_path))
-    tray, c = TrayLayout.row(2, 0.09), slosh.container_constants(0.035, 0.040)
-    args = (arc_path(), None, tray, c, SloshLimits(0.015))
-    guess = initial_law("poly5", 3.0)
-    vm = solve_refinement(build_refinement(*args, RefineOptions(n_intervals=40, jit="off")), guess)
+    args, guess, vm = small_arc_on_the_vm()
     first = build_refinement(*args, RefineOptions(n_intervals=40, jit="on"))
     assert first.build_diagnostics["jit_cache_hit"] is False
     jit = solve_refinement(first, guess)
@@ -290,10 +296,7 @@ def test_a_compile_past_the_budget_falls_back_to_the_vm_with_the_nlp_built_once(
     if shutil.which("gcc") is None:
         pytest.skip("no C compiler")
     monkeypatch.setenv("SLOSHPLAN_CACHE_DIR", str(tmp_path))
-    tray, c = TrayLayout.row(2, 0.09), slosh.container_constants(0.035, 0.040)
-    args = (arc_path(), None, tray, c, SloshLimits(0.015))
-    guess = initial_law("poly5", 3.0)
-    vm = solve_refinement(build_refinement(*args, RefineOptions(n_intervals=40, jit="off")), guess)
+    args, guess, vm = small_arc_on_the_vm()
     refine_module.clear_compiled()
     builds = []
     real_shape_nlp = refine_module.shape_nlp
