@@ -28,7 +28,7 @@ SPEEDUP_TARGET = 30.0
 def bench_ocp(scene_path: Path = SCENE, *, repeats: int = REPEATS, thesis_style: bool = True,
               thesis_max_wall_s: float | None = 600.0) -> dict[str, Any]:
     """Median solve of the stage vs the thesis-style solve on one scene; returns the numbers."""
-    from sloshplan.pipeline.run import _container_constants, run
+    from sloshplan.pipeline.run import container_constants_of, run
     from sloshplan.pipeline.scene import load_scene
     from sloshplan.stages.artifacts import PathMotion
     from sloshplan.stages.refine import (OCP_LIMIT_MARGIN, RefineOptions, build_refinement, refine,
@@ -38,7 +38,7 @@ def bench_ocp(scene_path: Path = SCENE, *, repeats: int = REPEATS, thesis_style:
     scene = load_scene(scene_path)
     upto = run(scene, until="timing", base_dir=scene_path.parent)
     path, robot_path, kin = upto.path, upto.robot_path, upto.timing
-    tray, consts, limits = scene.tray_layout(), _container_constants(scene), scene.slosh_limits()
+    tray, consts, limits = scene.tray_layout(), container_constants_of(scene), scene.slosh_limits()
     options = RefineOptions.from_scene(scene)
     t0 = time.perf_counter()
     problem = build_refinement(path, robot_path, tray, consts, limits, options)

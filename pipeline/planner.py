@@ -9,8 +9,8 @@
 A re-plan builds the new path (the last control point, or the last point, moved to `goal_m`),
 follows it with the IK, and solves the sloshing OCP from the previous plan's optimum: the problem
 has the same shape, so nothing is compiled and the toppra stage is skipped. The continuous-time
-check's RK4 step is compiled once (disk cache) when the planner is made, since every re-plan runs it. What it returns has
-passed the same continuous-time check of every container as `sloshplan run`; a failure is
+check's RK4 step is compiled once (disk cache) when the planner is made, since every re-plan runs
+it. What it returns has passed the same continuous-time check of every container as `sloshplan run`; a failure is
 reported like `run` does (`result.error`, with the same exit code).
 """
 
@@ -25,7 +25,7 @@ from typing import Any, Sequence
 import numpy as np
 
 from sloshplan.errors import SceneError
-from sloshplan.pipeline.run import PipelineResult, _container_constants, make_plan, run
+from sloshplan.pipeline.run import PipelineResult, container_constants_of, make_plan, run
 from sloshplan.pipeline.scene import load_scene, parse_scene
 from sloshplan.stages import verify
 from sloshplan.stages.refine import RefineOptions, prepare_replan
@@ -127,7 +127,7 @@ class Planner:
         pipe, scene = result.pipeline, result.pipeline.scene
         if pipe.refinement is None or pipe.refinement.warm is None:
             return
-        prepare_replan(pipe.path, pipe.robot_path, scene.tray_layout(), _container_constants(scene),
+        prepare_replan(pipe.path, pipe.robot_path, scene.tray_layout(), container_constants_of(scene),
                        scene.slosh_limits(), RefineOptions.from_scene(scene), pipe.refinement.warm)
 
     @staticmethod
@@ -135,7 +135,7 @@ class Planner:
         """Compile the sloshing check of the scene's containers now (the disk cache: once per
         container and liquid), for the first plan and every re-plan (without a C compiler it stays
         on CasADi's virtual machine, only slower)."""
-        verify.keep_compiled(scene.slosh.verify_model, _container_constants(scene), scene.tray_layout().count)
+        verify.keep_compiled(scene.slosh.verify_model, container_constants_of(scene), scene.tray_layout().count)
 
     def _run(self, scene: Any, *, warm: Any) -> PlanResult:
         t0 = time.perf_counter()

@@ -144,7 +144,7 @@ def _with_scale_hint(exc: SloshplanError, scene: Any, path: Any, timing: Any) ->
     """`exc`, its message saying what is out of range when the OCP grid cannot resolve the sloshing
     (a path far from the thesis' scale, or too few intervals)."""
     try:
-        omega = float(_container_constants(scene).omega_rad_s)
+        omega = float(container_constants_of(scene).omega_rad_s)
         n = int(scene.optimizer.n_intervals)
         h = float(timing.t_end_s) / n
     except (AttributeError, TypeError, ValueError):
@@ -161,7 +161,7 @@ def _with_scale_hint(exc: SloshplanError, scene: Any, path: Any, timing: Any) ->
     return exc
 
 
-def _container_constants(scene: Any) -> Any:
+def container_constants_of(scene: Any) -> Any:
     from sloshplan.stages.slosh import container_constants
 
     spec = scene.container_spec()
@@ -265,7 +265,7 @@ def _run_stages(scene: Any, until: str | None, base_dir: Path | None, stage: Cal
             from sloshplan.stages.refine import RefineOptions, refine
 
             try:
-                res = refine(art["path"], art.get("robot_path"), scene.tray_layout(), _container_constants(scene),
+                res = refine(art["path"], art.get("robot_path"), scene.tray_layout(), container_constants_of(scene),
                              scene.slosh_limits(), RefineOptions.from_scene(scene), guess=art.get("timing"),
                              **({"warm": warm} if warm is not None else {}))
             except SloshplanError as exc:
@@ -293,7 +293,7 @@ def _run_stages(scene: Any, until: str | None, base_dir: Path | None, stage: Cal
 
                 ref = art["refinement"]
                 laws = baseline_laws(art["path"], art.get("robot_path"), ref.law.t_end_s)
-                return baseline_comparison(art["path"], scene.tray_layout(), _container_constants(scene),
+                return baseline_comparison(art["path"], scene.tray_layout(), container_constants_of(scene),
                                            scene.slosh_limits(), ref.verification, laws,
                                            model=scene.slosh.verify_model, rest_s=scene.slosh.rest_s)
 
@@ -413,7 +413,7 @@ def _plan_p2p(scene: Any, art: Mapping[str, Any]) -> Any:
     if art.get("robot") is not None:
         rows = joint_row_model(art["robot"], np.asarray(art["robot_path"].q_at(0.0)))
     return plan_point_to_point(pts, (float(m.theta_rad[0]), float(m.theta_rad[1])), scene.tray_layout(),
-                               _container_constants(scene), scene.slosh_limits(), opts, start=start,
+                               container_constants_of(scene), scene.slosh_limits(), opts, start=start,
                                volume_radii_m=radii, volume_half_extents_m=half, joint_rows=rows)
 
 

@@ -280,7 +280,8 @@ class P2pShape:
     @property
     def params(self) -> ParamLayout:
         return ParamLayout((("eta_scale", 1), ("jerk_coef", N_U), ("u_ref", N_U), ("offsets", 2 * self.n_containers),
-                            ("constants", CONSTANTS_BLOCK), ("scaling", SCALING_BLOCK), ("tray_limits", 4), ("lift_ratio", 1)))
+                            ("constants", CONSTANTS_BLOCK), ("scaling", SCALING_BLOCK), ("tray_limits", 4),
+                            ("lift_ratio", 1)))
 
     @property
     def n_node_params(self) -> int:

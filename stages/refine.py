@@ -234,7 +234,8 @@ class PathOcpShape:
         nj = self.n_joints
         return ParamLayout((
             ("eta_scale", 1), ("jerk_coef", 1), ("u_ref", 1), ("path", self.path_series.n_params), ("theta", 2),
-            ("offsets", 2 * self.n_containers), ("constants", CONSTANTS_BLOCK), ("scaling", SCALING_BLOCK), ("tray_limits", 4),
+            ("offsets", 2 * self.n_containers), ("constants", CONSTANTS_BLOCK), ("scaling", SCALING_BLOCK),
+            ("tray_limits", 4),
             ("friction", 4), ("qd_max", nj), ("qdd_max", nj if self.d2q_series else 0),
             ("dq", self.dq_series.n_params if self.dq_series else 0),
             ("d2q", self.d2q_series.n_params if self.d2q_series else 0),

@@ -32,7 +32,7 @@ def straight_start(length_m: float = 0.2) -> PathMotion:
 @pytest.fixture(scope="module")
 def trajectory_1a():
     """Trajectory 1A (4 containers, L_p): its assigned-path plan and the waypoint at s = 0.5."""
-    from sloshplan.pipeline.run import _container_constants, run
+    from sloshplan.pipeline.run import container_constants_of, run
     from sloshplan.pipeline.scene import load_scene
 
     scene = load_scene(SCENES / "trajectory_1a_4.yaml")
@@ -40,7 +40,7 @@ def trajectory_1a():
     path = res.path
     points = path.position_m(np.array([0.0, 0.5, 1.0]))
     theta = (path.theta_start_rad, path.theta_start_rad + path.dtheta_ds_rad)
-    return scene, PathMotion(path, res.refinement.law), points, theta, _container_constants(scene)
+    return scene, PathMotion(path, res.refinement.law), points, theta, container_constants_of(scene)
 
 
 def test_straight_move_is_the_jerk_bang_bang():
@@ -158,7 +158,7 @@ def test_bad_waypoints_and_options_are_refused():
 def test_an_lp_plan_failing_the_nl_check_is_replanned_with_nl():
     """Trajectory 1A, 6 containers: the L_p plan breaks the NL limit (the tray turns faster than
     L_p can feel); the next round plans with NL from it and passes, shorter than tightening L_p."""
-    from sloshplan.pipeline.run import _container_constants, run
+    from sloshplan.pipeline.run import container_constants_of, run
     from sloshplan.pipeline.scene import load_scene
 
     scene = load_scene(SCENES / "trajectory_1a_6.yaml")
@@ -170,7 +170,7 @@ def test_an_lp_plan_failing_the_nl_check_is_replanned_with_nl():
     lim = scene.limits
     opts = PointToPointOptions(model="Lp", verify_model="NL", n_per_phase=75, tray_velocity_m_s=lim.tray_velocity_m_s,
                                tray_acceleration_m_s2=lim.tray_acceleration_m_s2)
-    args = (points, theta, scene.tray_layout(), _container_constants(scene), scene.slosh_limits())
+    args = (points, theta, scene.tray_layout(), container_constants_of(scene), scene.slosh_limits())
     switched = plan_point_to_point(*args, opts, start=start)
     assert [h["model"] for h in switched.history][:2] == ["Lp", "NL"] and not switched.history[0]["passed"]
     assert switched.verification.passed

@@ -206,13 +206,13 @@ def test_a_plan_failing_the_nl_check_is_replanned_with_the_checker_model():
     """Semicircle (thesis sec. 3.3.1): the L_p optimum leaves ~7 mm of NL residual (limit 6 mm)."""
     from pathlib import Path
 
-    from sloshplan.pipeline.run import _container_constants, run
+    from sloshplan.pipeline.run import container_constants_of, run
     from sloshplan.pipeline.scene import load_scene
 
     scene_path = Path(__file__).resolve().parents[1] / "data" / "scenes" / "semicircle.yaml"
     scene = load_scene(scene_path)
     upto = run(scene, until="timing", base_dir=scene_path.parent)
-    args = (upto.path, upto.robot_path, scene.tray_layout(), _container_constants(scene), scene.slosh_limits())
+    args = (upto.path, upto.robot_path, scene.tray_layout(), container_constants_of(scene), scene.slosh_limits())
     opts = RefineOptions.from_scene(scene)
     assert opts.model == "Lp" and opts.verify_model == "NL"
     res = refine(*args, opts, guess=upto.timing)
