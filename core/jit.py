@@ -49,6 +49,31 @@ def cache_directory() -> "Path":
     return Path(base) / "sloshplan" / "jit"
 
 
+OCP_JIT_ENV = "SLOSHPLAN_OCP_JIT"
+"""Environment switch of the OCP compile when a scene says `optimizer.jit: auto` (0/off: the
+CasADi virtual machine; the test suite sets it)."""
+
+
+def ocp_jit_wanted(option: str) -> bool:
+    """Compile an OCP? `option` is optimizer.jit: on / off, or auto: on unless OCP_JIT_ENV says off."""
+    import os
+
+    if option != "auto":
+        return option == "on"
+    return os.environ.get(OCP_JIT_ENV, "1").strip().lower() not in ("0", "off", "false", "no")
+
+
+def source_version(package_dir: "Path", names: tuple[str, ...]) -> str:
+    """Hash of the source files `names` (relative to `package_dir`) a generated problem depends on,
+    part of its library key: a new version of the code never loads an old library."""
+    import hashlib
+
+    digest = hashlib.sha256()
+    for name in names:
+        digest.update((package_dir / name).read_bytes())
+    return digest.hexdigest()[:16]
+
+
 def compile_functions(functions: list[Any], tag: str, *, compiler: str = "gcc",
                       flags: tuple[str, ...] = ("-O1",)) -> tuple[list[Any], dict[str, Any]]:
     """Generate C for CasADi `functions`, compile it once into the disk cache, load it back.

@@ -35,9 +35,7 @@ the joint rows re-linearized until both checks pass.
 
 from __future__ import annotations
 
-import hashlib
 import logging
-import os
 import shutil
 import time
 from dataclasses import dataclass, field, replace
@@ -49,7 +47,7 @@ import numpy as np
 
 from sloshplan.arrays import freeze_fields
 from sloshplan.errors import SolverError
-from sloshplan.jit import keyed_library
+from sloshplan.jit import keyed_library, ocp_jit_wanted, source_version
 from sloshplan.stages import slosh
 from sloshplan.stages.artifacts import SloshLimits, TrayLayout, TrayMotion, TrayState, Verification
 from sloshplan.stages.ocp.layout import Layout
@@ -76,7 +74,6 @@ MIN_PER_PHASE, MAX_PER_PHASE = 10, 50
 """Intervals per leg from a scene: its n_intervals shared by the legs, within these."""
 JOINT_SAFETY = 0.98
 """Each joint re-linearization round scales the joint rows' bound by (1 / checked peak ratio) times this."""
-JIT_ENV = "SLOSHPLAN_OCP_JIT"
 MUMPS_PIVOT_ORDER = 0
 
 
@@ -457,20 +454,12 @@ _CODE_FILES = ("p2p.py", "slosh.py", "slosh_ocp.py", "ocp/transcription.py", "oc
 @lru_cache(maxsize=1)
 def code_version() -> str:
     """Hash of the sources the generated problem depends on (a new version never loads an old library)."""
-    root = Path(__file__).resolve().parent
-    digest = hashlib.sha256()
-    for name in _CODE_FILES:
-        digest.update((root / name).read_bytes())
-    return digest.hexdigest()[:16]
+    return source_version(Path(__file__).resolve().parent, _CODE_FILES)
 
 
 def _jit_enabled(options: PointToPointOptions) -> bool:
     """Compile? options.jit on/off, or auto: on unless SLOSHPLAN_OCP_JIT=0 (tests use the VM); and a C compiler."""
-    if options.jit != "auto":
-        on = options.jit == "on"
-    else:
-        on = os.environ.get(JIT_ENV, "1").strip().lower() not in ("0", "off", "false", "no")
-    return on and shutil.which("gcc") is not None
+    return ocp_jit_wanted(options.jit) and shutil.which("gcc") is not None
 
 
 @dataclass(frozen=True)
@@ -486,13 +475,14 @@ class _ShapeNlp:
     diagnostics: Mapping[str, Any]
 
 
-def _library_nlp(shape: P2pShape, ph: PhaseFunctions, rollout: Any) -> _ShapeNlp:
+def _library_nlp(shape: P2pShape, ph: PhaseFunctions, rollout: Any, built: dict[str, Any]) -> _ShapeNlp:
     """The shape's library from the disk cache, generated and compiled first if it is not there
-    (raises RuntimeError when it cannot be compiled)."""
+    (raises RuntimeError when it cannot be compiled; `built` then holds the NLP if it was built,
+    for the virtual machine to take over)."""
     import casadi as ca
 
     def source() -> str:
-        nlp = _symbolic_nlp(shape, ph)
+        nlp = built["nlp"] = _symbolic_nlp(shape, ph)
         cg = ca.CodeGenerator("sloshplan_p2p", {"with_header": False})
         for fn in (*nlp.functions, rollout):
             cg.add(fn)
@@ -531,13 +521,13 @@ def _shape_nlp(shape: P2pShape, options: PointToPointOptions) -> tuple[_ShapeNlp
     if nlp is not None:
         return nlp, True
     ph, rollout = _phase(shape)
-    nlp = None
+    nlp, built = None, {}
     if jit:
         try:
-            nlp = _library_nlp(shape, ph, rollout)
+            nlp = _library_nlp(shape, ph, rollout, built)
         except RuntimeError as exc:
             logger.warning("point-to-point OCP not compiled (%s); using the CasADi virtual machine", exc)
-            nlp = _ShapeNlp(shape, ph, None, _symbolic_nlp(shape, ph), rollout,
+            nlp = _ShapeNlp(shape, ph, None, built.get("nlp") or _symbolic_nlp(shape, ph), rollout,
                             {"compiled": False, "virtual_machine": True, "jit_error": str(exc)})
     if nlp is None:
         nlp = _ShapeNlp(shape, ph, None, _symbolic_nlp(shape, ph), rollout,

@@ -25,7 +25,6 @@ derivatives; FATROP gets the same NLP laid out stage by stage (`_build_stagewise
 
 from __future__ import annotations
 
-import hashlib
 import logging
 import math
 import os
@@ -40,6 +39,7 @@ from typing import Any, Mapping, NamedTuple
 import numpy as np
 
 from sloshplan import budget
+from sloshplan.jit import ocp_jit_wanted, source_version
 from sloshplan.arrays import frozen
 from sloshplan.errors import InfeasibleError, SolverError, VerificationError
 from sloshplan.stages import slosh
@@ -84,7 +84,6 @@ GUESS_MARGIN = 0.9
 """The time-scaled warm start is stretched until its peak is this fraction of the OCP limit."""
 MUMPS_PIVOT_ORDER = 0
 """MUMPS ordering: AMD halves the factorization time of these banded KKT systems (auto picks METIS)."""
-JIT_ENV = "SLOSHPLAN_OCP_JIT"
 IPOPT_WARM_MU_INIT = 1.0e-4
 IPOPT_WARM_MULT_PUSH = 0.1
 ROLLOUT_SUBSTEPS = 4
@@ -185,9 +184,7 @@ def resolve_solver(options: RefineOptions) -> str:
 
 def _jit_enabled(options: RefineOptions) -> bool:
     """Compile? options.jit on/off, or auto: on unless SLOSHPLAN_OCP_JIT=0 (tests use the VM)."""
-    if options.jit != "auto":
-        return options.jit == "on"
-    return os.environ.get(JIT_ENV, "1").strip().lower() not in ("0", "off", "false", "no")
+    return ocp_jit_wanted(options.jit)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -577,11 +574,7 @@ _CODE_FILES = ("refine.py", "slosh.py", "slosh_ocp.py", "ocp/pieces.py", "ocp/tr
 @lru_cache(maxsize=1)
 def code_version() -> str:
     """Hash of the sources the generated problem depends on (a new version never loads an old library)."""
-    root = Path(__file__).resolve().parent
-    digest = hashlib.sha256()
-    for name in _CODE_FILES:
-        digest.update((root / name).read_bytes())
-    return digest.hexdigest()[:16]
+    return source_version(Path(__file__).resolve().parent, _CODE_FILES)
 
 
 def _solver_options(shape: PathOcpShape, options: RefineOptions, lbg: np.ndarray, ubg: np.ndarray) -> dict[str, Any]:
