@@ -39,13 +39,17 @@ def test_a_compile_past_the_budget_finishes_in_the_background(tmp_path, monkeypa
         jit.compiled_library(body, "slow")
     monkeypatch.undo()
     monkeypatch.setenv("SLOSHPLAN_CACHE_DIR", str(tmp_path))
+    # The compiler renames the library into place and then removes its build folder: wait for both.
     deadline = time.monotonic() + BACKGROUND_WAIT_S
-    while time.monotonic() < deadline and not list(tmp_path.glob("slow_*.so")):
+    def done() -> bool:
+        return bool(list(tmp_path.glob("slow_*.so"))) and not list(tmp_path.glob("build-*"))
+
+    while time.monotonic() < deadline and not done():
         time.sleep(0.2)
     assert list(tmp_path.glob("slow_*.so")), "the detached compile did not finish"
+    assert not list(tmp_path.glob("build-*")), "the detached compile left its build folder"
     lib, hit = jit.compiled_library(body, "slow")
     assert hit and lib.exists()
-    assert not list(tmp_path.glob("build-*"))  # its build folder is gone
 
 
 def test_a_background_compile_keeps_the_lock_and_a_second_run_does_not_compile_again(tmp_path, monkeypatch):
