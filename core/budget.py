@@ -8,7 +8,8 @@ places where a scene value decides how much is allocated or how long a loop runs
   export samples, OCP size, path samples): past `max_memory_mb` it raises, naming the key;
 - `check_time(where)` between stages and OCP rounds: past `max_run_s` it raises `BudgetError`;
 - `solve_limit_s(max_solve_s)` / `solve_window(limit_s)` around a solver call, and
-  `deadline_callback()`: an IPOPT iteration callback that stops the solve at that deadline.
+  `solve_expired()`, which IPOPT's iteration guard (`stages.ocp.solvers.IterationGuard`) reads
+  to stop the solve at that deadline.
 
 A backstop timer (SIGALRM, main thread only, at the end of the budget) raises
 `BudgetError` in Python code that overran its estimate; it never fires inside a solver window
@@ -144,7 +145,7 @@ def solve_limit_s(max_solve_s: float | None) -> float:
 
 @contextlib.contextmanager
 def solve_window(limit_s: float) -> Iterator[None]:
-    """The block is a solver call that `deadline_callback()` stops after `limit_s` seconds."""
+    """The block is a solver call that stops after `limit_s` seconds (see `solve_expired`)."""
     saved = (_STATE.solve_deadline, _STATE.in_solve)
     _STATE.solve_deadline = time.monotonic() + limit_s
     _STATE.in_solve = True
@@ -157,44 +158,6 @@ def solve_window(limit_s: float) -> Iterator[None]:
 def solve_expired() -> bool:
     """Whether the current (or last) solve window's deadline has passed."""
     return time.monotonic() >= _STATE.solve_deadline
-
-
-_CALLBACK: list[Any] = []
-
-
-def deadline_callback() -> Any:
-    """A CasADi iteration callback (IPOPT's `iteration_callback`) that asks the solver to stop
-    (IPOPT: User_Requested_Stop) once the current solve window's deadline has passed. One
-    instance per process, kept alive here (CasADi holds only a borrowed reference)."""
-    if _CALLBACK:
-        return _CALLBACK[0]
-    import casadi as ca
-
-    class _Deadline(ca.Callback):
-        def __init__(self) -> None:
-            ca.Callback.__init__(self)
-            self.construct("sloshplan_deadline", {})
-
-        def get_n_in(self) -> int:
-            return ca.nlpsol_n_out()
-
-        def get_n_out(self) -> int:
-            return 1
-
-        def get_name_in(self, i: int) -> str:
-            return ca.nlpsol_out(i)
-
-        def get_name_out(self, i: int) -> str:
-            return "ret"
-
-        def get_sparsity_in(self, i: int) -> Any:
-            return ca.Sparsity(0, 0)  # the iterate is not needed: only the clock is read
-
-        def eval(self, arg: Any) -> list[int]:
-            return [1 if time.monotonic() >= _STATE.solve_deadline else 0]
-
-    _CALLBACK.append(_Deadline())
-    return _CALLBACK[0]
 
 
 # ---------------------------------------------------------------------------------------------

@@ -48,7 +48,8 @@ from sloshplan.stages.ocp.layout import Layout
 from sloshplan.stages.ocp.params import ParamLayout
 from sloshplan.stages.ocp.pieces import Series, SeriesShape, evaluate, series_function
 from sloshplan.stages.ocp.rounds import run_rounds
-from sloshplan.stages.ocp.solvers import SOLVERS, NlpsolAdapter, SolveOutcome
+from sloshplan.stages.ocp.solvers import (REGULARIZATION_LIMIT, REGULARIZED_STATUS, SOLVERS, IterationGuard,
+                                          NlpsolAdapter, SolveOutcome)
 from sloshplan.stages.ocp.transcription import (TRANSCRIPTIONS, NlpFunctions, PhaseFunctions, fatrop_nlp,
                                                 get_transcription, ipopt_nlp)
 from sloshplan.stages.slosh_ocp import (CONSTANTS_BLOCK, OCP_LIMIT_MARGIN, OCP_MODELS, SCALING_BLOCK, SloshScaling,
@@ -587,10 +588,7 @@ def _solver_options(shape: PathOcpShape, options: RefineOptions, lbg: np.ndarray
         return opts
     opts = {"print_time": False, "ipopt.print_level": 0, "ipopt.sb": "yes", "ipopt.max_iter": options.max_iterations,
             "ipopt.tol": options.tolerance, "ipopt.mu_strategy": "adaptive", "ipopt.linear_solver": "mumps",
-            "ipopt.mumps_pivot_order": MUMPS_PIVOT_ORDER,
-            # IPOPT stops at the deadline of the solve window (the earlier of optimizer.max_solve_s
-            # and the run's budget, see `_solve_from`), and at max_solve_s by its own clock.
-            "iteration_callback": budget.deadline_callback()}
+            "ipopt.mumps_pivot_order": MUMPS_PIVOT_ORDER}
     if options.max_solve_s is not None:
         opts["ipopt.max_wall_time"] = float(options.max_solve_s)
     if options.warm_barrier:
@@ -666,6 +664,13 @@ def _solver_for(nlp: _ShapeNlp, options: RefineOptions) -> NlpsolAdapter:
 
     shape, b = nlp.shape, nlp.bounds
     opts = _solver_options(shape, options, b["lbg"], b["ubg"])
+    guard = None
+    if shape.solver == "ipopt":
+        # IPOPT stops at the deadline of the solve window (the earlier of optimizer.max_solve_s and
+        # the run's budget, see `_solve_from`), and at max_solve_s by its own clock. A warm-barrier
+        # solve also stops once it is lost (`_solve_warm_then_cold` restarts it cold).
+        guard = IterationGuard(REGULARIZATION_LIMIT if options.warm_barrier else None)
+        opts["iteration_callback"] = guard.callback
     if nlp.library is not None:
         try:
             function = ca.nlpsol("refine", shape.solver, nlp.library, opts)
@@ -680,7 +685,9 @@ def _solver_for(nlp: _ShapeNlp, options: RefineOptions) -> NlpsolAdapter:
             opts.update({"jac_g": nlp.nlp.get("nlp_jac_g"), "hess_lag": nlp.nlp.get("nlp_hess_l")})
         function = ca.nlpsol("refine", "ipopt", {"x": w, "f": f, "g": g, "p": p}, opts)
     index = b["index"] if b["index"].size else None
-    return NlpsolAdapter(shape.solver, function, b["lbx"], b["ubx"], b["lbg"], b["ubg"], index)
+    if guard is not None:
+        guard.watch(function)
+    return NlpsolAdapter(shape.solver, function, b["lbx"], b["ubx"], b["lbg"], b["ubg"], index, guard)
 
 
 _NLPS: dict[tuple[PathOcpShape, bool], _ShapeNlp] = {}
@@ -1002,21 +1009,26 @@ def _solve_from(problem: RefinementProblem, w0: np.ndarray, eta_scale: float) ->
 
 def _solve_warm_then_cold(problem: RefinementProblem, w0: np.ndarray, eta_scale: float
                           ) -> tuple[SolveOutcome, bool]:
-    """IPOPT with its warm barrier, capped at WARM_ITERATION_CAP iterations; past the cap the same
-    start again with IPOPT's default barrier. Returns the outcome (iterations and wall of both
-    attempts) and whether it restarted."""
+    """IPOPT with its warm barrier, capped at WARM_ITERATION_CAP iterations and stopped once its
+    Hessian regularization passes REGULARIZATION_LIMIT (lost); either way the same start again
+    with IPOPT's default barrier. Returns the outcome (iterations and wall of both attempts) and
+    whether it restarted."""
     opts = problem.options
     p = problem.params(eta_scale)
-    if problem.solver_name != "ipopt" or not opts.warm_barrier or opts.max_iterations <= WARM_ITERATION_CAP:
+    if problem.solver_name != "ipopt" or not opts.warm_barrier:
         return problem.compiled.adapter.solve(w0, p), False
-    capped, _ = compiled_ocp(problem.compiled.shape, replace(opts, max_iterations=WARM_ITERATION_CAP))
+    warm_cap = min(opts.max_iterations, WARM_ITERATION_CAP)
+    capped, _ = compiled_ocp(problem.compiled.shape, replace(opts, max_iterations=warm_cap))
     first = capped.adapter.solve(w0, p)
-    if first.success or first.status != "Maximum_Iterations_Exceeded":
+    lost = first.status == REGULARIZED_STATUS
+    capped_out = first.status == "Maximum_Iterations_Exceeded" and warm_cap < opts.max_iterations
+    if first.success or not (lost or capped_out):
         return first, False
-    logger.info("warm-barrier IPOPT not converged in %d iterations; restarting with the default barrier",
-                WARM_ITERATION_CAP)
-    cold, _ = compiled_ocp(problem.compiled.shape, replace(opts, warm_barrier=False,
-                                                            max_iterations=opts.max_iterations - WARM_ITERATION_CAP))
+    logger.info("warm-barrier IPOPT %s; restarting with the default barrier",
+                f"lost (Hessian regularization past {REGULARIZATION_LIMIT:g}) after {first.iterations} iterations"
+                if lost else f"not converged in {WARM_ITERATION_CAP} iterations")
+    left = max(1, opts.max_iterations - first.iterations)
+    cold, _ = compiled_ocp(problem.compiled.shape, replace(opts, warm_barrier=False, max_iterations=left))
     second = cold.adapter.solve(w0, p)
     return replace(second, iterations=first.iterations + second.iterations, wall_s=first.wall_s + second.wall_s), True
 

@@ -245,3 +245,30 @@ def test_phases_vector_controls_and_end_rows_have_exact_block_derivatives():
     np.testing.assert_allclose(J.full(), J_ref, rtol=DENSE_AD_REL, atol=DENSE_AD_REL * np.max(np.abs(J_ref)))
     np.testing.assert_allclose(H.full(), H_ref, rtol=DENSE_AD_REL, atol=DENSE_AD_REL * np.max(np.abs(H_ref)))
     assert prob.adapter.lbg.size == nlp.lbg.size and prob.adapter.lbx.size == prob.layout.size
+
+
+def guarded_nonconvex_solve(max_regularization: float | None):
+    """min x^4 - x^2 from x = 0.01 (where the Hessian is about -2): IPOPT must regularize it."""
+    import casadi as ca
+
+    from sloshplan.stages.ocp.solvers import IterationGuard, NlpsolAdapter
+
+    x = ca.MX.sym("x")
+    guard = IterationGuard(max_regularization)
+    function = ca.nlpsol("nonconvex", "ipopt", {"x": x, "f": x**4 - x**2, "g": x},
+                         {"print_time": False, "ipopt.print_level": 0, "ipopt.sb": "yes",
+                          "iteration_callback": guard.callback})
+    guard.watch(function)
+    bounds = [np.array([b]) for b in (-10.0, 10.0, -10.0, 10.0)]
+    return NlpsolAdapter("ipopt", function, *bounds, guard=guard).solve(np.full(1, 0.01), np.zeros(0))
+
+
+def test_the_iteration_guard_stops_a_solve_past_its_regularization_limit():
+    from sloshplan.stages.ocp.solvers import REGULARIZED_STATUS
+
+    free = guarded_nonconvex_solve(None)
+    assert free.success and abs(free.w[0]) == pytest.approx(np.sqrt(0.5), rel=1e-6)
+    stopped = guarded_nonconvex_solve(1e-12)  # any regularization at all is past it
+    assert not stopped.success and stopped.status == REGULARIZED_STATUS
+    assert stopped.iterations < free.iterations
+    assert guarded_nonconvex_solve(1e30).status == free.status  # a limit never reached changes nothing

@@ -33,6 +33,7 @@ OCP_VS_CONTINUOUS_REL = 0.02  # Hermite-Simpson node heights vs the dense simula
 TOPPRA_FINE_GRID = 2000  # toppra within ~0.2 % of its grid limit on this path (1.5 % at 200)
 RELAXED_JERK_WEIGHT_S6 = 1e-8
 RELAXED_JERK_MAX = 1e5
+SAME_OPTIMUM_REL = 1e-6  # two IPOPT runs to tolerance 1e-8 from one start (warm and default barrier)
 
 
 def arc_path(theta_end_rad: float = np.pi) -> GeometricPath:
@@ -308,3 +309,21 @@ def test_a_compile_past_the_budget_falls_back_to_the_vm_with_the_nlp_built_once(
     assert builds == [1]
     assert "time budget" in prob.build_diagnostics["jit_error"]
     assert solve_refinement(prob, guess).t_end_s == pytest.approx(vm.t_end_s, rel=1e-9)
+
+
+def test_a_lost_warm_barrier_solve_restarts_cold_and_reaches_the_same_plan(monkeypatch):
+    """A warm-barrier IPOPT solve stopped by its iteration guard (here: at once, every Hessian
+    regularization counts as past the limit) is solved again from the same start with IPOPT's
+    default barrier, and gives the plan of the unguarded warm solve."""
+    from sloshplan.stages import refine as refine_module
+
+    args, guess, warm = small_arc_on_the_vm()
+    assert warm.diagnostics["restarted_cold"] is False
+    refine_module.clear_compiled()
+    monkeypatch.setattr(refine_module, "REGULARIZATION_LIMIT", -1.0)
+    try:
+        law = solve_refinement(build_refinement(*args, RefineOptions(n_intervals=40, jit="off")), guess)
+    finally:
+        refine_module.clear_compiled()
+    assert law.diagnostics["restarted_cold"] is True
+    assert law.t_end_s == pytest.approx(warm.t_end_s, rel=SAME_OPTIMUM_REL)

@@ -13,6 +13,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from sloshplan import budget
 from sloshplan.arrays import frozen
 
 logger = logging.getLogger(__name__)
@@ -54,6 +55,71 @@ def status_text(solver_name: str, stats: dict[str, Any]) -> str:
     return str(status)
 
 
+REGULARIZATION_LIMIT = 1.0e4
+"""IPOPT's Hessian regularization past which a guarded solve is stopped as lost. Measured maxima
+of converging solves: reference scenes 1.7, the awkward-scene suite 1e2; a warm-barrier solve of
+the arc (8 containers, sloshing not binding) that diverged passed 1e4 at its 17th iteration, and
+MUMPS then took seconds per iteration on its regularized, ill-conditioned systems."""
+REGULARIZED_STATUS = "Hessian_Regularization_Limit"
+"""The status of a solve the guard stopped at REGULARIZATION_LIMIT."""
+
+
+class IterationGuard:
+    """IPOPT's iteration callback: asks the solver to stop at the solve window's deadline
+    (`budget.solve_window`) and, with `max_regularization`, once IPOPT regularizes the Hessian
+    past it (`tripped` says so after the solve). Attach the solver with `watch` before solving;
+    the guard reads the regularization from the solver's running statistics."""
+
+    def __init__(self, max_regularization: float | None = None) -> None:
+        self.max_regularization = max_regularization
+        self.function: Any = None
+        self.tripped = False
+        self.callback = _guard_callback(self)
+
+    def watch(self, function: Any) -> None:
+        self.function = function
+
+    def stop_now(self) -> bool:
+        if budget.solve_expired():
+            return True
+        if self.max_regularization is None or self.function is None:
+            return False
+        sizes = self.function.stats().get("iterations", {}).get("regularization_size", [])
+        if sizes and sizes[-1] > self.max_regularization:
+            self.tripped = True
+        return self.tripped
+
+
+def _guard_callback(guard: IterationGuard) -> Any:
+    """A CasADi Callback (casadi imported here: start-up of commands that do not solve)."""
+    import casadi as ca
+
+    class _Guard(ca.Callback):
+        def __init__(self) -> None:
+            ca.Callback.__init__(self)
+            self.construct("sloshplan_iteration_guard", {})
+
+        def get_n_in(self) -> int:
+            return ca.nlpsol_n_out()
+
+        def get_n_out(self) -> int:
+            return 1
+
+        def get_name_in(self, i: int) -> str:
+            return ca.nlpsol_out(i)
+
+        def get_name_out(self, i: int) -> str:
+            return "ret"
+
+        def get_sparsity_in(self, i: int) -> Any:
+            return ca.Sparsity(0, 0)  # the iterate is not needed: the clock and the solver's statistics
+
+        def eval(self, arg: Any) -> list[int]:
+            return [1 if guard.stop_now() else 0]
+
+    return _Guard()
+
+
 @dataclass(frozen=True)
 class NlpsolAdapter:
     """A CasADi nlpsol Function with its bounds; `index` maps the canonical vector to the
@@ -66,9 +132,12 @@ class NlpsolAdapter:
     lbg: np.ndarray
     ubg: np.ndarray
     index: np.ndarray | None = None
+    guard: IterationGuard | None = None
 
     def solve(self, w0: np.ndarray, params: np.ndarray) -> SolveOutcome:
         x0 = w0 if self.index is None else w0[self.index]
+        if self.guard is not None:
+            self.guard.tripped = False
         t0 = time.perf_counter()
         sol = self.function(x0=x0, lbx=self.lbx, ubx=self.ubx, lbg=self.lbg, ubg=self.ubg, p=params)
         wall = time.perf_counter() - t0
@@ -78,9 +147,11 @@ class NlpsolAdapter:
             w_c = np.empty(w0.size)
             w_c[self.index] = w
             w = w_c
-        return SolveOutcome(w=w, success=bool(stats.get("success", False)), status=status_text(self.name, stats),
+        status = REGULARIZED_STATUS if self.guard is not None and self.guard.tripped else status_text(self.name, stats)
+        return SolveOutcome(w=w, success=bool(stats.get("success", False)), status=status,
                             iterations=int(stats.get("iter_count", -1)), wall_s=wall, cost=float(sol["f"]),
                             solver=self.name)
 
 
-__all__ = ["SOLVERS", "SolveOutcome", "SolverAdapter", "NlpsolAdapter", "status_text"]
+__all__ = ["SOLVERS", "SolveOutcome", "SolverAdapter", "NlpsolAdapter", "IterationGuard", "REGULARIZATION_LIMIT",
+           "REGULARIZED_STATUS", "status_text"]
