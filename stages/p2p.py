@@ -68,7 +68,7 @@ ROLLOUT_SUBSTEPS = 4
 N_KIN = 12  # r, rd, rdd, theta, thd, thdd
 N_U = 4  # d3r/dt3 (3), d3theta/dt3
 N_END_PARAMS = 4  # per inner leg end: r_j (3), rho_j
-WARM_MU_INIT, WARM_MULT_PUSH = 1.0e-4, 0.1
+WARM_MULT_PUSH = 0.1
 """IPOPT's barrier start and bound push from a warm start (as in stages.refine)."""
 MIN_PER_PHASE, MAX_PER_PHASE = 10, 50
 """Intervals per leg from a scene: its n_intervals shared by the legs, within these."""
@@ -540,9 +540,8 @@ def _ipopt_options(options: PointToPointOptions) -> dict[str, Any]:
     opts = {"print_time": False, "ipopt.print_level": 0, "ipopt.sb": "yes", "ipopt.max_iter": options.max_iterations,
             "ipopt.tol": options.tolerance, "ipopt.mu_strategy": "adaptive", "ipopt.linear_solver": "mumps",
             "ipopt.mumps_pivot_order": MUMPS_PIVOT_ORDER}
-    if options.warm_barrier:  # every start is a plan or a previous optimum: a small barrier parameter
-        opts.update({"ipopt.warm_start_init_point": "yes", "ipopt.mu_init": WARM_MU_INIT,
-                     "ipopt.warm_start_mult_bound_push": WARM_MULT_PUSH})
+    if options.warm_barrier:  # every start is a plan or a previous optimum: IPOPT's warm start of the iterate
+        opts.update({"ipopt.warm_start_init_point": "yes", "ipopt.warm_start_mult_bound_push": WARM_MULT_PUSH})
     if options.max_wall_time_s is not None:
         opts["ipopt.max_wall_time"] = float(options.max_wall_time_s)
     return opts

@@ -72,20 +72,18 @@ same start: 62). A warm solve not done after this many iterations is restarted w
 barrier; the reference scenes need at most 47."""
 RATIO_SAMPLES_PER_INTERVAL = 4
 """The warm start checks the kinematic rows at this many samples per OCP interval."""
-REPLAN_MU_INIT = 1.0e-7
 FATROP_REPLAN_MU_INIT = 1.0e-9
-"""A plan started from a previous optimum (a re-plan) begins with this barrier parameter (IPOPT,
-FATROP), at the scene's own tolerance (1e-8), so that it ends where a plan from scratch of the same
-scene ends. matrix_arc with its goal moved 1-5 cm, FATROP: 21-28 iterations cold; warm at mu 1e-7
-11-20, at mu 1e-9 10-19, t_end within 1.3e-8 relative of the cold solve (stopped at tolerance 1e-6,
-as before: 9-17 iterations but t_end 1.1e-5 to 2.1e-5 relative longer; a smaller bound push, or
-the sloshing states re-simulated along the moved path as the start: 18-21 iterations). The plan
-is checked in continuous time as any other."""
+"""A plan started from a previous optimum (a re-plan) begins with this barrier parameter (FATROP;
+IPOPT's adaptive barrier strategy reads no initial value), at the scene's own tolerance (1e-8), so
+that it ends where a plan from scratch of the same scene ends. matrix_arc with its goal moved
+1-5 cm, FATROP: 21-28 iterations cold; warm at mu 1e-7 11-20, at mu 1e-9 10-19, t_end within
+1.3e-8 relative of the cold solve (stopped at tolerance 1e-6, as before: 9-17 iterations but t_end
+1.1e-5 to 2.1e-5 relative longer; a smaller bound push, or the sloshing states re-simulated along
+the moved path as the start: 18-21 iterations). The plan is checked in continuous time as any other."""
 GUESS_MARGIN = 0.9
 """The time-scaled warm start is stretched until its peak is this fraction of the OCP limit."""
 MUMPS_PIVOT_ORDER = 0
 """MUMPS ordering: AMD halves the factorization time of these banded KKT systems (auto picks METIS)."""
-IPOPT_WARM_MU_INIT = 1.0e-4
 IPOPT_WARM_MULT_PUSH = 0.1
 ROLLOUT_SUBSTEPS = 4
 SMOOTH_WARM_STARTS = ("poly7", "modified_trapezoid")
@@ -127,7 +125,7 @@ class RefineOptions:
     switch_to_verify_model: bool = True  # a failed NL check re-plans with the checker's model
     jit: str = "auto"  # compile the derivatives to C (cached on disk): auto | on | off
     warm_barrier: bool = True  # start the interior point near the boundary (the start is a feasible law)
-    mu_init: float | None = None  # initial barrier parameter (None: the solver's warm value, see below)
+    mu_init: float | None = None  # FATROP's initial barrier parameter (None: FATROP_MU_INIT; IPOPT reads none)
     max_solve_s: float | None = None  # wall-time limit of one solve (s); the run's budget may cut it shorter
 
     def __post_init__(self) -> None:
@@ -592,12 +590,13 @@ def _solver_options(shape: PathOcpShape, options: RefineOptions, lbg: np.ndarray
     if options.max_solve_s is not None:
         opts["ipopt.max_wall_time"] = float(options.max_solve_s)
     if options.warm_barrier:
-        # Every start is a stretched, sloshing-feasible law or a previous optimum: begin with a
-        # small barrier parameter. Measured iterations, default -> these: matrix_arc 42 -> 29,
-        # trajectory_2_4 75 -> 45, experiment_2 60 -> 33, semicircle 13 -> 10 (trajectory_1a_8
-        # 29 -> 47). A multiplier push of 1e-3 (IPOPT's default) stalled MUMPS on a non-binding case.
-        opts.update({"ipopt.warm_start_init_point": "yes", "ipopt.mu_init": options.mu_init or IPOPT_WARM_MU_INIT,
-                     "ipopt.warm_start_mult_bound_push": IPOPT_WARM_MULT_PUSH})
+        # Every start is a stretched, sloshing-feasible law or a previous optimum: IPOPT's warm
+        # start of the iterate (its adaptive barrier strategy reads no initial barrier parameter:
+        # mu_init 1e-1, 1e-4 and 1e-7 give the same iterations). Measured iterations, default ->
+        # warm: matrix_arc 42 -> 29, trajectory_2_4 75 -> 45, experiment_2 60 -> 33, semicircle
+        # 13 -> 10 (trajectory_1a_8 29 -> 47). A multiplier push of 1e-3 (IPOPT's default)
+        # stalled MUMPS on a non-binding case.
+        opts.update({"ipopt.warm_start_init_point": "yes", "ipopt.warm_start_mult_bound_push": IPOPT_WARM_MULT_PUSH})
     return opts
 
 
@@ -1106,11 +1105,12 @@ def _verify(problem: RefinementProblem, law: TimeLaw) -> Verification:
 
 
 def replan_options(options: RefineOptions, warm: WarmStart) -> RefineOptions:
-    """The options a plan started from `warm` solves with: its model, and the re-plan barrier
-    (FATROP_REPLAN_MU_INIT, REPLAN_MU_INIT for IPOPT) unless options.mu_init sets one."""
+    """The options a plan started from `warm` solves with: its model, and FATROP's re-plan
+    barrier (FATROP_REPLAN_MU_INIT) unless options.mu_init sets one."""
     fatrop = options.solver == "fatrop" and _jit_enabled(options) and shutil.which("gcc") is not None
-    mu = FATROP_REPLAN_MU_INIT if fatrop else REPLAN_MU_INIT  # as resolve_solver, without its warning
-    return replace(options, model=warm.model, mu_init=options.mu_init or mu)
+    if not fatrop:  # as resolve_solver, without its warning; IPOPT reads no initial barrier
+        return replace(options, model=warm.model)
+    return replace(options, model=warm.model, mu_init=options.mu_init or FATROP_REPLAN_MU_INIT)
 
 
 def prepare_replan(path: GeometricPath, robot_path: RobotPath | None, tray: TrayLayout,
