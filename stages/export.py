@@ -463,6 +463,19 @@ def _solve_jacobian(jac: np.ndarray, rhs: np.ndarray) -> np.ndarray:
     return np.einsum("kij,kj->ki", np.linalg.pinv(jac), rhs)
 
 
+def _joint_rates(robot: Any, q: np.ndarray, twist: np.ndarray, accel: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """qd, qdd (K, nj) giving the tray twist and acceleration (K, 6) at each q: the robot's own
+    resolution (redundant arms: the derivatives of its nearest-posture IK), else the tray Jacobian."""
+    if hasattr(robot, "joint_velocity"):
+        qd = np.array([robot.joint_velocity(q[k], twist[k]) for k in range(q.shape[0])]).reshape(q.shape)
+        qdd = np.array([robot.joint_acceleration(q[k], qd[k], accel[k]) for k in range(q.shape[0])]).reshape(q.shape)
+        return qd, qdd
+    jac = np.stack([robot.tray_jacobian(qk) for qk in q])
+    qd = _solve_jacobian(jac, twist)
+    bias = np.stack([robot.tray_bias_acceleration(q[k], qd[k]) for k in range(q.shape[0])])
+    return qd, _solve_jacobian(jac, accel - bias)
+
+
 def _robot_kinematics(robot: Any, plan: Plan, s: np.ndarray, sd: np.ndarray, sdd: np.ndarray,
                       q_guess: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """q by IK at each sample (seeded by the RobotPath), qd and qdd from the tray Jacobian.
@@ -488,14 +501,7 @@ def _robot_kinematics(robot: Any, plan: Plan, s: np.ndarray, sd: np.ndarray, sdd
             raise VerificationError(f"IK on the export grid did not converge at t-sample {k} (s = {s[k]:.6f}, "
                                     f"pose error {res.error_norm:.3g})", check="ik", s=float(s[k]))
         q[k] = res.q_rad
-    if hasattr(robot, "joint_velocity"):  # the robot's own resolution (redundant arms: nearest posture)
-        qd = np.array([robot.joint_velocity(q[k], twist[k]) for k in range(s.size)]).reshape(q.shape)
-        qdd = np.array([robot.joint_acceleration(q[k], qd[k], accel[k]) for k in range(s.size)]).reshape(q.shape)
-    else:
-        jac = np.stack([robot.tray_jacobian(qk) for qk in q])
-        qd = _solve_jacobian(jac, twist)
-        bias = np.stack([robot.tray_bias_acceleration(q[k], qd[k]) for k in range(s.size)])
-        qdd = _solve_jacobian(jac, accel - bias)
+    qd, qdd = _joint_rates(robot, q, twist, accel)
     jump = np.max(np.abs(q - q_guess), axis=1) if q.size else np.zeros(0)
     if jump.size and jump.max() > IK_BRANCH_TOL_RAD:
         k = int(np.argmax(jump))
@@ -533,7 +539,7 @@ def joint_samples(plan: Plan, t_s: np.ndarray) -> JointSamples:
 
 def motion_joint_samples(robot: Any, motion: TrayMotion, t_s: np.ndarray, q_start_rad: np.ndarray) -> JointSamples:
     """q by IK along any tray motion (tray upright, each sample seeded by the previous one), qd and
-    qdd from the tray Jacobian as in `_robot_kinematics`; `s` is t / t_end. Raises
+    qdd by the robot's own resolution as in `_robot_kinematics`; `s` is t / t_end. Raises
     VerificationError where IK fails or jumps (a branch change)."""
     st = motion.state(t_s)
     twist = np.zeros((t_s.size, 6))
@@ -550,10 +556,7 @@ def motion_joint_samples(robot: Any, motion: TrayMotion, t_s: np.ndarray, q_star
             raise VerificationError(f"IK along the motion failed at t = {t_s[k]:.4f} s (pose error "
                                     f"{res.error_norm:.3g}, converged {res.converged})", check="ik", t_s=float(t_s[k]))
         q[k] = q_prev = res.q_rad
-    jac = np.stack([robot.tray_jacobian(qk) for qk in q])
-    qd = _solve_jacobian(jac, twist)
-    bias = np.stack([robot.tray_bias_acceleration(q[k], qd[k]) for k in range(t_s.size)])
-    qdd = _solve_jacobian(jac, accel - bias)
+    qd, qdd = _joint_rates(robot, q, twist, accel)
     s = t_s / max(float(motion.t_end_s), 1e-300)
     return JointSamples(t_s=t_s, s=s, q_rad=q, qd_rad_s=qd, qdd_rad_s2=qdd,
                         ik_correction_rad=float(np.max(np.abs(q[0] - q_start_rad))))

@@ -60,7 +60,7 @@ def _sloshing(plt: Any, plan: Any, out: Path) -> str:
     ax.axhline(v.eta_limit_m * 1e3, color="k", ls="--", lw=1.0, label="limit")
     ax.hlines(v.residual_limit_m * 1e3, v.t_end_s, t[-1] if t.size else v.t_end_s, colors="k", ls=":",
               lw=1.0, label="residual limit")
-    ax.axvline(v.t_end_s, color="r", lw=1.0, label=f"stop t = {v.t_end_s:.3f} s")
+    ax.axvline(v.t_end_s, color="k", ls="-.", lw=1.0, label=f"stop t = {v.t_end_s:.3f} s")
     ax.set_xlabel("t (s)")
     ax.set_ylabel("sloshing height eta (mm)")
     ax.set_title(f"{plan.scene_name}: {v.model} check, peak {v.eta_max_m * 1e3:.2f} mm")

@@ -262,9 +262,8 @@ def test_tray_rate_derivatives_match_finite_differences(comau):
 PANDA_REST = np.array([0.0, -0.3, 0.0, -2.2, 0.0, 1.9, 0.785])  # as tests/test_robot_urdf.py
 
 
-def test_redundant_arm_rows_are_first_order_accurate():
-    """A 7-joint arm (the nearest-posture resolution, derivatives by central differences): exact
-    at the reference, O(delta^2) off it; the exact values are the robot's own IK and rates."""
+def panda_and_move():
+    """The 7-joint Panda (nearest-posture resolution) and a tray move from its rest posture."""
     from sloshplan.errors import SceneError
     from sloshplan.robot.urdf import resolve_model_path
 
@@ -277,8 +276,14 @@ def test_redundant_arm_rows_are_first_order_accurate():
                        tool_rpy_rad=(np.pi, 0.0, 0.0), q_rest_rad=PANDA_REST, joint_limits=limits)
     p0, R0 = panda.tray_pose(PANDA_REST)
     yaw0 = float(np.arctan2(R0[1, 0], R0[0, 0]))
-    model = JointRows(panda, panda.ik(p0, yaw0, PANDA_REST))
-    move = QuinticMove(p0, np.array([0.1, 0.15, -0.05]), yaw0, 0.3, 1.5)
+    return panda, QuinticMove(p0, np.array([0.1, 0.15, -0.05]), yaw0, 0.3, 1.5)
+
+
+def test_redundant_arm_rows_are_first_order_accurate():
+    """A 7-joint arm (the nearest-posture resolution, derivatives by central differences): exact
+    at the reference, O(delta^2) off it; the exact values are the robot's own IK and rates."""
+    panda, move = panda_and_move()
+    model = JointRows(panda, panda.ik(move.r0_m, move.theta0_rad, PANDA_REST))
     t = np.linspace(0.2, 1.3, 4)
     A, b = model.rows(move, t, 1.0)
     kin = kin_of(move, t)
@@ -292,3 +297,22 @@ def test_redundant_arm_rows_are_first_order_accurate():
         err.append(np.abs(evaluate(A, b, kp) - exact).reshape(t.size, 3, -1).max(axis=(0, 2)))
     ratio = err[0] / err[1]
     assert np.all((ratio > ORDER_RATIO[0]) & (ratio < ORDER_RATIO[1])), ratio
+
+
+EXPORT_RATE_FD_REL = 1e-5  # exported qd, qdd against central differences of the exported q, qd (1 ms grid)
+
+
+def test_exported_joint_rates_of_a_redundant_arm_are_the_derivatives_of_its_positions():
+    """Along any tray motion (the point-to-point export), a 7-joint arm's exported qd and qdd are
+    the time derivatives of its exported q and qd (the nearest-posture IK's own rates), not the
+    minimum-norm rates of the tray Jacobian, which differ from them by a self-motion."""
+    panda, move = panda_and_move()
+    t = np.arange(0.2, 1.3, 1e-3)
+    js = motion_joint_samples(panda, move, t, PANDA_REST)
+    for value, rate in ((js.q_rad, js.qd_rad_s), (js.qd_rad_s, js.qdd_rad_s2)):
+        fd = (value[2:] - value[:-2]) / (t[2:] - t[:-2])[:, None]
+        assert np.max(np.abs(rate[1:-1] - fd)) <= EXPORT_RATE_FD_REL * np.max(np.abs(rate))
+    st = move.state(t)
+    twist = np.concatenate([st.rd_m_s, np.zeros((t.size, 2)), st.thd_rad_s[:, None]], axis=1)
+    minimum_norm = np.stack([np.linalg.pinv(panda.tray_jacobian(q)) @ w for q, w in zip(js.q_rad, twist)])
+    assert np.max(np.abs(minimum_norm - js.qd_rad_s)) > 100 * EXPORT_RATE_FD_REL * np.max(np.abs(js.qd_rad_s))
