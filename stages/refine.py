@@ -48,8 +48,8 @@ from sloshplan.stages.ocp.layout import Layout
 from sloshplan.stages.ocp.params import ParamLayout
 from sloshplan.stages.ocp.pieces import Series, SeriesShape, evaluate, series_function
 from sloshplan.stages.ocp.rounds import run_rounds
-from sloshplan.stages.ocp.solvers import (REGULARIZATION_LIMIT, REGULARIZED_STATUS, SOLVERS, IterationGuard,
-                                          NlpsolAdapter, SolveOutcome)
+from sloshplan.stages.ocp.solvers import (BARRIER_STALL, LOST_STATUSES, REGULARIZATION_LIMIT, REGULARIZED_STATUS, SOLVERS,
+                                          STALLED_STATUS, IterationGuard, NlpsolAdapter, SolveOutcome)
 from sloshplan.stages.ocp.transcription import (TRANSCRIPTIONS, NlpFunctions, PhaseFunctions, fatrop_nlp,
                                                 get_transcription, ipopt_nlp)
 from sloshplan.stages.slosh_ocp import (CONSTANTS_BLOCK, OCP_LIMIT_MARGIN, OCP_MODELS, SCALING_BLOCK, SloshScaling,
@@ -668,7 +668,7 @@ def _solver_for(nlp: _ShapeNlp, options: RefineOptions) -> NlpsolAdapter:
         # IPOPT stops at the deadline of the solve window (the earlier of optimizer.max_solve_s and
         # the run's budget, see `_solve_from`), and at max_solve_s by its own clock. A warm-barrier
         # solve also stops once it is lost (`_solve_warm_then_cold` restarts it cold).
-        guard = IterationGuard(REGULARIZATION_LIMIT if options.warm_barrier else None)
+        guard = (IterationGuard(REGULARIZATION_LIMIT, BARRIER_STALL) if options.warm_barrier else IterationGuard())
         opts["iteration_callback"] = guard.callback
     if nlp.library is not None:
         try:
@@ -1008,10 +1008,10 @@ def _solve_from(problem: RefinementProblem, w0: np.ndarray, eta_scale: float) ->
 
 def _solve_warm_then_cold(problem: RefinementProblem, w0: np.ndarray, eta_scale: float
                           ) -> tuple[SolveOutcome, bool]:
-    """IPOPT with its warm barrier, capped at WARM_ITERATION_CAP iterations and stopped once its
-    Hessian regularization passes REGULARIZATION_LIMIT (lost); either way the same start again
-    with IPOPT's default barrier. Returns the outcome (iterations and wall of both attempts) and
-    whether it restarted."""
+    """IPOPT with its warm barrier, capped at WARM_ITERATION_CAP iterations and stopped once it is
+    lost (its Hessian regularization past REGULARIZATION_LIMIT, or its barrier parameter stalled:
+    BARRIER_STALL); either way the same start again with IPOPT's default barrier. Returns the
+    outcome (iterations and wall of both attempts) and whether it restarted."""
     opts = problem.options
     p = problem.params(eta_scale)
     if problem.solver_name != "ipopt" or not opts.warm_barrier:
@@ -1019,13 +1019,14 @@ def _solve_warm_then_cold(problem: RefinementProblem, w0: np.ndarray, eta_scale:
     warm_cap = min(opts.max_iterations, WARM_ITERATION_CAP)
     capped, _ = compiled_ocp(problem.compiled.shape, replace(opts, max_iterations=warm_cap))
     first = capped.adapter.solve(w0, p)
-    lost = first.status == REGULARIZED_STATUS
+    lost = first.status in LOST_STATUSES
     capped_out = first.status == "Maximum_Iterations_Exceeded" and warm_cap < opts.max_iterations
     if first.success or not (lost or capped_out):
         return first, False
-    logger.info("warm-barrier IPOPT %s; restarting with the default barrier",
-                f"lost (Hessian regularization past {REGULARIZATION_LIMIT:g}) after {first.iterations} iterations"
-                if lost else f"not converged in {WARM_ITERATION_CAP} iterations")
+    why = {REGULARIZED_STATUS: f"lost (Hessian regularization past {REGULARIZATION_LIMIT:g})",
+           STALLED_STATUS: f"lost (barrier parameter >= {BARRIER_STALL[0]:g} for {BARRIER_STALL[1]} iterations)"}
+    logger.info("warm-barrier IPOPT %s after %d iterations; restarting with the default barrier",
+                why.get(first.status, f"not converged in {WARM_ITERATION_CAP}"), first.iterations)
     left = max(1, opts.max_iterations - first.iterations)
     cold, _ = compiled_ocp(problem.compiled.shape, replace(opts, warm_barrier=False, max_iterations=left))
     second = cold.adapter.solve(w0, p)

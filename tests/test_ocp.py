@@ -272,3 +272,37 @@ def test_the_iteration_guard_stops_a_solve_past_its_regularization_limit():
     assert not stopped.success and stopped.status == REGULARIZED_STATUS
     assert stopped.iterations < free.iterations
     assert guarded_nonconvex_solve(1e30).status == free.status  # a limit never reached changes nothing
+
+
+class _Statistics:
+    """A stand-in for an nlpsol Function: only its running statistics."""
+
+    def __init__(self, mu: list[float], regularization: list[float]) -> None:
+        self.history = {"mu": mu, "regularization_size": regularization}
+
+    def stats(self) -> dict:
+        return {"iterations": self.history}
+
+
+def test_barrier_stall_is_a_run_of_large_barrier_parameters_at_the_end():
+    from sloshplan.stages.ocp.solvers import barrier_stalled
+
+    assert barrier_stalled([1.0, 0.5, 0.2, 0.3], 0.2, 3)
+    assert not barrier_stalled([1.0, 0.5, 0.1, 0.3], 0.2, 3)  # broken by one small value
+    assert not barrier_stalled([0.5, 0.5], 0.2, 3)  # too few iterations yet
+    assert barrier_stalled([1e-3, 0.4, 0.4, 0.4], 0.2, 3)  # a run that starts late counts
+
+
+def test_the_iteration_guard_names_why_it_stopped_a_solve():
+    from sloshplan.stages.ocp.solvers import REGULARIZED_STATUS, STALLED_STATUS, IterationGuard
+
+    stalled = [0.1, 0.6, 0.6, 0.6]
+    guard = IterationGuard(1e4, (0.5, 3))
+    guard.watch(_Statistics(stalled, [0.0] * 4))
+    assert guard.stop_now() and guard.tripped == STALLED_STATUS
+    guard = IterationGuard(1e4, (0.5, 3))
+    guard.watch(_Statistics(stalled, [0.0, 0.0, 0.0, 2e4]))  # the regularization is read first
+    assert guard.stop_now() and guard.tripped == REGULARIZED_STATUS
+    for quiet in (IterationGuard(1e4, (0.5, 5)), IterationGuard(1e4), IterationGuard()):
+        quiet.watch(_Statistics(stalled, [0.0] * 4))
+        assert not quiet.stop_now() and quiet.tripped is None

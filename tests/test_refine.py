@@ -311,19 +311,46 @@ def test_a_compile_past_the_budget_falls_back_to_the_vm_with_the_nlp_built_once(
     assert solve_refinement(prob, guess).t_end_s == pytest.approx(vm.t_end_s, rel=1e-9)
 
 
-def test_a_lost_warm_barrier_solve_restarts_cold_and_reaches_the_same_plan(monkeypatch):
+@pytest.mark.parametrize("limit, value", [("REGULARIZATION_LIMIT", -1.0), ("BARRIER_STALL", (0.0, 1))])
+def test_a_lost_warm_barrier_solve_restarts_cold_and_reaches_the_same_plan(monkeypatch, limit, value):
     """A warm-barrier IPOPT solve stopped by its iteration guard (here: at once, every Hessian
-    regularization counts as past the limit) is solved again from the same start with IPOPT's
-    default barrier, and gives the plan of the unguarded warm solve."""
+    regularization counts as past the limit, or every barrier parameter as a stall) is solved
+    again from the same start with IPOPT's default barrier, and gives the plan of the unguarded
+    warm solve."""
     from sloshplan.stages import refine as refine_module
 
     args, guess, warm = small_arc_on_the_vm()
     assert warm.diagnostics["restarted_cold"] is False
     refine_module.clear_compiled()
-    monkeypatch.setattr(refine_module, "REGULARIZATION_LIMIT", -1.0)
+    monkeypatch.setattr(refine_module, limit, value)
     try:
         law = solve_refinement(build_refinement(*args, RefineOptions(n_intervals=40, jit="off")), guess)
     finally:
         refine_module.clear_compiled()
     assert law.diagnostics["restarted_cold"] is True
     assert law.t_end_s == pytest.approx(warm.t_end_s, rel=SAME_OPTIMUM_REL)
+
+
+ROUND_ITERATION_CAP = 150
+"""Issue 10: no round of a reference scene or of Trajectory 2's spline through volumes needs more."""
+
+
+@pytest.mark.slow
+def test_trajectory_2_through_volumes_needs_at_most_150_iterations_a_round():
+    """Trajectory 2 (4 containers) on the spline through 50 mm volumes around its corners: its
+    first warm-barrier solve is lost (the barrier parameter stalls near 0.6 while the iterate
+    drifts away) and restarts cold; every round stays within ROUND_ITERATION_CAP iterations."""
+    from pathlib import Path
+
+    import yaml
+
+    from sloshplan.pipeline.run import run
+    from sloshplan.pipeline.scene import parse_scene
+
+    raw = yaml.safe_load((Path(__file__).resolve().parents[1] / "data/scenes/trajectory_2_4.yaml").read_text())
+    raw["motion"] = {"kind": "volumes", "points_m": raw["motion"]["control_points_m"][::2],
+                     "theta_rad": raw["motion"]["theta_rad"], "volume_radius_m": 0.05}
+    res = run(parse_scene(raw))
+    assert res.ok and res.verification.passed
+    rounds = res.refinement.history
+    assert max(h["iterations"] for h in rounds) <= ROUND_ITERATION_CAP, [h["iterations"] for h in rounds]

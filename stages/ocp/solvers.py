@@ -62,18 +62,37 @@ the arc (8 containers, sloshing not binding) that diverged passed 1e4 at its 17t
 MUMPS then took seconds per iteration on its regularized, ill-conditioned systems."""
 REGULARIZED_STATUS = "Hessian_Regularization_Limit"
 """The status of a solve the guard stopped at REGULARIZATION_LIMIT."""
+BARRIER_STALL = (0.1, 30)
+"""(mu, iterations): a guarded solve whose barrier parameter stayed at or above mu for that many
+consecutive iterations is stopped as lost (STALLED_STATUS). Measured on the warm-barrier solves
+of the 15 data scenes, the awkward-scene and friction suites and the splines through Trajectory
+2's waypoints and 50 mm volumes: the longest such run of a converging solve is 21 iterations
+(tiny_move, loose_row); the lost first solves through Trajectory 2's volumes (4, 6, 8 containers)
+hold mu at 0.1-0.6 for 70-82 iterations until the 80-iteration cap."""
+STALLED_STATUS = "Barrier_Stalled"
+"""The status of a solve the guard stopped at BARRIER_STALL."""
+LOST_STATUSES = (REGULARIZED_STATUS, STALLED_STATUS)
+"""The statuses of a solve the guard stopped as lost (not by the clock)."""
+
+
+def barrier_stalled(mu: Any, floor: float, iterations: int) -> bool:
+    """Whether the last `iterations` barrier parameters are all >= `floor`."""
+    return len(mu) >= iterations and min(mu[-iterations:]) >= floor
 
 
 class IterationGuard:
     """IPOPT's iteration callback: asks the solver to stop at the solve window's deadline
-    (`budget.solve_window`) and, with `max_regularization`, once IPOPT regularizes the Hessian
-    past it (`tripped` says so after the solve). Attach the solver with `watch` before solving;
-    the guard reads the regularization from the solver's running statistics."""
+    (`budget.solve_window`) and, for a solve that may be lost, once IPOPT regularizes the Hessian
+    past `max_regularization` or its barrier parameter stalls (`barrier_stall`: (mu, iterations)).
+    After the solve `tripped` holds the status of the stop (None: not stopped as lost). Attach
+    the solver with `watch` before solving; the guard reads the solver's running statistics."""
 
-    def __init__(self, max_regularization: float | None = None) -> None:
+    def __init__(self, max_regularization: float | None = None,
+                 barrier_stall: tuple[float, int] | None = None) -> None:
         self.max_regularization = max_regularization
+        self.barrier_stall = barrier_stall
         self.function: Any = None
-        self.tripped = False
+        self.tripped: str | None = None
         self.callback = _guard_callback(self)
 
     def watch(self, function: Any) -> None:
@@ -82,12 +101,15 @@ class IterationGuard:
     def stop_now(self) -> bool:
         if budget.solve_expired():
             return True
-        if self.max_regularization is None or self.function is None:
+        if self.function is None or (self.max_regularization is None and self.barrier_stall is None):
             return False
-        sizes = self.function.stats().get("iterations", {}).get("regularization_size", [])
-        if sizes and sizes[-1] > self.max_regularization:
-            self.tripped = True
-        return self.tripped
+        history = self.function.stats().get("iterations", {})
+        sizes = history.get("regularization_size", [])
+        if self.max_regularization is not None and sizes and sizes[-1] > self.max_regularization:
+            self.tripped = REGULARIZED_STATUS
+        elif self.barrier_stall is not None and barrier_stalled(history.get("mu", []), *self.barrier_stall):
+            self.tripped = STALLED_STATUS
+        return self.tripped is not None
 
 
 def _guard_callback(guard: IterationGuard) -> Any:
@@ -137,7 +159,7 @@ class NlpsolAdapter:
     def solve(self, w0: np.ndarray, params: np.ndarray) -> SolveOutcome:
         x0 = w0 if self.index is None else w0[self.index]
         if self.guard is not None:
-            self.guard.tripped = False
+            self.guard.tripped = None
         t0 = time.perf_counter()
         sol = self.function(x0=x0, lbx=self.lbx, ubx=self.ubx, lbg=self.lbg, ubg=self.ubg, p=params)
         wall = time.perf_counter() - t0
@@ -147,11 +169,12 @@ class NlpsolAdapter:
             w_c = np.empty(w0.size)
             w_c[self.index] = w
             w = w_c
-        status = REGULARIZED_STATUS if self.guard is not None and self.guard.tripped else status_text(self.name, stats)
+        tripped = None if self.guard is None else self.guard.tripped
+        status = tripped or status_text(self.name, stats)
         return SolveOutcome(w=w, success=bool(stats.get("success", False)), status=status,
                             iterations=int(stats.get("iter_count", -1)), wall_s=wall, cost=float(sol["f"]),
                             solver=self.name)
 
 
 __all__ = ["SOLVERS", "SolveOutcome", "SolverAdapter", "NlpsolAdapter", "IterationGuard", "REGULARIZATION_LIMIT",
-           "REGULARIZED_STATUS", "status_text"]
+           "REGULARIZED_STATUS", "BARRIER_STALL", "STALLED_STATUS", "LOST_STATUSES", "barrier_stalled", "status_text"]
