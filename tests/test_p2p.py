@@ -144,6 +144,7 @@ def test_a_failed_check_tightens_the_limit(trajectory_1a):
     assert res.rounds >= 2 and not res.history[0]["passed"] and res.verification.passed
     assert res.history[1]["eta_scale"] < res.history[0]["eta_scale"]
     assert res.history[-1]["t_end_s"] > res.history[0]["t_end_s"]
+    assert [h["start"] for h in res.history[:2]] == ["start motion", "round 1 optimum"]
 
 
 def test_bad_waypoints_and_options_are_refused():

@@ -172,6 +172,7 @@ def run_rounds(problem: RoundsProblem, start: Any, *, start_name: str, verify_mo
     """
     records: list[RoundRecord] = []
     scale, total, second = first_scale, 0.0, None
+    round_start = start_name  # later rounds start from the previous round's optimum
     for rnd in range(1, max_rounds + 1):
         budget.check_time(f"round {rnd} of the sloshing OCP")
         problem, plan, w, info, fallback = _solve_with_fallback(problem, start, scale, rnd)
@@ -184,7 +185,8 @@ def run_rounds(problem: RoundsProblem, start: Any, *, start_name: str, verify_mo
             event = f"tighten {_second_name(second)}"
         else:
             event = "passed" if ver.passed else ("switch model" if switch else "tighten")
-        records.append(_record(rnd, start_name, problem, scale, plan, info, fallback, ver, second, event))
+        records.append(_record(rnd, round_start, problem, scale, plan, info, fallback, ver, second, event))
+        round_start = f"round {rnd} optimum"
         logger.info("round %d: T = %.4f s, %s peak %.3f mm, %s", rnd, plan.t_end_s, verify_model,
                     ver.eta_max_m * 1e3, event)
         if event == "passed":
