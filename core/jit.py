@@ -178,6 +178,41 @@ def _wait_limit_s() -> float:
     return max(COMPILE_BUDGET_SHARE * budget.remaining_s(), 0.0)
 
 
+COMPILE_RATE_LOG = "compile_rates.log"
+"""In the cache directory: one line per finished compile, "<kB of C> <nanoseconds> <flags>"."""
+RATE_MIN_KB = 64.0
+"""Compiles of less C than this are not used for the rate (gcc's start-up dominates them)."""
+RATE_SAMPLES = 8
+"""The estimate uses the slowest of the last this many rates (s per kB) of the same flags."""
+DEFAULT_RATE_S_PER_KB = 0.010
+"""gcc -O1 on CasADi's generated C before this machine has a measured rate (s per kB): 10.3 and
+9.4 ms/kB measured for experiment_1a's 4.2 MB on a shared 2-core machine."""
+ESTIMATE_SKIP_FACTOR = 1.5
+"""A run does not wait for a compile estimated at more than this times the wait it may afford:
+it goes on at once on the virtual machine while the compile runs in the background."""
+
+
+def compile_estimate_s(kb: float, flags: tuple[str, ...], directory: "Path") -> float:
+    """Seconds a compile of `kb` kB of C with `flags` takes on this machine: kB times the slowest
+    of the last RATE_SAMPLES measured rates (s/kB) in `directory`'s rate log, or times
+    DEFAULT_RATE_S_PER_KB before there is one."""
+    try:
+        lines = (directory / COMPILE_RATE_LOG).read_text().splitlines()
+    except OSError:
+        lines = []
+    key = " ".join(flags)
+    rates = []
+    for line in lines:
+        parts = line.split(maxsplit=2)
+        try:
+            size, ns = float(parts[0]), float(parts[1])
+        except (IndexError, ValueError):
+            continue
+        if size >= RATE_MIN_KB and (parts[2] if len(parts) > 2 else "") == key:
+            rates.append(ns * 1e-9 / size)
+    return kb * (max(rates[-RATE_SAMPLES:]) if rates else DEFAULT_RATE_S_PER_KB)
+
+
 def _build_library(source: str, tag: str, library: "Path", compiler: str, flags: tuple[str, ...],
                    lock_fd: int | None = None) -> None:
     """Compile `source` in a private temporary folder, then rename the result to `library`.
@@ -200,12 +235,22 @@ def _build_library(source: str, tag: str, library: "Path", compiler: str, flags:
     compile_cmd = " ".join(shlex.quote(a) for a in [compiler, *flags, "-shared", "-fPIC", "-o", so_file, c_file, "-lm"])
     # The shell renames the result into place (atomic: no process ever loads a partial library)
     # and removes the build folder, whether or not this process is still there to see it.
-    script = (f"{compile_cmd} 2> {shlex.quote(os.path.join(work, 'stderr'))} && mv {shlex.quote(so_file)} "
-              f"{shlex.quote(str(library))}; status=$?; cat {shlex.quote(os.path.join(work, 'stderr'))} >&2; "
-              f"rm -rf {shlex.quote(work)}; exit $status")
+    # The compile's own duration goes to the rate log (also when it finishes in the background).
+    kb = max(len(source) / 1024.0, 1e-3)
+    rates = shlex.quote(str(library.parent / COMPILE_RATE_LOG))
+    script = (f"t0=$(date +%s%N); {compile_cmd} 2> {shlex.quote(os.path.join(work, 'stderr'))} && mv "
+              f"{shlex.quote(so_file)} {shlex.quote(str(library))}; status=$?; "
+              f"[ $status -eq 0 ] && echo \"{kb:.1f} $(( $(date +%s%N) - t0 )) {' '.join(flags)}\" >> {rates}; "
+              f"cat {shlex.quote(os.path.join(work, 'stderr'))} >&2; rm -rf {shlex.quote(work)}; exit $status")
     proc = subprocess.Popen(["sh", "-c", script], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
                             start_new_session=True, pass_fds=() if lock_fd is None else (lock_fd,))
     left = _wait_limit_s()
+    estimate = compile_estimate_s(kb, flags, library.parent)
+    if estimate > ESTIMATE_SKIP_FACTOR * left:
+        logger.warning("compiling %s (%.0f kB of C) takes about %.0f s here, more than the %.1f s the run's time "
+                       "budget leaves it: the run goes on without it and it compiles in the background", tag, kb,
+                       estimate, left)
+        raise CompileTimeout(f"{compiler} needs about {estimate:.0f} s, more than the run's time budget leaves")
     try:
         _, err = proc.communicate(timeout=left if left < float("inf") else None)
     except subprocess.TimeoutExpired:

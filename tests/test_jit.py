@@ -93,3 +93,40 @@ def test_after_one_compile_overran_the_run_compiles_nothing_else(tmp_path, monke
     monkeypatch.setattr(budget, "remaining_s", lambda: float("inf"))
     lib, hit = jit.keyed_library("second", "shape", lambda: "int two(void) { return 2; }\n")
     assert not hit and lib.exists()
+
+
+def test_the_compile_estimate_is_the_slowest_recent_rate_of_the_same_flags(tmp_path):
+    """kB times the slowest of the last RATE_SAMPLES rates (s/kB) logged with the same flags;
+    small compiles (gcc's start-up) and malformed lines do not count; without a log, the default."""
+    assert jit.compile_estimate_s(100.0, ("-O1",), tmp_path) == pytest.approx(100.0 * jit.DEFAULT_RATE_S_PER_KB)
+    lines = ["200.0 2000000000 -O1",  # 0.01 s/kB
+             "100.0 3000000000 -O1",  # 0.03 s/kB: the slowest
+             "10.0 9000000000 -O1",  # 0.9 s/kB but too small to count
+             "300.0 90000000000 -O2",  # other flags
+             "garbage", "400.0 x -O1"]
+    (tmp_path / jit.COMPILE_RATE_LOG).write_text("\n".join(lines) + "\n")
+    assert jit.compile_estimate_s(1000.0, ("-O1",), tmp_path) == pytest.approx(30.0)
+    assert jit.compile_estimate_s(1000.0, ("-O2",), tmp_path) == pytest.approx(300.0)
+    fast = [f"{jit.RATE_MIN_KB:.1f} 1000000 -O1"] * jit.RATE_SAMPLES  # newer, much faster compiles
+    with open(tmp_path / jit.COMPILE_RATE_LOG, "a") as fh:
+        fh.write("\n".join(fast) + "\n")
+    assert jit.compile_estimate_s(1000.0, ("-O1",), tmp_path) == pytest.approx(1000.0 * 1e-3 / jit.RATE_MIN_KB)
+
+
+def test_a_compile_estimated_past_the_budget_is_not_waited_for(tmp_path, monkeypatch):
+    """With a measured rate saying gcc needs far longer than the run can wait, the run goes on at
+    once (the caller's virtual machine) and the compile finishes in the background, logging its
+    own rate; a compile that ran is logged too."""
+    monkeypatch.setenv("SLOSHPLAN_CACHE_DIR", str(tmp_path))
+    (tmp_path / jit.COMPILE_RATE_LOG).write_text("100.0 100000000000 -O1\n")  # 1 s per kB
+    body = "\n".join(f"double e{i}(double x) {{ return x * {i}.125 - 2; }}" for i in range(4000))
+    monkeypatch.setattr(budget, "remaining_s", lambda: 20.0)  # 10 s of wait, against ~190 s estimated
+    t0 = time.monotonic()
+    with pytest.raises(jit.CompileTimeout, match="needs about"):
+        jit.keyed_library("estimated", "shape", lambda: body)
+    assert time.monotonic() - t0 < 5.0
+    monkeypatch.setattr(budget, "remaining_s", lambda: float("inf"))
+    lib, hit = jit.keyed_library("estimated", "shape", lambda: body)  # waits for the detached compile
+    assert hit and lib.exists()
+    logged = (tmp_path / jit.COMPILE_RATE_LOG).read_text().splitlines()
+    assert len(logged) == 2 and logged[1].endswith("-O1") and float(logged[1].split()[0]) > 100.0
