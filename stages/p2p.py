@@ -53,7 +53,7 @@ from sloshplan.stages.artifacts import SloshLimits, TrayLayout, TrayMotion, Tray
 from sloshplan.stages.ocp.layout import Layout
 from sloshplan.stages.ocp.params import ParamLayout
 from sloshplan.stages.ocp.rounds import RoundRecord, run_rounds
-from sloshplan.stages.ocp.solvers import NlpsolAdapter
+from sloshplan.stages.ocp.solvers import NlpsolAdapter, Optimum
 from sloshplan.stages.ocp.transcription import (TRANSCRIPTIONS, NlpFunctions, PhaseFunctions, canonical_bounds,
                                                 constraint_bounds, get_transcription, ipopt_nlp)
 from sloshplan.stages.verify import verify
@@ -70,6 +70,11 @@ N_U = 4  # d3r/dt3 (3), d3theta/dt3
 N_END_PARAMS = 4  # per inner leg end: r_j (3), rho_j
 WARM_MULT_PUSH = 0.1
 """IPOPT's barrier start and bound push from a warm start (as in stages.refine)."""
+RESUME_PUSH = 1.0e-6
+"""IPOPT's warm-start pushes (bounds, slacks, multipliers; push and fraction) when a round resumes
+from the previous round's optimum and multipliers (a tightened limit, re-linearized joint rows).
+Measured on the 21 plans of bench/p2p_trajectories.py: tightening rounds 12-52 -> 4-8 iterations
+(Trajectory 2 through volumes, 4 containers: 52 -> 7), the same t_end; with 1e-5 7-10."""
 MIN_PER_PHASE, MAX_PER_PHASE = 10, 50
 """Intervals per leg from a scene: its n_intervals shared by the legs, within these."""
 JOINT_SAFETY = 0.98
@@ -536,26 +541,31 @@ def _shape_nlp(shape: P2pShape, options: PointToPointOptions) -> tuple[_ShapeNlp
     return nlp, False
 
 
-def _ipopt_options(options: PointToPointOptions) -> dict[str, Any]:
+def _ipopt_options(options: PointToPointOptions, resume: bool = False) -> dict[str, Any]:
     opts = {"print_time": False, "ipopt.print_level": 0, "ipopt.sb": "yes", "ipopt.max_iter": options.max_iterations,
             "ipopt.tol": options.tolerance, "ipopt.mu_strategy": "adaptive", "ipopt.linear_solver": "mumps",
             "ipopt.mumps_pivot_order": MUMPS_PIVOT_ORDER}
     if options.warm_barrier:  # every start is a plan or a previous optimum: IPOPT's warm start of the iterate
         opts.update({"ipopt.warm_start_init_point": "yes", "ipopt.warm_start_mult_bound_push": WARM_MULT_PUSH})
+    if resume:  # from an optimum and its multipliers: stay where they are
+        opts["ipopt.warm_start_init_point"] = "yes"
+        opts.update({f"ipopt.warm_start_{k}": RESUME_PUSH for k in ("bound_push", "bound_frac", "slack_bound_push",
+                                                                   "slack_bound_frac", "mult_bound_push")})
     if options.max_wall_time_s is not None:
         opts["ipopt.max_wall_time"] = float(options.max_wall_time_s)
     return opts
 
 
-def _nlpsol(nlp: _ShapeNlp, options: PointToPointOptions) -> Any:
-    """An IPOPT nlpsol of the shape's NLP with these options (cached: nothing is generated)."""
+def _nlpsol(nlp: _ShapeNlp, options: PointToPointOptions, resume: bool = False) -> Any:
+    """An IPOPT nlpsol of the shape's NLP with these options (cached: nothing is generated);
+    `resume`: the solver of rounds that start from an optimum and its multipliers."""
     import casadi as ca
 
     key = (nlp.shape, nlp.library, options.max_iterations, options.tolerance, options.warm_barrier,
-           options.max_wall_time_s)
+           options.max_wall_time_s, resume)
     if key in _SOLVERS:
         return _SOLVERS[key]
-    opts = _ipopt_options(options)
+    opts = _ipopt_options(options, resume)
     if nlp.library is not None:
         function = ca.nlpsol("p2p", "ipopt", nlp.library, opts)
     else:
@@ -586,6 +596,7 @@ class PointToPointProblem:
     constrained: tuple[int, ...]
     shape: P2pShape
     adapter: NlpsolAdapter
+    resume_adapter: NlpsolAdapter  # the same NLP, solved from an optimum and its multipliers (RESUME_PUSH)
     rollout: Any
     shared: np.ndarray  # P at eta_scale 1
     ends: np.ndarray  # (4, n_legs - 1): [r_j, rho_j] per inner leg end
@@ -705,6 +716,7 @@ def build_point_to_point(waypoints_m: np.ndarray, theta_rad: tuple[float, float]
                                  ubB if shape.n_legs > 1 else None)
     lbx, ubx = canonical_bounds(nlp.phase, strategy.n_mid(nlp.phase), *_state_bounds(pts, theta_rad, options, shape))
     adapter = NlpsolAdapter("ipopt", _nlpsol(nlp, options), lbx, ubx, lbg, ubg)
+    resume = NlpsolAdapter("ipopt", _nlpsol(nlp, options, resume=True), lbx, ubx, lbg, ubg)
     wall = time.perf_counter() - t0
     diag = {"build_wall_s": wall, "in_memory": in_memory, **nlp.diagnostics}
     if in_memory:
@@ -712,7 +724,7 @@ def build_point_to_point(waypoints_m: np.ndarray, theta_rad: tuple[float, float]
     logger.debug("point-to-point OCP: %d variables, %d constraints in %.3f s (%s)", lbx.size, lbg.size, wall,
                  "in memory" if in_memory else "built")
     return PointToPointProblem(pts, (float(theta_rad[0]), float(theta_rad[1])), tray, constants, limits, options,
-                               constrained, shape, adapter, nlp.rollout, shared, q, sc, volumes, wall, diag)
+                               constrained, shape, adapter, resume, nlp.rollout, shared, q, sc, volumes, wall, diag)
 
 
 def _leg_end_times(problem: PointToPointProblem, motion: TrayMotion, n_dense: int = 4001) -> np.ndarray:
@@ -764,16 +776,22 @@ def motion_of(problem: PointToPointProblem, w: np.ndarray) -> JerkMotion:
                       diagnostics={"leg_durations_s": T.tolist(), "leg_end_times_s": np.cumsum(T).tolist()})
 
 
-def solve_point_to_point(problem: PointToPointProblem, start: TrayMotion | np.ndarray, *, eta_scale: float = 1.0,
-                         joint_rows: tuple[np.ndarray, np.ndarray] | None = None) -> tuple[JerkMotion, np.ndarray]:
-    """Solve from a tray motion (or a canonical vector); the motion and the optimal vector.
+def solve_point_to_point(problem: PointToPointProblem, start: TrayMotion | np.ndarray | Optimum, *,
+                         eta_scale: float = 1.0, joint_rows: tuple[np.ndarray, np.ndarray] | None = None
+                         ) -> tuple[JerkMotion, Optimum]:
+    """Solve from a tray motion, a canonical vector, or an optimum of this problem's NLP with its
+    multipliers (resumed with RESUME_PUSH); the motion and the optimum it ends at.
 
     Raises SolverError with IPOPT's status when it does not succeed.
     """
     params = problem.params(eta_scale, joint_rows)
-    w0 = np.asarray(start, float) if isinstance(start, np.ndarray) else initial_vector(problem, start)
+    adapter, multipliers = problem.adapter, None
+    if isinstance(start, Optimum):
+        adapter, w0, multipliers = problem.resume_adapter, np.asarray(start.w), start.multipliers
+    else:
+        w0 = np.asarray(start, float) if isinstance(start, np.ndarray) else initial_vector(problem, start)
     try:
-        out = problem.adapter.solve(w0, params)
+        out = adapter.solve(w0, params, multipliers)
     except RuntimeError as exc:  # CasADi reports evaluation errors (NaN in a derivative, ...) this way
         raise SolverError("the point-to-point OCP stopped with an evaluation error", solver="ipopt",
                           status=str(exc).strip().splitlines()[-1][:200]) from None
@@ -784,7 +802,7 @@ def solve_point_to_point(problem: PointToPointProblem, start: TrayMotion | np.nd
     diag = dict(motion.diagnostics, status=out.status, iterations=out.iterations, solve_time_s=out.wall_s,
                 eta_scale=eta_scale, model=problem.options.model, transcription=problem.shape.transcription,
                 solver=out.solver)
-    return replace(motion, diagnostics=diag), np.asarray(out.w)
+    return replace(motion, diagnostics=diag), Optimum(out.w, out.multipliers)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -845,10 +863,10 @@ class _P2pRounds:
     def second_margin(self) -> float | None:
         return None if self.joint_model is None else min(self.factor)
 
-    def solve(self, start: Any, eta_scale: float) -> tuple[JerkMotion, np.ndarray, dict[str, Any]]:
-        motion, w = solve_point_to_point(self.problem, start, eta_scale=eta_scale, joint_rows=self.joint_rows)
+    def solve(self, start: Any, eta_scale: float) -> tuple[JerkMotion, Optimum, dict[str, Any]]:
+        motion, optimum = solve_point_to_point(self.problem, start, eta_scale=eta_scale, joint_rows=self.joint_rows)
         d = motion.diagnostics
-        return motion, w, {"solver": d["solver"], "status": d["status"], "iterations": d["iterations"],
+        return motion, optimum, {"solver": d["solver"], "status": d["status"], "iterations": d["iterations"],
                            "solve_time_s": d["solve_time_s"]}
 
     def check(self, motion: JerkMotion) -> Verification:
@@ -881,6 +899,12 @@ class _P2pRounds:
         return replace(self, factor=factor, joint_rows=rows)
 
     def carry(self, start: Any, target: "_P2pRounds") -> Any:
+        """A start for `target`: an optimum as it is when `target` solves the same NLP (re-linearized
+        joint rows are parameters), its vector carried over to another model's layout otherwise."""
+        if isinstance(start, Optimum) and target.problem is self.problem:
+            return start
+        if isinstance(start, Optimum):
+            start = np.asarray(start.w)
         if not isinstance(start, np.ndarray):
             return start
         ratio = self.problem.rho_ref_m / target.problem.rho_ref_m

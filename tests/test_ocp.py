@@ -306,3 +306,58 @@ def test_the_iteration_guard_names_why_it_stopped_a_solve():
     for quiet in (IterationGuard(1e4, (0.5, 5)), IterationGuard(1e4), IterationGuard()):
         quiet.watch(_Statistics(stalled, [0.0] * 4))
         assert not quiet.stop_now() and quiet.tripped is None
+
+
+MULTIPLIER_ABS = 1e-6  # IPOPT at tol 1e-10 against the closed-form KKT multipliers
+
+
+def projection_solve(index: np.ndarray | None, multipliers=None, options: dict | None = None):
+    """min (x0 - 2)^2 + (x1 - a)^2 s.t. x0 + x1 <= 2, x1 >= 0.6 (a: the parameter), through an
+    adapter whose solver orders the variables by `index`."""
+    import casadi as ca
+
+    from sloshplan.stages.ocp.solvers import NlpsolAdapter
+
+    x, a = ca.SX.sym("x", 2), ca.SX.sym("a")
+    order = [0, 1] if index is None else list(index)  # the solver's variable k is canonical order[k]
+    xc = ca.vertcat(*[x[order.index(i)] for i in range(2)])
+    nlp = {"x": x, "p": a, "f": (xc[0] - 2) ** 2 + (xc[1] - a) ** 2, "g": xc[0] + xc[1]}
+    opts = {"print_time": False, "ipopt.print_level": 0, "ipopt.sb": "yes", "ipopt.tol": 1e-10, **(options or {})}
+    lbx = np.array([-np.inf, 0.6])[order]
+    ubx = np.full(2, np.inf)
+    adapter = NlpsolAdapter("ipopt", ca.nlpsol("projection", "ipopt", nlp, opts), lbx, ubx, np.array([-np.inf]),
+                            np.array([2.0]), None if index is None else np.asarray(index))
+    return adapter, adapter.solve(np.array([0.0, 1.0]), np.array([1.0]), multipliers)
+
+
+@pytest.mark.parametrize("index", [None, np.array([1, 0])])
+def test_a_solve_reports_its_multipliers_in_the_canonical_order(index):
+    """KKT of the projection at a = 1: x = (1.4, 0.6), grad f = (-1.2, -0.8) = -(lam_g + lam_x):
+    lam_g = 1.2 on x0 + x1 <= 2, lam_x = (0, -0.4) on the lower bound of x1 (CasADi's signs)."""
+    _, out = projection_solve(index)
+    assert out.success
+    np.testing.assert_allclose(out.w, [1.4, 0.6], atol=MULTIPLIER_ABS)
+    np.testing.assert_allclose(out.multipliers.lam_x, [0.0, -0.4], atol=MULTIPLIER_ABS)
+    np.testing.assert_allclose(out.multipliers.lam_g, [1.2], atol=MULTIPLIER_ABS)
+
+
+def test_a_solve_resumed_from_an_optimum_starts_from_its_multipliers():
+    """Resumed (small warm-start pushes) from its own optimum and multipliers, the same NLP ends at
+    once; from the same vector with zero multipliers it iterates. At another parameter (a = 1.5, the
+    bound no longer binds: x = (1.25, 0.75)) the resumed solve reaches the new optimum."""
+    from sloshplan.stages.ocp.solvers import Multipliers, Optimum
+
+    _, first = projection_solve(None)
+    resume = {"ipopt.warm_start_init_point": "yes", **{f"ipopt.warm_start_{k}": 1e-6 for k in (
+        "bound_push", "bound_frac", "slack_bound_push", "slack_bound_frac", "mult_bound_push")}}
+    adapter, _ = projection_solve(None, options=resume)
+    optimum = Optimum(first.w, first.multipliers)
+    again = adapter.solve(np.array(optimum.w), np.array([1.0]), optimum.multipliers)
+    blind = adapter.solve(np.array(optimum.w), np.array([1.0]), Multipliers(np.zeros(2), np.zeros(1)))
+    assert again.success and blind.success
+    assert again.iterations <= 2 < blind.iterations  # measured: 2 against 12
+    moved = adapter.solve(np.array(optimum.w), np.array([1.5]), optimum.multipliers)
+    assert moved.success
+    np.testing.assert_allclose(moved.w, [1.25, 0.75], atol=MULTIPLIER_ABS)
+    with pytest.raises(ValueError, match="lam_x"):
+        Optimum(np.zeros(3), first.multipliers)

@@ -121,8 +121,8 @@ def test_ocp_node_heights_agree_with_dense_simulation(trajectory_1a):
     scene, start, points, theta, c = trajectory_1a
     opts = PointToPointOptions(model="NL", verify_model="NL", n_per_phase=75)
     problem = build_point_to_point(points, theta, scene.tray_layout(), c, scene.slosh_limits(), opts)
-    motion, w = solve_point_to_point(problem, start, eta_scale=0.995)
-    T, X, U, _ = problem.layout.unpack(w)
+    motion, optimum = solve_point_to_point(problem, start, eta_scale=0.995)
+    T, X, U, _ = problem.layout.unpack(np.array(optimum.w))
     np.testing.assert_allclose(np.cumsum(T), motion.waypoint_times_s(), rtol=1e-12)
     assert U.shape == (4, problem.n_intervals)
     model = slosh.get_model("NL")
@@ -132,6 +132,25 @@ def test_ocp_node_heights_agree_with_dense_simulation(trajectory_1a):
         eta_ocp = slosh.height_gain(model, c) * np.hypot(x, y)
         eta_sim = np.interp(motion.t_nodes_s, sim.t_s, sim.eta_m[:, container])
         assert np.max(np.abs(eta_ocp - eta_sim)) <= OCP_VS_CONTINUOUS_REL * scene.slosh.eta_limit_m
+
+
+RESUMED_T_REL = 1e-6  # a resumed tightening solve against the same solve from the bare vector
+
+
+@pytest.mark.parametrize("eta_scale", [0.98, 0.95])
+def test_a_tightening_round_resumed_from_the_optimum_and_its_multipliers(trajectory_1a, eta_scale):
+    """A round that tightens the limit starts from the last optimum: with its multipliers (the
+    resume solver) it reaches the plan the bare vector reaches, in fewer iterations (measured at
+    30 intervals a leg: 8 against 12 at 0.98, 6 against 13 at 0.95)."""
+    scene, start, points, theta, c = trajectory_1a
+    opts = PointToPointOptions(model=scene.optimizer.model, verify_model=scene.slosh.verify_model, n_per_phase=30)
+    problem = build_point_to_point(points, theta, scene.tray_layout(), c, scene.slosh_limits(), opts)
+    first, optimum = solve_point_to_point(problem, start, eta_scale=0.995)
+    resumed, _ = solve_point_to_point(problem, optimum, eta_scale=eta_scale)
+    plain, _ = solve_point_to_point(problem, np.array(optimum.w), eta_scale=eta_scale)
+    assert resumed.t_end_s == pytest.approx(plain.t_end_s, rel=RESUMED_T_REL)
+    assert resumed.t_end_s > first.t_end_s
+    assert resumed.diagnostics["iterations"] < plain.diagnostics["iterations"]
 
 
 @pytest.mark.slow

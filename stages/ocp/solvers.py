@@ -24,8 +24,22 @@ C and solved by FATROP's Riccati-structured interior point."""
 
 
 @dataclass(frozen=True)
+class Multipliers:
+    """A solve's Lagrange multipliers: of the variable bounds (`lam_x`, canonical order) and of the
+    constraints (`lam_g`, the adapter's row order). Signs as CasADi's nlpsol reports them."""
+
+    lam_x: np.ndarray
+    lam_g: np.ndarray
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "lam_x", frozen(self.lam_x, shape=(None,), name="lam_x", finite=False))
+        object.__setattr__(self, "lam_g", frozen(self.lam_g, shape=(None,), name="lam_g", finite=False))
+
+
+@dataclass(frozen=True)
 class SolveOutcome:
-    """What one solve returned: the canonical vector, the solver's status and its cost."""
+    """What one solve returned: the canonical vector, the solver's status and its cost, and its
+    multipliers (None: the adapter does not report them)."""
 
     w: np.ndarray
     success: bool
@@ -34,17 +48,33 @@ class SolveOutcome:
     wall_s: float
     cost: float
     solver: str
+    multipliers: Multipliers | None = None
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "w", frozen(self.w, shape=(None,), name="w", finite=False))
 
 
+@dataclass(frozen=True)
+class Optimum:
+    """An optimum as the start of another solve of the same NLP (other parameters): the vector and
+    the multipliers the solve ended with, which a resuming solver starts from."""
+
+    w: np.ndarray
+    multipliers: Multipliers
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "w", frozen(self.w, shape=(None,), name="w", finite=False))
+        if not isinstance(self.multipliers, Multipliers) or self.multipliers.lam_x.size != self.w.size:
+            raise ValueError("Optimum: multipliers with one lam_x per variable of w")
+
+
 class SolverAdapter(Protocol):
-    """Solve from a canonical start vector with a parameter vector."""
+    """Solve from a canonical start vector with a parameter vector (and, where the solver takes
+    them, the multipliers to start from)."""
 
     name: str
 
-    def solve(self, w0: np.ndarray, params: np.ndarray) -> SolveOutcome: ...
+    def solve(self, w0: np.ndarray, params: np.ndarray, multipliers: Multipliers | None = None) -> SolveOutcome: ...
 
 
 def status_text(solver_name: str, stats: dict[str, Any]) -> str:
@@ -156,25 +186,43 @@ class NlpsolAdapter:
     index: np.ndarray | None = None
     guard: IterationGuard | None = None
 
-    def solve(self, w0: np.ndarray, params: np.ndarray) -> SolveOutcome:
-        x0 = w0 if self.index is None else w0[self.index]
+    def solve(self, w0: np.ndarray, params: np.ndarray, multipliers: Multipliers | None = None) -> SolveOutcome:
+        """Solve from `w0` (canonical); with `multipliers`, start from them too (what the solver
+        does with them is its warm-start options'). Multipliers are reported, and taken, only where
+        the solver's variables are the canonical ones reordered (FATROP's stage layout repeats some)."""
+        x0 = self._to_solver(w0)
+        permuted = x0.size == w0.size
+        if multipliers is not None and not permuted:
+            raise ValueError(f"{self.name}: its variables are not the canonical ones reordered; no multipliers")
+        start = {} if multipliers is None else {"lam_x0": self._to_solver(multipliers.lam_x),
+                                                "lam_g0": multipliers.lam_g}
         if self.guard is not None:
             self.guard.tripped = None
         t0 = time.perf_counter()
-        sol = self.function(x0=x0, lbx=self.lbx, ubx=self.ubx, lbg=self.lbg, ubg=self.ubg, p=params)
+        sol = self.function(x0=x0, lbx=self.lbx, ubx=self.ubx, lbg=self.lbg, ubg=self.ubg, p=params, **start)
         wall = time.perf_counter() - t0
         stats = self.function.stats()
-        w = np.asarray(sol["x"]).ravel()
-        if self.index is not None:
-            w_c = np.empty(w0.size)
-            w_c[self.index] = w
-            w = w_c
         tripped = None if self.guard is None else self.guard.tripped
         status = tripped or status_text(self.name, stats)
-        return SolveOutcome(w=w, success=bool(stats.get("success", False)), status=status,
+        ends = None
+        if permuted:
+            ends = Multipliers(self._to_canonical(np.asarray(sol["lam_x"]).ravel(), w0.size),
+                               np.asarray(sol["lam_g"]).ravel())
+        return SolveOutcome(w=self._to_canonical(np.asarray(sol["x"]).ravel(), w0.size),
+                            success=bool(stats.get("success", False)), status=status,
                             iterations=int(stats.get("iter_count", -1)), wall_s=wall, cost=float(sol["f"]),
-                            solver=self.name)
+                            solver=self.name, multipliers=ends)
+
+    def _to_solver(self, v: np.ndarray) -> np.ndarray:
+        return np.asarray(v) if self.index is None else np.asarray(v)[self.index]
+
+    def _to_canonical(self, v: np.ndarray, size: int) -> np.ndarray:
+        if self.index is None:
+            return v
+        out = np.empty(size)
+        out[self.index] = v
+        return out
 
 
-__all__ = ["SOLVERS", "SolveOutcome", "SolverAdapter", "NlpsolAdapter", "IterationGuard", "REGULARIZATION_LIMIT",
+__all__ = ["SOLVERS", "SolveOutcome", "Multipliers", "Optimum", "SolverAdapter", "NlpsolAdapter", "IterationGuard", "REGULARIZATION_LIMIT",
            "REGULARIZED_STATUS", "BARRIER_STALL", "STALLED_STATUS", "LOST_STATUSES", "barrier_stalled", "status_text"]
