@@ -72,7 +72,8 @@ WARM_MULT_PUSH = 0.1
 """IPOPT's barrier start and bound push from a warm start (as in stages.refine)."""
 RESUME_PUSH = 1.0e-6
 """IPOPT's warm-start pushes (bounds, slacks, multipliers; push and fraction) when a round resumes
-from the previous round's optimum and multipliers (a tightened limit, re-linearized joint rows).
+from the previous round's optimum: with its multipliers (a tightened limit, re-linearized joint
+rows), or carried over to the other model's NLP (a model switch).
 Measured on the 21 plans of bench/p2p_trajectories.py: tightening rounds 12-52 -> 4-8 iterations
 (Trajectory 2 through volumes, 4 containers: 52 -> 7), the same t_end; with 1e-5 7-10."""
 MIN_PER_PHASE, MAX_PER_PHASE = 10, 50
@@ -779,8 +780,8 @@ def motion_of(problem: PointToPointProblem, w: np.ndarray) -> JerkMotion:
 def solve_point_to_point(problem: PointToPointProblem, start: TrayMotion | np.ndarray | Optimum, *,
                          eta_scale: float = 1.0, joint_rows: tuple[np.ndarray, np.ndarray] | None = None
                          ) -> tuple[JerkMotion, Optimum]:
-    """Solve from a tray motion, a canonical vector, or an optimum of this problem's NLP with its
-    multipliers (resumed with RESUME_PUSH); the motion and the optimum it ends at.
+    """Solve from a tray motion, a canonical vector, or an optimum of this problem's NLP (with its
+    multipliers where known; resumed with RESUME_PUSH); the motion and the optimum it ends at.
 
     Raises SolverError with IPOPT's status when it does not succeed.
     """
@@ -900,7 +901,9 @@ class _P2pRounds:
 
     def carry(self, start: Any, target: "_P2pRounds") -> Any:
         """A start for `target`: an optimum as it is when `target` solves the same NLP (re-linearized
-        joint rows are parameters), its vector carried over to another model's layout otherwise."""
+        joint rows are parameters); otherwise its vector carried over to another model's layout, to
+        resume from without multipliers (the switch round: 152 -> 131 iterations over the five
+        bench plans that switch, Trajectory 2 through waypoints (6 containers) 40 -> 33)."""
         if isinstance(start, Optimum) and target.problem is self.problem:
             return start
         if isinstance(start, Optimum):
@@ -908,7 +911,7 @@ class _P2pRounds:
         if not isinstance(start, np.ndarray):
             return start
         ratio = self.problem.rho_ref_m / target.problem.rho_ref_m
-        return target.problem.layout.carry_over(np.asarray(start, float), self.problem.layout, ratio)
+        return Optimum(target.problem.layout.carry_over(np.asarray(start, float), self.problem.layout, ratio))
 
 
 @dataclass(frozen=True)

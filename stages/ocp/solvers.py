@@ -56,15 +56,16 @@ class SolveOutcome:
 
 @dataclass(frozen=True)
 class Optimum:
-    """An optimum as the start of another solve of the same NLP (other parameters): the vector and
-    the multipliers the solve ended with, which a resuming solver starts from."""
+    """An optimum as the start of another solve of its NLP (other parameters), or carried over to a
+    similar NLP: the vector and, where they are known, the multipliers the solve ended with. A
+    resuming solver starts from them, close to where they are."""
 
     w: np.ndarray
-    multipliers: Multipliers
+    multipliers: Multipliers | None = None
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "w", frozen(self.w, shape=(None,), name="w", finite=False))
-        if not isinstance(self.multipliers, Multipliers) or self.multipliers.lam_x.size != self.w.size:
+        if self.multipliers is not None and self.multipliers.lam_x.size != self.w.size:
             raise ValueError("Optimum: multipliers with one lam_x per variable of w")
 
 
