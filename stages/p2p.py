@@ -74,8 +74,10 @@ RESUME_PUSH = 1.0e-6
 """IPOPT's warm-start pushes (bounds, slacks, multipliers; push and fraction) when a round resumes
 from the previous round's optimum: with its multipliers (a tightened limit, re-linearized joint
 rows), or carried over to the other model's NLP (a model switch).
-Measured on the 21 plans of bench/p2p_trajectories.py: tightening rounds 12-52 -> 4-8 iterations
-(Trajectory 2 through volumes, 4 containers: 52 -> 7), the same t_end; with 1e-5 7-10."""
+Measured on the 21 plans of bench/p2p_trajectories.py: sloshing-tightening rounds 12-52 -> 4-9
+iterations (Trajectory 2 through volumes, 4 containers: 52 -> 7), model-switch rounds 152 -> 131
+over five plans, all rounds 908 -> 737; the same t_end. With 1e-5: 7-10. In the first round too
+(from the spline plan, no optimum yet): 737 in all, but mixed (matrix_arc's waypoints 19 -> 34)."""
 MIN_PER_PHASE, MAX_PER_PHASE = 10, 50
 """Intervals per leg from a scene: its n_intervals shared by the legs, within these."""
 JOINT_SAFETY = 0.98
