@@ -870,7 +870,7 @@ class _P2pRounds:
         motion, optimum = solve_point_to_point(self.problem, start, eta_scale=eta_scale, joint_rows=self.joint_rows)
         d = motion.diagnostics
         return motion, optimum, {"solver": d["solver"], "status": d["status"], "iterations": d["iterations"],
-                           "solve_time_s": d["solve_time_s"]}
+                                 "solve_time_s": d["solve_time_s"]}
 
     def check(self, motion: JerkMotion) -> Verification:
         p = self.problem

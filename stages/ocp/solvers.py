@@ -225,5 +225,6 @@ class NlpsolAdapter:
         return out
 
 
-__all__ = ["SOLVERS", "SolveOutcome", "Multipliers", "Optimum", "SolverAdapter", "NlpsolAdapter", "IterationGuard", "REGULARIZATION_LIMIT",
-           "REGULARIZED_STATUS", "BARRIER_STALL", "STALLED_STATUS", "LOST_STATUSES", "barrier_stalled", "status_text"]
+__all__ = ["SOLVERS", "SolveOutcome", "Multipliers", "Optimum", "SolverAdapter", "NlpsolAdapter", "IterationGuard",
+           "REGULARIZATION_LIMIT", "REGULARIZED_STATUS", "BARRIER_STALL", "STALLED_STATUS", "LOST_STATUSES",
+           "barrier_stalled", "status_text"]
