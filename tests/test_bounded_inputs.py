@@ -104,13 +104,17 @@ def test_a_control_point_3_m_up_exits_3_naming_the_round_within_the_budget(tmp_p
     scene = _scene("trajectory_2_4.yaml")
     scene["motion"]["control_points_m"][10][2] += 3.0
     proc, wall = run_limited(scene, tmp_path, SOLVE_TIMEOUT_S)
-    line = _one_line(proc.stderr)
-    assert proc.returncode in (0, 3), (proc.returncode, line)
+    assert proc.returncode in (0, 3), (proc.returncode, proc.stderr[-2000:])
+    report = json.loads((tmp_path / "out" / "report.json").read_text())
     if proc.returncode == 3:
+        line = _one_line(proc.stderr)
         assert "round" in line and "status" in line, line
-        report = json.loads((tmp_path / "out" / "report.json").read_text())
         assert report["exit_code"] == 3 and report["error"]["round"] >= 1
         assert not (tmp_path / "out" / "controller").exists()
+    else:  # solved in time (a warm compile cache: measured 3 rounds, 20 s of solve): a verified plan, quietly
+        line = "planned"
+        assert "Traceback" not in proc.stderr and report["exit_code"] == 0
+        assert report["verify"]["passed"] and all(c["passed"] for c in report["verify"]["containers"])
     print(f"control point 3 m up: exit {proc.returncode} in {wall:.1f} s: {line}")
 
 
