@@ -53,7 +53,7 @@ from sloshplan.stages.artifacts import SloshLimits, TrayLayout, TrayMotion, Tray
 from sloshplan.stages.ocp.layout import Layout
 from sloshplan.stages.ocp.params import ParamLayout
 from sloshplan.stages.ocp.rounds import RoundRecord, run_rounds
-from sloshplan.stages.ocp.solvers import NlpsolAdapter, Optimum
+from sloshplan.stages.ocp.solvers import NlpsolAdapter, Optimum, ipopt_options
 from sloshplan.stages.ocp.transcription import (TRANSCRIPTIONS, NlpFunctions, PhaseFunctions, canonical_bounds,
                                                 constraint_bounds, get_transcription, ipopt_nlp)
 from sloshplan.stages.verify import verify
@@ -68,8 +68,6 @@ ROLLOUT_SUBSTEPS = 4
 N_KIN = 12  # r, rd, rdd, theta, thd, thdd
 N_U = 4  # d3r/dt3 (3), d3theta/dt3
 N_END_PARAMS = 4  # per inner leg end: r_j (3), rho_j
-WARM_MULT_PUSH = 0.1
-"""IPOPT's barrier start and bound push from a warm start (as in stages.refine)."""
 RESUME_PUSH = 1.0e-6
 """IPOPT's warm-start pushes (bounds, slacks, multipliers; push and fraction) when a round resumes
 from the previous round's optimum: with its multipliers (a tightened limit, re-linearized joint
@@ -82,7 +80,6 @@ MIN_PER_PHASE, MAX_PER_PHASE = 10, 50
 """Intervals per leg from a scene: its n_intervals shared by the legs, within these."""
 JOINT_SAFETY = 0.98
 """Each joint re-linearization round scales the joint rows' bound by (1 / checked peak ratio) times this."""
-MUMPS_PIVOT_ORDER = 0
 
 
 @dataclass(frozen=True)
@@ -545,17 +542,11 @@ def _shape_nlp(shape: P2pShape, options: PointToPointOptions) -> tuple[_ShapeNlp
 
 
 def _ipopt_options(options: PointToPointOptions, resume: bool = False) -> dict[str, Any]:
-    opts = {"print_time": False, "ipopt.print_level": 0, "ipopt.sb": "yes", "ipopt.max_iter": options.max_iterations,
-            "ipopt.tol": options.tolerance, "ipopt.mu_strategy": "adaptive", "ipopt.linear_solver": "mumps",
-            "ipopt.mumps_pivot_order": MUMPS_PIVOT_ORDER}
-    if options.warm_barrier:  # every start is a plan or a previous optimum: IPOPT's warm start of the iterate
-        opts.update({"ipopt.warm_start_init_point": "yes", "ipopt.warm_start_mult_bound_push": WARM_MULT_PUSH})
+    opts = ipopt_options(options.max_iterations, options.tolerance, options.warm_barrier, options.max_wall_time_s)
     if resume:  # from an optimum and its multipliers: stay where they are
         opts["ipopt.warm_start_init_point"] = "yes"
         opts.update({f"ipopt.warm_start_{k}": RESUME_PUSH for k in ("bound_push", "bound_frac", "slack_bound_push",
                                                                    "slack_bound_frac", "mult_bound_push")})
-    if options.max_wall_time_s is not None:
-        opts["ipopt.max_wall_time"] = float(options.max_wall_time_s)
     return opts
 
 

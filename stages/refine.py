@@ -49,7 +49,8 @@ from sloshplan.stages.ocp.params import ParamLayout
 from sloshplan.stages.ocp.pieces import Series, SeriesShape, evaluate, series_function
 from sloshplan.stages.ocp.rounds import run_rounds
 from sloshplan.stages.ocp.solvers import (BARRIER_STALL, LOST_STATUSES, REGULARIZATION_LIMIT, REGULARIZED_STATUS,
-                                          SOLVERS, STALLED_STATUS, IterationGuard, NlpsolAdapter, SolveOutcome)
+                                          SOLVERS, STALLED_STATUS, IterationGuard, NlpsolAdapter, SolveOutcome,
+                                          ipopt_options)
 from sloshplan.stages.ocp.transcription import (TRANSCRIPTIONS, NlpFunctions, PhaseFunctions, fatrop_nlp,
                                                 get_transcription, ipopt_nlp)
 from sloshplan.stages.slosh_ocp import (CONSTANTS_BLOCK, OCP_LIMIT_MARGIN, OCP_MODELS, SCALING_BLOCK, SloshScaling,
@@ -82,9 +83,6 @@ that it ends where a plan from scratch of the same scene ends. matrix_arc with i
 the moved path as the start: 18-21 iterations). The plan is checked in continuous time as any other."""
 GUESS_MARGIN = 0.9
 """The time-scaled warm start is stretched until its peak is this fraction of the OCP limit."""
-MUMPS_PIVOT_ORDER = 0
-"""MUMPS ordering: AMD halves the factorization time of these banded KKT systems (auto picks METIS)."""
-IPOPT_WARM_MULT_PUSH = 0.1
 ROLLOUT_SUBSTEPS = 4
 SMOOTH_WARM_STARTS = ("poly7", "modified_trapezoid")
 """Smooth laws tried besides the given one when warm-starting (see `warm_start`)."""
@@ -584,20 +582,12 @@ def _solver_options(shape: PathOcpShape, options: RefineOptions, lbg: np.ndarray
         if options.warm_barrier:
             opts["fatrop.mu_init"] = options.mu_init or FATROP_MU_INIT
         return opts
-    opts = {"print_time": False, "ipopt.print_level": 0, "ipopt.sb": "yes", "ipopt.max_iter": options.max_iterations,
-            "ipopt.tol": options.tolerance, "ipopt.mu_strategy": "adaptive", "ipopt.linear_solver": "mumps",
-            "ipopt.mumps_pivot_order": MUMPS_PIVOT_ORDER}
-    if options.max_solve_s is not None:
-        opts["ipopt.max_wall_time"] = float(options.max_solve_s)
-    if options.warm_barrier:
-        # Every start is a stretched, sloshing-feasible law or a previous optimum: IPOPT's warm
-        # start of the iterate (its adaptive barrier strategy reads no initial barrier parameter:
-        # mu_init 1e-1, 1e-4 and 1e-7 give the same iterations). Measured iterations, default ->
-        # warm: matrix_arc 42 -> 29, trajectory_2_4 75 -> 45, experiment_2 60 -> 33, semicircle
-        # 13 -> 10 (trajectory_1a_8 29 -> 47). A multiplier push of 1e-3 (IPOPT's default)
-        # stalled MUMPS on a non-binding case.
-        opts.update({"ipopt.warm_start_init_point": "yes", "ipopt.warm_start_mult_bound_push": IPOPT_WARM_MULT_PUSH})
-    return opts
+    # With warm_barrier every start is a stretched, sloshing-feasible law or a previous optimum:
+    # IPOPT's warm start of the iterate (its adaptive barrier strategy reads no initial barrier
+    # parameter: mu_init 1e-1, 1e-4 and 1e-7 give the same iterations). Measured iterations,
+    # default -> warm: matrix_arc 42 -> 29, trajectory_2_4 75 -> 45, experiment_2 60 -> 33,
+    # semicircle 13 -> 10 (trajectory_1a_8 29 -> 47).
+    return ipopt_options(options.max_iterations, options.tolerance, options.warm_barrier, options.max_solve_s)
 
 
 @dataclass(frozen=True)

@@ -361,3 +361,16 @@ def test_a_solve_resumed_from_an_optimum_starts_from_its_multipliers():
     np.testing.assert_allclose(moved.w, [1.25, 0.75], atol=MULTIPLIER_ABS)
     with pytest.raises(ValueError, match="lam_x"):
         Optimum(np.zeros(3), first.multipliers)
+
+
+@pytest.mark.parametrize("warm_start", [False, True])
+def test_the_shared_ipopt_options_are_accepted_and_reach_the_optimum(warm_start):
+    """Both planners' IPOPT options (MUMPS ordering and working space, warm start) on the
+    projection: a misspelt option or value would end the solve with Invalid_Option."""
+    from sloshplan.stages.ocp.solvers import ipopt_options
+
+    options = ipopt_options(100, 1e-10, warm_start, max_wall_time_s=10.0)
+    assert options["ipopt.mumps_mem_percent"] < 1000  # IPOPT's default maps fresh pages every factorization
+    _, out = projection_solve(None, options=options)
+    assert out.success, out.status
+    np.testing.assert_allclose(out.w, [1.4, 0.6], atol=MULTIPLIER_ABS)

@@ -23,6 +23,34 @@ SOLVERS = ("ipopt", "fatrop")
 C and solved by FATROP's Riccati-structured interior point."""
 
 
+MUMPS_PIVOT_ORDER = 0
+"""MUMPS ordering: AMD halves the factorization time of these banded KKT systems (auto picks METIS)."""
+MUMPS_MEM_PERCENT = 200
+"""MUMPS' working space over its own estimate, in percent (IPOPT's default is 1000, and it raises the
+value itself when MUMPS asks for more). With 1000 every factorization of matrix_arc's point-to-point
+KKT system (18k rows) mapped fresh pages: 0.4-0.6 s of system time in a 2.8-4.4 s solve of 33
+iterations; with 200, 0.01-0.05 s and 2.2-2.6 s, the same iterates."""
+WARM_MULT_PUSH = 0.1
+"""IPOPT's bound push of the multipliers from a warm start (a stretched law, a spline plan or a
+previous optimum). IPOPT's default, 1e-3, stalled MUMPS on a non-binding case."""
+
+
+def ipopt_options(max_iterations: int, tolerance: float, warm_start: bool,
+                  max_wall_time_s: float | None = None) -> dict[str, Any]:
+    """IPOPT's options shared by both planners: quiet, adaptive barrier, MUMPS as above; with
+    `warm_start`, IPOPT's warm start of the iterate (every start is a plan, not a guess)."""
+    opts: dict[str, Any] = {"print_time": False, "ipopt.print_level": 0, "ipopt.sb": "yes",
+                            "ipopt.max_iter": int(max_iterations), "ipopt.tol": float(tolerance),
+                            "ipopt.mu_strategy": "adaptive", "ipopt.linear_solver": "mumps",
+                            "ipopt.mumps_pivot_order": MUMPS_PIVOT_ORDER,
+                            "ipopt.mumps_mem_percent": MUMPS_MEM_PERCENT}
+    if warm_start:
+        opts.update({"ipopt.warm_start_init_point": "yes", "ipopt.warm_start_mult_bound_push": WARM_MULT_PUSH})
+    if max_wall_time_s is not None:
+        opts["ipopt.max_wall_time"] = float(max_wall_time_s)
+    return opts
+
+
 @dataclass(frozen=True)
 class Multipliers:
     """A solve's Lagrange multipliers: of the variable bounds (`lam_x`, canonical order) and of the
@@ -227,4 +255,5 @@ class NlpsolAdapter:
 
 __all__ = ["SOLVERS", "SolveOutcome", "Multipliers", "Optimum", "SolverAdapter", "NlpsolAdapter", "IterationGuard",
            "REGULARIZATION_LIMIT", "REGULARIZED_STATUS", "BARRIER_STALL", "STALLED_STATUS", "LOST_STATUSES",
-           "barrier_stalled", "status_text"]
+           "barrier_stalled", "status_text", "ipopt_options", "MUMPS_PIVOT_ORDER", "MUMPS_MEM_PERCENT",
+           "WARM_MULT_PUSH"]
