@@ -541,15 +541,6 @@ def _shape_nlp(shape: P2pShape, options: PointToPointOptions) -> tuple[_ShapeNlp
     return nlp, False
 
 
-def _ipopt_options(options: PointToPointOptions, resume: bool = False) -> dict[str, Any]:
-    opts = ipopt_options(options.max_iterations, options.tolerance, options.warm_barrier, options.max_wall_time_s)
-    if resume:  # from an optimum and its multipliers: stay where they are
-        opts["ipopt.warm_start_init_point"] = "yes"
-        opts.update({f"ipopt.warm_start_{k}": RESUME_PUSH for k in ("bound_push", "bound_frac", "slack_bound_push",
-                                                                   "slack_bound_frac", "mult_bound_push")})
-    return opts
-
-
 def _nlpsol(nlp: _ShapeNlp, options: PointToPointOptions, resume: bool = False) -> Any:
     """An IPOPT nlpsol of the shape's NLP with these options (cached: nothing is generated);
     `resume`: the solver of rounds that start from an optimum and its multipliers."""
@@ -559,7 +550,8 @@ def _nlpsol(nlp: _ShapeNlp, options: PointToPointOptions, resume: bool = False) 
            options.max_wall_time_s, resume)
     if key in _SOLVERS:
         return _SOLVERS[key]
-    opts = _ipopt_options(options, resume)
+    opts = ipopt_options(options.max_iterations, options.tolerance, options.warm_barrier, options.max_wall_time_s,
+                         RESUME_PUSH if resume else None)
     if nlp.library is not None:
         function = ca.nlpsol("p2p", "ipopt", nlp.library, opts)
     else:

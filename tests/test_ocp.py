@@ -345,11 +345,10 @@ def test_a_solve_resumed_from_an_optimum_starts_from_its_multipliers():
     """Resumed (small warm-start pushes) from its own optimum and multipliers, the same NLP ends at
     once; from the same vector with zero multipliers it iterates. At another parameter (a = 1.5, the
     bound no longer binds: x = (1.25, 0.75)) the resumed solve reaches the new optimum."""
-    from sloshplan.stages.ocp.solvers import Multipliers, Optimum
+    from sloshplan.stages.ocp.solvers import RESUME_KEYS, Multipliers, Optimum
 
     _, first = projection_solve(None)
-    resume = {"ipopt.warm_start_init_point": "yes", **{f"ipopt.warm_start_{k}": 1e-6 for k in (
-        "bound_push", "bound_frac", "slack_bound_push", "slack_bound_frac", "mult_bound_push")}}
+    resume = {"ipopt.warm_start_init_point": "yes", **{f"ipopt.warm_start_{k}": 1e-6 for k in RESUME_KEYS}}
     adapter, _ = projection_solve(None, options=resume)
     optimum = Optimum(first.w, first.multipliers)
     again = adapter.solve(np.array(optimum.w), np.array([1.0]), optimum.multipliers)
@@ -363,13 +362,13 @@ def test_a_solve_resumed_from_an_optimum_starts_from_its_multipliers():
         Optimum(np.zeros(3), first.multipliers)
 
 
-@pytest.mark.parametrize("warm_start", [False, True])
-def test_the_shared_ipopt_options_are_accepted_and_reach_the_optimum(warm_start):
-    """Both planners' IPOPT options (MUMPS ordering and working space, warm start) on the
-    projection: a misspelt option or value would end the solve with Invalid_Option."""
+@pytest.mark.parametrize("warm_start, resume_push", [(False, None), (True, None), (True, 1e-6)])
+def test_the_shared_ipopt_options_are_accepted_and_reach_the_optimum(warm_start, resume_push):
+    """Both planners' IPOPT options (MUMPS ordering and working space, warm start, resumed solves)
+    on the projection: a misspelt option or value would end the solve with Invalid_Option."""
     from sloshplan.stages.ocp.solvers import ipopt_options
 
-    options = ipopt_options(100, 1e-10, warm_start, max_wall_time_s=10.0)
+    options = ipopt_options(100, 1e-10, warm_start, max_wall_time_s=10.0, resume_push=resume_push)
     assert options["ipopt.mumps_mem_percent"] < 1000  # IPOPT's default maps fresh pages every factorization
     _, out = projection_solve(None, options=options)
     assert out.success, out.status

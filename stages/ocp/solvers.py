@@ -35,10 +35,16 @@ WARM_MULT_PUSH = 0.1
 previous optimum). IPOPT's default, 1e-3, stalled MUMPS on a non-binding case."""
 
 
-def ipopt_options(max_iterations: int, tolerance: float, warm_start: bool,
-                  max_wall_time_s: float | None = None) -> dict[str, Any]:
+RESUME_KEYS = ("bound_push", "bound_frac", "slack_bound_push", "slack_bound_frac", "mult_bound_push")
+"""IPOPT's warm-start pushes (ipopt.warm_start_<key>) a resumed solve sets to its `resume_push`."""
+
+
+def ipopt_options(max_iterations: int, tolerance: float, warm_start: bool, max_wall_time_s: float | None = None,
+                  resume_push: float | None = None) -> dict[str, Any]:
     """IPOPT's options shared by both planners: quiet, adaptive barrier, MUMPS as above; with
-    `warm_start`, IPOPT's warm start of the iterate (every start is a plan, not a guess)."""
+    `warm_start`, IPOPT's warm start of the iterate (every start is a plan, not a guess); with
+    `resume_push`, a solve that resumes from an optimum and its multipliers: IPOPT's warm start
+    with every push (RESUME_KEYS) at that value, so it stays close to where it starts."""
     opts: dict[str, Any] = {"print_time": False, "ipopt.print_level": 0, "ipopt.sb": "yes",
                             "ipopt.max_iter": int(max_iterations), "ipopt.tol": float(tolerance),
                             "ipopt.mu_strategy": "adaptive", "ipopt.linear_solver": "mumps",
@@ -46,6 +52,9 @@ def ipopt_options(max_iterations: int, tolerance: float, warm_start: bool,
                             "ipopt.mumps_mem_percent": MUMPS_MEM_PERCENT}
     if warm_start:
         opts.update({"ipopt.warm_start_init_point": "yes", "ipopt.warm_start_mult_bound_push": WARM_MULT_PUSH})
+    if resume_push is not None:
+        opts["ipopt.warm_start_init_point"] = "yes"
+        opts.update({f"ipopt.warm_start_{k}": float(resume_push) for k in RESUME_KEYS})
     if max_wall_time_s is not None:
         opts["ipopt.max_wall_time"] = float(max_wall_time_s)
     return opts
@@ -255,5 +264,5 @@ class NlpsolAdapter:
 
 __all__ = ["SOLVERS", "SolveOutcome", "Multipliers", "Optimum", "SolverAdapter", "NlpsolAdapter", "IterationGuard",
            "REGULARIZATION_LIMIT", "REGULARIZED_STATUS", "BARRIER_STALL", "STALLED_STATUS", "LOST_STATUSES",
-           "barrier_stalled", "status_text", "ipopt_options", "MUMPS_PIVOT_ORDER", "MUMPS_MEM_PERCENT",
+           "barrier_stalled", "status_text", "ipopt_options", "RESUME_KEYS", "MUMPS_PIVOT_ORDER", "MUMPS_MEM_PERCENT",
            "WARM_MULT_PUSH"]
