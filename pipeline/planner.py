@@ -7,7 +7,8 @@
     moved.export("out/moved")
 
 A re-plan builds the new path (the last control point, or the last point, moved to `goal_m`),
-follows it with the IK, and solves the sloshing OCP from the previous plan's optimum: the problem
+follows it with the IK (taking over the samples before the part of the path that moved: a B-spline's
+last control point moves only its last span), and solves the sloshing OCP from the previous plan's optimum: the problem
 has the same shape, so nothing is compiled and the toppra stage is skipped. The continuous-time
 check's RK4 step is compiled once (disk cache) when the planner is made, since every re-plan runs
 it. What it returns has passed the same continuous-time check of every container as `sloshplan run`; a failure is
@@ -115,9 +116,9 @@ class Planner:
         """Move the goal (the last control point, or the last point) to `goal_m` (m) and plan again
         from the last verified plan (from scratch if there is none)."""
         scene = moved_goal(self._scene, goal_m)
-        ref = self._last.pipeline.refinement if self._last is not None and self._last.ok else None
-        warm = None if ref is None else ref.warm
-        result = self._run(scene, warm=warm)
+        last = self._last.pipeline if self._last is not None and self._last.ok else None
+        warm = None if last is None or last.refinement is None else last.refinement.warm
+        result = self._run(scene, warm=warm, previous_joints=None if last is None else last.robot_path)
         if result.ok:
             self._scene = scene
         return result
@@ -137,9 +138,10 @@ class Planner:
         on CasADi's virtual machine, only slower)."""
         verify.keep_compiled(scene.slosh.verify_model, container_constants_of(scene), scene.tray_layout().count)
 
-    def _run(self, scene: Any, *, warm: Any) -> PlanResult:
+    def _run(self, scene: Any, *, warm: Any, previous_joints: Any = None) -> PlanResult:
         t0 = time.perf_counter()
-        pipe = run(scene, base_dir=self._base_dir, warm=warm, baselines=self._baselines)
+        pipe = run(scene, base_dir=self._base_dir, warm=warm, baselines=self._baselines,
+                   previous_joints=previous_joints)
         result = PlanResult(pipe, time.perf_counter() - t0, self._base_dir)
         if result.ok:
             self._last = result

@@ -170,12 +170,15 @@ def container_constants_of(scene: Any) -> Any:
 
 
 def run(scene: Any, *, until: str | None = None, progress: Progress | None = None,
-        base_dir: Path | None = None, warm: Any = None, baselines: bool = True) -> PipelineResult:
+        base_dir: Path | None = None, warm: Any = None, baselines: bool = True,
+        previous_joints: Any = None) -> PipelineResult:
     """Run the planning stages on a loaded scene, up to and including `until` (default: all).
 
     `base_dir` (the scene file's folder) resolves a relative URDF path. `warm` (a previous plan's
     `refine.WarmStart`, same problem shape) starts the OCP from that plan: the toppra stage is
-    skipped. `baselines` False skips the same-duration baseline laws. Never raises a
+    skipped. `baselines` False skips the same-duration baseline laws. `previous_joints` (the joint
+    path of a previous plan of this scene's robot, before its goal moved) lets the joints stage take
+    over the samples the new path shares with it (`joints.reusable_samples`). Never raises a
     SloshplanError from a stage: it is recorded with its stage and returned in `result.error`.
     Programming errors (anything else) propagate.
     """
@@ -209,7 +212,7 @@ def run(scene: Any, *, until: str | None = None, progress: Progress | None = Non
 
     with budget.activate(scene_budget(scene)):
         return _run_stages(scene, until, base_dir, stage, finish, records, art, warm=warm, baselines=baselines,
-                           progress=progress)
+                           progress=progress, previous_joints=previous_joints)
 
 
 def scene_budget(scene: Any) -> budget.Budget:
@@ -222,7 +225,8 @@ def scene_budget(scene: Any) -> budget.Budget:
 
 def _run_stages(scene: Any, until: str | None, base_dir: Path | None, stage: Callable[..., Any],
                 finish: Callable[..., PipelineResult], records: list[StageRecord], art: dict[str, Any], *,
-                warm: Any = None, baselines: bool = True, progress: Progress | None = None) -> PipelineResult:
+                warm: Any = None, baselines: bool = True, progress: Progress | None = None,
+                previous_joints: Any = None) -> PipelineResult:
     """The stage sequence of `run` (inside the run's budget)."""
     try:
         from sloshplan.stages.path import build_path
@@ -243,7 +247,7 @@ def _run_stages(scene: Any, until: str | None, base_dir: Path | None, stage: Cal
                 if getattr(scene.motion, "kind", "path") != "path":
                     check_points_reachable(robot, scene)
                 return follow_path(art["path"], robot, q_seed_rad=r.q_seed_rad,
-                                   n_samples=scene.motion.path_samples)
+                                   n_samples=scene.motion.path_samples, previous=previous_joints)
 
             art["robot_path"] = stage("joints", joints, _artifact_diagnostics)
         else:

@@ -177,6 +177,35 @@ class GeometricPath:
 
 
 @dataclass(frozen=True)
+class ContinuationTrace:
+    """How each sample of a joint path was reached (stages.joints.follow_path), so that a path
+    which differs from it only after some s (a re-plan's moved goal) re-solves only from there.
+
+    targets: per sample [r (m), theta (rad), r'(s) (m), r''(s) (m)] (m, 10), exactly as the IK
+    followed them; jump_rad / ik_error: the largest predictor-corrector distance (rad) and pose
+    error of the steps into each sample; halvings: step halvings into each sample; null_curvature:
+    the smallest self-motion curvature checked there (inf for arms without redundancy); q_seed_rad
+    (None: middle-of-range seeds) and seed_kind: how the first sample was found."""
+
+    targets: np.ndarray
+    jump_rad: np.ndarray
+    ik_error: np.ndarray
+    halvings: np.ndarray
+    null_curvature: np.ndarray
+    q_seed_rad: np.ndarray | None
+    seed_kind: str
+    sigma_min_limit: float
+
+    def __post_init__(self) -> None:
+        freeze_fields(self, targets=(None, 10))
+        m = self.targets.shape[0]
+        for name in ("jump_rad", "ik_error", "halvings", "null_curvature"):
+            object.__setattr__(self, name, frozen(getattr(self, name), shape=(m,), name=name, finite=False))
+        if self.q_seed_rad is not None:
+            object.__setattr__(self, "q_seed_rad", frozen(self.q_seed_rad, shape=(None,), name="q_seed_rad"))
+
+
+@dataclass(frozen=True)
 class RobotPath:
     """Joint positions and their s-derivatives along the path, on a grid of s (rad per unit s)."""
 
@@ -191,8 +220,11 @@ class RobotPath:
     qdd_max_rad_s2: np.ndarray | None = None
     sigma_min: np.ndarray | None = None  # smallest Jacobian singular value per s
     diagnostics: Mapping[str, Any] = field(default_factory=dict)
+    trace: ContinuationTrace | None = None  # how the IK reached each sample (None: not by follow_path)
 
     def __post_init__(self) -> None:
+        if self.trace is not None and self.trace.targets.shape[0] != np.asarray(self.s).size:
+            raise ValueError("RobotPath: one trace row per sample")
         freeze_fields(self, s=(None,), q_rad=(None, None), dq_ds_rad=(None, None),
                       d2q_ds2_rad=(None, None), q_min_rad=(None,), q_max_rad=(None,),
                       qd_max_rad_s=(None,))

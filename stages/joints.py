@@ -23,8 +23,8 @@ import logging
 import numpy as np
 
 from sloshplan.errors import SceneError, UnreachableError
-from sloshplan.robot.model import Robot
-from sloshplan.stages.artifacts import GeometricPath, RobotPath, TimeLaw
+from sloshplan.robot.model import Robot, rot_z
+from sloshplan.stages.artifacts import ContinuationTrace, GeometricPath, RobotPath, TimeLaw
 
 logger = logging.getLogger(__name__)
 
@@ -49,6 +49,9 @@ BIND_RATIO = 0.98
 BIND_POSITION_FRACTION = 1e-3
 #: Samples of the time grid of motion_summary.
 SUMMARY_SAMPLES = 2001
+#: A previous joint path is this robot's when its first sample's pose error here is below this
+#: (m and rad; the IK converges to 1e-12).
+REUSE_POSE_TOL = 1e-9
 #: Middle-of-range seeds move joint 5 (if there is one) off the wrist singularity by this (rad).
 WRIST_OFFSETS_RAD = (0.8, -0.8, 1.6, -1.6)
 
@@ -170,34 +173,99 @@ class _GridTargets:
         i = self._index.get(float(s))
         return self._path.derivative(s, 1) if i is None else self._d1[i]
 
+    def table(self) -> np.ndarray:
+        """[r, theta, r', r''] per grid sample (m, 10), what ContinuationTrace.targets records."""
+        return np.column_stack([self._r, self._theta, self._d1, self.d2r])
+
+
+def _fresh_stats() -> dict:
+    return {"halvings": 0, "max_jump_rad": 0.0, "max_ik_error": 0.0, "null_curvature_min": np.inf}
+
+
+def reusable_samples(previous: RobotPath | None, targets: np.ndarray, robot: Robot, q_seed_rad,
+                     sigma_min_limit: float) -> int:
+    """How many leading samples of `previous` (a joint path of this robot) a path with these grid
+    `targets` shares exactly (same seed and limit, the same targets up to that sample): followed
+    again they would give the same bits, so they are taken over. The caller passes the joint
+    path of a path that differs from this one only after some s (a moved goal): a difference
+    strictly between two samples both paths share is not seen. 0 when `previous` has no trace
+    or its first sample does not put this robot's tray on the path's start (another robot)."""
+    trace = None if previous is None else previous.trace
+    if (trace is None or trace.targets.shape != targets.shape or trace.sigma_min_limit != sigma_min_limit
+            or previous.n_joints != robot.n_joints):
+        return 0
+    seed = None if q_seed_rad is None else np.asarray(q_seed_rad, dtype=float)
+    if (seed is None) != (trace.q_seed_rad is None):
+        return 0
+    if seed is not None and not np.array_equal(seed, trace.q_seed_rad):
+        return 0
+    differs = np.flatnonzero(np.any(targets != trace.targets, axis=1))
+    shared = int(differs[0]) if differs.size else targets.shape[0]
+    if shared:
+        error = robot.pose_error(previous.q_rad[0], targets[0, :3], rot_z(targets[0, 3]))
+        if np.linalg.norm(error) > REUSE_POSE_TOL:
+            return 0
+    return shared
+
 
 def follow_path(path: GeometricPath, robot: Robot, *, q_seed_rad=None, n_samples: int = 201,
-                sigma_min_limit: float = SIGMA_MIN_LIMIT) -> RobotPath:
-    """Joint path q(s), q'(s), q''(s) (rad per unit s) on a uniform grid of n_samples in [0, 1]."""
+                sigma_min_limit: float = SIGMA_MIN_LIMIT, previous: RobotPath | None = None) -> RobotPath:
+    """Joint path q(s), q'(s), q''(s) (rad per unit s) on a uniform grid of n_samples in [0, 1].
+
+    `previous`: an earlier joint path of this robot (e.g. before the goal moved); the samples it
+    shares exactly with this path (`reusable_samples`) are taken from it, the rest are followed on.
+    """
     if n_samples < 2:
         raise ValueError("n_samples must be >= 2")
     s_grid = np.linspace(0.0, 1.0, n_samples)
-    dth = path.dtheta_ds_rad
-    names = robot.joint_names
     on_grid = _GridTargets(path, s_grid)
-    target, tangent_r = on_grid.target, on_grid.d1
-
-    q0, seed_kind = _start(robot, path, q_seed_rad, sigma_min_limit)
+    targets = on_grid.table()
+    k0 = reusable_samples(previous, targets, robot, q_seed_rad, sigma_min_limit)
     nj = robot.n_joints
-    q = np.zeros((n_samples, nj))
-    dq = np.zeros((n_samples, nj))
+    q, dq, d2q = (np.zeros((n_samples, nj)) for _ in range(3))
     sig = np.zeros(n_samples)
-    q[0] = q0
-    dq[0], sig[0], v0 = _tangent(robot, q0, tangent_r(0.0), dth)
-    stats = {"halvings": 0, "max_jump_rad": 0.0, "max_ik_error": 0.0, "null_curvature_min": np.inf}
+    per = {"jump": np.zeros(n_samples), "error": np.zeros(n_samples), "halvings": np.zeros(n_samples),
+           "curvature": np.full(n_samples, np.inf)}
+    if k0:
+        tr = previous.trace
+        q[:k0], dq[:k0], d2q[:k0] = previous.q_rad[:k0], previous.dq_ds_rad[:k0], previous.d2q_ds2_rad[:k0]
+        sig[:k0] = previous.sigma_min[:k0]
+        for key, arr in (("jump", tr.jump_rad), ("error", tr.ik_error), ("halvings", tr.halvings),
+                         ("curvature", tr.null_curvature)):
+            per[key][:k0] = arr[:k0]
+        seed_kind = tr.seed_kind
+    else:
+        q[0], seed_kind = _start(robot, path, q_seed_rad, sigma_min_limit)
+        dq[0], sig[0], v0 = _tangent(robot, q[0], on_grid.d1(0.0), path.dtheta_ds_rad)
+        stats = _fresh_stats()
+        _check_sample(robot, 0.0, q[0], sig[0], v0, sigma_min_limit, stats)
+        per["curvature"][0] = stats["null_curvature_min"]
+    follower = _Follower(robot, on_grid, path.dtheta_ds_rad, sigma_min_limit)
+    for i in range(max(k0, 1), n_samples):
+        stats = _fresh_stats()
+        q[i] = follower.advance(s_grid[i - 1], q[i - 1], dq[i - 1], s_grid[i], 0, stats)
+        dq[i], sig[i], v = _tangent(robot, q[i], on_grid.d1(s_grid[i]), path.dtheta_ds_rad)
+        _check_sample(robot, float(s_grid[i]), q[i], sig[i], v, sigma_min_limit, stats)
+        for key, name in (("jump", "max_jump_rad"), ("error", "max_ik_error"), ("halvings", "halvings"),
+                          ("curvature", "null_curvature_min")):
+            per[key][i] = stats[name]
+    for i in range(k0, n_samples):
+        d2q[i] = _second(robot, q[i], dq[i], on_grid.d2r[i])
+    trace = ContinuationTrace(targets=targets, jump_rad=per["jump"], ik_error=per["error"], halvings=per["halvings"],
+                              null_curvature=per["curvature"], q_seed_rad=q_seed_rad, seed_kind=seed_kind,
+                              sigma_min_limit=sigma_min_limit)
+    return _robot_path(robot, s_grid, q, dq, d2q, sig, trace, reused=k0)
 
-    def check(s: float, qs: np.ndarray, sg: float, v: np.ndarray) -> None:
-        _check_sample(robot, s, qs, sg, v, sigma_min_limit, stats)
 
-    check(0.0, q0, sig[0], v0)
+class _Follower:
+    """One continuation step (predict, correct by Newton, halve on a branch flip or a failure)."""
 
-    def advance(sa: float, qa: np.ndarray, dqa: np.ndarray, sb: float, depth: int) -> np.ndarray:
-        pb, thb, _ = target(sb)
+    def __init__(self, robot: Robot, on_grid: _GridTargets, dtheta_ds: float, sigma_min_limit: float) -> None:
+        self.robot, self.on_grid, self.dth, self.sigma_min_limit = robot, on_grid, dtheta_ds, sigma_min_limit
+
+    def advance(self, sa: float, qa: np.ndarray, dqa: np.ndarray, sb: float, depth: int, stats: dict) -> np.ndarray:
+        robot = self.robot
+        pb, thb, _ = self.on_grid.target(sb)
         pred = qa + dqa * (sb - sa)
         res = robot.ik_solve(pb, thb, pred, max_iter=CONT_MAX_ITER)
         jump = float(np.max(np.abs(res.q_rad - pred)))
@@ -211,29 +279,28 @@ def follow_path(path: GeometricPath, robot: Robot, *, q_seed_rad=None, n_samples
                 raise _fail(f"the path leaves the workspace (IK pose error {res.error_norm:.3g} at position "
                             f"{np.round(pb, 4).tolist()} m)", s=sb, joint=None, sigma_min=sg)
             j = int(np.argmax(np.abs(res.q_rad - pred)))
-            raise _fail(f"the IK branch flips ({names[j]} jumps {jump:.3g} rad)", s=sb, joint=names[j],
-                        sigma_min=sg)
+            raise _fail(f"the IK branch flips ({robot.joint_names[j]} jumps {jump:.3g} rad)", s=sb,
+                        joint=robot.joint_names[j], sigma_min=sg)
         stats["halvings"] += 1
         sm = 0.5 * (sa + sb)
-        qm = advance(sa, qa, dqa, sm, depth + 1)
-        dqm, sgm, vm = _tangent(robot, qm, tangent_r(sm), dth)
-        check(sm, qm, sgm, vm)
-        return advance(sm, qm, dqm, sb, depth + 1)
+        qm = self.advance(sa, qa, dqa, sm, depth + 1, stats)
+        dqm, sgm, vm = _tangent(robot, qm, self.on_grid.d1(sm), self.dth)
+        _check_sample(robot, sm, qm, sgm, vm, self.sigma_min_limit, stats)
+        return self.advance(sm, qm, dqm, sb, depth + 1, stats)
 
-    for i in range(1, n_samples):
-        q[i] = advance(s_grid[i - 1], q[i - 1], dq[i - 1], s_grid[i], 0)
-        dq[i], sig[i], v = _tangent(robot, q[i], tangent_r(s_grid[i]), dth)
-        check(float(s_grid[i]), q[i], sig[i], v)
 
-    d2r = on_grid.d2r
-    d2q = np.array([_second(robot, q[i], dq[i], d2r[i]) for i in range(n_samples)])
+def _robot_path(robot: Robot, s_grid: np.ndarray, q: np.ndarray, dq: np.ndarray, d2q: np.ndarray, sig: np.ndarray,
+                trace: ContinuationTrace, *, reused: int) -> RobotPath:
+    names = robot.joint_names
     margin = np.minimum(q - robot.q_min_rad, robot.q_max_rad - q)
     k = int(np.argmin(sig))
+    stats = {"null_curvature_min": float(np.min(trace.null_curvature))}
     diag = {
-        "n_samples": n_samples, "seed": seed_kind, "q_start_rad": q0.tolist(),
-        "sigma_min_min": float(sig[k]), "s_at_sigma_min": float(s_grid[k]),
-        "sigma_min_limit": sigma_min_limit, "halvings": stats["halvings"],
-        "max_jump_rad": stats["max_jump_rad"], "max_ik_error": stats["max_ik_error"],
+        "n_samples": int(s_grid.size), "seed": trace.seed_kind,
+        "q_start_rad": q[0].tolist(), "sigma_min_min": float(sig[k]), "s_at_sigma_min": float(s_grid[k]),
+        "sigma_min_limit": trace.sigma_min_limit, "halvings": int(np.sum(trace.halvings)),
+        "max_jump_rad": float(np.max(trace.jump_rad)), "max_ik_error": float(np.max(trace.ik_error)),
+        "reused_samples": int(reused),
         "min_limit_margin_rad": float(np.min(margin)) if np.isfinite(np.min(margin)) else None,
         "min_limit_margin_joint": names[int(np.unravel_index(np.argmin(margin), margin.shape)[1])],
         "joint_names": list(names), "limit_margin_rad": {n: (float(m) if np.isfinite(m) else None)
@@ -241,13 +308,14 @@ def follow_path(path: GeometricPath, robot: Robot, *, q_seed_rad=None, n_samples
         **_chain_diagnostics(robot, stats),
     }
     logger.debug("follow_path: %s", diag)
+
     def fin(a):
         return None if a is None else np.clip(np.asarray(a, dtype=float), -UNLIMITED, UNLIMITED)
 
     return RobotPath(s=s_grid, q_rad=q, dq_ds_rad=dq, d2q_ds2_rad=d2q, joint_names=names,
                      q_min_rad=fin(robot.q_min_rad), q_max_rad=fin(robot.q_max_rad),
                      qd_max_rad_s=fin(robot.qd_max_rad_s), qdd_max_rad_s2=fin(robot.qdd_max_rad_s2),
-                     sigma_min=sig, diagnostics=diag)
+                     sigma_min=sig, diagnostics=diag, trace=trace)
 
 
 def motion_summary(robot_path: RobotPath, law: TimeLaw, *, n_samples: int = SUMMARY_SAMPLES) -> dict:

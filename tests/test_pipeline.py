@@ -70,9 +70,9 @@ class _Stages:
             assert model == "fake"
             return SimpleNamespace(name="fake-robot")
 
-        def follow_path(p, robot, *, q_seed_rad, n_samples):
+        def follow_path(p, robot, *, q_seed_rad, n_samples, previous=None):
             maybe_fail("joints")
-            assert p is path and n_samples == 51
+            assert p is path and n_samples == 51 and previous is None
             return rp
 
         def motion_summary(robot_path, law):

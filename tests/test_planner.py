@@ -37,6 +37,9 @@ def test_plan_then_replan_a_moved_goal(planner_and_first, tmp_path):
     scratch = run(moved_goal(first.scene, goal), base_dir=SMALL_ROBOT.parent)
     assert scratch.ok and scratch.verification.passed
     assert moved.t_end_s == pytest.approx(scratch.law.t_end_s, rel=SAME_T_END_REL)
+    # the IK took over the samples before the last span, and its joint path is the one from scratch
+    assert 0 < records["joints"].diagnostics["reused_samples"] < moved.pipeline.robot_path.s.size
+    assert np.array_equal(moved.pipeline.robot_path.q_rad, scratch.robot_path.q_rad)
     out = moved.export(tmp_path / "moved")
     assert (out / "report.json").exists() and (out / "joints.csv").exists()
 

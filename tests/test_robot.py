@@ -226,6 +226,37 @@ def test_follow_path_errors(arc_robot):
     assert f"s = {err.s:.4f}" in err.one_line() and "sigma_min" in err.one_line()
 
 
+def test_follow_path_takes_over_what_a_moved_goal_leaves_unchanged(arc_robot, arc_path):
+    """Moving the last control point moves only the spline's last span: the samples before it are
+    taken over from the previous joint path, and the result is the very path followed afresh."""
+    previous = follow_path(arc_path, arc_robot, q_seed_rad=ARC_SEED)
+    ctrl = ARC_CTRL.copy()
+    ctrl[-1] += [0.02, -0.01, 0.03]
+    moved = build_path(MotionSpec("path", control_points_m=ctrl, theta_end_rad=np.pi))
+    fresh = follow_path(moved, arc_robot, q_seed_rad=ARC_SEED)
+    again = follow_path(moved, arc_robot, q_seed_rad=ARC_SEED, previous=previous)
+    last_span = arc_path.knots[arc_path.control_points_m.shape[0] - 1]  # where the last span starts
+    assert fresh.diagnostics["reused_samples"] == 0
+    assert 0 < again.diagnostics["reused_samples"] <= np.searchsorted(again.s, last_span, side="right")
+    for name in ("q_rad", "dq_ds_rad", "d2q_ds2_rad", "sigma_min"):
+        assert np.array_equal(getattr(again, name), getattr(fresh, name)), name
+    assert {k: v for k, v in again.diagnostics.items() if k != "reused_samples"} == \
+        {k: v for k, v in fresh.diagnostics.items() if k != "reused_samples"}
+    same = follow_path(arc_path, arc_robot, q_seed_rad=ARC_SEED, previous=previous)
+    assert same.diagnostics["reused_samples"] == previous.s.size and np.array_equal(same.q_rad, previous.q_rad)
+
+
+def test_follow_path_does_not_take_over_another_robot_or_seed(arc_robot, arc_path):
+    previous = follow_path(arc_path, arc_robot, q_seed_rad=ARC_SEED)
+    longer_tool = load_robot("comau-smartsix", tool_xyz_m=(0.0, 0.0, 0.118))
+    other = follow_path(arc_path, longer_tool, q_seed_rad=ARC_SEED, previous=previous)
+    assert other.diagnostics["reused_samples"] == 0
+    np.testing.assert_allclose(longer_tool.tray_pose(other.q_rad[100])[0], arc_path.position_m(other.s[100]),
+                               atol=PATH_TOL_M)
+    reseeded = follow_path(arc_path, arc_robot, q_seed_rad=ARC_SEED + 1e-3, previous=previous)
+    assert reseeded.diagnostics["reused_samples"] == 0
+
+
 def test_follow_path_seed_length_is_a_scene_error(arc_robot, arc_path):
     from sloshplan.errors import SceneError
 
