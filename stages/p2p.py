@@ -53,7 +53,7 @@ from sloshplan.stages.artifacts import SloshLimits, TrayLayout, TrayMotion, Tray
 from sloshplan.stages.ocp.layout import Layout
 from sloshplan.stages.ocp.params import ParamLayout
 from sloshplan.stages.ocp.rounds import RoundRecord, run_rounds
-from sloshplan.stages.ocp.solvers import NlpsolAdapter, Optimum, ipopt_options
+from sloshplan.stages.ocp.solvers import RESUME_PUSH, NlpsolAdapter, Optimum, ipopt_options
 from sloshplan.stages.ocp.transcription import (TRANSCRIPTIONS, NlpFunctions, PhaseFunctions, canonical_bounds,
                                                 constraint_bounds, get_transcription, ipopt_nlp)
 from sloshplan.stages.verify import verify
@@ -68,14 +68,6 @@ ROLLOUT_SUBSTEPS = 4
 N_KIN = 12  # r, rd, rdd, theta, thd, thdd
 N_U = 4  # d3r/dt3 (3), d3theta/dt3
 N_END_PARAMS = 4  # per inner leg end: r_j (3), rho_j
-RESUME_PUSH = 1.0e-6
-"""IPOPT's warm-start pushes (bounds, slacks, multipliers; push and fraction) when a round resumes
-from the previous round's optimum: with its multipliers (a tightened limit, re-linearized joint
-rows), or carried over to the other model's NLP (a model switch).
-Measured on the 21 plans of bench/p2p_trajectories.py: sloshing-tightening rounds 12-52 -> 4-9
-iterations (Trajectory 2 through volumes, 4 containers: 52 -> 7), model-switch rounds 152 -> 131
-over five plans, all rounds 908 -> 737; the same t_end. With 1e-5: 7-10. In the first round too
-(from the spline plan, no optimum yet): 737 in all, but mixed (matrix_arc's waypoints 19 -> 34)."""
 MIN_PER_PHASE, MAX_PER_PHASE = 10, 50
 """Intervals per leg from a scene: its n_intervals shared by the legs, within these."""
 JOINT_SAFETY = 0.98

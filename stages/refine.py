@@ -49,8 +49,8 @@ from sloshplan.stages.ocp.params import ParamLayout
 from sloshplan.stages.ocp.pieces import Series, SeriesShape, evaluate, series_function
 from sloshplan.stages.ocp.rounds import run_rounds
 from sloshplan.stages.ocp.solvers import (BARRIER_STALL, LOST_STATUSES, REGULARIZATION_LIMIT, REGULARIZED_STATUS,
-                                          SOLVERS, STALLED_STATUS, IterationGuard, NlpsolAdapter, SolveOutcome,
-                                          ipopt_options)
+                                          RESUME_PUSH, SOLVERS, STALLED_STATUS, IterationGuard, Multipliers,
+                                          NlpsolAdapter, Optimum, SolveOutcome, ipopt_options)
 from sloshplan.stages.ocp.transcription import (TRANSCRIPTIONS, NlpFunctions, PhaseFunctions, fatrop_nlp,
                                                 get_transcription, ipopt_nlp)
 from sloshplan.stages.slosh_ocp import (CONSTANTS_BLOCK, OCP_LIMIT_MARGIN, OCP_MODELS, SCALING_BLOCK, SloshScaling,
@@ -574,7 +574,8 @@ def code_version() -> str:
     return source_version(Path(__file__).resolve().parent, _CODE_FILES)
 
 
-def _solver_options(shape: PathOcpShape, options: RefineOptions, lbg: np.ndarray, ubg: np.ndarray) -> dict[str, Any]:
+def _solver_options(shape: PathOcpShape, options: RefineOptions, lbg: np.ndarray, ubg: np.ndarray,
+                    resume: bool = False) -> dict[str, Any]:
     if shape.solver == "fatrop":
         opts: dict[str, Any] = {"print_time": False, "structure_detection": "auto",
                                 "equality": [bool(lo == hi) for lo, hi in zip(lbg, ubg)], "fatrop.print_level": 0,
@@ -587,7 +588,8 @@ def _solver_options(shape: PathOcpShape, options: RefineOptions, lbg: np.ndarray
     # parameter: mu_init 1e-1, 1e-4 and 1e-7 give the same iterations). Measured iterations,
     # default -> warm: matrix_arc 42 -> 29, trajectory_2_4 75 -> 45, experiment_2 60 -> 33,
     # semicircle 13 -> 10 (trajectory_1a_8 29 -> 47).
-    return ipopt_options(options.max_iterations, options.tolerance, options.warm_barrier, options.max_solve_s)
+    return ipopt_options(options.max_iterations, options.tolerance, options.warm_barrier, options.max_solve_s,
+                         RESUME_PUSH if resume else None)
 
 
 @dataclass(frozen=True)
@@ -647,18 +649,21 @@ def _vm_nlp(shape: PathOcpShape, built: dict[str, Any] | None = None) -> _ShapeN
                                                          "virtual_machine": True})
 
 
-def _solver_for(nlp: _ShapeNlp, options: RefineOptions) -> NlpsolAdapter:
-    """An nlpsol of the shape's NLP with these solver options (cheap: nothing is generated)."""
+def _solver_for(nlp: _ShapeNlp, options: RefineOptions, resume: bool = False) -> NlpsolAdapter:
+    """An nlpsol of the shape's NLP with these solver options (cheap: nothing is generated);
+    `resume` (IPOPT): the solver of a round that starts from an optimum and its multipliers."""
     import casadi as ca
 
     shape, b = nlp.shape, nlp.bounds
-    opts = _solver_options(shape, options, b["lbg"], b["ubg"])
+    opts = _solver_options(shape, options, b["lbg"], b["ubg"], resume)
     guard = None
     if shape.solver == "ipopt":
         # IPOPT stops at the deadline of the solve window (the earlier of optimizer.max_solve_s and
         # the run's budget, see `_solve_from`), and at max_solve_s by its own clock. A warm-barrier
-        # solve also stops once it is lost (`_solve_warm_then_cold` restarts it cold).
-        guard = (IterationGuard(REGULARIZATION_LIMIT, BARRIER_STALL) if options.warm_barrier else IterationGuard())
+        # solve also stops once it is lost (`_solve_warm_then_cold` restarts it cold); a resumed
+        # one that fails is solved again from its start without the multipliers (`_solve_resumed`).
+        lost = options.warm_barrier and not resume
+        guard = IterationGuard(REGULARIZATION_LIMIT, BARRIER_STALL) if lost else IterationGuard()
         opts["iteration_callback"] = guard.callback
     if nlp.library is not None:
         try:
@@ -689,9 +694,9 @@ def clear_compiled() -> None:
     _SOLVERS.clear()
 
 
-def compiled_ocp(shape: PathOcpShape, options: RefineOptions) -> tuple[CompiledOcp, bool]:
+def compiled_ocp(shape: PathOcpShape, options: RefineOptions, *, resume: bool = False) -> tuple[CompiledOcp, bool]:
     """The solver of `shape`, its NLP built (or loaded) once per process; whether the NLP was
-    already in memory.
+    already in memory. `resume`: the IPOPT solver that starts from an optimum's multipliers.
 
     Compiled to C through the disk cache when options.jit allows it (FATROP needs it), else the
     CasADi virtual machine. Raises SolverError when FATROP cannot be set up.
@@ -712,9 +717,9 @@ def compiled_ocp(shape: PathOcpShape, options: RefineOptions) -> tuple[CompiledO
             nlp = replace(nlp, diagnostics={**nlp.diagnostics, "jit_error": str(exc)})
         _NLPS[(shape, jit)] = nlp
     key = (shape, jit, options.max_iterations, options.tolerance, options.warm_barrier, options.mu_init,
-           options.expand, options.structured_derivatives, options.max_solve_s)
+           options.expand, options.structured_derivatives, options.max_solve_s, resume)
     if key not in _SOLVERS:
-        _SOLVERS[key] = _solver_for(nlp, options)
+        _SOLVERS[key] = _solver_for(nlp, options, resume)
     return CompiledOcp(shape, _SOLVERS[key], nlp.warm, nlp.diagnostics), in_memory
 
 
@@ -975,10 +980,12 @@ def _time_limit_key(options: RefineOptions, limit_s: float) -> str:
     return "optimizer.max_solve_s"
 
 
-def _solve_from(problem: RefinementProblem, w0: np.ndarray, eta_scale: float) -> tuple[SolveOutcome, bool]:
+def _solve_from(problem: RefinementProblem, w0: np.ndarray, eta_scale: float,
+                multipliers: Multipliers | None = None) -> tuple[SolveOutcome, bool]:
     """One solve within its wall-time limit (the earlier of optimizer.max_solve_s and the run's
     budget): IPOPT stops itself at the deadline; FATROP (no such option) runs to its iteration cap
-    and a late solve is a failure ('max_solve_s exceeded', no IPOPT fallback). Returns the outcome
+    and a late solve is a failure ('max_solve_s exceeded', no IPOPT fallback). With `multipliers`
+    (IPOPT, an optimum of this NLP) it resumes from them (`_solve_resumed`). Returns the outcome
     and whether IPOPT restarted with its default barrier (`_solve_warm_then_cold`)."""
     limit = budget.solve_limit_s(problem.options.max_solve_s)
     key = _time_limit_key(problem.options, limit)
@@ -986,7 +993,10 @@ def _solve_from(problem: RefinementProblem, w0: np.ndarray, eta_scale: float) ->
         raise SolverError("the run's time budget is used up before the solve", solver=problem.solver_name,
                           status="run time budget exhausted")
     with budget.solve_window(limit):
-        out, restarted = _solve_warm_then_cold(problem, w0, eta_scale)
+        if multipliers is not None and problem.solver_name == "ipopt":
+            out, restarted = _solve_resumed(problem, w0, eta_scale, multipliers)
+        else:
+            out, restarted = _solve_warm_then_cold(problem, w0, eta_scale)
         timed_out = budget.solve_expired() or out.wall_s >= limit
     if timed_out and (out.solver == "fatrop" or not out.success):
         raise SolverError(f"the sloshing OCP reached its wall-time limit ({key}) after {out.iterations} iterations, "
@@ -1023,21 +1033,45 @@ def _solve_warm_then_cold(problem: RefinementProblem, w0: np.ndarray, eta_scale:
     return replace(second, iterations=first.iterations + second.iterations, wall_s=first.wall_s + second.wall_s), True
 
 
-def solve_refinement(problem: RefinementProblem, guess: TimeLaw | np.ndarray, *,
+def _solve_resumed(problem: RefinementProblem, w0: np.ndarray, eta_scale: float,
+                   multipliers: Multipliers) -> tuple[SolveOutcome, bool]:
+    """IPOPT from an optimum of this NLP and its multipliers (pushes at RESUME_PUSH), as a round
+    that tightened a parameter re-solves; when that does not succeed (and time is left), the same
+    start again without the multipliers (`_solve_warm_then_cold`), iterations and wall summed.
+    Sloshing-tightening rounds of the reference scenes: Trajectory 2 with 4 / 6 / 8 containers
+    13 -> 9, 33 -> 10, 34 -> 10 iterations, experiment_2 11 -> 6, the same t_end (to 1e-6 s). A
+    model switch is not resumed: the pushes without multipliers gave 26-28 instead of 30-42
+    iterations on Trajectory 2, but 52 instead of 30 on Trajectory 1B (4) and another optimum on
+    Trajectory 2 (8 containers), 0.35 % longer."""
+    resumed, _ = compiled_ocp(problem.compiled.shape, problem.options, resume=True)
+    first = resumed.adapter.solve(w0, problem.params(eta_scale), multipliers)
+    if first.success or budget.solve_expired():
+        return first, False
+    logger.info("the resumed solve ended %s after %d iterations; solving from its start without multipliers",
+                first.status, first.iterations)
+    out, restarted = _solve_warm_then_cold(problem, w0, eta_scale)
+    return replace(out, iterations=first.iterations + out.iterations, wall_s=first.wall_s + out.wall_s), restarted
+
+
+def solve_refinement(problem: RefinementProblem, guess: TimeLaw | np.ndarray | Optimum, *,
                      eta_scale: float = 1.0, smooth_alternatives: bool = True) -> TimeLaw:
-    """Solve the built OCP from `guess` (a law, stretched to be feasible, or an NLP vector).
+    """Solve the built OCP from `guess` (a law, stretched to be feasible, an NLP vector, or an
+    optimum of this NLP with its multipliers, which IPOPT resumes from).
 
     `eta_scale` (<= 1) tightens the OCP's sloshing limits. Raises SolverError with the solver's
     status when it does not succeed.
     """
-    start = "vector"
-    if isinstance(guess, TimeLaw) and smooth_alternatives:
+    start, multipliers = "vector", None
+    if isinstance(guess, Optimum):
+        w0, multipliers = np.asarray(guess.w), guess.multipliers
+        start = "optimum" if multipliers is None else "optimum and multipliers"
+    elif isinstance(guess, TimeLaw) and smooth_alternatives:
         w0, start = warm_start(problem, guess, eta_scale=eta_scale)
     elif isinstance(guess, TimeLaw):
         w0, start = feasible_guess(problem, guess, eta_scale=eta_scale)[0], guess.source
     else:
         w0 = np.asarray(guess, float)
-    out, restarted = _solve_from(problem, w0, eta_scale)
+    out, restarted = _solve_from(problem, w0, eta_scale, multipliers)
     T, _, U, _ = problem.layout.unpack(np.asarray(out.w))
     if not out.success:
         raise SolverError("the sloshing OCP did not converge", solver=out.solver, status=out.status,
@@ -1048,7 +1082,8 @@ def solve_refinement(problem: RefinementProblem, guess: TimeLaw | np.ndarray, *,
         "iterations": out.iterations, "solve_time_s": out.wall_s,
         "t_end_s": T, "cost": out.cost, "eta_scale": eta_scale, "model": problem.options.model,
         "n_intervals": problem.options.n_intervals, "constrained": list(problem.constrained),
-        "warm_start": start, "w_opt": np.asarray(out.w), "restarted_cold": restarted,
+        "warm_start": start, "w_opt": np.asarray(out.w), "multipliers": out.multipliers,
+        "restarted_cold": restarted,
     })
     return law
 
@@ -1207,10 +1242,13 @@ class _PathRounds:
     def solver_name(self) -> str:
         return self.problem.solver_name
 
-    def solve(self, start: TimeLaw | np.ndarray, eta_scale: float) -> tuple[TimeLaw, np.ndarray, dict[str, Any]]:
+    def solve(self, start: TimeLaw | np.ndarray | Optimum, eta_scale: float) -> tuple[TimeLaw, Optimum, dict[str, Any]]:
+        """The law, and the optimum it ends at (a tightening round resumes from it: its multipliers
+        where the solver reports them, IPOPT)."""
         law = solve_refinement(self.problem, start, eta_scale=eta_scale, smooth_alternatives=self.smooth_alternatives)
         info = {k: law.diagnostics[k] for k in ("solver", "iterations", "solve_time_s")}
-        return law, np.asarray(law.diagnostics["w_opt"]), {**info, "status": law.status}
+        optimum = Optimum(np.asarray(law.diagnostics["w_opt"]), law.diagnostics.get("multipliers"))
+        return law, optimum, {**info, "status": law.status}
 
     def check(self, law: TimeLaw) -> Verification:
         return _verify(self.problem, law)
@@ -1228,8 +1266,16 @@ class _PathRounds:
             return None
         return self._rebuilt(replace(self.problem.options, solver="ipopt"))
 
-    def carry(self, start: TimeLaw | np.ndarray, target: "_PathRounds") -> TimeLaw | np.ndarray:
-        return start if isinstance(start, TimeLaw) else rescaled_start(self.problem, target.problem, start)
+    def carry(self, start: TimeLaw | np.ndarray | Optimum, target: "_PathRounds") -> TimeLaw | np.ndarray | Optimum:
+        """A start for `target`: an optimum as it is when `target` solves the same NLP (the same
+        compiled shape: a friction margin is a parameter); otherwise its vector rescaled to the
+        other NLP (another model, another solver), without multipliers (the rows differ)."""
+        if isinstance(start, TimeLaw):
+            return start
+        if isinstance(start, Optimum) and target.problem.compiled.shape == self.problem.compiled.shape:
+            return start
+        w = start.w if isinstance(start, Optimum) else start
+        return rescaled_start(self.problem, target.problem, w)
 
     @property
     def friction_margin(self) -> float | None:
@@ -1262,6 +1308,7 @@ def _refine_from(problem: RefinementProblem, guess: TimeLaw | np.ndarray, start_
     law = out.plan
     diag = dict(law.diagnostics)
     warm = WarmStart(np.asarray(diag.pop("w_opt")), out.records[-1].eta_scale, out.records[-1].model)
+    diag.pop("multipliers", None)
     diag.update({"rounds": len(out.records), "start": start_name})
     final = TimeLaw(law.breaks_s, law.coeffs, source="ocp", status=law.status, diagnostics=diag)
     return RefinementResult(law=final, verification=out.verification, rounds=len(out.records), friction=out.second,

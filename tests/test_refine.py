@@ -331,6 +331,61 @@ def test_a_lost_warm_barrier_solve_restarts_cold_and_reaches_the_same_plan(monke
     assert law.t_end_s == pytest.approx(warm.t_end_s, rel=SAME_OPTIMUM_REL)
 
 
+TIGHTER_SCALE = 0.97
+"""A tightening round's limit scale (the rounds loop scales by limit / peak times a safety factor)."""
+
+
+def test_a_tightened_round_resumes_from_the_optimum_and_its_multipliers():
+    """The NLP solved again with a tighter sloshing limit (a parameter), from the last optimum: with
+    its multipliers (IPOPT resumes) it reaches the plan the bare vector reaches, in fewer iterations."""
+    from sloshplan.stages.ocp.solvers import Optimum
+
+    args, guess, first = small_arc_on_the_vm()
+    prob = build_refinement(*args, RefineOptions(n_intervals=40, jit="off"))
+    mult = first.diagnostics["multipliers"]
+    assert mult is not None and mult.lam_g.size == prob.n_constraints and mult.lam_x.size == prob.n_variables
+    w = np.asarray(first.diagnostics["w_opt"])
+    bare = solve_refinement(prob, w, eta_scale=TIGHTER_SCALE)
+    resumed = solve_refinement(prob, Optimum(w, mult), eta_scale=TIGHTER_SCALE)
+    assert resumed.diagnostics["warm_start"] == "optimum and multipliers"
+    assert resumed.t_end_s > first.t_end_s
+    assert resumed.t_end_s == pytest.approx(bare.t_end_s, rel=SAME_OPTIMUM_REL)
+    assert resumed.diagnostics["iterations"] < bare.diagnostics["iterations"]
+
+
+def test_a_resumed_solve_that_fails_is_solved_again_without_the_multipliers(monkeypatch):
+    """When IPOPT resumed from the multipliers does not succeed, the round solves from the same
+    vector as a bare start would (its iterations and wall counted too) and ends at the same plan."""
+    from sloshplan.stages import refine as refine_module
+    from sloshplan.stages.ocp.solvers import Optimum
+
+    args, guess, first = small_arc_on_the_vm()
+    prob = build_refinement(*args, RefineOptions(n_intervals=40, jit="off"))
+    w = np.asarray(first.diagnostics["w_opt"])
+    bare = solve_refinement(prob, w, eta_scale=TIGHTER_SCALE)
+    real = refine_module.compiled_ocp
+
+    def failing_resume(shape, options, *, resume=False):
+        compiled, in_memory = real(shape, options, resume=resume)
+        if not resume:
+            return compiled, in_memory
+        adapter = compiled.adapter
+
+        class Failing:
+            name = adapter.name
+
+            def solve(self, w0, params, multipliers=None):
+                out = adapter.solve(w0, params, multipliers)
+                return replace(out, success=False, status="Maximum_Iterations_Exceeded")
+
+        return replace(compiled, adapter=Failing()), in_memory
+
+    monkeypatch.setattr(refine_module, "compiled_ocp", failing_resume)
+    law = solve_refinement(prob, Optimum(w, first.diagnostics["multipliers"]), eta_scale=TIGHTER_SCALE)
+    assert law.t_end_s == pytest.approx(bare.t_end_s, rel=SAME_OPTIMUM_REL)
+    assert law.diagnostics["iterations"] > bare.diagnostics["iterations"]
+
+
 ROUND_ITERATION_CAP = 150
 """Issue 10: no round of a reference scene or of Trajectory 2's spline through volumes needs more."""
 

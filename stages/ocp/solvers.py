@@ -35,6 +35,16 @@ WARM_MULT_PUSH = 0.1
 previous optimum). IPOPT's default, 1e-3, stalled MUMPS on a non-binding case."""
 
 
+RESUME_PUSH = 1.0e-6
+"""IPOPT's warm-start pushes (bounds, slacks, multipliers; push and fraction) when a round resumes
+from the previous round's optimum: with its multipliers when it solves the same NLP again (a
+tightened limit, re-linearized joint rows, a tightened friction margin: parameters), or, in the
+point-to-point planner, carried over to the other model's NLP (a model switch).
+Point-to-point, the 21 plans of bench/p2p_trajectories.py: sloshing-tightening rounds 12-52 -> 4-9
+iterations (Trajectory 2 through volumes, 4 containers: 52 -> 7), model-switch rounds 152 -> 131
+over five plans, all rounds 908 -> 737; the same t_end. With 1e-5: 7-10. In the first round too
+(from the spline plan, no optimum yet): 737 in all, but mixed (matrix_arc's waypoints 19 -> 34).
+The assigned-path OCP: stages.refine.solve_refinement from an Optimum."""
 RESUME_KEYS = ("bound_push", "bound_frac", "slack_bound_push", "slack_bound_frac", "mult_bound_push")
 """IPOPT's warm-start pushes (ipopt.warm_start_<key>) a resumed solve sets to its `resume_push`."""
 
@@ -264,5 +274,5 @@ class NlpsolAdapter:
 
 __all__ = ["SOLVERS", "SolveOutcome", "Multipliers", "Optimum", "SolverAdapter", "NlpsolAdapter", "IterationGuard",
            "REGULARIZATION_LIMIT", "REGULARIZED_STATUS", "BARRIER_STALL", "STALLED_STATUS", "LOST_STATUSES",
-           "barrier_stalled", "status_text", "ipopt_options", "RESUME_KEYS", "MUMPS_PIVOT_ORDER", "MUMPS_MEM_PERCENT",
-           "WARM_MULT_PUSH"]
+           "barrier_stalled", "status_text", "ipopt_options", "RESUME_PUSH", "RESUME_KEYS", "MUMPS_PIVOT_ORDER",
+           "MUMPS_MEM_PERCENT", "WARM_MULT_PUSH"]
