@@ -7,9 +7,10 @@
     moved.export("out/moved")
 
 A re-plan builds the new path (the last control point, or the last point, moved to `goal_m`),
-follows it with the IK (taking over the samples before the part of the path that moved: a B-spline's
-last control point moves only its last span), and solves the sloshing OCP from the previous plan's optimum: the problem
-has the same shape, so nothing is compiled and the toppra stage is skipped. The continuous-time
+follows it with the IK (taking over the samples before the part of the path that moved: a
+B-spline's last control point moves only its last span), and solves the sloshing OCP from the
+previous plan's optimum: the problem has the same shape, so nothing is compiled and the toppra
+stage is skipped. The continuous-time
 check's RK4 step is compiled once (disk cache) when the planner is made, since every re-plan runs
 it. What it returns has passed the same continuous-time check of every container as `sloshplan run`; a failure is
 reported like `run` does (`result.error`, with the same exit code).
