@@ -182,6 +182,11 @@ def _fresh_stats() -> dict:
     return {"halvings": 0, "max_jump_rad": 0.0, "max_ik_error": 0.0, "null_curvature_min": np.inf}
 
 
+_TRACED = (("max_jump_rad", "jump_rad"), ("max_ik_error", "ik_error"), ("halvings", "halvings"),
+           ("null_curvature_min", "null_curvature"))
+"""The continuation's statistics of each sample (a `_fresh_stats` key) and their ContinuationTrace field."""
+
+
 def reusable_samples(previous: RobotPath | None, targets: np.ndarray, robot: Robot, q_seed_rad,
                      sigma_min_limit: float) -> int:
     """How many leading samples of `previous` (a joint path of this robot) a path with these grid
@@ -224,36 +229,33 @@ def follow_path(path: GeometricPath, robot: Robot, *, q_seed_rad=None, n_samples
     nj = robot.n_joints
     q, dq, d2q = (np.zeros((n_samples, nj)) for _ in range(3))
     sig = np.zeros(n_samples)
-    per = {"jump": np.zeros(n_samples), "error": np.zeros(n_samples), "halvings": np.zeros(n_samples),
-           "curvature": np.full(n_samples, np.inf)}
+    per = {stat: np.empty(n_samples) for stat, _ in _TRACED}  # per-sample statistics (_fresh_stats keys)
     if k0:
         tr = previous.trace
         q[:k0], dq[:k0], d2q[:k0] = previous.q_rad[:k0], previous.dq_ds_rad[:k0], previous.d2q_ds2_rad[:k0]
         sig[:k0] = previous.sigma_min[:k0]
-        for key, arr in (("jump", tr.jump_rad), ("error", tr.ik_error), ("halvings", tr.halvings),
-                         ("curvature", tr.null_curvature)):
-            per[key][:k0] = arr[:k0]
+        for stat, name in _TRACED:
+            per[stat][:k0] = getattr(tr, name)[:k0]
         seed_kind = tr.seed_kind
     else:
         q[0], seed_kind = _start(robot, path, q_seed_rad, sigma_min_limit)
         dq[0], sig[0], v0 = _tangent(robot, q[0], on_grid.d1(0.0), path.dtheta_ds_rad)
         stats = _fresh_stats()
         _check_sample(robot, 0.0, q[0], sig[0], v0, sigma_min_limit, stats)
-        per["curvature"][0] = stats["null_curvature_min"]
+        for stat, _ in _TRACED:
+            per[stat][0] = stats[stat]
     follower = _Follower(robot, on_grid, path.dtheta_ds_rad, sigma_min_limit)
     for i in range(max(k0, 1), n_samples):
         stats = _fresh_stats()
         q[i] = follower.advance(s_grid[i - 1], q[i - 1], dq[i - 1], s_grid[i], 0, stats)
         dq[i], sig[i], v = _tangent(robot, q[i], on_grid.d1(s_grid[i]), path.dtheta_ds_rad)
         _check_sample(robot, float(s_grid[i]), q[i], sig[i], v, sigma_min_limit, stats)
-        for key, name in (("jump", "max_jump_rad"), ("error", "max_ik_error"), ("halvings", "halvings"),
-                          ("curvature", "null_curvature_min")):
-            per[key][i] = stats[name]
+        for stat, _ in _TRACED:
+            per[stat][i] = stats[stat]
     for i in range(k0, n_samples):
         d2q[i] = _second(robot, q[i], dq[i], on_grid.d2r[i])
-    trace = ContinuationTrace(targets=targets, jump_rad=per["jump"], ik_error=per["error"], halvings=per["halvings"],
-                              null_curvature=per["curvature"], q_seed_rad=q_seed_rad, seed_kind=seed_kind,
-                              sigma_min_limit=sigma_min_limit)
+    trace = ContinuationTrace(targets=targets, q_seed_rad=q_seed_rad, seed_kind=seed_kind,
+                              sigma_min_limit=sigma_min_limit, **{name: per[stat] for stat, name in _TRACED})
     return _robot_path(robot, s_grid, q, dq, d2q, sig, trace, reused=k0)
 
 
