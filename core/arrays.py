@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Sequence
+from typing import Any, Mapping, Sequence
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -45,3 +45,8 @@ class FrozenDict(dict):
 
     def __reduce__(self) -> tuple:
         return (FrozenDict, (dict(self),))
+
+
+def frozen_mapping(values: Mapping[str, Any] | None) -> FrozenDict:
+    """A read-only copy of `values` (None: empty), for an artifact's diagnostics."""
+    return FrozenDict(values or {})

@@ -23,6 +23,8 @@ import time
 from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
 
+from sloshplan.pipeline.run import container_constants_of
+
 logger = logging.getLogger(__name__)
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
@@ -114,14 +116,6 @@ def machine_info() -> dict[str, Any]:
             "load_avg_1min_at_start": round(os.getloadavg()[0], 2) if hasattr(os, "getloadavg") else None}
 
 
-def _constants(scene: Any):
-    from sloshplan.stages.slosh import container_constants
-
-    spec = scene.container_spec()
-    return container_constants(spec.radius_m, spec.fill_height_m, density_kg_m3=spec.density_kg_m3,
-                               viscosity_pa_s=spec.viscosity_pa_s)
-
-
 def _real_runner(scene: Any) -> Any:
     from sloshplan.pipeline.run import run
 
@@ -136,7 +130,7 @@ def _verify_law(path: Any, law: Any, scene: Any) -> Any:
     from sloshplan.stages.artifacts import PathMotion
     from sloshplan.stages.verify import verify
 
-    return verify(PathMotion(path, law), scene.tray_layout(), _constants(scene), scene.slosh_limits(),
+    return verify(PathMotion(path, law), scene.tray_layout(), container_constants_of(scene), scene.slosh_limits(),
                   model=scene.slosh.verify_model, rest_s=scene.slosh.rest_s)
 
 
@@ -182,7 +176,7 @@ def bench_scene(name: str, *, runner: Callable[[Any], Any] | None = None,
                              "eta_max_mm": [1e3 * v for v in b.get("eta_max_m", [])]}
         rec["ours"]["baselines"] = gammas
     if thesis_style and result.path is not None:
-        kwargs = dict(path=result.path, tray=tray, constants=_constants(scene), limits=scene.slosh_limits(),
+        kwargs = dict(path=result.path, tray=tray, constants=container_constants_of(scene), limits=scene.slosh_limits(),
                       model=scene.optimizer.model, robot_path=result.robot_path,
                       jerk_weight_s6=scene.optimizer.jerk_weight_s6, jerk_max=scene.optimizer.jerk_max,
                       max_wall_time_s=max_wall_time_s,

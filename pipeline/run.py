@@ -18,9 +18,9 @@ from pathlib import Path
 from typing import Any, Callable, Mapping
 
 from sloshplan import budget
+from sloshplan.arrays import frozen_mapping
 from sloshplan.errors import BudgetError, SloshplanError, VerificationError
 from sloshplan.robot.joint_rows import JointRows
-from sloshplan.stages.artifacts import _frozen_mapping
 
 logger = logging.getLogger(__name__)
 
@@ -44,7 +44,7 @@ class StageRecord:
     diagnostics: Mapping[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "diagnostics", _frozen_mapping(self.diagnostics))
+        object.__setattr__(self, "diagnostics", frozen_mapping(self.diagnostics))
 
     def as_dict(self) -> dict[str, Any]:
         return {"name": self.name, "wall_s": self.wall_s, "status": self.status,

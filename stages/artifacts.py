@@ -15,11 +15,7 @@ from typing import Any, Mapping, Protocol
 import numpy as np
 from scipy.interpolate import BSpline, PPoly
 
-from sloshplan.arrays import FrozenDict, freeze_fields, frozen, strictly_increasing
-
-
-def _frozen_mapping(values: Mapping[str, Any] | None) -> Mapping[str, Any]:
-    return FrozenDict(values or {})
+from sloshplan.arrays import freeze_fields, frozen, frozen_mapping, strictly_increasing
 
 
 # ---------------------------------------------------------------------------------------------
@@ -126,7 +122,7 @@ class GeometricPath:
         freeze_fields(self, knots=(None,), control_points_m=(None, 3))
         if self.points_m is not None:
             object.__setattr__(self, "points_m", frozen(self.points_m, shape=(None, 3), name="points_m"))
-        object.__setattr__(self, "diagnostics", _frozen_mapping(self.diagnostics))
+        object.__setattr__(self, "diagnostics", frozen_mapping(self.diagnostics))
         n, k = self.control_points_m.shape[0], self.degree
         if self.knots.size != n + k + 1:
             raise ValueError(f"knots: need {n + k + 1} for {n} control points of degree {k}")
@@ -231,7 +227,7 @@ class RobotPath:
         for name in ("qdd_max_rad_s2", "sigma_min"):
             if getattr(self, name) is not None:
                 object.__setattr__(self, name, frozen(getattr(self, name), shape=(None,), name=name))
-        object.__setattr__(self, "diagnostics", _frozen_mapping(self.diagnostics))
+        object.__setattr__(self, "diagnostics", frozen_mapping(self.diagnostics))
         object.__setattr__(self, "joint_names", tuple(self.joint_names))
         strictly_increasing(self.s, "s")
         m, nj = self.q_rad.shape
@@ -284,7 +280,7 @@ class TimeLaw:
 
     def __post_init__(self) -> None:
         freeze_fields(self, breaks_s=(None,), coeffs=(None, None))
-        object.__setattr__(self, "diagnostics", _frozen_mapping(self.diagnostics))
+        object.__setattr__(self, "diagnostics", frozen_mapping(self.diagnostics))
         strictly_increasing(self.breaks_s, "breaks_s")
         if self.coeffs.shape[1] != self.breaks_s.size - 1:
             raise ValueError("coeffs: one column per interval")
@@ -423,7 +419,7 @@ class Verification:
     def __post_init__(self) -> None:
         freeze_fields(self, t_s=(None,), eta_m=(None, None))
         object.__setattr__(self, "containers", tuple(self.containers))
-        object.__setattr__(self, "diagnostics", _frozen_mapping(self.diagnostics))
+        object.__setattr__(self, "diagnostics", frozen_mapping(self.diagnostics))
         if self.eta_m.shape != (self.t_s.size, len(self.containers)):
             raise ValueError("eta_m: one column per container, one row per sample")
 

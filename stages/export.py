@@ -30,9 +30,10 @@ from typing import Any, Iterator, Mapping, Sequence
 import numpy as np
 
 from sloshplan import budget
+from sloshplan.arrays import frozen_mapping
 from sloshplan.errors import SceneError, VerificationError
 from sloshplan.stages.artifacts import (ContainerSpec, GeometricPath, PathMotion, RobotPath, TimeLaw, TrayMotion,
-                                        TrayLayout, Verification, _frozen_mapping)
+                                        TrayLayout, Verification)
 
 logger = logging.getLogger(__name__)
 
@@ -141,10 +142,10 @@ class Plan:
     volumes: tuple[tuple[tuple[float, float, float], Any], ...] = ()  # (centre, radius or [hx, hy, hz])
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "stages", tuple(_frozen_mapping(s) for s in self.stages))
+        object.__setattr__(self, "stages", tuple(frozen_mapping(s) for s in self.stages))
         object.__setattr__(self, "history", tuple(self.history))
-        object.__setattr__(self, "baselines", _frozen_mapping(self.baselines))
-        object.__setattr__(self, "extra", _frozen_mapping(self.extra))
+        object.__setattr__(self, "baselines", frozen_mapping(self.baselines))
+        object.__setattr__(self, "extra", frozen_mapping(self.extra))
         if (self.robot is None) != (self.robot_path is None):
             raise ValueError("Plan: robot and robot_path go together")
 
@@ -761,5 +762,5 @@ def export_plan(outdir: Path, plan: Plan) -> ExportManifest:
         write_json(tmp / REPORT_MARKER, report)
         files.append(REPORT_MARKER)
     logger.info("exported %s into %s (%d files)", plan.scene_name, outdir, len(files))
-    return ExportManifest(outdir=outdir, files=tuple(sorted(files)), rows=_frozen_mapping(rows),
-                          mcap_messages=_frozen_mapping(mcap_counts), joint_peaks=_frozen_mapping(peaks))
+    return ExportManifest(outdir=outdir, files=tuple(sorted(files)), rows=frozen_mapping(rows),
+                          mcap_messages=frozen_mapping(mcap_counts), joint_peaks=frozen_mapping(peaks))

@@ -500,6 +500,11 @@ def _symbolic_nlp(shape: P2pShape, ph: PhaseFunctions) -> NlpFunctions:
                      np.inf * np.ones((nx, N + 1)), None if free is None else -free, free)
 
 
+def shape_nlp(shape: P2pShape) -> NlpFunctions:
+    """The canonical NLP of a shape, symbolic (as `refine.shape_nlp`; for structural checks)."""
+    return _symbolic_nlp(shape, _phase(shape)[0])
+
+
 _NLPS: dict[tuple[P2pShape, bool], _ShapeNlp] = {}
 _SOLVERS: dict[tuple[Any, ...], Any] = {}
 
@@ -933,4 +938,4 @@ def bang_bang_time_s(distance_m: float, jerk_max_m_s3: float) -> float:
 __all__ = ["PointToPointOptions", "Volumes", "JointRowModel", "JointRowCheck", "PointToPointProblem",
            "PointToPointResult", "JerkMotion", "P2pShape", "chain", "kin_chain", "build_point_to_point",
            "solve_point_to_point", "plan_point_to_point", "initial_vector", "node_times", "motion_of",
-           "clear_compiled", "bang_bang_time_s"]
+           "clear_compiled", "bang_bang_time_s", "shape_nlp"]

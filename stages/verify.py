@@ -287,7 +287,7 @@ def _heights(model: slosh.SloshModel, constants: SloshConstants, states: np.ndar
     return np.asarray(slosh.sloshing_height(model, constants, states[:, :, 0], states[:, :, 1], thd[:, None]))
 
 
-def _refined_peak(t_s: np.ndarray, eta: np.ndarray, mask: np.ndarray) -> tuple[float, float]:
+def refined_peak(t_s: np.ndarray, eta: np.ndarray, mask: np.ndarray) -> tuple[float, float]:
     """Largest value of `eta` where `mask`, refined by the parabola through its 3 samples.
 
     The parabola's vertex is kept only if it stays inside the window; the result is never below
@@ -317,8 +317,8 @@ def _peaks(t_s: np.ndarray, eta_m: np.ndarray, t_end_s: float) -> np.ndarray:
     during = t_s <= t_end_s
     out = np.empty((eta_m.shape[1], 4))
     for j in range(eta_m.shape[1]):
-        out[j, 0:2] = _refined_peak(t_s, eta_m[:, j], during)
-        out[j, 2:4] = _refined_peak(t_s, eta_m[:, j], ~during)
+        out[j, 0:2] = refined_peak(t_s, eta_m[:, j], during)
+        out[j, 2:4] = refined_peak(t_s, eta_m[:, j], ~during)
     return out
 
 

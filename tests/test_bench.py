@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from sloshplan.pipeline import bench
+from sloshplan.pipeline.run import container_constants_of
 from sloshplan.pipeline.scene import load_scene
 from sloshplan.stages.artifacts import PathMotion
 from sloshplan.stages.laws import initial_law
@@ -23,7 +24,7 @@ def _fake_runner(scene):
 
     path = build_path(scene.motion_spec())
     law = initial_law("poly7", 3.0)
-    ver = verify(PathMotion(path, law), scene.tray_layout(), bench._constants(scene), scene.slosh_limits(),
+    ver = verify(PathMotion(path, law), scene.tray_layout(), container_constants_of(scene), scene.slosh_limits(),
                  model="NL", rest_s=1.0)
     ref = SimpleNamespace(law=law, verification=ver, rounds=1, solve_time_s=SOLVE_OURS_S, build_time_s=0.01,
                           baselines={"baselines": {"modified_trapezoid": {"gamma_percent": [12.5],

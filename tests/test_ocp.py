@@ -232,7 +232,7 @@ def test_phases_vector_controls_and_end_rows_have_exact_block_derivatives():
     pts = np.array([[0.0, 0.0, 0.0], [0.1, 0.02, 0.0], [0.2, 0.0, 0.01], [0.3, 0.0, 0.0]])
     opts = p2p.PointToPointOptions(model="NL", n_per_phase=4, tray_velocity_m_s=1.0, jit="off")
     prob = p2p.build_point_to_point(pts, (0.0, 0.3), tray, c, SloshLimits(0.015), opts, [0.0, 0.02], n_joint_rows=2)
-    nlp = p2p._shape_nlp(prob.shape, opts)[0].nlp
+    nlp = p2p.shape_nlp(prob.shape)
     rng = np.random.default_rng(7)
     N = prob.n_intervals
     rows = (rng.standard_normal((N + 1, 2, 12)), rng.standard_normal((N + 1, 2)))

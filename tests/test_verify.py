@@ -11,7 +11,7 @@ from scipy.interpolate import PPoly
 from sloshplan.stages import slosh
 from sloshplan.stages.artifacts import GeometricPath, PathMotion, SloshLimits, TimeLaw, TrayLayout
 from sloshplan.stages.motion import SampledMotion
-from sloshplan.stages.verify import ENVELOPE, _refined_peak, simulate, verify
+from sloshplan.stages.verify import ENVELOPE, refined_peak, simulate, verify
 
 RK4_VS_ADAPTIVE_PEAK_M = 1e-6
 """Peak heights of the two integrators agree to 1e-3 mm (measured: about 1e-12 m at 2 kHz)."""
@@ -77,13 +77,13 @@ def test_parabola_refinement_finds_the_peak_between_samples():
     t = np.arange(0.0, 0.5, dt)
     y = np.cos(omega * (t - t0))
     raw = float(np.max(y))
-    peak, t_peak = _refined_peak(t, y, np.ones_like(t, dtype=bool))
+    peak, t_peak = refined_peak(t, y, np.ones_like(t, dtype=bool))
     assert 1.0 - raw > 1e-3  # the samples miss the crest
     assert peak == pytest.approx(1.0, rel=PARABOLA_PEAK_REL)
     assert t_peak == pytest.approx(t0, abs=1e-4)
     # A window that ends on the rising flank keeps the sample there (no vertex outside).
     window = t <= 0.11
-    peak_w, t_w = _refined_peak(t, y, window)
+    peak_w, t_w = refined_peak(t, y, window)
     assert peak_w == pytest.approx(y[window][-1]) and t_w == pytest.approx(0.11)
 
 
