@@ -124,15 +124,11 @@ def solve_thesis_style(path: GeometricPath, tray: TrayLayout, constants: slosh.S
     max_wall_time, default: none, as in IPOPT) lets a benchmark cap a very long solve; the status is
     then Maximum_WallTime_Exceeded and the measured time a lower bound.
     """
-    import casadi as ca
-
     t0 = time.perf_counter()
     mdl = model if isinstance(model, slosh.SloshModel) else slosh.get_model(model)
     if mdl.frame == "liquid":
         raise ValueError("thesis-style formulation: the *_vd models are not supported")
     idx = tuple(constrained) if constrained is not None else tray.outermost_indices()
-    nc = len(idx)
-    nz = 3 + 4 * nc
     n = int(n_intervals)
     if jerk_cost not in ("integral", "mean"):
         raise ValueError(f"jerk_cost must be 'integral' or 'mean', got {jerk_cost!r}")
@@ -140,62 +136,14 @@ def solve_thesis_style(path: GeometricPath, tray: TrayLayout, constants: slosh.S
         raise ValueError(f"residual must be one of {RESIDUAL_MODES}, got {residual!r}")
     # 'settle' (MATRIX): the motion ends at node n_m, the remaining intervals are a free settle phase.
     n_m = round(n * SETTLE_MOTION_FRACTION) if residual == "settle" else n
-    f = _dynamics(path, tray, constants, mdl, idx)
-
-    opti = ca.Opti()
-    Z = opti.variable(nz, n + 1)
-    U = opti.variable(1, n_m)
-    T = opti.variable()  # the motion time t_end
-    dt = T / n_m
-    if jerk_cost == "mean":  # MATRIX: T + k mean(u^2)
-        opti.minimize(T + jerk_weight_s6 * ca.sumsqr(U) / n_m)
-    else:  # thesis (3.13a): int (1 + k u^2) dt
-        opti.minimize(T + jerk_weight_s6 * dt * ca.sumsqr(U))
-    for j in range(n):
-        opti.subject_to(Z[:, j + 1] == _rk4(f, Z[:, j], U[:, j] if j < n_m else 0.0, dt))
-    opti.subject_to(Z[:, 0] == 0)
-    opti.subject_to(Z[0, n_m] == 1)
-    opti.subject_to(Z[1, n_m] == 0)
-    opti.subject_to(Z[2, n_m] == 0)
-    gain = slosh.height_gain(mdl, constants)
-    eta_lim = limits.eta_limit_m
-    for m in range(nc):
-        x, y = Z[3 + 4 * m, :n_m + 1], Z[4 + 4 * m, :n_m + 1]
-        opti.subject_to(Z[3 + 4 * m, n_m] == 0)
-        opti.subject_to(Z[4 + 4 * m, n_m] == 0)
-        if mdl.vortex and path.dtheta_ds_rad != 0.0:
-            room = eta_lim - slosh.vortex_height(constants, path.dtheta_ds_rad * Z[1, :n_m + 1])
-            opti.subject_to(room >= 0)
-        else:
-            room = eta_lim
-        opti.subject_to(gain**2 * (x**2 + y**2) <= room**2)
-        if residual == "settle":
-            xs, ys = Z[3 + 4 * m, n_m:], Z[4 + 4 * m, n_m:]
-            opti.subject_to(gain**2 * (xs**2 + ys**2) <= limits.residual_limit_m**2)
-        else:
-            xd, yd = Z[5 + 4 * m, n], Z[6 + 4 * m, n]
-            bound_sq = slosh.residual_radius_bound_sq(mdl, constants, Z[3 + 4 * m, n], Z[4 + 4 * m, n], xd, yd)
-            opti.subject_to(gain**2 * bound_sq <= limits.residual_limit_m**2)
+    opti, Z, U, T = _transcribed(_dynamics(path, tray, constants, mdl, idx), 3 + 4 * len(idx), n, n_m,
+                                 jerk_weight_s6, jerk_cost)
+    _sloshing_rows(opti, Z, mdl, constants, limits, path, len(idx), n, n_m, residual)
     opti.subject_to(opti.bounded(-jerk_max, U, jerk_max))
     opti.subject_to(T >= T_MIN_S)
     if robot_path is not None:
-        s_grid = np.asarray(robot_path.s, dtype=float)
-        for jn in range(robot_path.n_joints):
-            dq = ca.interpolant(f"dq{jn}", "linear", [s_grid], np.asarray(robot_path.dq_ds_rad[:, jn]))
-            qd_max = float(robot_path.qd_max_rad_s[jn])
-            for j in range(n_m + 1):
-                qd = dq(Z[0, j]) * Z[1, j]
-                opti.subject_to(opti.bounded(-qd_max, qd, qd_max))
-
-    # Initial guess: the linear law over 5 s, sloshing at rest.
-    tg = np.linspace(0.0, GUESS_DURATION_S, n_m + 1)
-    guess = np.zeros((nz, n + 1))
-    guess[0, :n_m + 1] = tg / GUESS_DURATION_S
-    guess[0, n_m + 1:] = 1.0
-    guess[1, :n_m + 1] = 1.0 / GUESS_DURATION_S
-    opti.set_initial(Z, guess)
-    opti.set_initial(U, 0.0)
-    opti.set_initial(T, GUESS_DURATION_S)
+        _joint_velocity_rows(opti, Z, robot_path, n_m)
+    _initial_guess(opti, Z, U, T, n, n_m)
     ipopt_opts: dict[str, Any] = {"print_level": 0, "sb": "yes"}
     if max_wall_time_s is not None:
         ipopt_opts["max_wall_time"] = float(max_wall_time_s)
@@ -234,3 +182,77 @@ def solve_thesis_style(path: GeometricPath, tray: TrayLayout, constants: slosh.S
         "residual": residual,
         "constrained": idx,
     }
+
+
+def _transcribed(f: Any, nz: int, n: int, n_m: int, jerk_weight_s6: float, jerk_cost: str
+                 ) -> tuple[Any, Any, Any, Any]:
+    """The Opti problem with its variables (Z, U, T), cost, RK4 steps and rest at both ends of
+    the law."""
+    import casadi as ca
+
+    opti = ca.Opti()
+    Z = opti.variable(nz, n + 1)
+    U = opti.variable(1, n_m)
+    T = opti.variable()  # the motion time t_end
+    dt = T / n_m
+    if jerk_cost == "mean":  # MATRIX: T + k mean(u^2)
+        opti.minimize(T + jerk_weight_s6 * ca.sumsqr(U) / n_m)
+    else:  # thesis (3.13a): int (1 + k u^2) dt
+        opti.minimize(T + jerk_weight_s6 * dt * ca.sumsqr(U))
+    for j in range(n):
+        opti.subject_to(Z[:, j + 1] == _rk4(f, Z[:, j], U[:, j] if j < n_m else 0.0, dt))
+    opti.subject_to(Z[:, 0] == 0)
+    opti.subject_to(Z[0, n_m] == 1)
+    opti.subject_to(Z[1, n_m] == 0)
+    opti.subject_to(Z[2, n_m] == 0)
+    return opti, Z, U, T
+
+
+def _sloshing_rows(opti: Any, Z: Any, mdl: slosh.SloshModel, constants: slosh.SloshConstants, limits: SloshLimits,
+                   path: GeometricPath, nc: int, n: int, n_m: int, residual: str) -> None:
+    """Per container: at rest at the end of the law, the height limit (less the vortex) at every
+    node of the motion, and the residual (a free settle phase, or the bound at the end)."""
+    gain = slosh.height_gain(mdl, constants)
+    eta_lim = limits.eta_limit_m
+    for m in range(nc):
+        x, y = Z[3 + 4 * m, :n_m + 1], Z[4 + 4 * m, :n_m + 1]
+        opti.subject_to(Z[3 + 4 * m, n_m] == 0)
+        opti.subject_to(Z[4 + 4 * m, n_m] == 0)
+        if mdl.vortex and path.dtheta_ds_rad != 0.0:
+            room = eta_lim - slosh.vortex_height(constants, path.dtheta_ds_rad * Z[1, :n_m + 1])
+            opti.subject_to(room >= 0)
+        else:
+            room = eta_lim
+        opti.subject_to(gain**2 * (x**2 + y**2) <= room**2)
+        if residual == "settle":
+            xs, ys = Z[3 + 4 * m, n_m:], Z[4 + 4 * m, n_m:]
+            opti.subject_to(gain**2 * (xs**2 + ys**2) <= limits.residual_limit_m**2)
+        else:
+            xd, yd = Z[5 + 4 * m, n], Z[6 + 4 * m, n]
+            bound_sq = slosh.residual_radius_bound_sq(mdl, constants, Z[3 + 4 * m, n], Z[4 + 4 * m, n], xd, yd)
+            opti.subject_to(gain**2 * bound_sq <= limits.residual_limit_m**2)
+
+
+def _joint_velocity_rows(opti: Any, Z: Any, robot_path: RobotPath, n_m: int) -> None:
+    """|q'(s) sd| <= qd_max at every node, q'(s) linearly interpolated."""
+    import casadi as ca
+
+    s_grid = np.asarray(robot_path.s, dtype=float)
+    for jn in range(robot_path.n_joints):
+        dq = ca.interpolant(f"dq{jn}", "linear", [s_grid], np.asarray(robot_path.dq_ds_rad[:, jn]))
+        qd_max = float(robot_path.qd_max_rad_s[jn])
+        for j in range(n_m + 1):
+            qd = dq(Z[0, j]) * Z[1, j]
+            opti.subject_to(opti.bounded(-qd_max, qd, qd_max))
+
+
+def _initial_guess(opti: Any, Z: Any, U: Any, T: Any, n: int, n_m: int) -> None:
+    """The linear law over GUESS_DURATION_S, sloshing at rest."""
+    tg = np.linspace(0.0, GUESS_DURATION_S, n_m + 1)
+    guess = np.zeros((Z.shape[0], n + 1))
+    guess[0, :n_m + 1] = tg / GUESS_DURATION_S
+    guess[0, n_m + 1:] = 1.0
+    guess[1, :n_m + 1] = 1.0 / GUESS_DURATION_S
+    opti.set_initial(Z, guess)
+    opti.set_initial(U, 0.0)
+    opti.set_initial(T, GUESS_DURATION_S)

@@ -356,44 +356,11 @@ def run_bench(*, full: bool = False, out_dir: Path, scenes: Sequence[str] | None
     out_dir.mkdir(parents=True, exist_ok=True)
     names = tuple(scenes) if scenes is not None else (FULL_SCENES if full else QUICK_SCENES)
     machine = machine_info()
-    records = []
     t0 = time.perf_counter()
     if runner is None and names:
-        # One untimed run first: imports, solver libraries and the on-disk JIT cache are loaded
-        # once per process and would otherwise be charged to whichever scene comes first.
-        from sloshplan.pipeline.scene import load_scene
-
-        echo(f"bench: warm-up on {names[0]} (not recorded)")
-        try:
-            _real_runner(load_scene(SCENES_DIR / f"{names[0]}.yaml"))
-        except Exception as exc:  # noqa: BLE001 - the timed run reports the failure
-            logger.warning("warm-up on %s failed: %s", names[0], exc)
-    for name in names:
-        echo(f"bench: {name} ...")
-        try:
-            rec = bench_scene(name, runner=runner, thesis_solver=thesis_solver,
-                              thesis_style=full or scenes is not None or name in QUICK_THESIS_STYLE)
-        except Exception as exc:  # noqa: BLE001 - one broken scene must not hide the others
-            logger.exception("bench scene %s failed", name)
-            rec = {"scene": name, "containers": "-", "model": "-", "error": f"{type(exc).__name__}: {exc}",
-                   "published": PUBLISHED.get(name, {})}
-        if runner is None and rec.get("ours"):
-            from sloshplan.pipeline.bench_replan import moved_goal_record
-            from sloshplan.pipeline.scene import load_scene
-
-            rec["cold_ocp_build"] = rec["ours"].get("ocp_build")
-            rec["replan"] = moved_goal_record(load_scene(SCENES_DIR / f"{name}.yaml"), _real_runner,
-                                              rec.get("pipeline_wall_s"))
-            echo(f"  warm {_fmt(rec['replan']['warm_wall_s'], '.2f')} s, moved goal "
-                 f"{_fmt(rec['replan']['moved_wall_s'], '.2f')} s (x{_fmt(rec['replan']['moved_over_warm'], '.2f')})")
-        records.append(rec)
-        o, t = rec.get("ours") or {}, rec.get("thesis_style") or {}
-        echo(f"  ours t_end {_fmt(o.get('t_end_s'), '.4f')} s, OCP {_fmt(o.get('solve_time_s'))} s, "
-             f"pipeline {_fmt(rec.get('pipeline_wall_s'), '.2f')} s, peaks "
-             f"{', '.join(f'{v:.2f}' for v in o.get('eta_max_mm', []))} mm | thesis-style t_end "
-             f"{_fmt(t.get('t_end_s'), '.4f')} s, solve {_fmt(t.get('solve_time_s'), '.2f')} s "
-             f"({t.get('status', '-')}) | ratio {_fmt(rec.get('speed_ratio'), '.1f')}"
-             + (f" | ERROR {rec['error']}" if rec.get("error") else ""))
+        _warm_up(names[0], echo)
+    records = [_bench_one(name, runner, thesis_solver, full or scenes is not None or name in QUICK_THESIS_STYLE, echo)
+               for name in names]
     replanner = None
     if runner is None and REPLAN_SCENE in names:
         from sloshplan.pipeline.bench_replan import bench_replanner
@@ -413,8 +380,61 @@ def run_bench(*, full: bool = False, out_dir: Path, scenes: Sequence[str] | None
     summary = {"machine": machine, "full": full, "wall_s": time.perf_counter() - t0, "scenes": records,
                "replanner": replanner, "claims": claims, "sweep": None if sweep_summary is None else
                {k: v for k, v in sweep_summary.items() if k != "results"}}
+    _write_outputs(summary, out_dir, sweep_summary, results_md if full else None, full)
+    for c in claims:
+        echo(f"claim {c['scene']}: {c['claim']}: {c['holds']}")
+    return summary
+
+
+def _warm_up(name: str, echo: Callable[[str], None]) -> None:
+    """One untimed run: imports, solver libraries and the on-disk JIT cache are loaded once per
+    process and would otherwise be charged to whichever scene comes first."""
+    from sloshplan.pipeline.scene import load_scene
+
+    echo(f"bench: warm-up on {name} (not recorded)")
+    try:
+        _real_runner(load_scene(SCENES_DIR / f"{name}.yaml"))
+    except Exception as exc:  # noqa: BLE001 - the timed run reports the failure
+        logger.warning("warm-up on %s failed: %s", name, exc)
+
+
+def _bench_one(name: str, runner: Callable[[Any], Any] | None, thesis_solver: Callable[..., dict[str, Any]] | None,
+               thesis_style: bool, echo: Callable[[str], None]) -> dict[str, Any]:
+    """One scene's record (its error when it breaks: one broken scene must not hide the others),
+    with the warm and moved-goal runs when the real stages run."""
+    echo(f"bench: {name} ...")
+    try:
+        rec = bench_scene(name, runner=runner, thesis_solver=thesis_solver, thesis_style=thesis_style)
+    except Exception as exc:  # noqa: BLE001
+        logger.exception("bench scene %s failed", name)
+        rec = {"scene": name, "containers": "-", "model": "-", "error": f"{type(exc).__name__}: {exc}",
+               "published": PUBLISHED.get(name, {})}
+    if runner is None and rec.get("ours"):
+        from sloshplan.pipeline.bench_replan import moved_goal_record
+        from sloshplan.pipeline.scene import load_scene
+
+        rec["cold_ocp_build"] = rec["ours"].get("ocp_build")
+        rec["replan"] = moved_goal_record(load_scene(SCENES_DIR / f"{name}.yaml"), _real_runner,
+                                          rec.get("pipeline_wall_s"))
+        echo(f"  warm {_fmt(rec['replan']['warm_wall_s'], '.2f')} s, moved goal "
+             f"{_fmt(rec['replan']['moved_wall_s'], '.2f')} s (x{_fmt(rec['replan']['moved_over_warm'], '.2f')})")
+    o, t = rec.get("ours") or {}, rec.get("thesis_style") or {}
+    echo(f"  ours t_end {_fmt(o.get('t_end_s'), '.4f')} s, OCP {_fmt(o.get('solve_time_s'))} s, "
+         f"pipeline {_fmt(rec.get('pipeline_wall_s'), '.2f')} s, peaks "
+         f"{', '.join(f'{v:.2f}' for v in o.get('eta_max_mm', []))} mm | thesis-style t_end "
+         f"{_fmt(t.get('t_end_s'), '.4f')} s, solve {_fmt(t.get('solve_time_s'), '.2f')} s "
+         f"({t.get('status', '-')}) | ratio {_fmt(rec.get('speed_ratio'), '.1f')}"
+         + (f" | ERROR {rec['error']}" if rec.get("error") else ""))
+    return rec
+
+
+def _write_outputs(summary: dict[str, Any], out_dir: Path, sweep_summary: Mapping[str, Any] | None,
+                   results_md: Path | None, full: bool) -> None:
+    """bench.json and bench.md into `out_dir`; with `full` also docs/RESULTS.md (when run from the
+    repository; `results_md` overrides the file), its path put into `summary`."""
     (out_dir / "bench.json").write_text(json.dumps(summary, indent=1, default=str))
-    md = results_markdown(records, machine, claims, sweep_summary, wall_s=summary["wall_s"], replanner=replanner)
+    md = results_markdown(summary["scenes"], summary["machine"], summary["claims"], sweep_summary,
+                          wall_s=summary["wall_s"], replanner=summary["replanner"])
     (out_dir / "bench.md").write_text(md)
     if full:
         target = results_md or (REPO_ROOT / "docs" / "RESULTS.md"
@@ -422,9 +442,6 @@ def run_bench(*, full: bool = False, out_dir: Path, scenes: Sequence[str] | None
         target.parent.mkdir(parents=True, exist_ok=True)
         target.write_text(md)
         summary["results_md"] = str(target)
-    for c in claims:
-        echo(f"claim {c['scene']}: {c['claim']}: {c['holds']}")
-    return summary
 
 
 if __name__ == "__main__":

@@ -184,35 +184,9 @@ def run(scene: Any, *, until: str | None = None, progress: Progress | None = Non
     """
     if until is not None and until not in STAGES:
         raise ValueError(f"until must be one of {STAGES}, got {until!r}")
-    records: list[StageRecord] = []
-    art: dict[str, Any] = {"start_time_ns": time.time_ns()}
-
-    def stage(name: str, fn: Callable[[], Any], describe: Callable[[Any], Mapping[str, Any]]) -> Any:
-        if progress:
-            progress(name, "start", None)
-        t0 = time.perf_counter()
-        try:
-            budget.check_time(f"stage {name}")
-            out = fn()
-        except SloshplanError as exc:
-            rec = StageRecord(name, time.perf_counter() - t0, "failed", _error_diagnostics(exc))
-            records.append(rec)
-            if progress:
-                progress(name, "done", rec)
-            raise
-        rec = StageRecord(name, time.perf_counter() - t0, "ok", describe(out))
-        records.append(rec)
-        if progress:
-            progress(name, "done", rec)
-        logger.info("stage %s: ok in %.3f s", name, rec.wall_s)
-        return out
-
-    def finish(**extra: Any) -> PipelineResult:
-        return PipelineResult(scene=scene, records=tuple(records), **{**art, **extra})
-
+    state = _RunState(scene, base_dir, warm, baselines, previous_joints, progress)
     with budget.activate(scene_budget(scene)):
-        return _run_stages(scene, until, base_dir, stage, finish, records, art, warm=warm, baselines=baselines,
-                           progress=progress, previous_joints=previous_joints)
+        return _run_stages(state, until)
 
 
 def scene_budget(scene: Any) -> budget.Budget:
@@ -223,96 +197,136 @@ def scene_budget(scene: Any) -> budget.Budget:
     return budget.Budget()
 
 
-def _run_stages(scene: Any, until: str | None, base_dir: Path | None, stage: Callable[..., Any],
-                finish: Callable[..., PipelineResult], records: list[StageRecord], art: dict[str, Any], *,
-                warm: Any = None, baselines: bool = True, progress: Progress | None = None,
-                previous_joints: Any = None) -> PipelineResult:
-    """The stage sequence of `run` (inside the run's budget)."""
+def _run_stages(state: "_RunState", until: str | None) -> PipelineResult:
+    """The stage sequence of `run` (inside the run's budget), up to and including `until`."""
+    steps = (("path", state.path), ("joints", state.joints), ("timing", state.timing),
+             ("refine", state.refine), ("baselines", state.baselines))
     try:
+        for name, step in steps:
+            step()
+            if until == name:
+                return state.finish()
+        p2p_stage(state.scene, state.art, state.records, state.progress)
+        return state.finish()
+    except SloshplanError as exc:
+        return state.finish(error=exc, failed_stage=state.records[-1].name if state.records else None)
+
+
+@dataclass
+class _RunState:
+    """One run: its scene and options, what its stages made (`art`) and their records. Each
+    stage method runs its stage through `stage` (timed, recorded, reported to `progress`)."""
+
+    scene: Any
+    base_dir: Path | None
+    warm: Any
+    want_baselines: bool
+    previous_joints: Any
+    progress: Progress | None
+    records: list[StageRecord] = field(default_factory=list)
+    art: dict[str, Any] = field(default_factory=lambda: {"start_time_ns": time.time_ns()})
+
+    def stage(self, name: str, fn: Callable[[], Any], describe: Callable[[Any], Mapping[str, Any]]) -> Any:
+        if self.progress:
+            self.progress(name, "start", None)
+        t0 = time.perf_counter()
+        try:
+            budget.check_time(f"stage {name}")
+            out = fn()
+        except SloshplanError as exc:
+            self._record(StageRecord(name, time.perf_counter() - t0, "failed", _error_diagnostics(exc)))
+            raise
+        rec = self._record(StageRecord(name, time.perf_counter() - t0, "ok", describe(out)))
+        logger.info("stage %s: ok in %.3f s", name, rec.wall_s)
+        return out
+
+    def _record(self, rec: StageRecord) -> StageRecord:
+        self.records.append(rec)
+        if self.progress:
+            self.progress(rec.name, "done", rec)
+        return rec
+
+    def finish(self, **extra: Any) -> PipelineResult:
+        return PipelineResult(scene=self.scene, records=tuple(self.records), **{**self.art, **extra})
+
+    def path(self) -> None:
         from sloshplan.stages.path import build_path
 
-        art["path"] = stage("path", lambda: build_path(scene.motion_spec()), _artifact_diagnostics)
-        if until == "path":
-            return finish()
+        self.art["path"] = self.stage("path", lambda: build_path(self.scene.motion_spec()), _artifact_diagnostics)
 
-        if scene.robot is not None:
-            def joints() -> Any:
-                from sloshplan.robot import load_robot
-                from sloshplan.stages.joints import follow_path
+    def joints(self) -> None:
+        if self.scene.robot is None:
+            self.records.append(StageRecord("joints", 0.0, "skipped", {"reason": "free tray (no robot)"}))
+            return
+        self.art["robot_path"] = self.stage("joints", self._follow, _artifact_diagnostics)
 
-                r = scene.robot
-                kwargs = r.load_kwargs(base_dir=base_dir)
-                robot = load_robot(kwargs.pop("model"), **kwargs)
-                art["robot"] = robot
-                if getattr(scene.motion, "kind", "path") != "path":
-                    check_points_reachable(robot, scene)
-                return follow_path(art["path"], robot, q_seed_rad=r.q_seed_rad,
-                                   n_samples=scene.motion.path_samples, previous=previous_joints)
+    def _follow(self) -> Any:
+        from sloshplan.robot import load_robot
+        from sloshplan.stages.joints import follow_path
 
-            art["robot_path"] = stage("joints", joints, _artifact_diagnostics)
+        r, scene = self.scene.robot, self.scene
+        kwargs = r.load_kwargs(base_dir=self.base_dir)
+        robot = load_robot(kwargs.pop("model"), **kwargs)
+        self.art["robot"] = robot
+        if getattr(scene.motion, "kind", "path") != "path":
+            check_points_reachable(robot, scene)
+        return follow_path(self.art["path"], robot, q_seed_rad=r.q_seed_rad, n_samples=scene.motion.path_samples,
+                           previous=self.previous_joints)
+
+    def timing(self) -> None:
+        if self.warm is not None:
+            self.records.append(StageRecord("timing", 0.0, "skipped", {"reason": "warm-started from the previous plan"}))
+            return
+        from sloshplan.stages.timing import time_optimal
+
+        art = self.art
+        art["timing"] = self.stage("timing", lambda: time_optimal(art["path"], art.get("robot_path"),
+                                                                  self.scene.timing_limits()), _artifact_diagnostics)
+
+    def refine(self) -> None:
+        self.art["refinement"] = self.stage("refine", self._refine, _refine_diagnostics)
+        if self.art.get("robot_path") is not None:
+            law = self.art["refinement"].law
+            self.records[:] = [_with_motion_summary(r, self.art["robot_path"], law) for r in self.records]
+
+    def _refine(self) -> Any:
+        from sloshplan.stages.refine import RefineOptions, refine
+
+        scene, art = self.scene, self.art
+        try:
+            res = refine(art["path"], art.get("robot_path"), scene.tray_layout(), container_constants_of(scene),
+                         scene.slosh_limits(), RefineOptions.from_scene(scene), guess=art.get("timing"),
+                         **({"warm": self.warm} if self.warm is not None else {}))
+        except SloshplanError as exc:
+            if art.get("timing") is None:
+                raise
+            raise _with_scale_hint(exc, scene, art["path"], art["timing"]) from None
+        if not res.verification.passed:
+            art["refinement"] = res
+            raise VerificationError("the refined plan failed the sloshing check; not exported",
+                                    verification=res.verification)
+        return res
+
+    def baselines(self) -> None:
+        if self.art["refinement"].baselines or not self.want_baselines:
+            why = "computed by refine" if self.want_baselines else "not asked for"
+            self.records.append(StageRecord("baselines", 0.0, "skipped", {"reason": why}))
+            return
+        try:
+            comparison = self.stage("baselines", self._baselines, _baseline_diagnostics)
+        except SloshplanError as exc:  # informative only: the plan stands without it
+            logger.warning("baselines failed: %s", exc.one_line())
         else:
-            records.append(StageRecord("joints", 0.0, "skipped", {"reason": "free tray (no robot)"}))
-        if until == "joints":
-            return finish()
+            self.art["refinement"] = replace(self.art["refinement"], baselines=comparison)
 
-        if warm is None:
-            from sloshplan.stages.timing import time_optimal
+    def _baselines(self) -> Any:
+        from sloshplan.stages.baseline import baseline_comparison, baseline_laws
 
-            art["timing"] = stage("timing", lambda: time_optimal(art["path"], art.get("robot_path"),
-                                                                 scene.timing_limits()), _artifact_diagnostics)
-        else:
-            records.append(StageRecord("timing", 0.0, "skipped", {"reason": "warm-started from the previous plan"}))
-        if until == "timing":
-            return finish()
-
-        def refine_stage() -> Any:
-            from sloshplan.stages.refine import RefineOptions, refine
-
-            try:
-                res = refine(art["path"], art.get("robot_path"), scene.tray_layout(), container_constants_of(scene),
-                             scene.slosh_limits(), RefineOptions.from_scene(scene), guess=art.get("timing"),
-                             **({"warm": warm} if warm is not None else {}))
-            except SloshplanError as exc:
-                if art.get("timing") is None:
-                    raise
-                raise _with_scale_hint(exc, scene, art["path"], art["timing"]) from None
-            if not res.verification.passed:
-                art["refinement"] = res
-                raise VerificationError("the refined plan failed the sloshing check; not exported",
-                                        verification=res.verification)
-            return res
-
-        art["refinement"] = stage("refine", refine_stage, _refine_diagnostics)
-        if art.get("robot_path") is not None:
-            records[:] = [_with_motion_summary(r, art["robot_path"], art["refinement"].law) for r in records]
-        if until == "refine":
-            return finish()
-
-        if art["refinement"].baselines or not baselines:
-            why = "computed by refine" if baselines else "not asked for"
-            records.append(StageRecord("baselines", 0.0, "skipped", {"reason": why}))
-        else:
-            def baselines_stage() -> Any:
-                from sloshplan.stages.baseline import baseline_comparison, baseline_laws
-
-                ref = art["refinement"]
-                laws = baseline_laws(art["path"], art.get("robot_path"), ref.law.t_end_s)
-                return baseline_comparison(art["path"], scene.tray_layout(), container_constants_of(scene),
-                                           scene.slosh_limits(), ref.verification, laws,
-                                           model=scene.slosh.verify_model, rest_s=scene.slosh.rest_s)
-
-            try:
-                comparison = stage("baselines", baselines_stage, _baseline_diagnostics)
-            except SloshplanError as exc:  # informative only: the plan stands without it
-                logger.warning("baselines failed: %s", exc.one_line())
-            else:
-                art["refinement"] = replace(art["refinement"], baselines=comparison)
-        if until == "baselines":
-            return finish()
-        p2p_stage(scene, art, records, progress)
-        return finish()
-    except SloshplanError as exc:
-        return finish(error=exc, failed_stage=records[-1].name if records else None)
+        scene, ref = self.scene, self.art["refinement"]
+        laws = baseline_laws(self.art["path"], self.art.get("robot_path"), ref.law.t_end_s)
+        return baseline_comparison(self.art["path"], scene.tray_layout(), container_constants_of(scene),
+                                   scene.slosh_limits(), ref.verification, laws,
+                                   model=scene.slosh.verify_model, rest_s=scene.slosh.rest_s)
 
 
 def check_points_reachable(robot: Any, scene: Any) -> None:
