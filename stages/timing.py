@@ -203,8 +203,9 @@ def _joint_bounds(robot_path: RobotPath, s: np.ndarray) -> list[_Bound]:
     use = vmax < UNLIMITED
     if np.any(use):
         fine = np.abs(joint_velocity_spline(robot_path)(_fine(s, VELOCITY_SUBSAMPLES))[:, use])
-        with np.errstate(divide="ignore"):
-            ratio = np.where(fine > TINY_DERIVATIVE, (vmax[use] / np.maximum(fine, 1e-300)) ** 2, np.inf)
+        moving = fine > TINY_DERIVATIVE  # a joint at rest bounds nothing (inf), and is not divided by
+        ratio = np.full(fine.shape, np.inf)
+        ratio[moving] = (np.broadcast_to(vmax[use], fine.shape)[moving] / fine[moving]) ** 2
         a, b = _interval_rows(ratio.min(axis=1), s, VELOCITY_SUBSAMPLES)
         out.append(_Bound("joint velocity", "xlin", a=a, b=b))
     if robot_path.qdd_max_rad_s2 is not None:
