@@ -46,7 +46,7 @@ from sloshplan.stages import slosh
 from sloshplan.stages.friction_check import FrictionCheck, FrictionSpec, check_friction, tightened_margin
 from sloshplan.stages.ocp.layout import Layout
 from sloshplan.stages.ocp.params import ParamLayout
-from sloshplan.stages.ocp.pieces import Series, SeriesShape, evaluate, series_function
+from sloshplan.stages.ocp.pieces import Series, SeriesShape, evaluate
 from sloshplan.stages.ocp.rounds import run_rounds
 from sloshplan.stages.ocp.solvers import (BARRIER_STALL, LOST_STATUSES, REGULARIZATION_LIMIT, REGULARIZED_STATUS,
                                           RESUME_PUSH, SOLVERS, STALLED_STATUS, IterationGuard, Multipliers,
@@ -424,10 +424,13 @@ def _joint_rows(shape: PathOcpShape, sym: _Symbols, zn: Any) -> list[Row]:
         return []
     s, sd, sdd = zn[0], zn[1], zn[2]
     B, m = sym.blocks, KINEMATIC_MARGIN
-    jd1 = series_function(shape.dq_series, "dq_ds")(s, B["dq"])
+    # Inline SX, not a call node: the derivatives are then taken in s alone, where a call's
+    # derivative functions also swept the ~1400 series coefficients (matrix_arc's FATROP
+    # iteration 46 -> 28 ms, the same iterates to the bit).
+    jd1 = evaluate(shape.dq_series, B["dq"], s)
     rows = [Row(jd1 * sd / (m * B["qd_max"]), -1.0, 1.0, "velocity")]
     if shape.d2q_series is not None:
-        jd2 = series_function(shape.d2q_series, "d2q_ds2")(s, B["d2q"])
+        jd2 = evaluate(shape.d2q_series, B["d2q"], s)
         rows.append(Row((jd2 * sd**2 + jd1 * sdd) / (m * B["qdd_max"]), -1.0, 1.0, "acceleration"))
     return rows
 

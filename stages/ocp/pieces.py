@@ -181,15 +181,6 @@ def evaluate(shape: SeriesShape, params: Any, s: Any, order: int = 0, ops: Any =
     return value
 
 
-def series_function(shape: SeriesShape, name: str, order: int = 0) -> Any:
-    """f^(order)(s, params) as a CasADi function kept as one call in the expressions that use it
-    (never inlined: a long series is generated once, with its derivatives, not in every row)."""
-    import casadi as ca
-
-    s, P = ca.SX.sym("s"), ca.SX.sym("P", shape.n_params)
-    return ca.Function(name, [s, P], [evaluate(shape, P, s, order)], {"never_inline": True})
-
-
 def _power(x: Any, e: int) -> Any:
     """x**e by products (the AD of pow needs log(x), undefined at the ramp's zero)."""
     out = x
@@ -198,4 +189,4 @@ def _power(x: Any, e: int) -> Any:
     return out
 
 
-__all__ = ["Series", "SeriesShape", "evaluate", "series_function", "unpack", "NUMPY_OPS", "CASADI_OPS"]
+__all__ = ["Series", "SeriesShape", "evaluate", "unpack", "NUMPY_OPS", "CASADI_OPS"]

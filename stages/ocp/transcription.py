@@ -417,20 +417,20 @@ def fatrop_nlp(ph: PhaseFunctions, strategy: HermiteSimpson | RK4Shooting, lbX: 
     c_stage = _jerk_cost(ph, vT, vu, ps)  # T itself enters through x_0
     lam_s, sig = ca.SX.sym("lam_s", g_stage.numel()), ca.SX.sym("sigma")
     J_s = ca.jacobian(g_stage, ca.vertcat(v, xn))
-    H_s = ca.hessian(sig * c_stage + ca.dot(lam_s, g_stage), v)[0]
+    H_s, G_s = ca.hessian(sig * c_stage + ca.dot(lam_s, g_stage), v)  # G_s: d/dv only (g_stage is xn - ...)
     zN = ca.SX.sym("zN", nxs)
     g_last = ca.vertcat(ph.node(zN[1:], ps), ph.residual(zN[1:], ps))
     lam_l = ca.SX.sym("lam_l", g_last.numel())
     J_l = ca.jacobian(g_last, zN)
-    H_l = ca.hessian(ca.dot(lam_l, g_last), zN)[0]
+    H_l, G_l = ca.hessian(ca.dot(lam_l, g_last), zN)
     pieces = {
         "stage": ca.Function("stage", [v, xn, ps], [g_stage]),
         "cost": ca.Function("stage_cost", [v, ps], [c_stage, ca.gradient(c_stage, v)]),
         "jac": ca.Function("stage_jac", [v, xn, ps], [ca.vertcat(*J_s.nonzeros())]),
-        "hess": ca.Function("stage_hess", [v, ps, lam_s, sig], [ca.vertcat(*H_s.nonzeros())]),
+        "hess": ca.Function("stage_hess", [v, ps, lam_s, sig], [ca.vertcat(*H_s.nonzeros()), G_s]),
         "last": ca.Function("last", [zN, ps], [g_last]),
         "ljac": ca.Function("last_jac", [zN, ps], [ca.vertcat(*J_l.nonzeros())]),
-        "lhess": ca.Function("last_hess", [zN, ps, lam_l], [ca.vertcat(*H_l.nonzeros())]),
+        "lhess": ca.Function("last_hess", [zN, ps, lam_l], [ca.vertcat(*H_l.nonzeros()), G_l]),
     }
     functions = _stagewise_functions(ph, pieces, nb, nxs, J_s, J_l, H_s, H_l, int(g_stage.numel()),
                                      int(g_last.numel()))
@@ -450,6 +450,20 @@ def fatrop_nlp(ph: PhaseFunctions, strategy: HermiteSimpson | RK4Shooting, lbX: 
             cols = k * nb + nxs + 1 + nm + np.arange(nx)
             lbx_f[cols], ubx_f[cols] = -np.inf, np.inf
     return NlpFunctions(functions, lbg, ubg, lbx_f, ubx_f, index, nm)
+
+
+def _stagewise_gradient(GS: Any, GL: Any, gap_lam: Any, lam_f: Any, nb: int) -> Any:
+    """The Lagrangian's gradient from the stage Hessians' by-products: stage k's gradient in its
+    own block v_k (GS[:, k], cost and rows), plus the multipliers of its gap rows xn - F(v_k) in
+    the next state's block (d/dxn = I), plus lam_f at T (the objective's T term); the Jacobian is
+    not evaluated again."""
+    import casadi as ca
+
+    nxs, N = int(gap_lam.size1()), int(GS.size2())
+    shifted = ca.vertcat(gap_lam[:, :N - 1], ca.MX.zeros(nb - nxs, N - 1))
+    stages = GS + ca.horzcat(ca.MX.zeros(nb, 1), shifted)
+    grad = ca.vertcat(ca.vec(stages), GL + gap_lam[:, N - 1])
+    return grad + lam_f * ca.DM(np.eye(grad.numel(), 1))
 
 
 def _stagewise_functions(ph: PhaseFunctions, f: dict[str, Any], nb: int, nxs: int, J_s: Any, J_l: Any,
@@ -475,11 +489,11 @@ def _stagewise_functions(ph: PhaseFunctions, f: dict[str, Any], nb: int, nxs: in
                    np.concatenate([k * nb + jc for k in range(N)] + [N * nb + lc]),
                    ca.vertcat(ca.vec(f["jac"].map(N)(W, X_next, P)), f["ljac"](x_last, p)))
     LS = ca.reshape(lam_g[:N * ng_s], ng_s, N)
+    HS, GS = f["hess"].map(N)(W, P, LS, ca.repmat(lam_f, 1, N))
+    HL, GL = f["lhess"](x_last, p, lam_g[N * ng_s:])
     hess = assemble(n_w, n_w, np.concatenate([k * nb + hr for k in range(N)] + [N * nb + qr]),
-                    np.concatenate([k * nb + hc for k in range(N)] + [N * nb + qc]),
-                    ca.vertcat(ca.vec(f["hess"].map(N)(W, P, LS, ca.repmat(lam_f, 1, N))),
-                               f["lhess"](x_last, p, lam_g[N * ng_s:])))
-    grad_lag = lam_f * grad_f + ca.mtimes(jac.T, lam_g)
+                    np.concatenate([k * nb + hc for k in range(N)] + [N * nb + qc]), ca.vertcat(ca.vec(HS), HL))
+    grad_lag = _stagewise_gradient(GS, GL, LS[:nxs, :], lam_f, nb)
     grad_p = ca.gradient(lam_f * f_all + ca.dot(lam_g, g_all), p)
     return (
         ca.Function("nlp", [w, p], [f_all, g_all], ["x", "p"], ["f", "g"]),
