@@ -13,7 +13,7 @@ import pytest
 from sloshplan.errors import SolverError
 from sloshplan.stages import refine as refine_mod
 from sloshplan.stages import slosh
-from sloshplan.stages.artifacts import GeometricPath, SloshLimits, TrayLayout
+from sloshplan.stages.artifacts import GeometricPath, RobotPath, SloshLimits, TrayLayout
 from sloshplan.stages.laws import initial_law
 from sloshplan.stages.path import clamped_uniform_knots
 from sloshplan.stages.refine import (RefineOptions, build_refinement, feasible_guess, refine,
@@ -23,6 +23,7 @@ pytestmark = pytest.mark.skipif(shutil.which("gcc") is None, reason="FATROP need
 
 FD_STEP = 1e-6
 FD_REL = 1e-5  # central differences of the compiled functions vs their own derivatives
+GRAD_LAG_REL = 1e-12  # the two ways to the Lagrangian gradient differ by rounding only
 SAME_NLP_REL = 1e-6  # FATROP and IPOPT on the very same NLP: same optimum
 N_SMALL = 12
 WARM_SAME_T_END_REL = 1e-9
@@ -69,6 +70,32 @@ def test_compiled_derivatives_match_finite_differences(compiled, transcription, 
     prob = build_refinement(arch_path(), None, tray, c, SloshLimits(0.015),
                             replace(compiled, transcription=transcription, solver="fatrop", jerk_cost=jerk_cost))
     assert prob.solver_name == "fatrop" and prob.transcription == transcription
+    _check_derivatives(prob, 1.0)
+
+
+def curved_joint_path() -> RobotPath:
+    """q(s) = q0 + a sin(b s) per joint (dq/ds, d2q/ds2 exact) on 61 samples, with joint
+    velocity and acceleration limits: the joint rows read a long series of the joint path."""
+    s = np.linspace(0.0, 1.0, 61)
+    q0, a, b = np.linspace(-1.0, 1.0, 6), np.linspace(0.3, 0.8, 6), np.linspace(1.0, 3.0, 6)
+    q = q0 + a * np.sin(np.outer(s, b))
+    return RobotPath(s=s, q_rad=q, dq_ds_rad=a * b * np.cos(np.outer(s, b)),
+                     d2q_ds2_rad=-a * b**2 * np.sin(np.outer(s, b)), joint_names=tuple(f"j{i}" for i in range(6)),
+                     q_min_rad=np.full(6, -3.0), q_max_rad=np.full(6, 3.0), qd_max_rad_s=np.full(6, 2.0),
+                     qdd_max_rad_s2=np.full(6, 20.0))
+
+
+def test_compiled_derivatives_of_the_joint_rows_match_finite_differences(compiled):
+    """The same with joint velocity and acceleration rows (inline series in s), at the scene's
+    own parameter values."""
+    tray, c = two_containers()
+    prob = build_refinement(arch_path(), curved_joint_path(), tray, c, SloshLimits(0.015),
+                            replace(compiled, transcription="rk4", solver="fatrop"))
+    assert prob.compiled.shape.n_joints == 6 and prob.compiled.shape.d2q_series is not None
+    _check_derivatives(prob, prob.params())
+
+
+def _check_derivatives(prob, params) -> None:
     w_c, _ = feasible_guess(prob, initial_law("poly5", 2.0))
     rng = np.random.default_rng(3)
     w = w_c[prob.stage_index] + 1e-2 * rng.standard_normal(prob.stage_index.size)
@@ -77,21 +104,22 @@ def test_compiled_derivatives_match_finite_differences(compiled, transcription, 
     jac_fun, hess_fun = _external(prob, "nlp_jac_g"), _external(prob, "nlp_hess_l")
     grad_f_fun = _external(prob, "nlp_grad_f")
 
-    J = np.asarray(ca.densify(jac_fun(w, 1.0)[1]))
-    J_fd = _central_jacobian(lambda x: np.asarray(g_fun(x, 1.0)).ravel(), w, prob.lbg.size)
+    J = np.asarray(ca.densify(jac_fun(w, params)[1]))
+    J_fd = _central_jacobian(lambda x: np.asarray(g_fun(x, params)).ravel(), w, prob.lbg.size)
     np.testing.assert_allclose(J, J_fd, rtol=FD_REL, atol=FD_REL * np.max(np.abs(J_fd)))
 
-    grad_f = np.asarray(grad_f_fun(w, 1.0)).ravel()
-    grad_f_fd = _central_jacobian(lambda x: np.asarray(f_fun(x, 1.0)).ravel(), w, 1).ravel()
+    grad_f = np.asarray(grad_f_fun(w, params)).ravel()
+    grad_f_fd = _central_jacobian(lambda x: np.asarray(f_fun(x, params)).ravel(), w, 1).ravel()
     np.testing.assert_allclose(grad_f, grad_f_fd, rtol=FD_REL, atol=FD_REL)
 
     def grad_lag(x):
-        Jx = np.asarray(ca.densify(jac_fun(x, 1.0)[1]))
-        return lam_f * np.asarray(grad_f_fun(x, 1.0)).ravel() + Jx.T @ lam_g
+        Jx = np.asarray(ca.densify(jac_fun(x, params)[1]))
+        return lam_f * np.asarray(grad_f_fun(x, params)).ravel() + Jx.T @ lam_g
 
-    grad_out, H = hess_fun(w, 1.0, lam_f, lam_g)
+    grad_out, H = hess_fun(w, params, lam_f, lam_g)
     H = np.asarray(ca.densify(H))
-    np.testing.assert_allclose(np.asarray(grad_out).ravel(), grad_lag(w), rtol=1e-12, atol=1e-12)
+    # nlp_hess_l's gradient comes from the stage Hessians' by-products, not from the Jacobian
+    np.testing.assert_allclose(np.asarray(grad_out).ravel(), grad_lag(w), rtol=GRAD_LAG_REL, atol=GRAD_LAG_REL)
     H_fd = _central_jacobian(grad_lag, w, w.size)
     np.testing.assert_allclose(H, H.T, atol=0.0)  # FATROP takes the full symmetric Hessian
     np.testing.assert_allclose(H, H_fd, rtol=FD_REL, atol=FD_REL * np.max(np.abs(H_fd)))
