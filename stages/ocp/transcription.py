@@ -37,6 +37,9 @@ TRANSCRIPTIONS = ("hermite-simpson", "rk4")
 """hermite-simpson: collocation, midpoint states as variables (the default); rk4: direct multiple
 shooting, one classical RK4 step per interval (the thesis' transcription; FATROP's fastest)."""
 T_BOUNDS_S = (1e-3, 1e3)
+CSE = {"cse": True}
+"""Options of the per-interval SX pieces: common subexpressions merged (the same values; matrix_arc's
+stage Hessian 81.4k -> 74.9k instructions, its Jacobian 30.6k -> 26.8k)."""
 
 
 @dataclass(frozen=True)
@@ -321,7 +324,7 @@ class _Piece:
         g = fun(*args)
         lam = ca.SX.sym(f"lam_{name}", g.numel())
         j, jr, jc, h, hr, hc = local_derivatives(g, zp, lam)
-        return cls(ca.Function(f"{name}_jac", list(args), [j]), ca.Function(f"{name}_hess", [*args, lam], [h]),
+        return cls(ca.Function(f"{name}_jac", list(args), [j], CSE), ca.Function(f"{name}_hess", [*args, lam], [h], CSE),
                    jr, jc, hr, hc, int(g.numel()))
 
 
@@ -367,12 +370,12 @@ def _canonical_derivatives(ph: PhaseFunctions, interval: Any, nm: int, vs: _Vars
     P, PN = ca.repmat(p, 1, N + 1), ca.repmat(p, 1, N)
     node_in = (X, P, vs.K) if ph.n_node_params else (X, P)
     XE, PE = X[:, ends], ca.repmat(p, 1, len(ends))
-    JD = ca.Function("interval_jac", [v, ps], [jd]).map(N)(V, PN)
+    JD = ca.Function("interval_jac", [v, ps], [jd], CSE).map(N)(V, PN)
     blocks = [ca.vec(JD), ca.vec(node.jac.map(N + 1)(*node_in)), res.jac(X[:, N], p)]
     if bnd is not None:
         blocks.append(ca.vec(bnd.jac.map(len(ends))(XE, vs.Q, PE)))
     jac = assemble(n_g, n_w, np.concatenate(J_rows), np.concatenate(J_cols), ca.vertcat(*blocks))
-    fh_int = ca.Function("interval_hess", [v, ps, lam_d, sig], [hd]).map(N)
+    fh_int = ca.Function("interval_hess", [v, ps, lam_d, sig], [hd], CSE).map(N)
     fh_node = node.hess.map(N + 1)
 
     def hess(lam_f: Any, lam_g: Any) -> Any:
@@ -424,13 +427,14 @@ def fatrop_nlp(ph: PhaseFunctions, strategy: HermiteSimpson | RK4Shooting, lbX: 
     J_l = ca.jacobian(g_last, zN)
     H_l, G_l = ca.hessian(ca.dot(lam_l, g_last), zN)
     pieces = {
-        "stage": ca.Function("stage", [v, xn, ps], [g_stage]),
-        "cost": ca.Function("stage_cost", [v, ps], [c_stage, ca.gradient(c_stage, v)]),
-        "jac": ca.Function("stage_jac", [v, xn, ps], [ca.vertcat(*J_s.nonzeros())]),
-        "hess": ca.Function("stage_hess", [v, ps, lam_s, sig], [ca.vertcat(*H_s.nonzeros()), G_s]),
-        "last": ca.Function("last", [zN, ps], [g_last]),
-        "ljac": ca.Function("last_jac", [zN, ps], [ca.vertcat(*J_l.nonzeros())]),
-        "lhess": ca.Function("last_hess", [zN, ps, lam_l], [ca.vertcat(*H_l.nonzeros()), G_l]),
+        "stage": ca.Function("stage", [v, xn, ps], [g_stage], CSE),
+        "cost": ca.Function("stage_cost", [v, ps], [c_stage, ca.gradient(c_stage, v)], CSE),
+        # the rows come with their Jacobian almost for free (nlp_jac_g returns both)
+        "jac": ca.Function("stage_jac", [v, xn, ps], [g_stage, ca.vertcat(*J_s.nonzeros())], CSE),
+        "hess": ca.Function("stage_hess", [v, ps, lam_s, sig], [ca.vertcat(*H_s.nonzeros()), G_s], CSE),
+        "last": ca.Function("last", [zN, ps], [g_last], CSE),
+        "ljac": ca.Function("last_jac", [zN, ps], [g_last, ca.vertcat(*J_l.nonzeros())], CSE),
+        "lhess": ca.Function("last_hess", [zN, ps, lam_l], [ca.vertcat(*H_l.nonzeros()), G_l], CSE),
     }
     functions = _stagewise_functions(ph, pieces, nb, nxs, J_s, J_l, H_s, H_l, int(g_stage.numel()),
                                      int(g_last.numel()))
@@ -485,9 +489,11 @@ def _stagewise_functions(ph: PhaseFunctions, f: dict[str, Any], nb: int, nxs: in
     grad_f = ca.vertcat(ca.vec(GC), ca.MX.zeros(nxs, 1)) + ca.DM(np.eye(n_w, 1))
     trip = lambda M: tuple(np.array(a, int) for a in M.sparsity().get_triplet())  # noqa: E731
     (jr, jc), (lr, lc), (hr, hc), (qr, qc) = trip(J_s), trip(J_l), trip(H_s), trip(H_l)
+    GJ, JV = f["jac"].map(N)(W, X_next, P)
+    GJ_last, JV_last = f["ljac"](x_last, p)
     jac = assemble(n_g, n_w, np.concatenate([k * ng_s + jr for k in range(N)] + [N * ng_s + lr]),
-                   np.concatenate([k * nb + jc for k in range(N)] + [N * nb + lc]),
-                   ca.vertcat(ca.vec(f["jac"].map(N)(W, X_next, P)), f["ljac"](x_last, p)))
+                   np.concatenate([k * nb + jc for k in range(N)] + [N * nb + lc]), ca.vertcat(ca.vec(JV), JV_last))
+    g_with_jac = ca.vertcat(ca.vec(GJ), GJ_last)
     LS = ca.reshape(lam_g[:N * ng_s], ng_s, N)
     HS, GS = f["hess"].map(N)(W, P, LS, ca.repmat(lam_f, 1, N))
     HL, GL = f["lhess"](x_last, p, lam_g[N * ng_s:])
@@ -502,7 +508,7 @@ def _stagewise_functions(ph: PhaseFunctions, f: dict[str, Any], nb: int, nxs: in
         ca.Function("nlp_grad_f", [w, p], [grad_f], ["x", "p"], ["grad_f_x"]),
         ca.Function("nlp_grad", [w, p, lam_f, lam_g], [f_all, g_all, grad_lag, grad_p],
                     ["x", "p", "lam_f", "lam_g"], ["f", "g", "grad_gamma_x", "grad_gamma_p"]),
-        ca.Function("nlp_jac_g", [w, p], [g_all, jac], ["x", "p"], ["g", "jac_g_x"]),
+        ca.Function("nlp_jac_g", [w, p], [g_with_jac, jac], ["x", "p"], ["g", "jac_g_x"]),
         ca.Function("nlp_hess_l", [w, p, lam_f, lam_g], [grad_lag, hess], ["x", "p", "lam_f", "lam_g"],
                     ["grad_gamma_x", "hess_gamma_x_x"]),
     )
