@@ -230,22 +230,29 @@ def rk4_chunk_function(model_name: str, constants: SloshConstants, n: int, steps
 
 def _integrate_rk4(model_name: str, constants: SloshConstants, n: int, x0: np.ndarray,
                    nodes: np.ndarray, h_s: float, jit: bool = False) -> np.ndarray:
-    """RK4 with inputs at full and half steps: `nodes` (nu, 2m + 1) -> states (m + 1, nx)."""
+    """RK4 with inputs at full and half steps: `nodes` (nu, 2m + 1) -> states (m + 1, nx).
+
+    The chunk function reads and writes NumPy memory in place (CasADi's `Function.buffer`): its
+    column-major (rows, steps) blocks are the C-ordered (steps, rows) arrays here. Converting the
+    blocks to and from CasADi's DM took 2/3 of matrix_arc's check (4 containers, 9656 steps:
+    78 ms -> 23 ms, the same bits)."""
     m = (nodes.shape[1] - 1) // 2
-    uu = np.vstack([nodes[:, 0:2 * m:2], nodes[:, 1:2 * m:2], nodes[:, 2:2 * m + 1:2]])
+    uu = np.empty((m + RK4_CHUNK_STEPS, 3 * nodes.shape[0]))  # steps x [u(t); u(t + h/2); u(t + h)]
+    for j, first in enumerate((0, 1, 2)):
+        uu[:m, j * nodes.shape[0]:(j + 1) * nodes.shape[0]] = nodes[:, first:first + 2 * m:2].T
+    uu[m:] = uu[m - 1]  # the last call is padded; its extra steps are discarded
     chunk = rk4_chunk_function(model_name, constants, n, RK4_CHUNK_STEPS, jit)
-    out = np.empty((m + 1, x0.size))
+    buf, evaluate = chunk.buffer()
+    h = np.full(RK4_CHUNK_STEPS, h_s)  # the map takes h per step
+    out = np.empty((m + RK4_CHUNK_STEPS + 1, x0.size))
     out[0] = x0
-    x = x0
+    buf.set_arg(2, memoryview(h))
     for start in range(0, m, RK4_CHUNK_STEPS):
-        block = uu[:, start:start + RK4_CHUNK_STEPS]
-        k = block.shape[1]
-        if k < RK4_CHUNK_STEPS:  # pad the last call; the padded steps are discarded
-            block = np.hstack([block, np.repeat(block[:, -1:], RK4_CHUNK_STEPS - k, axis=1)])
-        xs = np.asarray(chunk(x, block, h_s))
-        out[start + 1:start + 1 + k] = xs[:, :k].T
-        x = xs[:, k - 1]
-    return out
+        buf.set_arg(0, memoryview(out[start]))
+        buf.set_arg(1, memoryview(uu[start:start + RK4_CHUNK_STEPS]))
+        buf.set_res(0, memoryview(out[start + 1:start + 1 + RK4_CHUNK_STEPS]))
+        evaluate()
+    return out[:m + 1]
 
 
 # ---------------------------------------------------------------------------------------------

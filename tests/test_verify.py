@@ -190,3 +190,28 @@ def test_a_kept_compiled_check_is_compiled_whatever_its_length(motion, monkeypat
     assert simulate(motion, TrayLayout.row(2, 0.09), C_ROW, model="NL", rest_s=0.5).diagnostics["jit"] is False
     monkeypatch.setenv(verify_module.JIT_ENV, "0")
     assert not verify_module.keep_compiled("NL", C_ROW, tray.count)
+
+
+CHUNKED_VS_STEPWISE_ABS = 1e-14
+"""The in-place chunked RK4 against the step function called step by step (the same arithmetic)."""
+
+
+def test_chunked_in_place_rk4_matches_the_step_function_step_by_step(motion, monkeypatch):
+    """Across chunk boundaries and the padded last chunk (7-step chunks, 20 steps), the states
+    written in place by the chunk function are the step function's, one call per step."""
+    from sloshplan.stages import verify as verify_module
+
+    n, steps, h = 2, 20, 0.01
+    monkeypatch.setattr(verify_module, "RK4_CHUNK_STEPS", 7)
+    offsets = np.asarray(TrayLayout.row(n, 0.09).offsets_m, dtype=float)
+    nodes, _ = verify_module._model_inputs(motion, offsets, np.arange(2 * steps + 1) * (0.5 * h) + 0.6)
+    x0 = np.linspace(-1e-3, 1e-3, 4 * n)  # a state away from rest
+    chunked = verify_module._integrate_rk4("NL", C_ROW, n, x0, nodes, h)
+    step = verify_module.rk4_step_function("NL", C_ROW, n)
+    x = x0
+    for k in range(steps):
+        uu = np.concatenate([nodes[:, 2 * k], nodes[:, 2 * k + 1], nodes[:, 2 * k + 2]])
+        x = np.asarray(step(x, uu, h)).ravel()
+        assert np.max(np.abs(chunked[k + 1] - x)) <= CHUNKED_VS_STEPWISE_ABS
+    assert chunked.shape == (steps + 1, x0.size) and np.array_equal(chunked[0], x0)
+    assert np.max(np.abs(chunked[-1] - x0)) > 1e-4  # the states moved: not a trivial agreement
