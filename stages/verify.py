@@ -9,10 +9,10 @@ Two integrators share the same right-hand side (`slosh.state_derivative`):
 - ``"rk4"`` (default): fixed-step classical Runge-Kutta at ``sample_hz``, one CasADi function per
   (model, constants, container count) built once and iterated with ``Function.mapaccum``; the
   error is estimated by step doubling (the same run at half the rate, compared peak by peak).
-  Large runs (containers x steps >= 50 000), and the checks a planner asked to keep compiled
-  (`keep_compiled`: a re-plan checks the same containers again), compile the step with the C
-  compiler into the disk cache (about 1 s once per model, constants and container count, then
-  about 3x faster); env SLOSHPLAN_CASADI_JIT=0/1 forces it.
+  Runs of containers x steps >= JIT_MIN_CONTAINER_STEPS, and the checks a planner asked to keep
+  compiled (`keep_compiled`: a re-plan checks the same containers again), compile the step with
+  the C compiler into the disk cache (0.2-0.6 s once per model, constants and container count,
+  then about 10x faster); env SLOSHPLAN_CASADI_JIT=0/1 forces it.
 - ``"adaptive"``: scipy ``solve_ivp`` DOP853 (rtol 1e-10, atol 1e-13) on the NumPy right-hand
   side, dense output sampled at ``sample_hz``: the reference.
 """
@@ -58,8 +58,12 @@ RK4_CHUNK_STEPS = 2000
 RK4_ORDER = 4
 
 JIT_ENV = "SLOSHPLAN_CASADI_JIT"
-JIT_MIN_CONTAINER_STEPS = 50_000
-"""auto: compile the RK4 step when containers x steps reaches this (the compile costs about 1 s)."""
+JIT_MIN_CONTAINER_STEPS = 10_000
+"""auto: compile the RK4 step when containers x steps reaches this. Measured on this machine: the
+compile takes 0.19 / 0.30 / 0.59 s for 1 / 4 / 8 NL containers (then it is in the disk cache); a
+check costs about 2.0 us per container-step on the virtual machine and 0.2 us compiled (full and
+half rate); a plan checks the same containers 2-4 times (rounds, baselines). matrix_arc (4 x 9656
+steps, below the former 50 000): refine 1.03 -> 0.88 s, baselines 0.31 -> 0.05 s."""
 JIT_COMPILER = "gcc"
 JIT_FLAGS = ["-O2"]
 JIT_TAG = "sloshplan_verify_rk4"

@@ -181,13 +181,15 @@ def test_a_kept_compiled_check_is_compiled_whatever_its_length(motion, monkeypat
     tray = TrayLayout.row(3, 0.09)
     monkeypatch.setenv(verify_module.JIT_ENV, "auto")
     monkeypatch.setattr(verify_module, "_KEPT_COMPILED", set())
-    vm = simulate(motion, tray, C_ROW, model="NL", rest_s=0.5)
+    short = {"rest_s": 0.5, "sample_hz": 500.0}  # 3 x 1250 steps: below JIT_MIN_CONTAINER_STEPS
+    assert 3 * 1250 < verify_module.JIT_MIN_CONTAINER_STEPS
+    vm = simulate(motion, tray, C_ROW, model="NL", **short)
     assert vm.diagnostics["jit"] is False
     assert verify_module.keep_compiled("NL", C_ROW, tray.count)
-    kept = simulate(motion, tray, C_ROW, model="NL", rest_s=0.5)
+    kept = simulate(motion, tray, C_ROW, model="NL", **short)
     assert kept.diagnostics["jit"] is True
     assert np.max(np.abs(vm.eta_m - kept.eta_m)) <= 1e-12
-    assert simulate(motion, TrayLayout.row(2, 0.09), C_ROW, model="NL", rest_s=0.5).diagnostics["jit"] is False
+    assert simulate(motion, TrayLayout.row(2, 0.09), C_ROW, model="NL", **short).diagnostics["jit"] is False
     monkeypatch.setenv(verify_module.JIT_ENV, "0")
     assert not verify_module.keep_compiled("NL", C_ROW, tray.count)
 
