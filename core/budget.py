@@ -138,7 +138,9 @@ def check_time(where: str) -> None:
 
 
 def solve_limit_s(max_solve_s: float | None) -> float:
-    """Wall-time limit of the next solve: `max_solve_s`, or less if the run's budget ends first."""
+    """Wall-time limit of the next solve: `max_solve_s`, or less if the run's budget ends first.
+    Raises BudgetError (naming the budget's key) when the run's time is already used up."""
+    check_time("the solve")
     limit = math.inf if max_solve_s is None else float(max_solve_s)
     return min(limit, remaining_s())
 

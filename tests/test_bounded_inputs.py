@@ -173,6 +173,10 @@ def test_run_budget_clock():
             assert budget.remaining_s() <= 0.0
             with pytest.raises(BudgetError, match=r"budget\.max_run_s.*before round 2"):
                 budget.check_time("round 2")
+            # a solve the run has no time left for: the same error, not a solver failure (this
+            # case named no key when a 1.5 s budget ran out between a round's start and its solve)
+            with pytest.raises(BudgetError, match=r"budget\.max_run_s.*before the solve"):
+                budget.solve_limit_s(5.0)
     assert budget.remaining_s() == float("inf")
 
 
