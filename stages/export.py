@@ -696,6 +696,15 @@ def safe_name(name: str) -> str:
 # ---------------------------------------------------------------------------------------------
 
 
+def _plot_job(outdir: Path, plan: Any, js: Any) -> Any:
+    """The plan's figures, started now (`stages.plots.PlotJob`: a forked child draws most of them
+    while the other files are written); imported here, for the start-up of commands that export
+    nothing."""
+    from sloshplan.stages.plots import PlotJob
+
+    return PlotJob(outdir, plan, js)
+
+
 def export_plan(outdir: Path, plan: Plan) -> ExportManifest:
     """Write the verified plan into OUTDIR atomically; return what was written.
 
@@ -728,7 +737,8 @@ def export_plan(outdir: Path, plan: Plan) -> ExportManifest:
     rows: dict[str, int] = {}
     files: list[str] = []
     mcap_counts: dict[str, int] = {}
-    with atomic_outdir(outdir) as tmp:
+    with atomic_outdir(outdir) as tmp, contextlib.ExitStack() as figures:
+        plots = figures.enter_context(_plot_job(tmp / "plots", plan, js)) if opts.plots else None
         rows["tray.csv"] = write_tray_csv(tmp / "tray.csv", plan, t)
         files.append("tray.csv")
         if js is not None:
@@ -747,10 +757,8 @@ def export_plan(outdir: Path, plan: Plan) -> ExportManifest:
 
             mcap_counts = write_mcap(tmp / "run.mcap", plan, t, js)
             files.append("run.mcap")
-        if opts.plots:
-            from sloshplan.stages.plots import write_plots
-
-            files += [f"plots/{p}" for p in write_plots(tmp / "plots", plan, js)]
+        if plots is not None:
+            files += [f"plots/{p}" for p in plots.finish()]
         report = plan_report(plan)
         report["stages"]["export"] = {"wall_s": time.perf_counter() - t_start, "status": "ok",
                                       "diagnostics": {"files": len(files) + 1}}

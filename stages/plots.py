@@ -7,16 +7,30 @@
 - `baselines.png`: peak height per container of the plan vs the baseline laws (if any)
 - `friction.png`: the four friction ratios (demand / capacity, worst container) vs time, the
   limit 1 and each row's worst point (plans with loosely placed containers)
+
+The export draws them with `PlotJob`: a forked child draws most of them while the exporting
+process writes its other files (Linux, single-threaded processes; SLOSHPLAN_PLOT_FORK=0 keeps
+them in one process); `write_plots` draws them all here.
 """
 
 from __future__ import annotations
 
+import contextlib
+import ctypes
+import json
 import logging
+import math
+import os
+import signal
+import sys
+import threading
+import time
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 
+from sloshplan import budget
 from sloshplan.stages.artifacts import PathMotion
 
 logger = logging.getLogger(__name__)
@@ -245,17 +259,148 @@ def _friction(plt: Any, plan: Any, out: Path) -> str | None:
     return _save(fig, out / "friction.png")
 
 
-def write_plots(outdir: Path, plan: Any, js: Any = None) -> list[str]:
-    """Write the figures into `outdir` (created); return their file names."""
-    plt = _Figures()
-    outdir.mkdir(parents=True, exist_ok=True)
-    names = [_sloshing(plt, plan, outdir), _law(plt, plan, outdir), _path3d(plt, plan, outdir)]
+Job = Callable[[_Figures, Path], "str | None"]
+"""One figure: drawn on the canvas factory into the folder; its file name (None: nothing to draw)."""
+
+
+def figure_jobs(plan: Any, js: Any = None) -> list[Job]:
+    """The plan's figures in their report order (sloshing, law, path; joints, baselines and
+    friction where the plan has them)."""
+    jobs: list[Job] = [lambda plt, out: _sloshing(plt, plan, out), lambda plt, out: _law(plt, plan, out),
+                       lambda plt, out: _path3d(plt, plan, out)]
     if js is not None and plan.robot_path is not None:
-        names.append(_joints(plt, plan, js, outdir))
-    b = _baselines(plt, plan, outdir) if plan.tray_motion is None else None  # same-duration laws of the spline plan
-    if b:
-        names.append(b)
-    f = _friction(plt, plan, outdir)
-    if f is not None:
-        names.append(f)
-    return names
+        jobs.append(lambda plt, out: _joints(plt, plan, js, out))
+    if plan.tray_motion is None:  # same-duration laws of the spline plan
+        jobs.append(lambda plt, out: _baselines(plt, plan, out))
+    jobs.append(lambda plt, out: _friction(plt, plan, out))
+    return jobs
+
+
+def _render(jobs: Sequence[Job], outdir: Path) -> list[str]:
+    plt = _Figures()
+    return [name for name in (job(plt, outdir) for job in jobs) if name]
+
+
+def write_plots(outdir: Path, plan: Any, js: Any = None) -> list[str]:
+    """Write the figures into `outdir` (created), in this process; return their file names."""
+    outdir.mkdir(parents=True, exist_ok=True)
+    return _render(figure_jobs(plan, js), outdir)
+
+
+FORK_ENV = "SLOSHPLAN_PLOT_FORK"
+"""0: draw every figure in the exporting process (default: a forked child draws CHILD_SHARE)."""
+CHILD_SHARE = 2 / 3
+"""The share of the figures a forked child draws while the exporting process writes the other
+files and then draws the rest. A figure takes 0.14-0.38 s to draw, the CSV, controller and MCAP
+files 0.4-0.6 s. export_plan, same process, alternating: matrix_arc (six figures) 2.37-2.75 ->
+1.45-1.75 s over three runs each, experiment_1a (five) median of six 1.62 -> 1.13 s; the PNG files
+are the same bytes."""
+WAIT_POLL_S = 0.005
+
+
+def _can_fork(n_jobs: int) -> bool:
+    """Fork only where it is safe and worth it: Linux, one thread (a child of a threaded process
+    may inherit a lock another thread holds), two figures or more, not switched off."""
+    return (n_jobs >= 2 and sys.platform.startswith("linux") and threading.active_count() == 1
+            and os.environ.get(FORK_ENV, "1").strip().lower() not in ("0", "off", "false", "no"))
+
+
+PR_SET_PDEATHSIG = 1
+"""Linux prctl(2): the signal this process gets when its parent dies."""
+
+
+def _die_with(parent_pid: int) -> None:  # pragma: no cover - runs in the child
+    """Be killed with the exporting process (a killed run leaves nobody drawing into its partial
+    folder, nor holding that folder's lock, which the child inherited); exit now if it is gone."""
+    with contextlib.suppress(OSError, AttributeError):
+        ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGKILL)
+    if os.getppid() != parent_pid:
+        os._exit(1)
+
+
+def _child(jobs: Sequence[Job], outdir: Path, fd: int, parent_pid: int) -> None:  # pragma: no cover - the child
+    """Draw `jobs` and report through `fd`: the names as JSON (exit 0) or the error (exit 1)."""
+    code = 1
+    _die_with(parent_pid)
+    try:
+        message = json.dumps(_render(jobs, outdir)).encode()
+        code = 0
+    except BaseException as exc:  # noqa: BLE001 - everything goes back to the parent
+        message = f"{type(exc).__name__}: {exc}".encode()[:4000]
+    finally:
+        try:
+            os.write(fd, message)
+        finally:
+            os._exit(code)
+
+
+class PlotJob:
+    """The plan's figures drawn into `outdir` while the caller writes its other files: a forked
+    child draws the larger share (`CHILD_SHARE`) at once, `finish()` draws the rest here, waits
+    for the child (within the run's time budget) and returns every file name in report order.
+    As a context manager, leaving the block without `finish()` stops and reaps the child. Where
+    forking is not safe (`_can_fork`), `finish()` draws them all here."""
+
+    def __init__(self, outdir: Path, plan: Any, js: Any = None) -> None:
+        outdir.mkdir(parents=True, exist_ok=True)
+        self._outdir = outdir
+        jobs = figure_jobs(plan, js)
+        cut = math.ceil(CHILD_SHARE * len(jobs)) if _can_fork(len(jobs)) else 0
+        self._mine = jobs[cut:]
+        self.pid: int | None = None
+        self._fd: int | None = None
+        if cut:
+            read_fd, write_fd = os.pipe()
+            parent_pid = os.getpid()
+            pid = os.fork()
+            if pid == 0:  # pragma: no cover - the child
+                os.close(read_fd)
+                _child(jobs[:cut], outdir, write_fd, parent_pid)
+            os.close(write_fd)
+            self.pid, self._fd = pid, read_fd
+
+    def __enter__(self) -> "PlotJob":
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.cancel()
+
+    def finish(self) -> list[str]:
+        """Draw this process's share, wait for the child's; every file name, in report order.
+        Raises RuntimeError with the child's error, BudgetError when the run's time is up."""
+        mine = _render(self._mine, self._outdir)
+        return self._wait() + mine
+
+    def _wait(self) -> list[str]:
+        if self.pid is None:
+            return []
+        while True:
+            done, status = os.waitpid(self.pid, os.WNOHANG)
+            if done:
+                break
+            budget.check_time("the plots")
+            time.sleep(WAIT_POLL_S)
+        self.pid = None
+        message = self._read()
+        if os.waitstatus_to_exitcode(status) != 0:
+            raise RuntimeError(f"drawing the plots failed: {message.decode(errors='replace') or 'no message'}")
+        return list(json.loads(message))
+
+    def _read(self) -> bytes:
+        chunks = []
+        while chunk := os.read(self._fd, 65536):
+            chunks.append(chunk)
+        os.close(self._fd)
+        self._fd = None
+        return b"".join(chunks)
+
+    def cancel(self) -> None:
+        """Stop the child if it still runs, and reap it (nothing to do after `finish()`)."""
+        if self.pid is not None:
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(self.pid, signal.SIGKILL)
+            os.waitpid(self.pid, 0)
+            self.pid = None
+        if self._fd is not None:
+            os.close(self._fd)
+            self._fd = None
