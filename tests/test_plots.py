@@ -4,15 +4,22 @@ in this process: the same files, errors brought back, no child left behind."""
 from __future__ import annotations
 
 import os
+import signal
+import subprocess
+import sys
 import threading
+import time
 from dataclasses import replace
+from pathlib import Path
 
 import pytest
 
 from export_fixtures import make_plan
-from sloshplan.stages import export as export_mod
+from plot_fork_cases import CASES
 from sloshplan.stages import plots
-from sloshplan.stages.export import ExportOptions, export_plan, joint_samples, time_grid
+from sloshplan.stages.export import ExportOptions, joint_samples, time_grid
+
+HERE = Path(__file__).resolve().parent
 
 
 def _plan_and_joints():
@@ -22,69 +29,21 @@ def _plan_and_joints():
     return plan, joint_samples(plan, time_grid(plan.t_end_s, plan.options.rate_hz))
 
 
-def _forking(monkeypatch):
-    monkeypatch.setenv(plots.FORK_ENV, "1")
-    if threading.active_count() != 1:
-        pytest.skip("other threads run in this test process: PlotJob draws in it")
+CASE_TIMEOUT_S = 120.0
 
 
-def _reaped(pid: int) -> bool:
-    try:
-        os.waitpid(pid, os.WNOHANG)
-    except ChildProcessError:
-        return True
-    return False
-
-
-def test_figures_drawn_by_a_forked_child_are_the_ones_drawn_here(tmp_path, monkeypatch):
-    _forking(monkeypatch)
-    plan, js = _plan_and_joints()
-    here = plots.write_plots(tmp_path / "here", plan, js)
-    job = plots.PlotJob(tmp_path / "forked", plan, js)
-    pid = job.pid
-    assert pid is not None  # the child draws its share meanwhile
-    names = job.finish()
-    assert names == here  # report order
-    assert len(names) == 5
-    for name in names:
-        assert (tmp_path / "forked" / name).read_bytes() == (tmp_path / "here" / name).read_bytes()
-    assert job.pid is None and _reaped(pid)
-
-
-def test_an_error_in_the_child_is_an_error_of_finish(tmp_path, monkeypatch):
-    _forking(monkeypatch)
-    plan, js = _plan_and_joints()
-
-    def broken(*args, **kwargs):
-        raise ValueError("no axes today")
-
-    monkeypatch.setattr(plots, "_sloshing", broken)  # the first figure: the child's share
-    with plots.PlotJob(tmp_path / "p", plan, js) as job:
-        pid = job.pid
-        assert pid is not None
-        with pytest.raises(RuntimeError, match="ValueError: no axes today"):
-            job.finish()
-    assert _reaped(pid)
-
-
-def test_a_failed_export_stops_and_reaps_the_child_and_writes_nothing(tmp_path, monkeypatch):
-    _forking(monkeypatch)
-    jobs = []
-    start = export_mod._plot_job
-
-    def spy(*args):
-        jobs.append(start(*args))
-        return jobs[-1]
-
-    def boom(*args, **kwargs):
-        raise RuntimeError("disk full")
-
-    monkeypatch.setattr(export_mod, "_plot_job", spy)
-    monkeypatch.setattr(export_mod, "write_tray_csv", boom)  # the first file, while the child draws
-    with pytest.raises(RuntimeError, match="disk full"):
-        export_plan(tmp_path / "o", make_plan(options=ExportOptions(mcap=False)))
-    assert len(jobs) == 1 and jobs[0].pid is None
-    assert list(tmp_path.iterdir()) == []  # no OUTDIR, no temporary folder
+@pytest.mark.parametrize("case", sorted(CASES))
+def test_forked_figures_in_a_fresh_process(tmp_path, case):
+    """plot_fork_cases.py: the same files as drawn here (same_files), the child's error raised by
+    finish (child_error), a failed export reaps the child and writes nothing (failed_export)."""
+    if not sys.platform.startswith("linux"):
+        pytest.skip("PlotJob forks on Linux only")
+    folder = tmp_path / "case"
+    folder.mkdir()
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(HERE), os.environ.get("PYTHONPATH", "")])}
+    proc = subprocess.run([sys.executable, str(HERE / "plot_fork_cases.py"), case, str(folder)], env=env,
+                          capture_output=True, text=True, timeout=CASE_TIMEOUT_S)
+    assert proc.returncode == 0, proc.stderr[-3000:]
 
 
 def test_the_switch_or_another_thread_keeps_every_figure_in_this_process(tmp_path, monkeypatch):
@@ -131,16 +90,10 @@ def _gone(pid: int) -> bool:
 
 def test_a_killed_exporting_process_takes_its_drawing_child_with_it(tmp_path, monkeypatch):
     """SIGKILL of the exporting process (a killed run): its child, stuck in a figure, dies too."""
-    import signal
-    import subprocess
-    import sys
-    import time
-    from pathlib import Path
-
     if not sys.platform.startswith("linux"):
         pytest.skip("PlotJob forks on Linux only")
     monkeypatch.setenv(plots.FORK_ENV, "1")
-    code = _VICTIM.format(tests=str(Path(__file__).resolve().parent), out=str(tmp_path / "p"))
+    code = _VICTIM.format(tests=str(HERE), out=str(tmp_path / "p"))
     victim = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
     try:
         child = int(victim.stdout.readline())
