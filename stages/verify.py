@@ -241,9 +241,10 @@ def _integrate_rk4(model_name: str, constants: SloshConstants, n: int, x0: np.nd
     blocks to and from CasADi's DM took 2/3 of matrix_arc's check (4 containers, 9656 steps:
     78 ms -> 23 ms, the same bits)."""
     m = (nodes.shape[1] - 1) // 2
-    uu = np.empty((m + RK4_CHUNK_STEPS, 3 * nodes.shape[0]))  # steps x [u(t); u(t + h/2); u(t + h)]
-    for j, first in enumerate((0, 1, 2)):
-        uu[:m, j * nodes.shape[0]:(j + 1) * nodes.shape[0]] = nodes[:, first:first + 2 * m:2].T
+    nu = nodes.shape[0]
+    uu = np.empty((m + RK4_CHUNK_STEPS, 3 * nu))  # steps x [u(t); u(t + h/2); u(t + h)]
+    for j in range(3):  # node 2k + j is step k's j-th input
+        uu[:m, j * nu:(j + 1) * nu] = nodes[:, j:j + 2 * m:2].T
     uu[m:] = uu[m - 1]  # the last call is padded; its extra steps are discarded
     chunk = rk4_chunk_function(model_name, constants, n, RK4_CHUNK_STEPS, jit)
     buf, evaluate = chunk.buffer()

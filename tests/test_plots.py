@@ -9,26 +9,14 @@ import subprocess
 import sys
 import threading
 import time
-from dataclasses import replace
 from pathlib import Path
 
 import pytest
 
-from export_fixtures import make_plan
-from plot_fork_cases import CASES
+from plot_fork_cases import CASES, plan_and_joints
 from sloshplan.stages import plots
-from sloshplan.stages.export import ExportOptions, joint_samples, time_grid
 
 HERE = Path(__file__).resolve().parent
-
-
-def _plan_and_joints():
-    plan = make_plan(options=ExportOptions(mcap=False))
-    plan = replace(plan, baselines={"model": "NL", "baselines": {  # stages.baseline's layout
-        "modified_trapezoid": {"eta_max_m": [0.02, 0.021, 0.022]}, "ruckig": {"eta_max_m": [0.018] * 3}}})
-    return plan, joint_samples(plan, time_grid(plan.t_end_s, plan.options.rate_hz))
-
-
 CASE_TIMEOUT_S = 120.0
 
 
@@ -47,7 +35,7 @@ def test_forked_figures_in_a_fresh_process(tmp_path, case):
 
 
 def test_the_switch_or_another_thread_keeps_every_figure_in_this_process(tmp_path, monkeypatch):
-    plan, js = _plan_and_joints()
+    plan, js = plan_and_joints()
     monkeypatch.setenv(plots.FORK_ENV, "0")
     job = plots.PlotJob(tmp_path / "off", plan, js)
     assert job.pid is None and len(job.finish()) == 5
