@@ -26,8 +26,11 @@ from __future__ import annotations
 
 import logging
 import math
+import sys
 import time
+import types
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from scipy.interpolate import CubicHermiteSpline
@@ -224,6 +227,38 @@ def _joint_bounds(robot_path: RobotPath, s: np.ndarray) -> list[_Bound]:
 # ---------------------------------------------------------------------------------------------
 
 
+class _PyplotOnUse(types.ModuleType):
+    """Stands in for matplotlib.pyplot in toppra's modules: imports pyplot on first use."""
+
+    def __getattr__(self, name: str) -> Any:
+        import matplotlib.pyplot as plt
+
+        return getattr(plt, name)
+
+
+def import_toppra() -> None:
+    """Import toppra without loading matplotlib.pyplot; no-op once toppra or pyplot is loaded.
+
+    Two of toppra's modules import pyplot at module level for plot helpers sloshplan never calls
+    (our figures draw on the Agg canvas). Loading pyplot was 0.3 s of the timing stage's first
+    call (0.38 s of a planner's first plan). While toppra imports, sys.modules holds a stand-in
+    for pyplot, which toppra's modules keep as their `plt` and which imports the real pyplot
+    when one of those helpers uses it; any later `import matplotlib.pyplot` loads the real one.
+    """
+    if "toppra" in sys.modules or "matplotlib.pyplot" in sys.modules:
+        return
+    stand_in = _PyplotOnUse("matplotlib.pyplot", "imports matplotlib.pyplot on first use")
+    sys.modules["matplotlib.pyplot"] = stand_in
+    try:
+        import toppra  # noqa: F401
+    finally:
+        if sys.modules.get("matplotlib.pyplot") is stand_in:
+            del sys.modules["matplotlib.pyplot"]
+        parent = sys.modules.get("matplotlib")
+        if parent is not None and parent.__dict__.get("pyplot") is stand_in:
+            del parent.pyplot
+
+
 def _toppra_path(path: GeometricPath, robot_path: RobotPath | None):
     """The stacked path [q(s) (if any), x, y, z, theta] as a toppra geometric path on [0, 1]."""
     from toppra.interpolator import AbstractGeometricPath
@@ -295,6 +330,7 @@ def _toppra_constraints(bounds: list[_Bound], scale: float):
 
 def _solve(path: GeometricPath, robot_path: RobotPath | None, bounds: list[_Bound], grid: np.ndarray,
            scale: float):
+    import_toppra()
     import toppra.algorithm as algo
     from toppra.algorithm import ParameterizationReturnCode
 

@@ -125,3 +125,33 @@ def test_no_bound_at_all_is_an_error():
     with pytest.raises(InfeasibleError) as info:
         time_optimal(line(1.0), None, TimingLimits())
     assert info.value.constraint == "limits"
+
+
+TOPPRA_WITHOUT_PYPLOT = """
+import sys
+from sloshplan.stages.timing import import_toppra, time_optimal, TimingLimits
+from sloshplan.stages.path import MotionSpec, build_path
+import numpy as np
+import_toppra()
+assert "toppra" in sys.modules, "toppra not imported"
+assert "matplotlib.pyplot" not in sys.modules, "pyplot loaded by toppra's import"
+path = build_path(MotionSpec("path", control_points_m=np.array([[0.0, 0.0, 0.0], [0.3, 0.4, 0.0]])))
+law = time_optimal(path, None, TimingLimits(tray_acceleration_m_s2=3.0))
+assert "matplotlib.pyplot" not in sys.modules, "pyplot loaded by a timing solve"
+import matplotlib.pyplot as plt
+import toppra.algorithm.algorithm as algorithm
+assert type(plt).__name__ == "module" and plt.figure is algorithm.plt.figure
+print("ok", law.t_end_s)
+"""
+
+
+def test_toppra_is_imported_without_pyplot_and_its_plt_still_works():
+    """In a fresh interpreter (pyplot is loaded elsewhere in the suite): the timing stage imports
+    toppra and solves without loading matplotlib.pyplot; a later `import matplotlib.pyplot` gets
+    the real module, and toppra's own `plt` reaches it."""
+    import subprocess
+    import sys
+
+    out = subprocess.run([sys.executable, "-c", TOPPRA_WITHOUT_PYPLOT], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.startswith("ok ")
