@@ -11,6 +11,7 @@ import contextlib
 import logging
 import shutil
 import tempfile
+from dataclasses import dataclass
 from functools import lru_cache
 from typing import Any, Callable, Iterator
 
@@ -127,8 +128,11 @@ def _cached_library(tag: str, digest: str, make_source: Callable[[], str], compi
                     flags: tuple[str, ...]) -> tuple["Path", bool]:
     directory = cache_directory()
     library = directory / f"{tag}_{digest}.so"
+    for recorder in _RECORDERS:
+        if all(entry.library != library for entry in recorder):
+            recorder.append(CachedLibrary(tag, library, make_source, compiler))
     if library.exists():
-        return library, True
+        return native_build(library) or library, True
     if shutil.which(compiler) is None:
         raise RuntimeError(f"no C compiler {compiler!r} on PATH")
     _refuse_second_overrun(tag)
@@ -145,6 +149,113 @@ def _cached_library(tag: str, digest: str, make_source: Callable[[], str], compi
         _note_overrun()
         raise
     return library, False
+
+
+# ---------------------------------------------------------------------------------------------
+# Native builds: the same library compiled for this CPU (`sloshplan prepare`)
+# ---------------------------------------------------------------------------------------------
+
+NATIVE_FLAGS = ("-O3", "-march=native")
+"""The flags of a native build. matrix_arc's FATROP problem (5.5 MB of C), its 12 re-plans solved
+twice each, alternating between builds, in one process (two such runs): 14.2 / 13.6 ms an
+iteration at -O1, 13.7 at -O2, 12.9 at -O3, 13.5 at -O1 -march=native, 12.0 at -O2
+-march=native, 11.9 / 11.4 at -O3 -march=native; the same iterations, t_end within 5e-12 s.
+gcc took 48, 90, 134, 53, 110 and 111 s (peak memory 0.8-0.9 GB). Too slow for a run's first
+plan of a shape; worth it for a line that plans one shape all day."""
+NATIVE_ENV = "SLOSHPLAN_NATIVE"
+"""0/off: never load native builds (the -O1 library, as on a machine without them)."""
+
+
+@dataclass(frozen=True)
+class CachedLibrary:
+    """A library of the disk cache this process asked for: how to make its C source again."""
+
+    tag: str
+    library: "Path"
+    make_source: Callable[[], str]
+    compiler: str
+
+
+_RECORDERS: list[list[CachedLibrary]] = []
+
+
+@contextlib.contextmanager
+def recording() -> Iterator[list[CachedLibrary]]:
+    """Yields a list that collects every cache library asked for (loaded or compiled) inside the
+    block, once each, in order: what `build_native` can build again. Problems a stage keeps in
+    memory are not asked for again (refine.clear_compiled and verify.clear_compiled forget them)."""
+    got: list[CachedLibrary] = []
+    _RECORDERS.append(got)
+    try:
+        yield got
+    finally:
+        _RECORDERS.remove(got)
+
+
+@lru_cache(maxsize=1)
+def cpu_id() -> str:
+    """A short hash of this CPU's model and instruction-set flags: a native build is only ever
+    loaded by a CPU with the same ones (a cache shared by cluster nodes holds one per kind)."""
+    import hashlib
+    import platform
+
+    described = [platform.machine(), platform.processor()]
+    try:
+        with open("/proc/cpuinfo") as fh:
+            for line in fh:
+                if line.startswith(("model name", "flags", "Features", "CPU part")):
+                    described.append(" ".join(line.split()))
+                if not line.strip() and len(described) > 2:
+                    break  # the first processor describes them all
+    except OSError:
+        pass
+    return hashlib.sha256("\n".join(described).encode()).hexdigest()[:12]
+
+
+def native_path(library: "Path") -> "Path":
+    """Where the native build of cache library `library` goes (one folder per kind of CPU)."""
+    return library.parent / f"native-{cpu_id()}" / library.name
+
+
+def native_build(library: "Path") -> "Path | None":
+    """The native build of `library` for this CPU if there is one (and NATIVE_ENV allows it)."""
+    import os
+
+    if os.environ.get(NATIVE_ENV, "1").strip().lower() in ("0", "off", "false", "no"):
+        return None
+    path = native_path(library)
+    return path if path.exists() else None
+
+
+def build_native(entry: CachedLibrary) -> tuple["Path", bool]:
+    """Compile `entry`'s library again with NATIVE_FLAGS for this CPU (its C source made again)
+    and copy its side files (the OCP's bounds, `<name>.npz`) next to it; the path and whether it
+    was already there. Later `keyed_library` / `compiled_library` calls return it instead of the
+    -O1 build. Raises RuntimeError when the compiler fails."""
+    target = native_path(entry.library)
+    if target.exists():
+        return target, True
+    if shutil.which(entry.compiler) is None:
+        raise RuntimeError(f"no C compiler {entry.compiler!r} on PATH")
+    target.parent.mkdir(parents=True, exist_ok=True)
+    with _exclusive_lock(target.with_suffix(".lock"), _wait_limit_s()) as lock_fd:
+        if not target.exists():
+            source = entry.make_source()
+            logger.info("compiling %s (%d kB of C) for this CPU (%s) into %s", entry.tag, len(source) // 1024,
+                        " ".join(NATIVE_FLAGS), target.parent)
+            _build_library(source, entry.tag, target, entry.compiler, NATIVE_FLAGS, lock_fd)
+        for side in entry.library.parent.glob(f"{entry.library.stem}.*"):
+            if side.suffix not in (".so", ".lock") and not (target.parent / side.name).exists():
+                _copy_atomically(side, target.parent / side.name)
+    return target, False
+
+
+def _copy_atomically(source: "Path", target: "Path") -> None:
+    import os
+
+    tmp = target.with_name(f".{target.name}.{os.getpid()}")
+    shutil.copyfile(source, tmp)
+    os.replace(tmp, target)
 
 
 class CompileTimeout(RuntimeError):

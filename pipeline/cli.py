@@ -1,4 +1,4 @@
-"""The `sloshplan` command line: run, batch, check, schema, simulate, bench.
+"""The `sloshplan` command line: run, batch, check, prepare, schema, simulate, bench.
 
 Exit codes (CONTRACT.md): 0 planned and verified; 2 bad input (one line on stderr naming the key
 or file, nothing written); 3 no plan meets the limits (OUTDIR/report.json says why, no
@@ -239,6 +239,25 @@ def check(scene: Path = typer.Argument(..., help="Scene file (YAML).")) -> None:
     n = sc.tray_layout().count
     typer.echo(f"ok: {scene}: scene '{sc.name}', {n} container(s), {robot}, "
                f"path {result.path.length_m:.3f} m")
+
+
+@app.command()
+@_guarded
+def prepare(scenes: list[Path] = typer.Argument(..., help="Scene files (YAML).")) -> None:
+    """Plan SCENES once (nothing written), then compile the problems they used for this CPU
+    (-O3 -march=native, about twice a first compile): later runs on this kind of CPU load them."""
+    from sloshplan.pipeline.prepare import prepare as prepare_native
+
+    with _native_stderr_captured():
+        done = prepare_native(scenes)
+    for name, t_end in done.scenes:
+        typer.echo(f"planned: {name}: t_end {t_end:.4f} s")
+    for b in done.builds:
+        how = f"compiled in {b.wall_s:.1f} s" if b.compiled else "already built"
+        typer.echo(f"native build: {b.tag}: {b.path} ({how})")
+    if not done.builds:
+        typer.echo("native build: none (the plans loaded no compiled problem: optimizer.jit off, "
+                   "SLOSHPLAN_OCP_JIT=0 or no C compiler)")
 
 
 @app.command()

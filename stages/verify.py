@@ -225,6 +225,13 @@ def rk4_step_function(model_name: str, constants: SloshConstants, n: int, jit: b
     return step
 
 
+def clear_compiled() -> None:
+    """Forget the RK4 functions built or loaded in this process (as a new process would start);
+    the checks `keep_compiled` named stay compiled, and load their library again when next used."""
+    rk4_step_function.cache_clear()
+    rk4_chunk_function.cache_clear()
+
+
 @lru_cache(maxsize=64)
 def rk4_chunk_function(model_name: str, constants: SloshConstants, n: int, steps: int = RK4_CHUNK_STEPS,
                        jit: bool = False):

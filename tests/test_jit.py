@@ -130,3 +130,41 @@ def test_a_compile_estimated_past_the_budget_is_not_waited_for(tmp_path, monkeyp
     assert hit and lib.exists()
     logged = (tmp_path / jit.COMPILE_RATE_LOG).read_text().splitlines()
     assert len(logged) == 2 and logged[1].endswith("-O1") and float(logged[1].split()[0]) > 100.0
+
+
+def test_a_native_build_replaces_the_O1_library_where_it_is_allowed(tmp_path, monkeypatch):
+    """build_native compiles a recorded library again with NATIVE_FLAGS into the CPU's folder and
+    copies its side files; later asks for the library get the native build (the same function),
+    unless SLOSHPLAN_NATIVE=0."""
+    import casadi as ca
+
+    monkeypatch.setenv("SLOSHPLAN_CACHE_DIR", str(tmp_path))
+    monkeypatch.delenv(jit.NATIVE_ENV, raising=False)
+    x = ca.SX.sym("x", 3)
+    f = ca.Function("cube_sum", [x], [ca.sum1(x**3) + ca.sin(x[0])])
+    with jit.recording() as used:
+        (o1,), diag = jit.compile_functions([f], "native_case")
+        jit.compile_functions([f], "native_case")  # asked for twice, recorded once
+    library = tmp_path / diag["jit_library"].split("/")[-1]
+    assert [e.library for e in used] == [library] and library.parent == tmp_path
+    (tmp_path / f"{library.stem}.npz").write_bytes(b"bounds")  # a side file, as refine's
+    assert jit.native_build(library) is None
+
+    native, already = jit.build_native(used[0])
+    assert not already and native == jit.native_path(library)
+    assert native.parent.name == f"native-{jit.cpu_id()}" and native.exists()
+    assert (native.parent / f"{library.stem}.npz").read_bytes() == b"bounds"
+    assert jit.build_native(used[0]) == (native, True)
+
+    (loaded,), diag = jit.compile_functions([f], "native_case")
+    assert diag["jit_library"] == str(native) and diag["jit_cache_hit"]
+    point = [0.3, -1.2, 2.0]
+    assert float(loaded(point)) == pytest.approx(float(f(point)), rel=1e-14)
+    assert float(o1(point)) == pytest.approx(float(f(point)), rel=1e-14)
+    monkeypatch.setenv(jit.NATIVE_ENV, "0")
+    assert jit.compile_functions([f], "native_case")[1]["jit_library"] == str(library)
+
+
+def test_the_cpu_id_is_a_stable_short_hash():
+    assert jit.cpu_id() == jit.cpu_id()
+    assert len(jit.cpu_id()) == 12 and int(jit.cpu_id(), 16) >= 0
