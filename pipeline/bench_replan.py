@@ -3,12 +3,13 @@ and `Planner.replan` over a series of goal moves (issue 10). Ratios within one p
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
 import statistics
 import time
 from pathlib import Path
-from typing import Any, Callable, Mapping, Sequence
+from typing import Any, Callable, Iterator, Mapping, Sequence
 
 import numpy as np
 
@@ -108,6 +109,43 @@ def bench_replanner(scene_file: Path, *, moves: int = REPLAN_MOVES) -> dict[str,
             "load_average": {"before": load_before, "after": os.getloadavg() if hasattr(os, "getloadavg") else None}}
 
 
+@contextlib.contextmanager
+def native_builds(enabled: bool) -> Iterator[None]:
+    """Inside: native builds (`sloshplan prepare`) are loaded where they exist (enabled) or never.
+    The problems refine and the NL check keep in memory are dropped on entry and on exit, so the
+    libraries are loaded again as a new process would load them."""
+    from sloshplan import jit
+    from sloshplan.stages import refine, verify
+
+    before = os.environ.get(jit.NATIVE_ENV)
+    os.environ[jit.NATIVE_ENV] = "1" if enabled else "0"
+    refine.clear_compiled()
+    verify.clear_compiled()
+    try:
+        yield
+    finally:
+        if before is None:
+            os.environ.pop(jit.NATIVE_ENV, None)
+        else:
+            os.environ[jit.NATIVE_ENV] = before
+        refine.clear_compiled()
+        verify.clear_compiled()
+
+
+def bench_native_replanner(scene_file: Path, *, moves: int = REPLAN_MOVES) -> dict[str, Any]:
+    """`bench_replanner` after `sloshplan prepare` of the scene (its native builds compiled first
+    if this machine has none): the record, with what the preparation cost ("prepare")."""
+    from sloshplan.pipeline.prepare import prepare
+
+    with native_builds(True):
+        t0 = time.perf_counter()
+        done = prepare([scene_file])
+        prep = {"wall_s": time.perf_counter() - t0,
+                "builds": [{"tag": b.tag, "library": b.path.name, "compiled": b.compiled, "wall_s": b.wall_s}
+                           for b in done.builds]}
+        return {**bench_replanner(scene_file, moves=moves), "prepare": prep}
+
+
 def _f(v: Any, spec: str = ".3f") -> str:
     return "-" if v is None else format(v, spec)
 
@@ -143,10 +181,22 @@ def _breakdown_lines(rep: Mapping[str, Any]) -> list[str]:
             f"{_f(med.get('other_s'))}" + (f" (load average 1/5/15 min: {loads})." if loads else "."), ""]
 
 
+def _prepare_lines(rep: Mapping[str, Any]) -> list[str]:
+    prep = rep.get("prepare")
+    if not prep:
+        return []
+    built = "; ".join(f"{b['tag']} {'compiled in ' + format(b['wall_s'], '.0f') + ' s' if b['compiled'] else 'already built'}"
+                      for b in prep["builds"]) or "nothing to build"
+    return [f"After `sloshplan prepare` of the scene ({_f(prep['wall_s'], '.1f')} s: the plan, then the native builds "
+            f"(-O3 -march=native) of the libraries it loaded: {built}), in this process.", ""]
+
+
 def replanner_markdown(rep: Mapping[str, Any] | None) -> list[str]:
     if not rep:
         return []
-    out = [f"## `Planner.replan` on {rep['scene']} ({len(rep['moves'])} goal moves of 1-5 cm)", "",
+    which = " with native builds" if rep.get("prepare") else ""
+    out = [f"## `Planner.replan` on {rep['scene']}{which} ({len(rep['moves'])} goal moves of 1-5 cm)", "",
+           *_prepare_lines(rep),
            f"First plan: {_f(rep['first_plan_wall_s'], '.2f')} s wall (OCP problem {rep.get('first_ocp_build')}, "
            f"{_f(rep.get('first_ocp_build_wall_s'), '.2f')} s), t_end {_f(rep.get('first_t_end_s'), '.4f')} s. "
            f"Re-plans: median wall {_f(rep['median_wall_s'])} s (IK, OCP from the previous optimum, continuous "
@@ -162,8 +212,8 @@ def replanner_markdown(rep: Mapping[str, Any] | None) -> list[str]:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """Only the re-plan bench: `python -m sloshplan.pipeline.bench_replan [scene.yaml]` (default
-    matrix_arc) prints its table."""
+    """Only the re-plan bench: `python -m sloshplan.pipeline.bench_replan [scene.yaml] [--native]`
+    (default matrix_arc; the -O1 libraries a run compiles, or native builds) prints its table."""
     import argparse
 
     from sloshplan.pipeline.bench import REPLAN_SCENE, SCENES_DIR
@@ -171,8 +221,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m sloshplan.pipeline.bench_replan")
     ap.add_argument("scene", nargs="?", type=Path, default=SCENES_DIR / f"{REPLAN_SCENE}.yaml")
     ap.add_argument("--moves", type=int, default=REPLAN_MOVES)
+    ap.add_argument("--native", action="store_true", help="after `sloshplan prepare` of the scene (native builds)")
     args = ap.parse_args(argv)
-    rep = bench_replanner(args.scene, moves=args.moves)
+    if args.native:
+        rep = bench_native_replanner(args.scene, moves=args.moves)
+    else:
+        with native_builds(False):
+            rep = bench_replanner(args.scene, moves=args.moves)
     print("\n".join(replanner_markdown(rep)))
     return 0 if rep["all_verified"] else 1
 
@@ -181,4 +236,5 @@ if __name__ == "__main__":
     raise SystemExit(main())
 
 
-__all__ = ["moved_goal_record", "bench_replanner", "moved_goal_markdown", "replanner_markdown", "main"]
+__all__ = ["moved_goal_record", "bench_replanner", "bench_native_replanner", "native_builds", "moved_goal_markdown",
+           "replanner_markdown", "main"]

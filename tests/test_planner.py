@@ -73,3 +73,40 @@ def test_the_replan_bench_table_says_where_the_wall_went():
     text = "\n".join(replanner_markdown(rep))
     assert "IK 0.030, OCP solve 0.200, NL check 0.050, friction check 0.005, the rest 0.015" in text
     assert "before 1.00, 1.50, 2.00" in text and "| 2.0 | 0.300 | 0.200 | 12 | 1.8000 | True |" in text
+
+
+def test_the_native_replan_bench_says_what_prepare_built_and_judges_the_same_targets():
+    from sloshplan.pipeline.bench import native_replan_claims
+    from sloshplan.pipeline.bench_replan import replanner_markdown
+
+    rep = {"scene": "matrix_arc", "moves": [], "first_plan_wall_s": 1.0, "first_t_end_s": 1.8,
+           "median_wall_s": 0.149, "median_solve_s": 0.051, "median_iterations": 12, "all_verified": True,
+           "prepare": {"wall_s": 140.0, "builds": [{"tag": "sloshplan_fatrop", "library": "a.so", "compiled": True,
+                                                    "wall_s": 133.7},
+                                                   {"tag": "sloshplan_verify_rk4", "library": "b.so",
+                                                    "compiled": False, "wall_s": 0.0}]}}
+    text = "\n".join(replanner_markdown(rep))
+    assert "on matrix_arc with native builds" in text
+    assert "sloshplan_fatrop compiled in 134 s; sloshplan_verify_rk4 already built" in text
+    holds = [c["holds"] for c in native_replan_claims(rep)]
+    assert holds == [True, False, True]  # 149 ms <= 150 ms; 51 ms > 50 ms
+    assert native_replan_claims(None) == []
+
+
+def test_native_builds_switch_is_restored_after_the_block(monkeypatch):
+    import os
+
+    from sloshplan import jit
+    from sloshplan.pipeline.bench_replan import native_builds
+
+    monkeypatch.setenv(jit.NATIVE_ENV, "keep-me")
+    with native_builds(False):
+        assert os.environ[jit.NATIVE_ENV] == "0"
+        with native_builds(True):
+            assert os.environ[jit.NATIVE_ENV] == "1"
+        assert os.environ[jit.NATIVE_ENV] == "0"
+    assert os.environ[jit.NATIVE_ENV] == "keep-me"
+    monkeypatch.delenv(jit.NATIVE_ENV)
+    with native_builds(True):
+        pass
+    assert jit.NATIVE_ENV not in os.environ
