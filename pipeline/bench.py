@@ -379,8 +379,10 @@ def run_bench(*, full: bool = False, out_dir: Path, scenes: Sequence[str] | None
             _warm_up(names[0], echo)
         records = [_bench_one(name, runner, thesis_solver, full or scenes is not None or name in QUICK_THESIS_STYLE,
                               echo) for name in names]
-        replanner = _replanner(runner is None and REPLAN_SCENE in names, False, echo)
-    replanner_native = _replanner(runner is None and REPLAN_SCENE in names and full, True, echo)
+        replanner = _replanner(runner is None and REPLAN_SCENE in names and not full, echo)
+    replanner_native = None
+    if runner is None and REPLAN_SCENE in names and full:
+        replanner, replanner_native = _replanners_both_builds(echo)
     sweep_summary = None
     if sweep if sweep is not None else full:
         from sloshplan.pipeline.batch import run_sweep
@@ -398,18 +400,29 @@ def run_bench(*, full: bool = False, out_dir: Path, scenes: Sequence[str] | None
     return summary
 
 
-def _replanner(wanted: bool, native: bool, echo: Callable[[str], None]) -> dict[str, Any] | None:
-    """The re-plan bench on REPLAN_SCENE (`native`: after `sloshplan prepare`), or None."""
+def _replanner(wanted: bool, echo: Callable[[str], None]) -> dict[str, Any] | None:
+    """The re-plan bench on REPLAN_SCENE (one series, the libraries as loaded), or None."""
     if not wanted:
         return None
-    from sloshplan.pipeline.bench_replan import bench_native_replanner, bench_replanner
+    from sloshplan.pipeline.bench_replan import bench_replanner
 
-    echo(f"bench: Planner.replan on {REPLAN_SCENE}{' with native builds' if native else ''} ...")
-    scene_file = SCENES_DIR / f"{REPLAN_SCENE}.yaml"
-    rep = bench_native_replanner(scene_file) if native else bench_replanner(scene_file)
+    echo(f"bench: Planner.replan on {REPLAN_SCENE} ...")
+    rep = bench_replanner(SCENES_DIR / f"{REPLAN_SCENE}.yaml")
     echo(f"  median wall {_fmt(rep['median_wall_s'])} s, median OCP {_fmt(rep['median_solve_s'])} s, "
          f"all verified {rep['all_verified']}")
     return rep
+
+
+def _replanners_both_builds(echo: Callable[[str], None]) -> tuple[dict[str, Any], dict[str, Any]]:
+    """The re-plan bench on REPLAN_SCENE with the -O1 libraries and with native builds, alternating."""
+    from sloshplan.pipeline.bench_replan import bench_replan_builds
+
+    echo(f"bench: Planner.replan on {REPLAN_SCENE}, -O1 and native builds alternating ...")
+    o1, native = bench_replan_builds(SCENES_DIR / f"{REPLAN_SCENE}.yaml")
+    for label, rep in (("-O1", o1), ("native", native)):
+        echo(f"  {label}: median wall {_fmt(rep['median_wall_s'])} s, median OCP {_fmt(rep['median_solve_s'])} s, "
+             f"all verified {rep['all_verified']}")
+    return o1, native
 
 
 def _warm_up(name: str, echo: Callable[[str], None]) -> None:

@@ -84,6 +84,17 @@ def _median(rows: Sequence[Mapping[str, Any]], get: Callable[[Mapping[str, Any]]
     return statistics.median(values) if values else None
 
 
+def _medians(rows: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
+    """The medians over re-plan rows that planned: wall, OCP solve, iterations, each part."""
+    ok = [r for r in rows if r["ok"]]
+    parts = ("ik_s", "solve_s", "nl_check_s", "friction_s", "other_s")
+    return {"all_verified": bool(rows) and all(r["passed"] for r in rows),
+            "median_wall_s": _median(ok, lambda r: r["wall_s"]),
+            "median_solve_s": _median(ok, lambda r: r["solve_time_s"]),
+            "median_iterations": _median(ok, lambda r: sum(r["iterations"])),
+            "median_breakdown_s": {p: _median(ok, lambda r, p=p: r["breakdown_s"][p]) for p in parts}}
+
+
 def bench_replanner(scene_file: Path, *, moves: int = REPLAN_MOVES) -> dict[str, Any]:
     """`Planner.plan` once, then `replan` over `moves` goal moves: walls, solves, iterations, checks,
     where the wall went, and the machine's load averages (1, 5, 15 min) before and after."""
@@ -96,17 +107,19 @@ def bench_replanner(scene_file: Path, *, moves: int = REPLAN_MOVES) -> dict[str,
     first_wall = time.perf_counter() - t0
     goal0 = _goal(planner.scene)
     rows = [_replan_row(planner.replan(goal0 + d), float(np.linalg.norm(d))) for d in _moves(moves)]
-    ok = [r for r in rows if r["ok"]]
     build = (first.pipeline.refinement.build or {}) if first.ok else {}
-    parts = ("ik_s", "solve_s", "nl_check_s", "friction_s", "other_s")
     return {"scene": scene_file.stem, "first_plan_wall_s": first_wall, "first_t_end_s": first.t_end_s,
             "first_ocp_build": build.get("ocp_build"), "first_ocp_build_wall_s": build.get("ocp_build_wall_s"),
-            "moves": rows, "all_verified": bool(rows) and all(r["passed"] for r in rows),
-            "median_wall_s": _median(ok, lambda r: r["wall_s"]),
-            "median_solve_s": _median(ok, lambda r: r["solve_time_s"]),
-            "median_iterations": _median(ok, lambda r: sum(r["iterations"])),
-            "median_breakdown_s": {p: _median(ok, lambda r, p=p: r["breakdown_s"][p]) for p in parts},
+            "moves": rows, "series": 1, **_medians(rows),
             "load_average": {"before": load_before, "after": os.getloadavg() if hasattr(os, "getloadavg") else None}}
+
+
+def _merged(records: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
+    """Several series of one build as one record: the first series' first plan, every series'
+    re-plans, the medians over all of them, the load averages before the first and after the last."""
+    rows = [m for r in records for m in r["moves"]]
+    load = {"before": records[0]["load_average"]["before"], "after": records[-1]["load_average"]["after"]}
+    return {**records[0], "moves": rows, "series": len(records), **_medians(rows), "load_average": load}
 
 
 @contextlib.contextmanager
@@ -132,9 +145,21 @@ def native_builds(enabled: bool) -> Iterator[None]:
         verify.clear_compiled()
 
 
-def bench_native_replanner(scene_file: Path, *, moves: int = REPLAN_MOVES) -> dict[str, Any]:
-    """`bench_replanner` after `sloshplan prepare` of the scene (its native builds compiled first
-    if this machine has none): the record, with what the preparation cost ("prepare")."""
+NATIVE_SERIES = 2
+"""bench --full runs the re-plan series this many times with each build, alternating (-O1, native,
+-O1, native): one series of 12 re-plans on a shared machine is within its noise of the other
+build's (the first bench --full with native builds, 9fde70c, one series each: the same median
+OCP solve, 0.164 s, while the native build was faster on 9 of the 12 moves)."""
+
+
+def bench_replan_builds(scene_file: Path, *, moves: int = REPLAN_MOVES, series: int = NATIVE_SERIES
+                        ) -> tuple[dict[str, Any], dict[str, Any]]:
+    """The re-plan bench with the -O1 libraries a run compiles and with native builds (after
+    `sloshplan prepare` of the scene, built first if this machine has none), `series` times each,
+    alternating, in this process. Returns both records (the moves of every series, medians over
+    them); the native one also holds what the preparation cost ("prepare") and the median, over
+    the moves, of its OCP solve over the -O1 build's solve of the same move in the same round
+    ("solve_ratio_median")."""
     from sloshplan.pipeline.prepare import prepare
 
     with native_builds(True):
@@ -143,7 +168,17 @@ def bench_native_replanner(scene_file: Path, *, moves: int = REPLAN_MOVES) -> di
         prep = {"wall_s": time.perf_counter() - t0,
                 "builds": [{"tag": b.tag, "library": b.path.name, "compiled": b.compiled, "wall_s": b.wall_s}
                            for b in done.builds]}
-        return {**bench_replanner(scene_file, moves=moves), "prepare": prep}
+    o1_runs, native_runs = [], []
+    for _ in range(series):
+        with native_builds(False):
+            o1_runs.append(bench_replanner(scene_file, moves=moves))
+        with native_builds(True):
+            native_runs.append(bench_replanner(scene_file, moves=moves))
+    o1, native = _merged(o1_runs), _merged(native_runs)
+    ratios = [n["solve_time_s"] / o["solve_time_s"] for n, o in zip(native["moves"], o1["moves"])
+              if n["ok"] and o["ok"] and o["solve_time_s"]]
+    native.update(prepare=prep, solve_ratio_median=statistics.median(ratios) if ratios else None)
+    return o1, native
 
 
 def _f(v: Any, spec: str = ".3f") -> str:
@@ -187,15 +222,20 @@ def _prepare_lines(rep: Mapping[str, Any]) -> list[str]:
         return []
     built = "; ".join(f"{b['tag']} {'compiled in ' + format(b['wall_s'], '.0f') + ' s' if b['compiled'] else 'already built'}"
                       for b in prep["builds"]) or "nothing to build"
+    ratio = rep.get("solve_ratio_median")
     return [f"After `sloshplan prepare` of the scene ({_f(prep['wall_s'], '.1f')} s: the plan, then the native builds "
-            f"(-O3 -march=native) of the libraries it loaded: {built}), in this process.", ""]
+            f"(-O3 -march=native) of the libraries it loaded: {built}), in this process, the series alternating "
+            f"with the -O1 ones above. Per move, this OCP solve over the -O1 build's of the same move in the same "
+            f"round: median {_f(ratio, '.2f')}.", ""]
 
 
 def replanner_markdown(rep: Mapping[str, Any] | None) -> list[str]:
     if not rep:
         return []
     which = " with native builds" if rep.get("prepare") else ""
-    out = [f"## `Planner.replan` on {rep['scene']}{which} ({len(rep['moves'])} goal moves of 1-5 cm)", "",
+    series = rep.get("series", 1)
+    count = f"{len(rep['moves']) // series} goal moves of 1-5 cm" + (f", {series} series" if series > 1 else "")
+    out = [f"## `Planner.replan` on {rep['scene']}{which} ({count})", "",
            *_prepare_lines(rep),
            f"First plan: {_f(rep['first_plan_wall_s'], '.2f')} s wall (OCP problem {rep.get('first_ocp_build')}, "
            f"{_f(rep.get('first_ocp_build_wall_s'), '.2f')} s), t_end {_f(rep.get('first_t_end_s'), '.4f')} s. "
@@ -221,20 +261,21 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m sloshplan.pipeline.bench_replan")
     ap.add_argument("scene", nargs="?", type=Path, default=SCENES_DIR / f"{REPLAN_SCENE}.yaml")
     ap.add_argument("--moves", type=int, default=REPLAN_MOVES)
-    ap.add_argument("--native", action="store_true", help="after `sloshplan prepare` of the scene (native builds)")
+    ap.add_argument("--native", action="store_true",
+                    help="against native builds (after `sloshplan prepare`), alternating with the -O1 ones")
     args = ap.parse_args(argv)
     if args.native:
-        rep = bench_native_replanner(args.scene, moves=args.moves)
+        reps = bench_replan_builds(args.scene, moves=args.moves)
     else:
         with native_builds(False):
-            rep = bench_replanner(args.scene, moves=args.moves)
-    print("\n".join(replanner_markdown(rep)))
-    return 0 if rep["all_verified"] else 1
+            reps = (bench_replanner(args.scene, moves=args.moves),)
+    print("\n".join(line for rep in reps for line in replanner_markdown(rep)))
+    return 0 if all(rep["all_verified"] for rep in reps) else 1
 
 
 if __name__ == "__main__":
     raise SystemExit(main())
 
 
-__all__ = ["moved_goal_record", "bench_replanner", "bench_native_replanner", "native_builds", "moved_goal_markdown",
+__all__ = ["moved_goal_record", "bench_replanner", "bench_replan_builds", "native_builds", "moved_goal_markdown",
            "replanner_markdown", "main"]

@@ -110,3 +110,32 @@ def test_native_builds_switch_is_restored_after_the_block(monkeypatch):
     with native_builds(True):
         pass
     assert jit.NATIVE_ENV not in os.environ
+
+
+def test_the_two_builds_alternate_and_are_compared_move_by_move(monkeypatch, tmp_path):
+    """bench_replan_builds: prepare once, then -O1 and native series alternating; the native
+    record's medians are over both of its series and its ratio pairs the same moves."""
+    import os
+
+    from sloshplan import jit
+    from sloshplan.pipeline import bench_replan, prepare
+
+    calls = []
+
+    def fake_series(scene_file, *, moves):
+        native = os.environ[jit.NATIVE_ENV] == "1"
+        calls.append("native" if native else "O1")
+        scale = 0.5 if native else 1.0
+        rows = [{"move_m": 0.01, "ok": True, "wall_s": 0.3, "solve_time_s": scale * (0.1 + 0.1 * k), "t_end_s": 1.8,
+                 "passed": True, "iterations": [10], "breakdown_s": {p: 0.01 for p in (
+                     "ik_s", "solve_s", "nl_check_s", "friction_s", "other_s")}, "error": None} for k in range(moves)]
+        return {"scene": "s", "first_plan_wall_s": 1.0, "first_t_end_s": 1.8, "moves": rows, "series": 1,
+                "load_average": {"before": None, "after": None}}
+
+    monkeypatch.setattr(bench_replan, "bench_replanner", fake_series)
+    monkeypatch.setattr(prepare, "prepare", lambda files: prepare.Prepared((("s", 1.8),), ()))
+    o1, native = bench_replan.bench_replan_builds(tmp_path / "s.yaml", moves=3, series=2)
+    assert calls == ["O1", "native", "O1", "native"]
+    assert o1["series"] == native["series"] == 2 and len(native["moves"]) == 6
+    assert o1["median_solve_s"] == 0.2 and native["median_solve_s"] == 0.1
+    assert native["solve_ratio_median"] == 0.5 and native["prepare"]["builds"] == []
