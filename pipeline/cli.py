@@ -249,7 +249,7 @@ def prepare(scenes: list[Path] = typer.Argument(..., help="Scene files (YAML).")
     from sloshplan.pipeline.prepare import prepare as prepare_native
 
     with _native_stderr_captured():
-        done = prepare_native(scenes)
+        done = prepare_native(scenes, echo=typer.echo)
     for name, t_end in done.scenes:
         typer.echo(f"planned: {name}: t_end {t_end:.4f} s")
     for b in done.builds:

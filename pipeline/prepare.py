@@ -15,7 +15,7 @@ import logging
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Sequence
+from typing import Callable, Sequence
 
 from sloshplan import jit
 from sloshplan.errors import SloshplanError
@@ -44,9 +44,10 @@ class Prepared:
     builds: tuple[NativeBuild, ...]
 
 
-def prepare(scene_files: Sequence[Path]) -> Prepared:
+def prepare(scene_files: Sequence[Path], echo: Callable[[str], None] | None = None) -> Prepared:
     """Plan every scene (raises its SceneError, or the plan's error), then build every compiled
-    library the plans used with `jit.NATIVE_FLAGS` (raises SloshplanError when gcc fails)."""
+    library the plans used with `jit.NATIVE_FLAGS` (raises SloshplanError when gcc fails);
+    `echo` hears of each build before it starts (they take minutes)."""
     scenes = [(Path(file), load_scene(file)) for file in scene_files]  # every file valid before planning
     planned = []
     refine.clear_compiled()  # problems kept in memory would not be asked for again
@@ -61,6 +62,8 @@ def prepare(scene_files: Sequence[Path]) -> Prepared:
     for entry in used:
         if not entry.library.exists():  # asked for but not compiled (no compiler, over budget)
             continue
+        if echo is not None and not jit.native_path(entry.library).exists():
+            echo(f"native build: compiling {entry.tag} ({' '.join(jit.NATIVE_FLAGS)}) ...")
         t0 = time.perf_counter()
         try:
             path, already = jit.build_native(entry)

@@ -54,6 +54,7 @@ def test_prepare_builds_the_scene_problems_for_this_cpu_and_later_runs_load_them
     builds = [line for line in done.stdout.splitlines() if line.startswith("native build: sloshplan_fatrop:")]
     # one problem per model the rounds used (the semicircle: L_p, then NL after its check)
     assert builds and all("(compiled in" in b for b in builds), done.stdout
+    assert done.stdout.count("native build: compiling sloshplan_fatrop") == len(builds)
     native_dirs = list(cache.glob("native-*"))
     assert len(native_dirs) == 1 and len(list(native_dirs[0].glob("sloshplan_fatrop_*.so"))) == len(builds)
 
