@@ -244,8 +244,9 @@ def check(scene: Path = typer.Argument(..., help="Scene file (YAML).")) -> None:
 @app.command()
 @_guarded
 def prepare(scenes: list[Path] = typer.Argument(..., help="Scene files (YAML).")) -> None:
-    """Plan SCENES once (nothing written), then compile the problems they used for this CPU
-    (-O3 -march=native, about twice a first compile): later runs on this kind of CPU load them."""
+    """Plan SCENES once (nothing written), then build their compiled problems for this CPU.
+
+    Builds use -O3 -march=native (about twice a first compile); later runs on this kind of CPU load them."""
     from sloshplan.pipeline.prepare import prepare as prepare_native
 
     with _native_stderr_captured():
