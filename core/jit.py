@@ -132,7 +132,7 @@ def _cached_library(tag: str, digest: str, make_source: Callable[[], str], compi
         if all(entry.library != library for entry in recorder):
             recorder.append(CachedLibrary(tag, library, make_source, compiler))
     if library.exists():
-        return native_build(library) or library, True
+        return loadable_native(library) or library, True
     if shutil.which(compiler) is None:
         raise RuntimeError(f"no C compiler {compiler!r} on PATH")
     _refuse_second_overrun(tag)
@@ -217,7 +217,7 @@ def native_path(library: "Path") -> "Path":
     return library.parent / f"native-{cpu_id()}" / library.name
 
 
-def native_build(library: "Path") -> "Path | None":
+def loadable_native(library: "Path") -> "Path | None":
     """The native build of `library` for this CPU if there is one (and NATIVE_ENV allows it)."""
     import os
 

@@ -317,29 +317,27 @@ def replan_claims(records: Sequence[Mapping[str, Any]], replanner: Mapping[str, 
                                                      and m["moved_over_warm"] <= MOVED_OVER_WARM_MAX)
         out.append({"scene": scene, "claim": f"goal moved 2 cm: run wall <= {MOVED_OVER_WARM_MAX}x the identical "
                                              "scene's (same process)", "holds": holds})
-    rep = replanner or {}
-    for claim, ok in ((f"Planner.replan, 12 goal moves of 1-5 cm: median wall <= {REPLAN_MEDIAN_WALL_MAX_S * 1e3:.0f} ms "
-                       "with the NL check of every container",
-                       rep.get("median_wall_s") is not None and rep["median_wall_s"] <= REPLAN_MEDIAN_WALL_MAX_S),
-                      (f"Planner.replan: median OCP solve <= {REPLAN_MEDIAN_SOLVE_MAX_S * 1e3:.0f} ms",
-                       rep.get("median_solve_s") is not None and rep["median_solve_s"] <= REPLAN_MEDIAN_SOLVE_MAX_S),
-                      ("Planner.replan: every plan verified", bool(rep.get("all_verified")))):
-        out.append({"scene": REPLAN_SCENE, "claim": claim, "holds": ok if replanner else "not run"})
-    return out
+    wall = (f"Planner.replan, 12 goal moves of 1-5 cm: median wall <= {REPLAN_MEDIAN_WALL_MAX_S * 1e3:.0f} ms "
+            "with the NL check of every container")
+    return out + _replanner_claims(REPLAN_SCENE, replanner, wall)
+
+
+def _replanner_claims(scene: str, rep: Mapping[str, Any] | None, wall_claim: str) -> list[dict[str, Any]]:
+    """The re-plan targets on one re-plan record: median wall, median OCP solve, all verified."""
+    r = rep or {}
+    checks = ((wall_claim, r.get("median_wall_s") is not None and r["median_wall_s"] <= REPLAN_MEDIAN_WALL_MAX_S),
+              (f"Planner.replan: median OCP solve <= {REPLAN_MEDIAN_SOLVE_MAX_S * 1e3:.0f} ms",
+               r.get("median_solve_s") is not None and r["median_solve_s"] <= REPLAN_MEDIAN_SOLVE_MAX_S),
+              ("Planner.replan: every plan verified", bool(r.get("all_verified"))))
+    return [{"scene": scene, "claim": claim, "holds": ok if rep else "not run"} for claim, ok in checks]
 
 
 def native_replan_claims(replanner: Mapping[str, Any] | None) -> list[dict[str, Any]]:
     """The re-plan targets again with native builds (`sloshplan prepare`); none when not run."""
     if not replanner:
         return []
-    scene = f"{REPLAN_SCENE} (native builds)"
-    return [{"scene": scene, "claim": f"Planner.replan: median wall <= {REPLAN_MEDIAN_WALL_MAX_S * 1e3:.0f} ms",
-             "holds": replanner.get("median_wall_s") is not None
-             and replanner["median_wall_s"] <= REPLAN_MEDIAN_WALL_MAX_S},
-            {"scene": scene, "claim": f"Planner.replan: median OCP solve <= {REPLAN_MEDIAN_SOLVE_MAX_S * 1e3:.0f} ms",
-             "holds": replanner.get("median_solve_s") is not None
-             and replanner["median_solve_s"] <= REPLAN_MEDIAN_SOLVE_MAX_S},
-            {"scene": scene, "claim": "Planner.replan: every plan verified", "holds": bool(replanner.get("all_verified"))}]
+    wall = f"Planner.replan: median wall <= {REPLAN_MEDIAN_WALL_MAX_S * 1e3:.0f} ms"
+    return _replanner_claims(f"{REPLAN_SCENE} (native builds)", replanner, wall)
 
 
 def evaluate_claims(records: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
@@ -391,13 +389,18 @@ def run_bench(*, full: bool = False, out_dir: Path, scenes: Sequence[str] | None
         sweep_summary = run_sweep(out_dir=out_dir)
         echo(sweep_summary["markdown"])
     claims = evaluate_claims(records) + replan_claims(records, replanner) + native_replan_claims(replanner_native)
+    sweep_record = None if sweep_summary is None else {k: v for k, v in sweep_summary.items() if k != "results"}
     summary = {"machine": machine, "full": full, "wall_s": time.perf_counter() - t0, "scenes": records,
-               "replanner": replanner, "replanner_native": replanner_native, "claims": claims, "sweep": None if sweep_summary is None else
-               {k: v for k, v in sweep_summary.items() if k != "results"}}
+               "replanner": replanner, "replanner_native": replanner_native, "claims": claims, "sweep": sweep_record}
     _write_outputs(summary, out_dir, sweep_summary, results_md if full else None, full)
     for c in claims:
         echo(f"claim {c['scene']}: {c['claim']}: {c['holds']}")
     return summary
+
+
+def _echo_medians(echo: Callable[[str], None], label: str, rep: Mapping[str, Any]) -> None:
+    echo(f"  {label}median wall {_fmt(rep['median_wall_s'])} s, median OCP {_fmt(rep['median_solve_s'])} s, "
+         f"all verified {rep['all_verified']}")
 
 
 def _replanner(wanted: bool, echo: Callable[[str], None]) -> dict[str, Any] | None:
@@ -408,8 +411,7 @@ def _replanner(wanted: bool, echo: Callable[[str], None]) -> dict[str, Any] | No
 
     echo(f"bench: Planner.replan on {REPLAN_SCENE} ...")
     rep = bench_replanner(SCENES_DIR / f"{REPLAN_SCENE}.yaml")
-    echo(f"  median wall {_fmt(rep['median_wall_s'])} s, median OCP {_fmt(rep['median_solve_s'])} s, "
-         f"all verified {rep['all_verified']}")
+    _echo_medians(echo, "", rep)
     return rep
 
 
@@ -419,9 +421,8 @@ def _replanners_both_builds(echo: Callable[[str], None]) -> tuple[dict[str, Any]
 
     echo(f"bench: Planner.replan on {REPLAN_SCENE}, -O1 and native builds alternating ...")
     o1, native = bench_replan_builds(SCENES_DIR / f"{REPLAN_SCENE}.yaml")
-    for label, rep in (("-O1", o1), ("native", native)):
-        echo(f"  {label}: median wall {_fmt(rep['median_wall_s'])} s, median OCP {_fmt(rep['median_solve_s'])} s, "
-             f"all verified {rep['all_verified']}")
+    _echo_medians(echo, "-O1: ", o1)
+    _echo_medians(echo, "native: ", native)
     return o1, native
 
 

@@ -220,7 +220,7 @@ def _prepare_lines(rep: Mapping[str, Any]) -> list[str]:
     prep = rep.get("prepare")
     if not prep:
         return []
-    built = "; ".join(f"{b['tag']} {'compiled in ' + format(b['wall_s'], '.0f') + ' s' if b['compiled'] else 'already built'}"
+    built = "; ".join(f"{b['tag']} " + (f"compiled in {b['wall_s']:.0f} s" if b["compiled"] else "already built")
                       for b in prep["builds"]) or "nothing to build"
     ratio = rep.get("solve_ratio_median")
     return [f"After `sloshplan prepare` of the scene ({_f(prep['wall_s'], '.1f')} s: the plan, then the native builds "

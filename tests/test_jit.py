@@ -148,7 +148,7 @@ def test_a_native_build_replaces_the_O1_library_where_it_is_allowed(tmp_path, mo
     library = tmp_path / diag["jit_library"].split("/")[-1]
     assert [e.library for e in used] == [library] and library.parent == tmp_path
     (tmp_path / f"{library.stem}.npz").write_bytes(b"bounds")  # a side file, as refine's
-    assert jit.native_build(library) is None
+    assert jit.loadable_native(library) is None
 
     native, already = jit.build_native(used[0])
     assert not already and native == jit.native_path(library)
