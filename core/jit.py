@@ -132,13 +132,15 @@ def _cached_library(tag: str, digest: str, make_source: Callable[[], str], compi
         if all(entry.library != library for entry in recorder):
             recorder.append(CachedLibrary(tag, library, make_source, compiler))
     if library.exists():
-        return loadable_native(library) or library, True
+        found = loadable_native(library) or library
+        mark_used(*{library, found})
+        return found, True
     if shutil.which(compiler) is None:
         raise RuntimeError(f"no C compiler {compiler!r} on PATH")
     _refuse_second_overrun(tag)
     directory.mkdir(parents=True, exist_ok=True)
     try:
-        with _exclusive_lock(directory / f"{tag}_{digest}.lock", _wait_limit_s()) as lock_fd:
+        with exclusive_lock(directory / f"{tag}_{digest}.lock", _wait_limit_s()) as lock_fd:
             if library.exists():  # built by another process while this one waited for the lock
                 return library, True
             source = make_source()
@@ -212,9 +214,30 @@ def cpu_id() -> str:
     return hashlib.sha256("\n".join(described).encode()).hexdigest()[:12]
 
 
+def mark_used(*libraries: "Path") -> None:
+    """Set the libraries' modification time to now: a library's mtime is when it was last loaded
+    (`sloshplan cache --prune-days` removes those unused for long). A read-only cache is left as is."""
+    import os
+
+    for library in libraries:
+        with contextlib.suppress(OSError):
+            os.utime(library)
+
+
+NATIVE_PREFIX = "native-"
+"""Native builds for a kind of CPU live in the cache's folder `native-<cpu id>/`."""
+
+
+def is_native_build(library: "str | Path | None") -> bool:
+    """Whether the cache library at `library` is a native build (in a `native-<cpu id>/` folder)."""
+    from pathlib import Path
+
+    return library is not None and Path(library).parent.name.startswith(NATIVE_PREFIX)
+
+
 def native_path(library: "Path") -> "Path":
     """Where the native build of cache library `library` goes (one folder per kind of CPU)."""
-    return library.parent / f"native-{cpu_id()}" / library.name
+    return library.parent / f"{NATIVE_PREFIX}{cpu_id()}" / library.name
 
 
 def loadable_native(library: "Path") -> "Path | None":
@@ -238,7 +261,7 @@ def build_native(entry: CachedLibrary) -> tuple["Path", bool]:
     if shutil.which(entry.compiler) is None:
         raise RuntimeError(f"no C compiler {entry.compiler!r} on PATH")
     target.parent.mkdir(parents=True, exist_ok=True)
-    with _exclusive_lock(target.with_suffix(".lock"), _wait_limit_s()) as lock_fd:
+    with exclusive_lock(target.with_suffix(".lock"), _wait_limit_s()) as lock_fd:
         if not target.exists():
             source = entry.make_source()
             logger.info("compiling %s (%d kB of C) for this CPU (%s) into %s", entry.tag, len(source) // 1024,
@@ -377,7 +400,7 @@ LOCK_POLL_S = 0.05
 
 
 @contextlib.contextmanager
-def _exclusive_lock(path: "Path", wait_s: float = float("inf")) -> Iterator[int | None]:
+def exclusive_lock(path: "Path", wait_s: float = float("inf")) -> Iterator[int | None]:
     """Hold an exclusive advisory lock on `path` (fcntl.flock; a no-op where there is no fcntl),
     waiting at most `wait_s` for it; yields the locked file descriptor (None without fcntl).
 

@@ -1,4 +1,4 @@
-"""The `sloshplan` command line: run, batch, check, prepare, schema, simulate, bench.
+"""The `sloshplan` command line: run, batch, check, prepare, cache, schema, simulate, bench.
 
 Exit codes (CONTRACT.md): 0 planned and verified; 2 bad input (one line on stderr naming the key
 or file, nothing written); 3 no plan meets the limits (OUTDIR/report.json says why, no
@@ -14,6 +14,7 @@ import logging
 import os
 import sys
 import tempfile
+import time
 from pathlib import Path
 from typing import Any, Callable, Optional
 
@@ -259,6 +260,42 @@ def prepare(scenes: list[Path] = typer.Argument(..., help="Scene files (YAML).")
     if not done.builds:
         typer.echo("native build: none (the plans loaded no compiled problem: optimizer.jit off, "
                    "SLOSHPLAN_OCP_JIT=0 or no C compiler)")
+
+
+def _mb(n_bytes: int) -> str:
+    return f"{n_bytes / 1e6:.1f} MB"
+
+
+@app.command()
+@_guarded
+def cache(prune_days: Optional[float] = typer.Option(None, "--prune-days", min=0.0,
+                                                     help="Remove libraries not loaded for this many days."),
+          dry_run: bool = typer.Option(False, "--dry-run", help="--prune-days: list what would go, remove nothing.")
+          ) -> None:
+    """Show the compile cache (SLOSHPLAN_CACHE_DIR), or remove what has not been loaded for a while.
+
+    A library's last use is its modification time, set on every load. A native build goes with its -O1 library."""
+    from sloshplan import jit
+    from sloshplan.cache import inventory, prune
+
+    inv = inventory()
+    now = time.time()
+    natives = [e for e in inv.entries if e.native_cpu is not None]
+    here = [e for e in natives if e.native_cpu == jit.cpu_id()]
+    typer.echo(f"cache: {inv.directory} ({_mb(inv.total_bytes)})")
+    typer.echo(f"libraries: {len(inv.entries) - len(natives)} -O1, {len(here)} native for this CPU, "
+               f"{len(natives) - len(here)} native for other CPUs")
+    if inv.entries:
+        idle = sorted(e.idle_days(now) for e in inv.entries)
+        typer.echo(f"last loaded: {idle[0]:.1f} to {idle[-1]:.1f} days ago")
+    if prune_days is None:
+        return
+    done = prune(inv, prune_days, dry_run=dry_run, now_s=now)
+    verb = "would remove" if dry_run else "removed"
+    typer.echo(f"{verb}: {len(done.removed)} libraries and {len(done.build_folders)} build folders "
+               f"not used for {prune_days:g} days ({_mb(done.freed_bytes)})")
+    for entry in done.busy:
+        typer.echo(f"left: {entry.folder / entry.name} (another process holds its lock)")
 
 
 @app.command()
