@@ -11,6 +11,7 @@ import logging
 from pathlib import Path
 from typing import Any, Mapping
 
+from sloshplan.jit import is_native_build
 from sloshplan.stages.export import (atomic_outdir, jsonable, law_summary, stages_summary,
                                      verification_summary, write_json)
 
@@ -82,6 +83,8 @@ def summary_rows(result: Any) -> list[tuple[str, str]]:
             how = {"compiled": "compiled to C for a new problem shape (once; later runs of this shape load it)",
                    "loaded": "loaded (compiled by an earlier run)", "in memory": "in memory",
                    "virtual machine": "CasADi virtual machine (not compiled)"}.get(build["ocp_build"], build["ocp_build"])
+            if build["ocp_build"] in ("loaded", "in memory") and is_native_build(build.get("ocp_library")):
+                how = f"{build['ocp_build']}: the build for this CPU (made by sloshplan prepare)"
             if build["ocp_build"] == "virtual machine" and "time budget" in str(build.get("ocp_jit_error") or ""):
                 how += "; its C compile did not fit the run's time budget and goes on in the background"
             rows.append(("OCP problem", f"{how}, {build.get('ocp_build_wall_s', 0.0):.2f} s"))

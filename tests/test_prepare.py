@@ -66,6 +66,7 @@ def test_prepare_builds_the_scene_problems_for_this_cpu_and_later_runs_load_them
     assert a["ocp_build"] == b["ocp_build"] == "loaded"  # neither run compiled anything
     assert b["t_end_s"] == pytest.approx(a["t_end_s"], rel=NATIVE_SAME_T_END_REL)
     assert b["iterations"] == a["iterations"]
+    assert "the build for this CPU" in native.stdout and "the build for this CPU" not in o1.stdout
 
     again = _cli("prepare", str(scene), env=env, cwd=tmp_path)
     assert again.returncode == 0 and "(already built)" in again.stdout, again.stderr
