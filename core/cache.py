@@ -75,7 +75,8 @@ def _size(path: Path) -> int:
 def _entries(folder: Path, native_cpu: str | None) -> list[CacheEntry]:
     groups: dict[str, list[Path]] = {}
     for path in folder.iterdir():
-        if path.is_file() and not path.name.startswith(".") and path.suffix in (".so", ".npz", ".lock"):
+        if (path.is_file() and not path.name.startswith((".", jit.SLOT_PREFIX))
+                and path.suffix in (".so", ".npz", ".lock")):
             groups.setdefault(path.stem, []).append(path)
     out = []
     for name, files in sorted(groups.items()):
@@ -100,7 +101,7 @@ def inventory(directory: Path | None = None) -> CacheInventory:
         elif path.is_dir() and path.name.startswith("build-"):
             builds.append(path)
             other += _size(path)
-        elif path.is_file() and path.suffix not in (".so", ".npz", ".lock"):
+        elif path.is_file() and (path.name.startswith(jit.SLOT_PREFIX) or path.suffix not in (".so", ".npz", ".lock")):
             other += _size(path)
     return CacheInventory(root, tuple(entries), tuple(builds), other)
 

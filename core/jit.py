@@ -10,6 +10,7 @@ import atexit
 import contextlib
 import logging
 import shutil
+import subprocess
 import tempfile
 from dataclasses import dataclass
 from functools import lru_cache
@@ -347,37 +348,141 @@ def compile_estimate_s(kb: float, flags: tuple[str, ...], directory: "Path") -> 
     return kb * (max(rates[-RATE_SAMPLES:]) if rates else DEFAULT_RATE_S_PER_KB)
 
 
+COMPILE_MB_BASE = 200.0
+COMPILE_MB_PER_KB = 0.16
+"""gcc's peak memory for a compile of `kb` kB of CasADi's C: COMPILE_MB_BASE + COMPILE_MB_PER_KB
+* kb (MB of 2^20 bytes, as budget.BYTES_PER_MB). Measured peak RSS at -O1: 692 MB for 3701 kB
+of C (a 4-container FATROP problem), 2948 MB for 19738 kB (32 containers); 0.8-0.9 GB at -O3
+-march=native for matrix_arc's 5.5 MB. The line lies 14 % above the two -O1 points."""
+MEMORY_SHARE = 0.8
+"""A compile starts only if its estimate, plus those of the compiles already running from this
+cache, fits in this share of the memory the machine (or its cgroup) has available."""
+SLOT_PREFIX = "compile-slot-"
+"""In the cache directory: `compile-slot-<i>.lock`, one lock per compile that may run at once
+(`compile_slots()`); the holder writes its memory estimate (MB) into it."""
+
+
+def compile_memory_mb(kb: float) -> float:
+    """gcc's estimated peak memory (MB) for `kb` kB of C (COMPILE_MB_BASE, COMPILE_MB_PER_KB)."""
+    return COMPILE_MB_BASE + COMPILE_MB_PER_KB * kb
+
+
+def compile_slots() -> int:
+    """How many compiles from one cache may run at once: one per CPU this process may use."""
+    import os
+
+    try:
+        return max(len(os.sched_getaffinity(0)), 1)
+    except (AttributeError, OSError):
+        return max(os.cpu_count() or 1, 1)
+
+
+MEMINFO = "/proc/meminfo"
+CGROUP_DIR = "/sys/fs/cgroup"
+"""Where `available_memory_mb` reads the machine's and this process' cgroup (v2) memory."""
+
+
+def available_memory_mb() -> float | None:
+    """Memory the machine has available now (MemAvailable), or less if this process' cgroup
+    (v2) allows less; None where neither can be read."""
+    found: list[float] = []
+    with contextlib.suppress(OSError, ValueError, IndexError):
+        with open(MEMINFO) as fh:
+            for line in fh:
+                if line.startswith("MemAvailable:"):
+                    found.append(float(line.split()[1]) / 1024.0)
+    with contextlib.suppress(OSError, ValueError):
+        with open(f"{CGROUP_DIR}/memory.max") as fh:
+            limit = fh.read().strip()
+        with open(f"{CGROUP_DIR}/memory.current") as fh:
+            current = float(fh.read().strip())
+        if limit != "max":
+            found.append((float(limit) - current) / (1024.0 * 1024.0))
+    return min(found) if found else None
+
+
+class CompileRefused(RuntimeError):
+    """A compile was not started: the machine has not the memory it needs."""
+
+
+@contextlib.contextmanager
+def compile_slot(directory: "Path", need_mb: float, wait_s: float) -> Iterator[int | None]:
+    """Hold one of `compile_slots()` compile slots of `directory` for a compile estimated at
+    `need_mb` MB, waiting at most `wait_s` for a free one; yields its locked descriptor (None
+    without fcntl) for the compiler to inherit, as the library's lock.
+
+    Raises CompileRefused when `need_mb` plus the estimates of the compiles holding the other
+    slots exceeds MEMORY_SHARE of `available_memory_mb()`, and CompileTimeout when no slot frees
+    up in time. The parent's descriptor is closed on exit; a detached compiler keeps the slot."""
+    import os
+    import time
+
+    try:
+        import fcntl
+    except ImportError:
+        yield None
+        return
+    deadline = time.monotonic() + wait_s
+    while True:
+        fd, others = _take_slot(directory, fcntl)
+        if fd is not None:
+            break
+        if time.monotonic() >= deadline:
+            raise CompileTimeout(f"all {compile_slots()} compile slots of {directory} stayed busy "
+                                 f"for the {wait_s:.1f} s the run could wait")
+        time.sleep(LOCK_POLL_S)
+    try:
+        available = available_memory_mb()
+        if available is not None and need_mb + others > MEMORY_SHARE * available:
+            raise CompileRefused(f"a compile needs about {need_mb:.0f} MB (with the {others:.0f} MB of the "
+                                 f"compiles running) and {available:.0f} MB are available")
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, f"{need_mb:.0f}\n".encode(), 0)
+        yield fd
+    finally:
+        os.close(fd)
+
+
+def _take_slot(directory: "Path", fcntl: Any) -> tuple[int | None, float]:
+    """The descriptor of a free slot, locked (None: all busy), and the memory estimates (MB)
+    the holders of the busy ones wrote."""
+    import os
+
+    directory.mkdir(parents=True, exist_ok=True)
+    mine, others = None, 0.0
+    for i in range(compile_slots()):
+        fd = os.open(directory / f"{SLOT_PREFIX}{i}.lock", os.O_RDWR | os.O_CREAT, 0o644)
+        if mine is None:
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                mine = fd
+                continue
+            except BlockingIOError:
+                pass
+        with contextlib.suppress(ValueError):
+            others += float(os.pread(fd, 32, 0).decode().strip() or 0.0)
+        os.close(fd)
+    return mine, others
+
+
 def _build_library(source: str, tag: str, library: "Path", compiler: str, flags: tuple[str, ...],
                    lock_fd: int | None = None) -> None:
     """Compile `source` in a private temporary folder, then rename the result to `library`.
 
-    A compile may take COMPILE_BUDGET_SHARE of what is left of the run's time budget: past it this
-    raises RuntimeError (the caller solves on CasADi's virtual machine instead) but the compiler
-    goes on, detached, and puts the library in place when it is done, so that the next run of the
-    problem finds it. The compiler inherits the library's lock (`lock_fd`) and holds it until it
-    is done, so another process asking for the library meanwhile waits for this build (within
-    its own budget) instead of starting a second compile of it.
+    The compile first takes a compile slot of the cache (`compile_slot`: at most one compile per
+    CPU, and none the machine's available memory cannot hold: CompileRefused). It may take
+    COMPILE_BUDGET_SHARE of what is left of the run's time budget: past it this raises
+    RuntimeError (the caller solves on CasADi's virtual machine instead) but the compiler goes on,
+    detached, and puts the library in place when it is done, so that the next run of the problem
+    finds it. The compiler inherits the library's lock (`lock_fd`) and its slot and holds them
+    until it is done, so another process asking for the library meanwhile waits for this build
+    (within its own budget) instead of starting a second compile of it.
     """
-    import os
-    import shlex
-    import subprocess
-
-    work = tempfile.mkdtemp(prefix="build-", dir=library.parent)
-    c_file, so_file = os.path.join(work, f"{tag}.c"), os.path.join(work, f"{tag}.so")
-    with open(c_file, "w") as fh:
-        fh.write(source)
-    compile_cmd = " ".join(shlex.quote(a) for a in [compiler, *flags, "-shared", "-fPIC", "-o", so_file, c_file, "-lm"])
-    # The shell renames the result into place (atomic: no process ever loads a partial library)
-    # and removes the build folder, whether or not this process is still there to see it.
-    # The compile's own duration goes to the rate log (also when it finishes in the background).
     kb = max(len(source) / 1024.0, 1e-3)
-    rates = shlex.quote(str(library.parent / COMPILE_RATE_LOG))
-    script = (f"t0=$(date +%s%N); {compile_cmd} 2> {shlex.quote(os.path.join(work, 'stderr'))} && mv "
-              f"{shlex.quote(so_file)} {shlex.quote(str(library))}; status=$?; "
-              f"[ $status -eq 0 ] && echo \"{kb:.1f} $(( $(date +%s%N) - t0 )) {' '.join(flags)}\" >> {rates}; "
-              f"cat {shlex.quote(os.path.join(work, 'stderr'))} >&2; rm -rf {shlex.quote(work)}; exit $status")
-    proc = subprocess.Popen(["sh", "-c", script], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
-                            start_new_session=True, pass_fds=() if lock_fd is None else (lock_fd,))
+    root = library.parent.parent if library.parent.name.startswith(NATIVE_PREFIX) else library.parent
+    with compile_slot(root, compile_memory_mb(kb), _wait_limit_s()) as slot_fd:
+        held = tuple(fd for fd in (lock_fd, slot_fd) if fd is not None)
+        proc = _start_compile(source, kb, tag, library, compiler, flags, held)
     left = _wait_limit_s()
     estimate = compile_estimate_s(kb, flags, library.parent)
     if estimate > ESTIMATE_SKIP_FACTOR * left:
@@ -393,6 +498,29 @@ def _build_library(source: str, tag: str, library: "Path", compiler: str, flags:
         raise CompileTimeout(f"{compiler} did not finish within the run's time budget") from None
     if proc.returncode != 0 or not library.exists():
         raise RuntimeError(f"{compiler} failed: {(err or '').strip().splitlines()[:1]}")
+
+
+def _start_compile(source: str, kb: float, tag: str, library: "Path", compiler: str, flags: tuple[str, ...],
+                   held: tuple[int, ...]) -> "subprocess.Popen[str]":
+    """Write `source` to a private build folder and start the detached compile (it inherits the
+    descriptors `held`); the shell renames the result into place (atomic: no process ever loads a
+    partial library), logs the compile's duration to the rate log (also when it finishes in the
+    background) and removes the build folder, whether or not this process is still there."""
+    import os
+    import shlex
+
+    work = tempfile.mkdtemp(prefix="build-", dir=library.parent)
+    c_file, so_file = os.path.join(work, f"{tag}.c"), os.path.join(work, f"{tag}.so")
+    with open(c_file, "w") as fh:
+        fh.write(source)
+    compile_cmd = " ".join(shlex.quote(a) for a in [compiler, *flags, "-shared", "-fPIC", "-o", so_file, c_file, "-lm"])
+    rates = shlex.quote(str(library.parent / COMPILE_RATE_LOG))
+    script = (f"t0=$(date +%s%N); {compile_cmd} 2> {shlex.quote(os.path.join(work, 'stderr'))} && mv "
+              f"{shlex.quote(so_file)} {shlex.quote(str(library))}; status=$?; "
+              f"[ $status -eq 0 ] && echo \"{kb:.1f} $(( $(date +%s%N) - t0 )) {' '.join(flags)}\" >> {rates}; "
+              f"cat {shlex.quote(os.path.join(work, 'stderr'))} >&2; rm -rf {shlex.quote(work)}; exit $status")
+    return subprocess.Popen(["sh", "-c", script], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                            start_new_session=True, pass_fds=held)
 
 
 LOCK_POLL_S = 0.05

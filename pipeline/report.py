@@ -85,8 +85,13 @@ def summary_rows(result: Any) -> list[tuple[str, str]]:
                    "virtual machine": "CasADi virtual machine (not compiled)"}.get(build["ocp_build"], build["ocp_build"])
             if build["ocp_build"] in ("loaded", "in memory") and is_native_build(build.get("ocp_library")):
                 how = f"{build['ocp_build']}: the build for this CPU (made by sloshplan prepare)"
-            if build["ocp_build"] == "virtual machine" and "time budget" in str(build.get("ocp_jit_error") or ""):
+            jit_error = str(build.get("ocp_jit_error") or "")
+            if build["ocp_build"] == "virtual machine" and "time budget" in jit_error:
                 how += "; its C compile did not fit the run's time budget and goes on in the background"
+            elif build["ocp_build"] == "virtual machine" and "MB are available" in jit_error:
+                how += "; its C compile needs more memory than the machine has available (not started)"
+            elif build["ocp_build"] == "virtual machine" and "compile slots" in jit_error:
+                how += "; other compiles held every compile slot for the time the run could wait"
             rows.append(("OCP problem", f"{how}, {build.get('ocp_build_wall_s', 0.0):.2f} s"))
     rows += _joint_rows(result)
     if getattr(result, "planner", None):

@@ -45,6 +45,7 @@ def _layout(root: Path) -> dict[str, Path]:
 def test_the_inventory_groups_side_files_and_tells_native_builds(tmp_path):
     files = _layout(tmp_path)
     (tmp_path / jit.COMPILE_RATE_LOG).write_text("4000.0 40000000000 -O1\n")
+    (tmp_path / f"{jit.SLOT_PREFIX}0.lock").write_text("900\n")  # a compile slot: not a library
     inv = cache.inventory(tmp_path)
     by_path = {e.folder / f"{e.name}.so": e for e in inv.entries}
     assert set(by_path) == set(files.values())
@@ -52,7 +53,7 @@ def test_the_inventory_groups_side_files_and_tells_native_builds(tmp_path):
     assert old.native_cpu is None and old.finished and old.size_bytes == 1010 and len(old.files) == 3
     assert old.idle_days(NOW_S) == OLD_DAYS
     assert by_path[files["old_native"]].native_cpu == "abc123"
-    assert inv.total_bytes == 5 * 1010 + len("4000.0 40000000000 -O1\n")
+    assert inv.total_bytes == 5 * 1010 + len("4000.0 40000000000 -O1\n") + len("900\n")
 
 
 def test_prune_removes_what_was_not_loaded_for_the_given_days_and_the_native_builds_that_go_with_it(tmp_path):

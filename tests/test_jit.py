@@ -4,6 +4,7 @@ run's time budget cuts short finishes in the background for the next run."""
 from __future__ import annotations
 
 import time
+from pathlib import Path
 
 import pytest
 
@@ -168,3 +169,129 @@ def test_a_native_build_replaces_the_O1_library_where_it_is_allowed(tmp_path, mo
 def test_the_cpu_id_is_a_stable_short_hash():
     assert jit.cpu_id() == jit.cpu_id()
     assert len(jit.cpu_id()) == 12 and int(jit.cpu_id(), 16) >= 0
+
+
+def test_a_compile_the_available_memory_cannot_hold_is_not_started(tmp_path, monkeypatch):
+    """The estimate comes before anything is written or started: no build folder, no library,
+    and the caller's virtual-machine fallback (a RuntimeError) takes over."""
+    monkeypatch.setenv("SLOSHPLAN_CACHE_DIR", str(tmp_path))
+    monkeypatch.setattr(jit, "available_memory_mb", lambda: 100.0)  # less than gcc's start-up needs
+    with pytest.raises(jit.CompileRefused, match="needs about 200 MB"):
+        jit.compiled_library("int one(void) { return 1; }\n", "refused")
+    assert not list(tmp_path.glob("*.so")) and not list(tmp_path.glob("build-*"))
+    assert issubclass(jit.CompileRefused, RuntimeError)
+
+
+def _hold_slot(directory, index: int, estimate_mb: float):
+    import fcntl
+
+    fh = open(directory / f"{jit.SLOT_PREFIX}{index}.lock", "a+")
+    fcntl.flock(fh.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)  # another open file: as another process
+    fh.write(f"{estimate_mb:.0f}\n")
+    fh.flush()
+    return fh
+
+
+def test_compiles_wait_for_a_free_slot_and_count_the_memory_of_running_ones(tmp_path, monkeypatch):
+    """With every slot held a compile waits within its budget, then gives up (CompileTimeout);
+    with a free slot it counts the holders' estimates against the available memory."""
+    monkeypatch.setenv("SLOSHPLAN_CACHE_DIR", str(tmp_path))
+    source = "int two(void) { return 2; }\n"
+    need = jit.compile_memory_mb(len(source) / 1024.0)
+    monkeypatch.setattr(jit, "compile_slots", lambda: 1)
+    busy = _hold_slot(tmp_path, 0, 500.0)
+    monkeypatch.setattr(budget, "remaining_s", lambda: 0.4)  # 0.2 s of wait
+    t0 = time.monotonic()
+    with pytest.raises(jit.CompileTimeout, match="compile slots"):
+        jit.compiled_library(source, "slots")
+    assert 0.15 < time.monotonic() - t0 < 5.0
+
+    monkeypatch.setattr(budget, "remaining_s", lambda: float("inf"))
+    monkeypatch.setattr(jit, "compile_slots", lambda: 2)
+    monkeypatch.setattr(jit, "available_memory_mb", lambda: (need + 500.0) / jit.MEMORY_SHARE - 1.0)
+    with pytest.raises(jit.CompileRefused, match="500 MB of the compiles running"):
+        jit.compiled_library(source, "slots")
+    monkeypatch.setattr(jit, "available_memory_mb", lambda: (need + 500.0) / jit.MEMORY_SHARE + 1.0)
+    lib, hit = jit.compiled_library(source, "slots")
+    assert not hit and lib.exists()
+    busy.close()
+    assert (tmp_path / f"{jit.SLOT_PREFIX}1.lock").read_text().strip() == f"{need:.0f}"
+
+
+def test_a_background_compile_holds_its_slot_until_it_is_done(tmp_path, monkeypatch):
+    import fcntl
+
+    monkeypatch.setenv("SLOSHPLAN_CACHE_DIR", str(tmp_path))
+    monkeypatch.setattr(jit, "compile_slots", lambda: 1)
+    body = "\n".join(f"double k{i}(double x) {{ return x * {i}.5 - 3; }}" for i in range(4000))
+    monkeypatch.setattr(budget, "remaining_s", lambda: 0.01)
+    with pytest.raises(jit.CompileTimeout):
+        jit.compiled_library(body, "slotted")
+    with open(tmp_path / f"{jit.SLOT_PREFIX}0.lock", "a") as fh:
+        with pytest.raises(BlockingIOError):  # the detached compiler has it
+            fcntl.flock(fh.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+        deadline = time.monotonic() + BACKGROUND_WAIT_S
+        while time.monotonic() < deadline and not list(tmp_path.glob("slotted_*.so")):
+            time.sleep(0.2)
+        assert list(tmp_path.glob("slotted_*.so"))
+        while time.monotonic() < deadline:  # the shell cleans up after the rename, then exits
+            try:
+                fcntl.flock(fh.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+                break
+            except BlockingIOError:
+                time.sleep(0.2)
+        else:
+            pytest.fail("the slot stayed held after the compile")
+
+
+def test_the_memory_estimate_is_above_the_measured_compiles_and_memory_is_read():
+    measured_mb = {3701.0: 692.0, 19738.0: 2948.0}  # kB of C -> gcc -O1 peak RSS (MB of 2^20 bytes)
+    for kb, mb in measured_mb.items():
+        assert mb < jit.compile_memory_mb(kb) < 1.2 * mb
+    available = jit.available_memory_mb()
+    assert available is None or available > 0.0
+
+
+def test_available_memory_is_the_machines_or_its_cgroups_whichever_is_less(tmp_path, monkeypatch):
+    (tmp_path / "meminfo").write_text("MemTotal:  16000000 kB\nMemAvailable:  8192000 kB\n")
+    monkeypatch.setattr(jit, "MEMINFO", str(tmp_path / "meminfo"))
+    monkeypatch.setattr(jit, "CGROUP_DIR", str(tmp_path / "no-cgroup"))
+    assert jit.available_memory_mb() == pytest.approx(8000.0)
+    (tmp_path / "memory.max").write_text(f"{2 * 1024**3}\n")
+    (tmp_path / "memory.current").write_text(f"{512 * 1024**2}\n")
+    monkeypatch.setattr(jit, "CGROUP_DIR", str(tmp_path))
+    assert jit.available_memory_mb() == pytest.approx(1536.0)
+    (tmp_path / "memory.max").write_text("max\n")  # no cgroup limit
+    assert jit.available_memory_mb() == pytest.approx(8000.0)
+    monkeypatch.setattr(jit, "MEMINFO", str(tmp_path / "none"))
+    monkeypatch.setattr(jit, "CGROUP_DIR", str(tmp_path / "none"))
+    assert jit.available_memory_mb() is None
+
+
+def test_a_run_the_machine_cannot_compile_for_plans_on_the_virtual_machine_and_says_why(tmp_path, monkeypatch):
+    """End to end: a new shape's compile refused for memory leaves no library and no build folder,
+    and the plan is still made (CasADi's virtual machine) and verified; the summary says why."""
+    import yaml
+
+    from sloshplan.pipeline.report import summary_rows
+    from sloshplan.pipeline.run import run
+    from sloshplan.pipeline.scene import load_scene
+    from sloshplan.stages import refine, verify
+
+    monkeypatch.setenv("SLOSHPLAN_CACHE_DIR", str(tmp_path / "cache"))
+    monkeypatch.setenv(jit.OCP_JIT_ENV, "1")
+    monkeypatch.setattr(jit, "available_memory_mb", lambda: 150.0)
+    refine.clear_compiled()
+    verify.clear_compiled()
+    data = yaml.safe_load((Path(__file__).resolve().parent.parent / "data" / "scenes" / "semicircle.yaml").read_text())
+    data["optimizer"].update({"n_intervals": 24, "jit": "on"})
+    scene_file = tmp_path / "small.yaml"
+    scene_file.write_text(yaml.safe_dump(data))
+    result = run(load_scene(scene_file), base_dir=tmp_path, baselines=False)
+    refine.clear_compiled()
+    verify.clear_compiled()
+    assert result.error is None and result.verification.passed
+    build = result.refinement.build
+    assert build["ocp_build"] == "virtual machine" and "MB are available" in build["ocp_jit_error"]
+    assert "needs more memory than the machine has available" in dict(summary_rows(result))["OCP problem"]
+    assert not list((tmp_path / "cache").glob("**/*.so")) and not list((tmp_path / "cache").glob("build-*"))
