@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import logging
 import os
+import re
 import shutil
 import time
 from dataclasses import dataclass
@@ -26,7 +27,7 @@ DAY_S = 86400.0
 
 @dataclass(frozen=True)
 class CacheEntry:
-    """One library of the cache with its side files (`<name>.npz`, `<name>.lock`)."""
+    """One library of the cache with its side files (`LIBRARY_FILE`)."""
 
     name: str  # <tag>_<digest>
     folder: Path
@@ -72,12 +73,17 @@ def _size(path: Path) -> int:
         return 0
 
 
+LIBRARY_FILE = re.compile(r"^(?P<name>[A-Za-z0-9_]+_[0-9a-f]{20})\.")
+"""A cache library's files: `<tag>_<20 hex digits>.so` and its side files `<same>.<anything>`
+(bounds `.npz`, lock `.lock`, kept solver set-ups `.<hash>.nlpsol`)."""
+
+
 def _entries(folder: Path, native_cpu: str | None) -> list[CacheEntry]:
     groups: dict[str, list[Path]] = {}
     for path in folder.iterdir():
-        if (path.is_file() and not path.name.startswith((".", jit.SLOT_PREFIX))
-                and path.suffix in (".so", ".npz", ".lock")):
-            groups.setdefault(path.stem, []).append(path)
+        match = LIBRARY_FILE.match(path.name)
+        if match and path.is_file():
+            groups.setdefault(match["name"], []).append(path)
     out = []
     for name, files in sorted(groups.items()):
         library = folder / f"{name}.so"
@@ -101,7 +107,7 @@ def inventory(directory: Path | None = None) -> CacheInventory:
         elif path.is_dir() and path.name.startswith("build-"):
             builds.append(path)
             other += _size(path)
-        elif path.is_file() and (path.name.startswith(jit.SLOT_PREFIX) or path.suffix not in (".so", ".npz", ".lock")):
+        elif path.is_file() and not LIBRARY_FILE.match(path.name):
             other += _size(path)
     return CacheInventory(root, tuple(entries), tuple(builds), other)
 

@@ -253,7 +253,7 @@ def loadable_native(library: "Path") -> "Path | None":
 
 def build_native(entry: CachedLibrary) -> tuple["Path", bool]:
     """Compile `entry`'s library again with NATIVE_FLAGS for this CPU (its C source made again)
-    and copy its side files (the OCP's bounds, `<name>.npz`) next to it; the path and whether it
+    and copy its bounds file (`<name>.npz`, the OCP's) next to it; the path and whether it
     was already there. Later `keyed_library` / `compiled_library` calls return it instead of the
     -O1 build. Raises RuntimeError when the compiler fails."""
     target = native_path(entry.library)
@@ -269,7 +269,7 @@ def build_native(entry: CachedLibrary) -> tuple["Path", bool]:
                         " ".join(NATIVE_FLAGS), target.parent)
             _build_library(source, entry.tag, target, entry.compiler, NATIVE_FLAGS, lock_fd)
         for side in entry.library.parent.glob(f"{entry.library.stem}.*"):
-            if side.suffix not in (".so", ".lock") and not (target.parent / side.name).exists():
+            if side.suffix == ".npz" and not (target.parent / side.name).exists():
                 _copy_atomically(side, target.parent / side.name)
     return target, False
 

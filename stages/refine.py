@@ -50,7 +50,7 @@ from sloshplan.stages.ocp.pieces import Series, SeriesShape, evaluate
 from sloshplan.stages.ocp.rounds import run_rounds
 from sloshplan.stages.ocp.solvers import (BARRIER_STALL, LOST_STATUSES, REGULARIZATION_LIMIT, REGULARIZED_STATUS,
                                           RESUME_PUSH, SOLVERS, STALLED_STATUS, IterationGuard, Multipliers,
-                                          NlpsolAdapter, Optimum, SolveOutcome, ipopt_options)
+                                          NlpsolAdapter, Optimum, SolveOutcome, ipopt_options, library_nlpsol)
 from sloshplan.stages.ocp.transcription import (TRANSCRIPTIONS, NlpFunctions, PhaseFunctions, fatrop_nlp,
                                                 get_transcription, ipopt_nlp)
 from sloshplan.stages.slosh_ocp import (CONSTANTS_BLOCK, OCP_LIMIT_MARGIN, OCP_MODELS, SCALING_BLOCK, SloshScaling,
@@ -670,7 +670,7 @@ def _solver_for(nlp: _ShapeNlp, options: RefineOptions, resume: bool = False) ->
         opts["iteration_callback"] = guard.callback
     if nlp.library is not None:
         try:
-            function = ca.nlpsol("refine", shape.solver, nlp.library, opts)
+            function = library_nlpsol("refine", shape.solver, nlp.library, opts)
         except RuntimeError as exc:
             raise SolverError(f"{shape.solver} could not take the OCP ({str(exc).strip().splitlines()[-1][:200]})",
                               solver=shape.solver, status="setup failed") from exc

@@ -17,6 +17,7 @@ from sloshplan import cache, jit
 
 NOW_S = 1.8e9  # a fixed clock for the ages below
 OLD_DAYS, RECENT_DAYS, PRUNE_DAYS = 40.0, 2.0, 30.0
+OLD, NEW, GONE = (f"sloshplan_fatrop_{c * 20}" for c in "abc")  # <tag>_<20 hex digits>, as jit names them
 
 
 def _entry(folder: Path, name: str, age_days: float, sides: tuple[str, ...] = (".npz", ".lock")) -> Path:
@@ -34,11 +35,11 @@ def _entry(folder: Path, name: str, age_days: float, sides: tuple[str, ...] = ("
 def _layout(root: Path) -> dict[str, Path]:
     native = root / f"{jit.NATIVE_PREFIX}abc123"
     return {
-        "old": _entry(root, "sloshplan_fatrop_old", OLD_DAYS),
-        "recent": _entry(root, "sloshplan_fatrop_new", RECENT_DAYS),
-        "old_native": _entry(native, "sloshplan_fatrop_old", RECENT_DAYS),  # goes with its -O1 library
-        "recent_native": _entry(native, "sloshplan_fatrop_new", RECENT_DAYS),
-        "orphan_native": _entry(native, "sloshplan_fatrop_gone", RECENT_DAYS),  # no -O1 library: never loaded
+        "old": _entry(root, OLD, OLD_DAYS, (".npz", ".lock", ".0123456789abcdef.nlpsol")),
+        "recent": _entry(root, NEW, RECENT_DAYS),
+        "old_native": _entry(native, OLD, RECENT_DAYS),  # goes with its -O1 library
+        "recent_native": _entry(native, NEW, RECENT_DAYS),
+        "orphan_native": _entry(native, GONE, RECENT_DAYS),  # no -O1 library: never loaded
     }
 
 
@@ -50,7 +51,7 @@ def test_the_inventory_groups_side_files_and_tells_native_builds(tmp_path):
     by_path = {e.folder / f"{e.name}.so": e for e in inv.entries}
     assert set(by_path) == set(files.values())
     old = by_path[files["old"]]
-    assert old.native_cpu is None and old.finished and old.size_bytes == 1010 and len(old.files) == 3
+    assert old.native_cpu is None and old.finished and old.size_bytes == 1010 and len(old.files) == 4  # .so .npz .lock .nlpsol
     assert old.idle_days(NOW_S) == OLD_DAYS
     assert by_path[files["old_native"]].native_cpu == "abc123"
     assert inv.total_bytes == 5 * 1010 + len("4000.0 40000000000 -O1\n") + len("900\n")
@@ -69,17 +70,17 @@ def test_prune_removes_what_was_not_loaded_for_the_given_days_and_the_native_bui
     for key, library in files.items():
         assert library.exists() == (key not in gone)
         assert (library.with_suffix(".npz")).exists() == (key not in gone)
-    assert not (tmp_path / "sloshplan_fatrop_old.lock").exists()
+    assert not (tmp_path / f"{OLD}.lock").exists() and not list(tmp_path.glob(f"{OLD}.*"))
 
 
 def test_prune_leaves_a_library_whose_lock_another_holder_has(tmp_path):
     files = _layout(tmp_path)
-    with open(tmp_path / "sloshplan_fatrop_old.lock", "a") as held:
+    with open(tmp_path / f"{OLD}.lock", "a") as held:
         fcntl.flock(held.fileno(), fcntl.LOCK_EX)  # a compile of the same library, say
         pid = os.fork()
         if pid == 0:  # the pruning process is another process, as a second `sloshplan cache` would be
             done = cache.prune(cache.inventory(tmp_path), PRUNE_DAYS, now_s=NOW_S)
-            os._exit(0 if [e.name for e in done.busy] == ["sloshplan_fatrop_old"] else 1)
+            os._exit(0 if [e.name for e in done.busy] == [OLD] else 1)
         _, status = os.waitpid(pid, 0)
     assert os.waitstatus_to_exitcode(status) == 0
     assert files["old"].exists() and not files["orphan_native"].exists()

@@ -6,6 +6,7 @@ variable vector and the solver's own layout (FATROP orders the variables stage b
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import time
 from dataclasses import dataclass
@@ -68,6 +69,48 @@ def ipopt_options(max_iterations: int, tolerance: float, warm_start: bool, max_w
     if max_wall_time_s is not None:
         opts["ipopt.max_wall_time"] = float(max_wall_time_s)
     return opts
+
+
+SETUP_KEPT = ("fatrop",)
+"""Solvers whose set-up from a compiled library is kept on disk next to it (`library_nlpsol`):
+FATROP's interface set-up takes 0.28-0.30 s on matrix_arc's library, loading the kept one 0.05 s
+(the same iterates); IPOPT's set-up takes 0.02 s."""
+SETUP_SUFFIX = ".nlpsol"
+"""A kept set-up is `<library stem>.<hash of the solver, its options and the library>.nlpsol`."""
+
+
+def library_nlpsol(name: str, solver: str, library: str, opts: dict[str, Any]) -> Any:
+    """`casadi.nlpsol(name, solver, library, opts)`, for SETUP_KEPT solvers (and options without
+    Python callbacks) loaded from the set-up an earlier process kept next to the library, else
+    set up and then kept (written atomically; a read-only cache keeps nothing). A kept set-up
+    that does not load is set up again and replaced."""
+    import hashlib
+    import os
+    from pathlib import Path
+
+    import casadi as ca
+
+    if solver not in SETUP_KEPT or any(callable(v) or isinstance(v, ca.Function) for v in opts.values()):
+        return ca.nlpsol(name, solver, library, opts)
+    lib = Path(library)
+    key = repr((name, solver, str(lib.resolve()), sorted(opts.items()), ca.__version__))
+    kept = lib.with_name(f"{lib.stem}.{hashlib.sha256(key.encode()).hexdigest()[:16]}{SETUP_SUFFIX}")
+    if kept.exists():
+        try:
+            return ca.Function.load(str(kept))
+        except RuntimeError as exc:
+            logger.info("the kept solver set-up %s does not load (%s); setting it up again", kept.name,
+                        str(exc).strip().splitlines()[-1][:120])
+    function = ca.nlpsol(name, solver, library, opts)
+    tmp = kept.with_name(f".{kept.name}.{os.getpid()}")
+    try:
+        function.save(str(tmp))
+        os.replace(tmp, kept)
+    except (OSError, RuntimeError) as exc:
+        logger.debug("not keeping the solver set-up %s: %s", kept.name, exc)
+        with contextlib.suppress(OSError):
+            os.unlink(tmp)
+    return function
 
 
 @dataclass(frozen=True)
@@ -272,7 +315,7 @@ class NlpsolAdapter:
         return out
 
 
-__all__ = ["SOLVERS", "SolveOutcome", "Multipliers", "Optimum", "SolverAdapter", "NlpsolAdapter", "IterationGuard",
-           "REGULARIZATION_LIMIT", "REGULARIZED_STATUS", "BARRIER_STALL", "STALLED_STATUS", "LOST_STATUSES",
-           "barrier_stalled", "status_text", "ipopt_options", "RESUME_PUSH", "RESUME_KEYS", "MUMPS_PIVOT_ORDER",
-           "MUMPS_MEM_PERCENT", "WARM_MULT_PUSH"]
+__all__ = ["SOLVERS", "SETUP_KEPT", "SETUP_SUFFIX", "library_nlpsol", "SolveOutcome", "Multipliers", "Optimum",
+           "SolverAdapter", "NlpsolAdapter", "IterationGuard", "REGULARIZATION_LIMIT", "REGULARIZED_STATUS",
+           "BARRIER_STALL", "STALLED_STATUS", "LOST_STATUSES", "barrier_stalled", "status_text", "ipopt_options",
+           "RESUME_PUSH", "RESUME_KEYS", "MUMPS_PIVOT_ORDER", "MUMPS_MEM_PERCENT", "WARM_MULT_PUSH"]
