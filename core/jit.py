@@ -424,7 +424,13 @@ def compile_slot(directory: "Path", need_mb: float, wait_s: float) -> Iterator[i
         return
     deadline = time.monotonic() + wait_s
     while True:
-        fd, others = _take_slot(directory, fcntl)
+        try:
+            fd, others = _take_slot(directory, fcntl)
+        except OSError as exc:  # a file system without locks: no slots, the memory check alone
+            logger.warning("no compile slot in %s (%s): going on without one", directory, exc)
+            _check_memory(need_mb, 0.0)
+            yield None
+            return
         if fd is not None:
             break
         if time.monotonic() >= deadline:
@@ -432,15 +438,21 @@ def compile_slot(directory: "Path", need_mb: float, wait_s: float) -> Iterator[i
                                  f"for the {wait_s:.1f} s the run could wait")
         time.sleep(LOCK_POLL_S)
     try:
-        available = available_memory_mb()
-        if available is not None and need_mb + others > MEMORY_SHARE * available:
-            raise CompileRefused(f"a compile needs about {need_mb:.0f} MB (with the {others:.0f} MB of the "
-                                 f"compiles running) and {available:.0f} MB are available")
+        _check_memory(need_mb, others)
         os.ftruncate(fd, 0)
         os.pwrite(fd, f"{need_mb:.0f}\n".encode(), 0)
         yield fd
     finally:
         os.close(fd)
+
+
+def _check_memory(need_mb: float, others_mb: float) -> None:
+    """Raise CompileRefused unless `need_mb` plus the running compiles' `others_mb` fits in
+    MEMORY_SHARE of the available memory (nothing to check where it cannot be read)."""
+    available = available_memory_mb()
+    if available is not None and need_mb + others_mb > MEMORY_SHARE * available:
+        raise CompileRefused(f"a compile needs about {need_mb:.0f} MB (with the {others_mb:.0f} MB of the "
+                             f"compiles running) and {available:.0f} MB are available")
 
 
 def _take_slot(directory: "Path", fcntl: Any) -> tuple[int | None, float]:
@@ -459,6 +471,9 @@ def _take_slot(directory: "Path", fcntl: Any) -> tuple[int | None, float]:
                 continue
             except BlockingIOError:
                 pass
+            except OSError:
+                os.close(fd)
+                raise
         with contextlib.suppress(ValueError):
             others += float(os.pread(fd, 32, 0).decode().strip() or 0.0)
         os.close(fd)
@@ -554,6 +569,11 @@ def exclusive_lock(path: "Path", wait_s: float = float("inf")) -> Iterator[int |
                     raise CompileTimeout(f"another process is still compiling {path.stem} (waited {wait_s:.1f} s "
                                        "of the run's time budget)") from None
                 time.sleep(LOCK_POLL_S)
+            except OSError as exc:  # a file system without locks (NFS without a lock daemon)
+                logger.warning("no lock on %s (%s): going on without it (write-then-rename keeps the cache "
+                               "consistent; two processes may compile the same library)", path, exc)
+                yield None
+                return
         # No explicit LOCK_UN: it would release the lock of a detached compiler that inherited
         # the descriptor too; closing this process' copy releases it once that one is gone.
         yield fh.fileno()

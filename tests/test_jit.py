@@ -295,3 +295,21 @@ def test_a_run_the_machine_cannot_compile_for_plans_on_the_virtual_machine_and_s
     assert build["ocp_build"] == "virtual machine" and "MB are available" in build["ocp_jit_error"]
     assert "needs more memory than the machine has available" in dict(summary_rows(result))["OCP problem"]
     assert not list((tmp_path / "cache").glob("**/*.so")) and not list((tmp_path / "cache").glob("build-*"))
+
+
+def test_a_cache_on_a_file_system_without_locks_still_compiles(tmp_path, monkeypatch):
+    """flock failing with ENOLCK (NFS without a lock daemon): the compile goes on without the
+    library's lock and without a slot, still checked for memory; no internal error."""
+    import errno
+    import fcntl
+
+    def no_locks(fd, op):
+        raise OSError(errno.ENOLCK, "No locks available")
+
+    monkeypatch.setenv("SLOSHPLAN_CACHE_DIR", str(tmp_path))
+    monkeypatch.setattr(fcntl, "flock", no_locks)
+    lib, hit = jit.compiled_library("int three(void) { return 3; }\n", "nolocks")
+    assert not hit and lib.exists()
+    monkeypatch.setattr(jit, "available_memory_mb", lambda: 100.0)
+    with pytest.raises(jit.CompileRefused):
+        jit.compiled_library("int four(void) { return 4; }\n", "nolocks")
