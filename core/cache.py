@@ -43,11 +43,12 @@ class CacheEntry:
 
 @dataclass(frozen=True)
 class CacheInventory:
-    """What a cache folder holds: its libraries and what else takes room (rate log, build folders)."""
+    """What a cache folder holds: its libraries, leftovers (unfinished build folders, temporary
+    `.<name>.<pid>` files of writes a crash cut short) and what else takes room (rate log, slots)."""
 
     directory: Path
     entries: tuple[CacheEntry, ...]
-    build_folders: tuple[Path, ...]
+    leftovers: tuple[Path, ...]
     other_bytes: int
 
     @property
@@ -104,7 +105,10 @@ def inventory(directory: Path | None = None) -> CacheInventory:
     for path in sorted(root.iterdir()):
         if path.is_dir() and path.name.startswith(jit.NATIVE_PREFIX):
             entries += _entries(path, path.name[len(jit.NATIVE_PREFIX):])
-        elif path.is_dir() and path.name.startswith("build-"):
+            hidden = [p for p in path.iterdir() if p.is_file() and p.name.startswith(".")]
+            builds += hidden
+            other += sum(_size(p) for p in hidden)
+        elif (path.is_dir() and path.name.startswith("build-")) or (path.is_file() and path.name.startswith(".")):
             builds.append(path)
             other += _size(path)
         elif path.is_file() and not LIBRARY_FILE.match(path.name):
@@ -117,17 +121,17 @@ class Pruned:
     """What `prune` removed (or, dry, would remove) and what it left because a process held it."""
 
     removed: tuple[CacheEntry, ...]
-    build_folders: tuple[Path, ...]
+    leftovers: tuple[Path, ...]
     busy: tuple[CacheEntry, ...]
 
     @property
     def freed_bytes(self) -> int:
-        return sum(e.size_bytes for e in self.removed) + sum(_size(p) for p in self.build_folders)
+        return sum(e.size_bytes for e in self.removed) + sum(_size(p) for p in self.leftovers)
 
 
 def prune(inv: CacheInventory, days: float, *, dry_run: bool = False, now_s: float | None = None) -> Pruned:
-    """Remove the entries not loaded for `days` or more (`CacheInventory.stale`) and build folders
-    as old. An entry whose lock another process holds (a compile) is left. A process that loads a
+    """Remove the entries not loaded for `days` or more (`CacheInventory.stale`) and leftovers as
+    old. An entry whose lock another process holds (a compile) is left. A process that loads a
     library the moment it is removed fails to load it and compiles it again."""
     now = time.time() if now_s is None else now_s
     removed, busy = [], []
@@ -138,10 +142,13 @@ def prune(inv: CacheInventory, days: float, *, dry_run: bool = False, now_s: flo
             removed.append(entry)
         else:
             busy.append(entry)
-    builds = tuple(p for p in inv.build_folders if _age_days(p, now) >= days)
+    builds = tuple(p for p in inv.leftovers if _age_days(p, now) >= days)
     if not dry_run:
-        for folder in builds:
-            shutil.rmtree(folder, ignore_errors=True)
+        for path in builds:
+            if path.is_dir():
+                shutil.rmtree(path, ignore_errors=True)
+            else:
+                _unlink(path)
     return Pruned(tuple(removed), builds, tuple(busy))
 
 

@@ -292,7 +292,7 @@ def cache(prune_days: Optional[float] = typer.Option(None, "--prune-days", min=0
         return
     done = prune(inv, prune_days, dry_run=dry_run, now_s=now)
     verb = "would remove" if dry_run else "removed"
-    typer.echo(f"{verb}: {len(done.removed)} libraries and {len(done.build_folders)} build folders "
+    typer.echo(f"{verb}: {len(done.removed)} libraries and {len(done.leftovers)} leftovers of unfinished writes "
                f"not used for {prune_days:g} days ({_mb(done.freed_bytes)})")
     for entry in done.busy:
         typer.echo(f"left: {entry.folder / entry.name} (another process holds its lock)")

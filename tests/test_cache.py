@@ -86,14 +86,20 @@ def test_prune_leaves_a_library_whose_lock_another_holder_has(tmp_path):
     assert files["old"].exists() and not files["orphan_native"].exists()
 
 
-def test_old_build_folders_go_and_a_missing_cache_is_empty(tmp_path):
-    build = tmp_path / "build-x1"
+def test_old_leftovers_go_and_a_missing_cache_is_empty(tmp_path):
+    build = tmp_path / "build-x1"  # a compile's folder, and a write's temporary file, a crash left
     build.mkdir()
     (build / "a.c").write_text("int x;\n")
+    tmp = tmp_path / f".{OLD}.0123456789abcdef.nlpsol.4242"
+    tmp.write_bytes(b"partial")
+    fresh = tmp_path / f".{NEW}.npz.4243"  # a write under way now
+    fresh.write_bytes(b"partial")
     stamp = NOW_S - OLD_DAYS * cache.DAY_S
-    os.utime(build, (stamp, stamp))
+    for path in (build, tmp):
+        os.utime(path, (stamp, stamp))
+    os.utime(fresh, (NOW_S, NOW_S))
     done = cache.prune(cache.inventory(tmp_path), PRUNE_DAYS, now_s=NOW_S)
-    assert done.build_folders == (build,) and not build.exists()
+    assert set(done.leftovers) == {build, tmp} and not build.exists() and not tmp.exists() and fresh.exists()
     empty = cache.inventory(tmp_path / "none")
     assert empty.entries == () and empty.total_bytes == 0
 
@@ -113,7 +119,7 @@ def test_the_cache_command_shows_the_cache_and_prunes_it(tmp_path):
     pruned = subprocess.run([*cli, "--prune-days", str(PRUNE_DAYS)], env=env, capture_output=True, text=True,
                             timeout=120)
     assert pruned.returncode == 0, pruned.stderr
-    assert "removed: 3 libraries and 0 build folders not used for 30 days" in pruned.stdout
+    assert "removed: 3 libraries and 0 leftovers of unfinished writes not used for 30 days" in pruned.stdout
     assert files["recent"].exists() and not files["old"].exists()
     bad = subprocess.run([*cli, "--prune-days", "-1"], env=env, capture_output=True, text=True, timeout=120)
     assert bad.returncode == 2 and len(bad.stderr.strip().splitlines()) == 1 and "--prune-days" in bad.stderr
