@@ -101,19 +101,19 @@ def inventory(directory: Path | None = None) -> CacheInventory:
     if not root.is_dir():
         return CacheInventory(root, (), (), 0)
     entries = _entries(root, None)
-    builds, other = [], 0
+    leftovers, other = [], 0
     for path in sorted(root.iterdir()):
         if path.is_dir() and path.name.startswith(jit.NATIVE_PREFIX):
             entries += _entries(path, path.name[len(jit.NATIVE_PREFIX):])
             hidden = [p for p in path.iterdir() if p.is_file() and p.name.startswith(".")]
-            builds += hidden
+            leftovers += hidden
             other += sum(_size(p) for p in hidden)
         elif (path.is_dir() and path.name.startswith("build-")) or (path.is_file() and path.name.startswith(".")):
-            builds.append(path)
+            leftovers.append(path)
             other += _size(path)
         elif path.is_file() and not LIBRARY_FILE.match(path.name):
             other += _size(path)
-    return CacheInventory(root, tuple(entries), tuple(builds), other)
+    return CacheInventory(root, tuple(entries), tuple(leftovers), other)
 
 
 @dataclass(frozen=True)
@@ -142,14 +142,14 @@ def prune(inv: CacheInventory, days: float, *, dry_run: bool = False, now_s: flo
             removed.append(entry)
         else:
             busy.append(entry)
-    builds = tuple(p for p in inv.leftovers if _age_days(p, now) >= days)
+    old = tuple(p for p in inv.leftovers if _age_days(p, now) >= days)
     if not dry_run:
-        for path in builds:
+        for path in old:
             if path.is_dir():
                 shutil.rmtree(path, ignore_errors=True)
             else:
                 _unlink(path)
-    return Pruned(tuple(removed), builds, tuple(busy))
+    return Pruned(tuple(removed), old, tuple(busy))
 
 
 def _age_days(path: Path, now_s: float) -> float:
