@@ -278,6 +278,8 @@ def cache(prune_days: Optional[float] = typer.Option(None, "--prune-days", min=0
     from sloshplan import jit
     from sloshplan.cache import inventory, prune
 
+    if dry_run and prune_days is None:
+        raise SceneError("--dry-run lists what --prune-days would remove: give --prune-days too", key="--dry-run")
     inv = inventory()
     now = time.time()
     natives = [e for e in inv.entries if e.native_cpu is not None]

@@ -123,6 +123,8 @@ def test_the_cache_command_shows_the_cache_and_prunes_it(tmp_path):
     assert files["recent"].exists() and not files["old"].exists()
     bad = subprocess.run([*cli, "--prune-days", "-1"], env=env, capture_output=True, text=True, timeout=120)
     assert bad.returncode == 2 and len(bad.stderr.strip().splitlines()) == 1 and "--prune-days" in bad.stderr
+    alone = subprocess.run([*cli, "--dry-run"], env=env, capture_output=True, text=True, timeout=120)
+    assert alone.returncode == 2 and len(alone.stderr.strip().splitlines()) == 1 and "--dry-run" in alone.stderr
 
 
 @pytest.mark.skipif(shutil.which("gcc") is None, reason="needs a C compiler")
