@@ -263,7 +263,7 @@ def prepare(scenes: list[Path] = typer.Argument(..., help="Scene files (YAML).")
 
 
 def _mb(n_bytes: int) -> str:
-    return f"{n_bytes / 1e6:.1f} MB"
+    return f"{n_bytes / budget.BYTES_PER_MB:.1f} MB"
 
 
 @app.command()
