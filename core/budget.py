@@ -99,6 +99,19 @@ def _backstop(signum: int, frame: Any) -> None:  # pragma: no cover - timing dep
                       key=b.time_key, limit=b.max_run_s)
 
 
+def overrun_in(exc: BaseException | None) -> BudgetError | None:
+    """The backstop's BudgetError in `exc` or its chain, else None. A signal handler's exception
+    raised while a C extension runs Python code (CasADi's DM.__array__, say) comes back wrapped:
+    SystemError "... returned a result with an exception set", the BudgetError its cause."""
+    seen: set[int] = set()
+    while exc is not None and id(exc) not in seen:
+        if isinstance(exc, BudgetError):
+            return exc
+        seen.add(id(exc))
+        exc = exc.__cause__ or exc.__context__
+    return None
+
+
 @contextlib.contextmanager
 def activate(budget: Budget) -> Iterator[Budget]:
     """Make `budget` the active one for the block; its clock starts now. Nested blocks keep the

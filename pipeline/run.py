@@ -19,7 +19,7 @@ from typing import Any, Callable, Mapping
 
 from sloshplan import budget
 from sloshplan.arrays import frozen_mapping
-from sloshplan.errors import BudgetError, SloshplanError, VerificationError
+from sloshplan.errors import SloshplanError, VerificationError
 from sloshplan.robot.joint_rows import JointRows
 
 logger = logging.getLogger(__name__)
@@ -236,6 +236,12 @@ class _RunState:
         except SloshplanError as exc:
             self._record(StageRecord(name, time.perf_counter() - t0, "failed", _error_diagnostics(exc)))
             raise
+        except Exception as exc:  # the backstop timer fired inside a C extension: it comes back wrapped
+            overrun = budget.overrun_in(exc)
+            if overrun is None:
+                raise
+            self._record(StageRecord(name, time.perf_counter() - t0, "failed", _error_diagnostics(overrun)))
+            raise overrun from exc
         rec = self._record(StageRecord(name, time.perf_counter() - t0, "ok", describe(out)))
         logger.info("stage %s: ok in %.3f s", name, rec.wall_s)
         return out
@@ -540,11 +546,15 @@ def plan_scene_and_export(scene: Any, outdir: str | Path | None, *, scene_file: 
     with budget.activate(replace(scene_budget(scene), started_at=started_at)):
         try:
             return _plan_and_export(scene, base_dir, out, meta, progress)
-        except BudgetError as exc:
+        except Exception as exc:  # noqa: BLE001 - only the budget's overrun is handled here
             # The backstop timer fired outside a stage (a Python loop that overran its estimate,
-            # or while writing): the run still ends with exit 3 and report.json (the timer is
-            # one-shot, so this write is not interrupted).
-            result = PipelineResult(scene=scene, records=(), error=exc, failed_stage=None)
+            # or while writing; inside a C extension it comes back wrapped, see budget.overrun_in):
+            # the run still ends with exit 3 and report.json (the timer is one-shot, so this
+            # write is not interrupted).
+            overrun = budget.overrun_in(exc)
+            if overrun is None or (isinstance(exc, SloshplanError) and exc is not overrun):
+                raise
+            result = PipelineResult(scene=scene, records=(), error=overrun, failed_stage=None)
     write_report_only(out, failure_report(result, extra=meta))
     return replace(result, outdir=out)
 

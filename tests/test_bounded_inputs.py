@@ -207,3 +207,20 @@ def test_a_run_past_its_time_budget_exits_3_with_report_only(tmp_path, max_run_s
     assert proc.returncode == 3 and "budget.max_run_s" in line, line
     assert sorted(p.name for p in (tmp_path / "out").iterdir()) == ["report.json"]
     assert json.loads((tmp_path / "out" / "report.json").read_text())["exit_code"] == 3
+
+
+def test_the_overrun_is_found_in_a_wrapped_exception_chain():
+    from sloshplan import budget
+    from sloshplan.errors import BudgetError
+
+    overrun = BudgetError("out of time", key="budget.max_run_s")
+    wrapped = SystemError("returned a result with an exception set")
+    wrapped.__cause__ = overrun
+    outer = RuntimeError("while exporting")
+    outer.__context__ = wrapped
+    assert budget.overrun_in(outer) is overrun and budget.overrun_in(overrun) is overrun
+    assert budget.overrun_in(RuntimeError("no budget here")) is None and budget.overrun_in(None) is None
+    loop = RuntimeError("a")
+    loop.__context__ = RuntimeError("b")
+    loop.__context__.__context__ = loop  # a cycle ends the search
+    assert budget.overrun_in(loop) is None

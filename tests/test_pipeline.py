@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 
 from export_fixtures import make_law, make_path, make_robot_path, make_tray, make_verification
-from sloshplan.errors import InfeasibleError, SceneError, SolverError, UnreachableError
+from sloshplan.errors import BudgetError, InfeasibleError, SceneError, SolverError, UnreachableError
 from sloshplan.pipeline.run import STAGES, plan_and_export, run
 from sloshplan.stages.artifacts import ContainerSpec, SloshLimits
 
@@ -179,6 +179,30 @@ def test_stage_error_is_recorded_and_stops(monkeypatch, stage, exc):
     assert rec.diagnostics["error"] == type(exc).__name__
 
 
+def _wrapped_overrun() -> SystemError:
+    """What the backstop's BudgetError looks like when it fires inside a C extension's call back
+    into Python (CasADi's DM.__array__): a SystemError caused by it."""
+    try:
+        try:
+            raise BudgetError("the run used up its time budget of 1.5 s (budget.max_run_s)",
+                              key="budget.max_run_s", limit=1.5)
+        except BudgetError as inner:
+            raise SystemError("<function DM.__array__> returned a result with an exception set") from inner
+    except SystemError as outer:
+        return outer
+
+
+def test_a_budget_overrun_wrapped_by_a_c_extension_is_the_budget_error(monkeypatch):
+    wrapped = _wrapped_overrun()
+    _Stages(monkeypatch, fail="timing", exc=wrapped)
+    res = run(_fake_scene(robot=True))
+    assert res.error is wrapped.__cause__ and res.error.exit_code == 3 and res.failed_stage == "timing"
+    assert res.records[-1].status == "failed" and res.records[-1].diagnostics["error"] == "BudgetError"
+    _Stages(monkeypatch, fail="timing", exc=SystemError("a real bug"))  # anything else still propagates
+    with pytest.raises(SystemError, match="a real bug"):
+        run(_fake_scene(robot=True))
+
+
 def test_failed_verification_is_an_error(monkeypatch):
     _Stages(monkeypatch, passed=False)
     res = run(_fake_scene())
@@ -203,6 +227,25 @@ def test_plan_and_export_writes_the_plan(monkeypatch, tmp_path):
     assert rep["status"] == "planned" and rep["t_end_s"] == 1.5 and rep["solve_time_s"] == 0.25
     assert list(rep["stages"]) == [*STAGES, "export"]
     assert rep["scene_file"] == "fake.yaml" and rep["timing"]["t_end_s"] == 1.0
+
+
+def test_a_wrapped_overrun_outside_the_stages_ends_with_exit_3_and_report_only(monkeypatch, tmp_path):
+    """The backstop firing in the export (a C extension's call back into Python): report.json
+    only, the BudgetError's exit code; another error still propagates."""
+    import sloshplan.stages.export as export_mod
+
+    _Stages(monkeypatch)
+    _patch_loader(monkeypatch, _fake_scene(robot=True))
+    wrapped = _wrapped_overrun()
+
+    def overrun(*args, **kwargs):
+        raise wrapped
+
+    monkeypatch.setattr(export_mod, "export_plan", overrun)
+    res = plan_and_export("fake.yaml", tmp_path / "out")
+    assert res.error is wrapped.__cause__ and res.error.exit_code == 3
+    assert sorted(p.name for p in (tmp_path / "out").iterdir()) == ["report.json"]
+    assert json.loads((tmp_path / "out" / "report.json").read_text())["exit_code"] == 3
 
 
 @pytest.mark.parametrize("stage, exc, status", [
