@@ -28,7 +28,7 @@ import time
 from dataclasses import dataclass
 from typing import Any, Iterator
 
-from sloshplan.errors import BudgetError, SceneError
+from sloshplan.errors import BudgetError, SceneError, SloshplanError
 
 logger = logging.getLogger(__name__)
 
@@ -100,13 +100,15 @@ def _backstop(signum: int, frame: Any) -> None:  # pragma: no cover - timing dep
 
 
 def overrun_in(exc: BaseException | None) -> BudgetError | None:
-    """The backstop's BudgetError in `exc` or its chain, else None. A signal handler's exception
-    raised while a C extension runs Python code (CasADi's DM.__array__, say) comes back wrapped:
-    SystemError "... returned a result with an exception set", the BudgetError its cause."""
+    """The backstop's BudgetError in `exc` or in the foreign exceptions wrapping it, else None. A
+    signal handler's exception raised while a C extension runs Python code (CasADi's
+    DM.__array__, say) comes back wrapped: SystemError "... returned a result with an exception
+    set", the BudgetError its cause. The search stops at the first SloshplanError (it is its
+    own answer: another error the code raised while handling an overrun stays that error)."""
     seen: set[int] = set()
     while exc is not None and id(exc) not in seen:
-        if isinstance(exc, BudgetError):
-            return exc
+        if isinstance(exc, SloshplanError):
+            return exc if isinstance(exc, BudgetError) else None
         seen.add(id(exc))
         exc = exc.__cause__ or exc.__context__
     return None

@@ -494,7 +494,7 @@ def _build_library(source: str, tag: str, library: "Path", compiler: str, flags:
     (within its own budget) instead of starting a second compile of it.
     """
     kb = max(len(source) / 1024.0, 1e-3)
-    root = library.parent.parent if library.parent.name.startswith(NATIVE_PREFIX) else library.parent
+    root = library.parent.parent if is_native_build(library) else library.parent
     with compile_slot(root, compile_memory_mb(kb), _wait_limit_s()) as slot_fd:
         held = tuple(fd for fd in (lock_fd, slot_fd) if fd is not None)
         proc = _start_compile(source, kb, tag, library, compiler, flags, held)

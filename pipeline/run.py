@@ -233,15 +233,15 @@ class _RunState:
         try:
             budget.check_time(f"stage {name}")
             out = fn()
-        except SloshplanError as exc:
-            self._record(StageRecord(name, time.perf_counter() - t0, "failed", _error_diagnostics(exc)))
-            raise
-        except Exception as exc:  # the backstop timer fired inside a C extension: it comes back wrapped
-            overrun = budget.overrun_in(exc)
-            if overrun is None:
+        except Exception as exc:
+            # a stage's error, or the backstop timer's fired inside a C extension (wrapped)
+            err = exc if isinstance(exc, SloshplanError) else budget.overrun_in(exc)
+            if err is None:
                 raise
-            self._record(StageRecord(name, time.perf_counter() - t0, "failed", _error_diagnostics(overrun)))
-            raise overrun from exc
+            self._record(StageRecord(name, time.perf_counter() - t0, "failed", _error_diagnostics(err)))
+            if err is exc:
+                raise
+            raise err from exc
         rec = self._record(StageRecord(name, time.perf_counter() - t0, "ok", describe(out)))
         logger.info("stage %s: ok in %.3f s", name, rec.wall_s)
         return out
@@ -552,7 +552,7 @@ def plan_scene_and_export(scene: Any, outdir: str | Path | None, *, scene_file: 
             # the run still ends with exit 3 and report.json (the timer is one-shot, so this
             # write is not interrupted).
             overrun = budget.overrun_in(exc)
-            if overrun is None or (isinstance(exc, SloshplanError) and exc is not overrun):
+            if overrun is None:
                 raise
             result = PipelineResult(scene=scene, records=(), error=overrun, failed_stage=None)
     write_report_only(out, failure_report(result, extra=meta))

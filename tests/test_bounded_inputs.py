@@ -211,7 +211,7 @@ def test_a_run_past_its_time_budget_exits_3_with_report_only(tmp_path, max_run_s
 
 def test_the_overrun_is_found_in_a_wrapped_exception_chain():
     from sloshplan import budget
-    from sloshplan.errors import BudgetError
+    from sloshplan.errors import BudgetError, SceneError
 
     overrun = BudgetError("out of time", key="budget.max_run_s")
     wrapped = SystemError("returned a result with an exception set")
@@ -220,6 +220,9 @@ def test_the_overrun_is_found_in_a_wrapped_exception_chain():
     outer.__context__ = wrapped
     assert budget.overrun_in(outer) is overrun and budget.overrun_in(overrun) is overrun
     assert budget.overrun_in(RuntimeError("no budget here")) is None and budget.overrun_in(None) is None
+    handled = SceneError("bad input found while handling an overrun")
+    handled.__context__ = overrun  # the code's own error stays that error
+    assert budget.overrun_in(handled) is None
     loop = RuntimeError("a")
     loop.__context__ = RuntimeError("b")
     loop.__context__.__context__ = loop  # a cycle ends the search
