@@ -217,7 +217,7 @@ def _baselines(plt: Any, plan: Any, out: Path) -> str | None:
     series = {f"plan ({plan.law.source})": ours, **{k: p for k, p in peaks.items() if p.size == ours.size}}
     if len(series) < 2:
         return None
-    fig, ax = plt.subplots(figsize=(8, 4))
+    fig, ax = plt.subplots(figsize=(9.5, 4))
     width = 0.8 / len(series)
     idx = np.arange(ours.size)
     for k, (name, p) in enumerate(series.items()):
@@ -227,7 +227,7 @@ def _baselines(plt: Any, plan: Any, out: Path) -> str | None:
     ax.set_xlabel("container")
     ax.set_ylabel("peak eta (mm)")
     ax.set_title("peak sloshing: plan vs baseline laws of equal duration")
-    ax.legend(fontsize=7)
+    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))  # outside: never over a bar
     ax.grid(alpha=0.3, axis="y")
     return _save(fig, out / "baselines.png")
 
