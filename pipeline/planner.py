@@ -152,7 +152,10 @@ class Planner:
 def moved_goal(scene: Any, goal_m: Sequence[float]) -> Any:
     """The scene with its goal (the last control point or point of motion) at `goal_m`, validated
     again as a whole (raises SceneError naming the key)."""
-    goal = np.asarray(goal_m, dtype=float)
+    try:
+        goal = np.asarray(goal_m, dtype=float)
+    except (TypeError, ValueError):  # not numbers at all: 'abc', [None, 1, 2], ...
+        goal = np.full(0, np.nan)
     if goal.shape != (3,) or not np.all(np.isfinite(goal)):
         raise SceneError("goal_m: three finite coordinates (m)", key="goal_m")
     data = scene.model_dump()

@@ -50,6 +50,9 @@ def test_a_bad_goal_is_bad_input(planner_and_first):
         planner.replan([0.1, 0.2])
     with pytest.raises(SceneError, match="goal_m"):
         planner.replan([0.1, np.nan, 0.3])
+    for not_numbers in ("abc", [0.1, None, 0.3], [[0.1], 0.2, 0.3], {"x": 1.0}):
+        with pytest.raises(SceneError, match="goal_m"):
+            planner.replan(not_numbers)
 
 
 def test_an_unreachable_goal_is_reported_like_run(planner_and_first):
