@@ -8,13 +8,21 @@ from __future__ import annotations
 
 import atexit
 import contextlib
+import hashlib
 import logging
+import os
+import platform
+import shlex
 import shutil
 import subprocess
 import tempfile
+import time
 from dataclasses import dataclass
 from functools import lru_cache
+from pathlib import Path
 from typing import Any, Callable, Iterator
+
+from sloshplan import budget
 
 logger = logging.getLogger(__name__)
 
@@ -38,12 +46,9 @@ def casadi_jit_options(compiler: str = "gcc", flags: list[str] | tuple[str, ...]
                             "cleanup": False}}
 
 
-def cache_directory() -> "Path":
+def cache_directory() -> Path:
     """Where compiled OCP derivative libraries are kept across runs (SLOSHPLAN_CACHE_DIR,
     else $XDG_CACHE_HOME/sloshplan/jit, else ~/.cache/sloshplan/jit)."""
-    import os
-    from pathlib import Path
-
     root = os.environ.get("SLOSHPLAN_CACHE_DIR")
     if root:
         return Path(root)
@@ -58,18 +63,14 @@ CasADi virtual machine; the test suite sets it)."""
 
 def ocp_jit_wanted(option: str) -> bool:
     """Compile an OCP? `option` is optimizer.jit: on / off, or auto: on unless OCP_JIT_ENV says off."""
-    import os
-
     if option != "auto":
         return option == "on"
     return os.environ.get(OCP_JIT_ENV, "1").strip().lower() not in ("0", "off", "false", "no")
 
 
-def source_version(package_dir: "Path", names: tuple[str, ...]) -> str:
+def source_version(package_dir: Path, names: tuple[str, ...]) -> str:
     """Hash of the source files `names` (relative to `package_dir`) a generated problem depends on,
     part of its library key: a new version of the code never loads an old library."""
-    import hashlib
-
     digest = hashlib.sha256()
     for name in names:
         digest.update((package_dir / name).read_bytes())
@@ -83,8 +84,6 @@ def compile_functions(functions: list[Any], tag: str, *, compiler: str = "gcc",
     Returns the loaded functions and diagnostics (cache hit, compile time). Raises RuntimeError
     when no compiler works.
     """
-    import time
-
     import casadi as ca
 
     t0 = time.perf_counter()
@@ -97,7 +96,7 @@ def compile_functions(functions: list[Any], tag: str, *, compiler: str = "gcc",
 
 
 def compiled_library(source: str, tag: str, *, compiler: str = "gcc",
-                     flags: tuple[str, ...] = ("-O1",)) -> tuple["Path", bool]:
+                     flags: tuple[str, ...] = ("-O1",)) -> tuple[Path, bool]:
     """Compile C `source` into a shared library in `cache_directory()`, once: its name is a hash
     of the source, the flags and the CasADi version. Returns the library's path and whether it
     was already there (False: this call compiled it). Raises RuntimeError when no compiler works.
@@ -111,22 +110,20 @@ def compiled_library(source: str, tag: str, *, compiler: str = "gcc",
 
 
 def keyed_library(tag: str, key: str, make_source: Callable[[], str], *, compiler: str = "gcc",
-                  flags: tuple[str, ...] = ("-O1",)) -> tuple["Path", bool]:
+                  flags: tuple[str, ...] = ("-O1",)) -> tuple[Path, bool]:
     """As `compiled_library`, but the library is named by `key` (e.g. a problem's shape and the
     code version) rather than by its source: on a hit the source is never generated."""
     return _cached_library(tag, _digest(key, compiler, flags), make_source, compiler, flags)
 
 
 def _digest(text: str, compiler: str, flags: tuple[str, ...]) -> str:
-    import hashlib
-
     import casadi as ca
 
     return hashlib.sha256("\n".join([text, compiler, *flags, ca.__version__]).encode()).hexdigest()[:20]
 
 
 def _cached_library(tag: str, digest: str, make_source: Callable[[], str], compiler: str,
-                    flags: tuple[str, ...]) -> tuple["Path", bool]:
+                    flags: tuple[str, ...]) -> tuple[Path, bool]:
     directory = cache_directory()
     library = directory / f"{tag}_{digest}.so"
     for recorder in _RECORDERS:
@@ -174,7 +171,7 @@ class CachedLibrary:
     """A library of the disk cache this process asked for: how to make its C source again."""
 
     tag: str
-    library: "Path"
+    library: Path
     make_source: Callable[[], str]
     compiler: str
 
@@ -199,9 +196,6 @@ def recording() -> Iterator[list[CachedLibrary]]:
 def cpu_id() -> str:
     """A short hash of this CPU's model and instruction-set flags: a native build is only ever
     loaded by a CPU with the same ones (a cache shared by cluster nodes holds one per kind)."""
-    import hashlib
-    import platform
-
     described = [platform.machine(), platform.processor()]
     try:
         with open("/proc/cpuinfo") as fh:
@@ -215,11 +209,9 @@ def cpu_id() -> str:
     return hashlib.sha256("\n".join(described).encode()).hexdigest()[:12]
 
 
-def mark_used(*libraries: "Path") -> None:
+def mark_used(*libraries: Path) -> None:
     """Set the libraries' modification time to now: a library's mtime is when it was last loaded
     (`sloshplan cache --prune-days` removes those unused for long). A read-only cache is left as is."""
-    import os
-
     for library in libraries:
         with contextlib.suppress(OSError):
             os.utime(library)
@@ -229,29 +221,25 @@ NATIVE_PREFIX = "native-"
 """Native builds for a kind of CPU live in the cache's folder `native-<cpu id>/`."""
 
 
-def is_native_build(library: "str | Path | None") -> bool:
+def is_native_build(library: str | Path | None) -> bool:
     """Whether the cache library at `library` is a native build (in a `native-<cpu id>/` folder)."""
-    from pathlib import Path
-
     return library is not None and Path(library).parent.name.startswith(NATIVE_PREFIX)
 
 
-def native_path(library: "Path") -> "Path":
+def native_path(library: Path) -> Path:
     """Where the native build of cache library `library` goes (one folder per kind of CPU)."""
     return library.parent / f"{NATIVE_PREFIX}{cpu_id()}" / library.name
 
 
-def loadable_native(library: "Path") -> "Path | None":
+def loadable_native(library: Path) -> Path | None:
     """The native build of `library` for this CPU if there is one (and NATIVE_ENV allows it)."""
-    import os
-
     if os.environ.get(NATIVE_ENV, "1").strip().lower() in ("0", "off", "false", "no"):
         return None
     path = native_path(library)
     return path if path.exists() else None
 
 
-def build_native(entry: CachedLibrary) -> tuple["Path", bool]:
+def build_native(entry: CachedLibrary) -> tuple[Path, bool]:
     """Compile `entry`'s library again with NATIVE_FLAGS for this CPU (its C source made again)
     and copy its bounds file (`<name>.npz`, the OCP's) next to it; the path and whether it
     was already there. Later `keyed_library` / `compiled_library` calls return it instead of the
@@ -274,9 +262,7 @@ def build_native(entry: CachedLibrary) -> tuple["Path", bool]:
     return target, False
 
 
-def _copy_atomically(source: "Path", target: "Path") -> None:
-    import os
-
+def _copy_atomically(source: Path, target: Path) -> None:
     tmp = target.with_name(f".{target.name}.{os.getpid()}")
     shutil.copyfile(source, tmp)
     os.replace(tmp, target)
@@ -292,15 +278,11 @@ per run, the run's later problems (a fallback solver, a model switch) go to the 
 
 
 def _refuse_second_overrun(tag: str) -> None:
-    from sloshplan import budget
-
     if _OVERRUN_IN and _OVERRUN_IN[0] is budget.current():
         raise RuntimeError(f"not compiling {tag}: an earlier compile of this run did not fit its time budget")
 
 
 def _note_overrun() -> None:
-    from sloshplan import budget
-
     if budget.current().max_run_s is not None:  # outside a run there is nothing to protect
         _OVERRUN_IN[:] = [budget.current()]
 
@@ -308,8 +290,6 @@ def _note_overrun() -> None:
 def _wait_limit_s() -> float:
     """How long a compile (or the wait for another process' compile) may take: a share of what
     is left of the run's time budget (inf without a budget)."""
-    from sloshplan import budget
-
     return max(COMPILE_BUDGET_SHARE * budget.remaining_s(), 0.0)
 
 
@@ -327,7 +307,7 @@ ESTIMATE_SKIP_FACTOR = 1.5
 it goes on at once on the virtual machine while the compile runs in the background."""
 
 
-def compile_estimate_s(kb: float, flags: tuple[str, ...], directory: "Path") -> float:
+def compile_estimate_s(kb: float, flags: tuple[str, ...], directory: Path) -> float:
     """Seconds a compile of `kb` kB of C with `flags` takes on this machine: kB times the slowest
     of the last RATE_SAMPLES measured rates (s/kB) in `directory`'s rate log, or times
     DEFAULT_RATE_S_PER_KB before there is one."""
@@ -369,8 +349,6 @@ def compile_memory_mb(kb: float) -> float:
 
 def compile_slots() -> int:
     """How many compiles from one cache may run at once: one per CPU this process may use."""
-    import os
-
     try:
         return max(len(os.sched_getaffinity(0)), 1)
     except (AttributeError, OSError):
@@ -406,7 +384,7 @@ class CompileRefused(RuntimeError):
 
 
 @contextlib.contextmanager
-def compile_slot(directory: "Path", need_mb: float, wait_s: float) -> Iterator[int | None]:
+def compile_slot(directory: Path, need_mb: float, wait_s: float) -> Iterator[int | None]:
     """Hold one of `compile_slots()` compile slots of `directory` for a compile estimated at
     `need_mb` MB, waiting at most `wait_s` for a free one; yields its locked descriptor (None
     without fcntl) for the compiler to inherit, as the library's lock.
@@ -414,9 +392,6 @@ def compile_slot(directory: "Path", need_mb: float, wait_s: float) -> Iterator[i
     Raises CompileRefused when `need_mb` plus the estimates of the compiles holding the other
     slots exceeds MEMORY_SHARE of `available_memory_mb()`, and CompileTimeout when no slot frees
     up in time. The parent's descriptor is closed on exit; a detached compiler keeps the slot."""
-    import os
-    import time
-
     try:
         import fcntl
     except ImportError:
@@ -455,11 +430,9 @@ def _check_memory(need_mb: float, others_mb: float) -> None:
                              f"compiles running) and {available:.0f} MB are available")
 
 
-def _take_slot(directory: "Path", fcntl: Any) -> tuple[int | None, float]:
+def _take_slot(directory: Path, fcntl: Any) -> tuple[int | None, float]:
     """The descriptor of a free slot, locked (None: all busy), and the memory estimates (MB)
     the holders of the busy ones wrote."""
-    import os
-
     directory.mkdir(parents=True, exist_ok=True)
     mine, others = None, 0.0
     for i in range(compile_slots()):
@@ -480,7 +453,7 @@ def _take_slot(directory: "Path", fcntl: Any) -> tuple[int | None, float]:
     return mine, others
 
 
-def _build_library(source: str, tag: str, library: "Path", compiler: str, flags: tuple[str, ...],
+def _build_library(source: str, tag: str, library: Path, compiler: str, flags: tuple[str, ...],
                    lock_fd: int | None = None) -> None:
     """Compile `source` in a private temporary folder, then rename the result to `library`.
 
@@ -515,15 +488,12 @@ def _build_library(source: str, tag: str, library: "Path", compiler: str, flags:
         raise RuntimeError(f"{compiler} failed: {(err or '').strip().splitlines()[:1]}")
 
 
-def _start_compile(source: str, kb: float, tag: str, library: "Path", compiler: str, flags: tuple[str, ...],
+def _start_compile(source: str, kb: float, tag: str, library: Path, compiler: str, flags: tuple[str, ...],
                    held: tuple[int, ...]) -> "subprocess.Popen[str]":
     """Write `source` to a private build folder and start the detached compile (it inherits the
     descriptors `held`); the shell renames the result into place (atomic: no process ever loads a
     partial library), logs the compile's duration to the rate log (also when it finishes in the
     background) and removes the build folder, whether or not this process is still there."""
-    import os
-    import shlex
-
     work = tempfile.mkdtemp(prefix="build-", dir=library.parent)
     c_file, so_file = os.path.join(work, f"{tag}.c"), os.path.join(work, f"{tag}.so")
     with open(c_file, "w") as fh:
@@ -543,7 +513,7 @@ LOCK_POLL_S = 0.05
 
 
 @contextlib.contextmanager
-def exclusive_lock(path: "Path", wait_s: float = float("inf")) -> Iterator[int | None]:
+def exclusive_lock(path: Path, wait_s: float = float("inf")) -> Iterator[int | None]:
     """Hold an exclusive advisory lock on `path` (fcntl.flock; a no-op where there is no fcntl),
     waiting at most `wait_s` for it; yields the locked file descriptor (None without fcntl).
 
@@ -551,8 +521,6 @@ def exclusive_lock(path: "Path", wait_s: float = float("inf")) -> Iterator[int |
     longer. The lock file stays (it is empty); the OS drops the lock when every holder of the
     descriptor (this process, a detached compiler) has exited or crashed.
     """
-    import time
-
     try:
         import fcntl
     except ImportError:  # not POSIX: write-then-rename alone still keeps the cache consistent

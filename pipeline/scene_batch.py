@@ -16,6 +16,7 @@ from __future__ import annotations
 import csv
 import hashlib
 import io
+import json
 import logging
 import os
 import statistics
@@ -131,8 +132,6 @@ def discover_scene_files(paths: Sequence[str | Path]) -> list[Path]:
 
 def completed_plan(folder: Path, sha256: str) -> dict[str, Any] | None:
     """folder's report.json if it holds a complete, verified plan of content `sha256`, else None."""
-    import json
-
     try:
         report = json.loads((folder / "report.json").read_text(encoding="utf-8"))
     except (OSError, ValueError):

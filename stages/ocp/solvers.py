@@ -7,9 +7,12 @@ variable vector and the solver's own layout (FATROP orders the variables stage b
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import logging
+import os
 import time
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any, Protocol
 
 import numpy as np
@@ -84,11 +87,7 @@ def library_nlpsol(name: str, solver: str, library: str, opts: dict[str, Any]) -
     Python callbacks) loaded from the set-up an earlier process kept next to the library, else
     set up and then kept (written atomically; a read-only cache keeps nothing). A kept set-up
     that does not load is set up again and replaced."""
-    import hashlib
-    import os
-    from pathlib import Path
-
-    import casadi as ca
+    import casadi as ca  # here: start-up of commands that do not solve
 
     if solver not in SETUP_KEPT or any(callable(v) or isinstance(v, ca.Function) for v in opts.values()):
         return ca.nlpsol(name, solver, library, opts)
