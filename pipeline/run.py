@@ -17,9 +17,11 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Callable, Mapping
 
+import numpy as np
+
 from sloshplan import budget
 from sloshplan.arrays import frozen_mapping
-from sloshplan.errors import SloshplanError, VerificationError
+from sloshplan.errors import SloshplanError, UnreachableError, VerificationError
 from sloshplan.robot.joint_rows import JointRows
 
 logger = logging.getLogger(__name__)
@@ -339,10 +341,6 @@ def check_points_reachable(robot: Any, scene: Any) -> None:
     """Each point of kind waypoints / volumes has an upright pose of the robot (a volume: its centre
     or the middle of one of its faces), at the yaw the spline would give there; UnreachableError
     naming `motion.points_m[i]` otherwise."""
-    import numpy as np
-
-    from sloshplan.errors import UnreachableError
-
     m = scene.motion
     pts = np.asarray(m.points_m, dtype=float)
     chord = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))])
@@ -413,8 +411,6 @@ def p2p_stage(scene: Any, art: dict[str, Any], records: list[StageRecord], progr
 
 
 def _plan_p2p(scene: Any, art: Mapping[str, Any]) -> Any:
-    import numpy as np
-
     from sloshplan.stages.artifacts import PathMotion
     from sloshplan.stages.p2p import PointToPointOptions, plan_point_to_point
 
@@ -455,9 +451,6 @@ def joint_row_model(robot: Any, q0: Any) -> JointRows:
 def p2p_joint_check(robot: Any, robot_path: Any, motion: Any, rate_hz: float) -> dict[str, Any]:
     """IK along the point-to-point motion on the export grid, the joint re-check of the export and
     the smallest Jacobian singular value; raises (VerificationError / UnreachableError) if one fails."""
-    import numpy as np
-
-    from sloshplan.errors import UnreachableError
     from sloshplan.stages.export import check_joint_limits, motion_joint_samples, time_grid
     from sloshplan.stages.joints import SIGMA_MIN_LIMIT
 

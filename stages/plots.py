@@ -32,6 +32,7 @@ import numpy as np
 
 from sloshplan import budget
 from sloshplan.stages.artifacts import PathMotion
+from sloshplan.stages.slosh import FRICTION_ROWS
 
 logger = logging.getLogger(__name__)
 
@@ -236,8 +237,6 @@ def _friction(plt: Any, plan: Any, out: Path) -> str | None:
     check = getattr(plan, "friction", None)
     if check is None:
         return None
-    from sloshplan.stages.slosh import FRICTION_ROWS
-
     t = np.asarray(check.t_s)
     ratios = np.asarray(check.ratios)  # (k, n, rows)
     fig, ax = plt.subplots(figsize=(9.5, 4.5))

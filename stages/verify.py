@@ -33,6 +33,8 @@ import numpy as np
 
 from sloshplan import budget
 from sloshplan.arrays import freeze_fields
+from sloshplan.errors import SolverError
+from sloshplan.jit import compile_functions
 from sloshplan.stages import slosh
 from sloshplan.stages.artifacts import (ContainerCheck, SloshLimits, TrayLayout, TrayMotion,
                                         Verification)
@@ -214,8 +216,6 @@ def rk4_step_function(model_name: str, constants: SloshConstants, n: int, jit: b
     step = ca.Function(f"rk4_{f.name()}", [x, uu, h], [x_next], ["x", "uu", "h"], ["x_next"], {"cse": True})
     if jit:
         try:
-            from sloshplan.jit import compile_functions
-
             (compiled,), diag = compile_functions([step], JIT_TAG, compiler=JIT_COMPILER, flags=tuple(JIT_FLAGS))
             logger.debug("RK4 step of the sloshing check: %s", diag)
             return compiled
@@ -289,8 +289,6 @@ def _integrate_adaptive(model: slosh.SloshModel, constants: SloshConstants, moti
     sol = solve_ivp(rhs, (float(t_grid[0]), float(t_grid[-1])), x0.ravel(), method="DOP853",
                     t_eval=t_grid, rtol=ADAPTIVE_RTOL, atol=ADAPTIVE_ATOL, max_step=ADAPTIVE_MAX_STEP_S)
     if not sol.success:
-        from sloshplan.errors import SolverError
-
         raise SolverError("sloshing simulation failed", solver="DOP853", status=str(sol.message))
     return sol.y.T, {"rhs_evaluations": int(sol.nfev), "rtol": ADAPTIVE_RTOL, "atol": ADAPTIVE_ATOL}
 
