@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import atexit
 import contextlib
+import contextvars
+import math
 import hashlib
 import logging
 import os
@@ -23,12 +25,55 @@ from pathlib import Path
 from typing import Any, Callable, Iterator
 
 from sloshplan import budget
+from sloshplan.errors import SceneError
 
 logger = logging.getLogger(__name__)
 
 COMPILE_BUDGET_SHARE = 0.5
 """A compile may take this share of what is left of the run's time budget; past it the run goes
 on without the library (CasADi's virtual machine) and the compile finishes in the background."""
+COMPILE_WAIT_ENV = "SLOSHPLAN_COMPILE_WAIT_S"
+"""How long a run waits for a compile it has not got (s, or inf: as long as COMPILE_BUDGET_SHARE
+of its time budget allows). A longer one starts in the background at once and the run solves on
+CasADi's virtual machine meanwhile; the next run of the problem loads the library."""
+COMPILE_WAIT_DEFAULT_S = 5.0
+"""The default of COMPILE_WAIT_ENV. The OCP of a new problem shape is 1.5-5.5 MB of C, 15-55 s
+of gcc -O1 on the 2-core machine (ur5_waypoints 17.1 s, matrix_arc about 55 s), while its whole
+first run on the virtual machine took 3.0 s (ur5_waypoints) to 9.2 s (matrix_arc) over the
+reference scenes; the sloshing check's RK4 step (a few kB) compiles in well under a second."""
+_COMPILE_WAIT: contextvars.ContextVar[float | None] = contextvars.ContextVar("compile_wait_s", default=None)
+
+
+def compile_wait_s() -> float:
+    """The wait for compiles in force (s): `compile_wait`'s, else COMPILE_WAIT_ENV's, else the
+    default. Raises SceneError naming COMPILE_WAIT_ENV when it is not a number >= 0 or inf."""
+    chosen = _COMPILE_WAIT.get()
+    if chosen is not None:
+        return chosen
+    raw = os.environ.get(COMPILE_WAIT_ENV, "").strip()
+    if not raw:
+        return COMPILE_WAIT_DEFAULT_S
+    try:
+        value = float(raw)
+    except ValueError:
+        value = math.nan
+    if not value >= 0.0:  # also NaN
+        raise SceneError(f"{COMPILE_WAIT_ENV}={raw!r}: seconds >= 0, or inf", key=COMPILE_WAIT_ENV)
+    return value
+
+
+@contextlib.contextmanager
+def compile_wait(seconds: float) -> Iterator[None]:
+    """Inside: runs wait up to `seconds` for a compile (math.inf: as long as their time budget
+    allows), whatever COMPILE_WAIT_ENV says. For callers that want the compiled problem now: a
+    planner about to re-plan the same shape many times, `sloshplan prepare`, the benchmarks."""
+    if not seconds >= 0.0:
+        raise ValueError(f"compile_wait: seconds >= 0, not {seconds!r}")
+    token = _COMPILE_WAIT.set(float(seconds))
+    try:
+        yield
+    finally:
+        _COMPILE_WAIT.reset(token)
 
 
 @lru_cache(maxsize=1)
@@ -106,7 +151,8 @@ def compiled_library(source: str, tag: str, *, compiler: str = "gcc",
     per library (`<name>.lock`, released by the OS if its holder dies) makes the processes that
     ask for the same library at once wait for the first one's build instead of compiling it again.
     """
-    return _cached_library(tag, _digest(source, compiler, flags), lambda: source, compiler, flags)
+    return _cached_library(tag, _digest(source, compiler, flags), lambda: source, compiler, flags,
+                           known_kb=len(source) / 1024.0)
 
 
 def keyed_library(tag: str, key: str, make_source: Callable[[], str], *, compiler: str = "gcc",
@@ -123,7 +169,7 @@ def _digest(text: str, compiler: str, flags: tuple[str, ...]) -> str:
 
 
 def _cached_library(tag: str, digest: str, make_source: Callable[[], str], compiler: str,
-                    flags: tuple[str, ...]) -> tuple[Path, bool]:
+                    flags: tuple[str, ...], known_kb: float | None = None) -> tuple[Path, bool]:
     directory = cache_directory()
     library = directory / f"{tag}_{digest}.so"
     for recorder in _RECORDERS:
@@ -135,7 +181,7 @@ def _cached_library(tag: str, digest: str, make_source: Callable[[], str], compi
         return found, True
     if shutil.which(compiler) is None:
         raise RuntimeError(f"no C compiler {compiler!r} on PATH")
-    _refuse_second_overrun(tag)
+    _refuse_second_overrun(tag, None if known_kb is None else compile_estimate_s(known_kb, flags, directory))
     directory.mkdir(parents=True, exist_ok=True)
     try:
         with exclusive_lock(directory / f"{tag}_{digest}.lock", _wait_limit_s()) as lock_fd:
@@ -269,17 +315,23 @@ def _copy_atomically(source: Path, target: Path) -> None:
 
 
 class CompileTimeout(RuntimeError):
-    """A compile, or the wait for another process' compile, did not fit the run's time budget."""
+    """A compile, or the wait for another process' compile, did not fit the run's time budget
+    or its wait for compiles (COMPILE_WAIT_ENV)."""
 
 
 _OVERRUN_IN: list[Any] = []
-"""The run budget (`budget.current()`) in which a compile did not fit: one background compile
-per run, the run's later problems (a fallback solver, a model switch) go to the virtual machine."""
+"""The run budget (`budget.current()`) in which a compile was not waited for: one background
+compile per run, the run's later problems (a fallback solver, a model switch) go to the virtual
+machine, unless their compile is one the run would wait for (`_refuse_second_overrun`)."""
 
 
-def _refuse_second_overrun(tag: str) -> None:
+def _refuse_second_overrun(tag: str, estimate_s: float | None = None) -> None:
+    """Refuse a second compile in a run whose first one went to the background, unless its
+    `estimate_s` (known when the C source is) is short enough to be waited for."""
+    if estimate_s is not None and estimate_s <= ESTIMATE_SKIP_FACTOR * _wait_limit_s():
+        return
     if _OVERRUN_IN and _OVERRUN_IN[0] is budget.current():
-        raise RuntimeError(f"not compiling {tag}: an earlier compile of this run did not fit its time budget")
+        raise RuntimeError(f"not compiling {tag}: an earlier compile of this run goes on in the background")
 
 
 def _note_overrun() -> None:
@@ -288,9 +340,21 @@ def _note_overrun() -> None:
 
 
 def _wait_limit_s() -> float:
-    """How long a compile (or the wait for another process' compile) may take: a share of what
-    is left of the run's time budget (inf without a budget)."""
-    return max(COMPILE_BUDGET_SHARE * budget.remaining_s(), 0.0)
+    """How long a compile (or the wait for another process' compile) may take: the wait for
+    compiles (`compile_wait_s`), at most a share of what is left of the run's time budget."""
+    return max(min(COMPILE_BUDGET_SHARE * budget.remaining_s(), compile_wait_s()), 0.0)
+
+
+def _budget_binds() -> bool:
+    """Whether the run's time budget, not the wait for compiles, bounds `_wait_limit_s()`."""
+    return COMPILE_BUDGET_SHARE * budget.remaining_s() <= compile_wait_s()
+
+
+def _wait_bound() -> str:
+    """What bounds `_wait_limit_s()`, for messages."""
+    if _budget_binds():
+        return "the run's time budget"
+    return f"the {compile_wait_s():g} s a run waits for a compile ({COMPILE_WAIT_ENV})"
 
 
 COMPILE_RATE_LOG = "compile_rates.log"
@@ -458,32 +522,40 @@ def _build_library(source: str, tag: str, library: Path, compiler: str, flags: t
     """Compile `source` in a private temporary folder, then rename the result to `library`.
 
     The compile first takes a compile slot of the cache (`compile_slot`: at most one compile per
-    CPU, and none the machine's available memory cannot hold: CompileRefused). It may take
-    COMPILE_BUDGET_SHARE of what is left of the run's time budget: past it this raises
-    RuntimeError (the caller solves on CasADi's virtual machine instead) but the compiler goes on,
-    detached, and puts the library in place when it is done, so that the next run of the problem
-    finds it. The compiler inherits the library's lock (`lock_fd`) and its slot and holds them
-    until it is done, so another process asking for the library meanwhile waits for this build
-    (within its own budget) instead of starting a second compile of it.
+    CPU, and none the machine's available memory cannot hold: CompileRefused). It may take the
+    run's wait for compiles (`compile_wait_s`), at most COMPILE_BUDGET_SHARE of what is left of
+    its time budget: past it (or estimated past it) this raises CompileTimeout (the caller solves
+    on CasADi's virtual machine instead) but the compiler goes on, detached, and puts the library
+    in place when it is done, so that the next run of the problem finds it. The compiler inherits
+    the library's lock (`lock_fd`, into which this writes when the compile expects to be done)
+    and its slot and holds them until it is done, so another process asking for the library
+    meanwhile waits for this build (within its own wait) instead of starting a second compile.
     """
     kb = max(len(source) / 1024.0, 1e-3)
     root = library.parent.parent if is_native_build(library) else library.parent
+    estimate = compile_estimate_s(kb, flags, library.parent)
     with compile_slot(root, compile_memory_mb(kb), _wait_limit_s()) as slot_fd:
         held = tuple(fd for fd in (lock_fd, slot_fd) if fd is not None)
         proc = _start_compile(source, kb, tag, library, compiler, flags, held)
+    if lock_fd is not None:  # for the processes that will find the library's lock held
+        with contextlib.suppress(OSError):
+            os.ftruncate(lock_fd, 0)
+            os.pwrite(lock_fd, f"{time.time() + estimate:.3f}\n".encode(), 0)
     left = _wait_limit_s()
-    estimate = compile_estimate_s(kb, flags, library.parent)
+    bound = _wait_bound()
     if estimate > ESTIMATE_SKIP_FACTOR * left:
-        logger.warning("compiling %s (%.0f kB of C) takes about %.0f s here, more than the %.1f s the run's time "
-                       "budget leaves it: the run goes on without it and it compiles in the background", tag, kb,
-                       estimate, left)
-        raise CompileTimeout(f"{compiler} needs about {estimate:.0f} s, more than the run's time budget leaves")
+        # Past the wait for compiles this is the expected first run of a shape (the run's summary
+        # says so); past the time budget it is worth a warning.
+        level = logging.WARNING if _budget_binds() else logging.INFO
+        logger.log(level, "compiling %s (%.0f kB of C) takes about %.0f s here, more than %s: the run goes on "
+                   "without it and it compiles in the background", tag, kb, estimate, bound)
+        raise CompileTimeout(f"{compiler} needs about {estimate:.0f} s, more than {bound}")
     try:
         _, err = proc.communicate(timeout=left if left < float("inf") else None)
     except subprocess.TimeoutExpired:
-        logger.warning("compiling %s did not finish within the run's time budget; it goes on in the background "
-                       "(later runs of this problem load it)", tag)
-        raise CompileTimeout(f"{compiler} did not finish within the run's time budget") from None
+        logger.warning("compiling %s did not finish within %s; it goes on in the background "
+                       "(later runs of this problem load it)", tag, bound)
+        raise CompileTimeout(f"{compiler} did not finish within {bound}") from None
     if proc.returncode != 0 or not library.exists():
         raise RuntimeError(f"{compiler} failed: {(err or '').strip().splitlines()[:1]}")
 
@@ -512,6 +584,15 @@ LOCK_POLL_S = 0.05
 """How often a process waiting for another one's compile looks at the lock again (s)."""
 
 
+def _expected_finish_s(lock_path: Path) -> float:
+    """When the compile holding `lock_path` expects to be done (epoch s; its holder writes it,
+    see `_build_library`), or -inf when the file says nothing usable."""
+    try:
+        return float(lock_path.read_text().split()[0])
+    except (OSError, ValueError, IndexError):
+        return -math.inf
+
+
 @contextlib.contextmanager
 def exclusive_lock(path: Path, wait_s: float = float("inf")) -> Iterator[int | None]:
     """Hold an exclusive advisory lock on `path` (fcntl.flock; a no-op where there is no fcntl),
@@ -534,8 +615,12 @@ def exclusive_lock(path: Path, wait_s: float = float("inf")) -> Iterator[int | N
                 break
             except BlockingIOError:
                 if time.monotonic() >= deadline:
-                    raise CompileTimeout(f"another process is still compiling {path.stem} (waited {wait_s:.1f} s "
-                                       "of the run's time budget)") from None
+                    raise CompileTimeout(f"another process is still compiling {path.stem} (waited {wait_s:.1f} s, "
+                                       f"{_wait_bound()})") from None
+                left_s = _expected_finish_s(path) - time.time()
+                if left_s > ESTIMATE_SKIP_FACTOR * (deadline - time.monotonic()):
+                    raise CompileTimeout(f"another process is compiling {path.stem}, about {left_s:.0f} s from done: "
+                                         f"more than {_wait_bound()}") from None
                 time.sleep(LOCK_POLL_S)
             except OSError as exc:  # a file system without locks (NFS without a lock daemon)
                 logger.warning("no lock on %s (%s): going on without it (write-then-rename keeps the cache "

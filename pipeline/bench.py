@@ -23,6 +23,7 @@ import time
 from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
 
+from sloshplan import jit
 from sloshplan.pipeline.run import container_constants_of
 
 logger = logging.getLogger(__name__)
@@ -363,7 +364,8 @@ def run_bench(*, full: bool = False, out_dir: Path, scenes: Sequence[str] | None
 
     ``full``: every reference scene and the sec. 3.3.1 sweep, and docs/RESULTS.md (when run from
     the repository; ``results_md`` overrides the file). ``scenes`` overrides the scene list,
-    ``runner`` / ``thesis_solver`` replace the real stages (tests).
+    ``runner`` / ``thesis_solver`` replace the real stages (tests). Compiles are waited for
+    (`jit.compile_wait`, within each run's time budget): the bench times compiled problems.
     """
     from sloshplan.pipeline.bench_replan import native_builds
 
@@ -372,7 +374,8 @@ def run_bench(*, full: bool = False, out_dir: Path, scenes: Sequence[str] | None
     names = tuple(scenes) if scenes is not None else (FULL_SCENES if full else QUICK_SCENES)
     machine = machine_info()
     t0 = time.perf_counter()
-    with native_builds(False):  # the libraries a run compiles, whatever `sloshplan prepare` built here
+    # the libraries a run compiles, whatever `sloshplan prepare` built here
+    with jit.compile_wait(math.inf), native_builds(False):
         if runner is None and names:
             _warm_up(names[0], echo)
         records = [_bench_one(name, runner, thesis_solver, full or scenes is not None or name in QUICK_THESIS_STYLE,
@@ -380,7 +383,8 @@ def run_bench(*, full: bool = False, out_dir: Path, scenes: Sequence[str] | None
         replanner = _replanner(runner is None and REPLAN_SCENE in names and not full, echo)
     replanner_native = None
     if runner is None and REPLAN_SCENE in names and full:
-        replanner, replanner_native = _replanners_both_builds(echo)
+        with jit.compile_wait(math.inf):
+            replanner, replanner_native = _replanners_both_builds(echo)
     sweep_summary = None
     if sweep if sweep is not None else full:
         from sloshplan.pipeline.batch import run_sweep

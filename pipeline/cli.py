@@ -25,6 +25,7 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 import typer  # noqa: E402
 
 from sloshplan import budget  # noqa: E402  (its clock starts with the process)
+from sloshplan import jit  # noqa: E402
 from sloshplan.errors import SceneError, SloshplanError  # noqa: E402
 
 logger = logging.getLogger(__name__)
@@ -177,6 +178,7 @@ def run(scene: Path = typer.Argument(..., help="Scene file (YAML)."),
     """Plan, verify and export SCENE into OUTDIR."""
     from sloshplan.pipeline.run import plan_and_export
 
+    jit.compile_wait_s()  # a bad SLOSHPLAN_COMPILE_WAIT_S is bad input before anything runs
     console = _console()
     with _native_stderr_captured():
         if console.is_terminal:
@@ -203,6 +205,7 @@ def batch(scenes: list[Path] = typer.Argument(..., help="Scene files and/or fold
     from sloshplan.pipeline.batch_progress import PlainProgress, RichProgress
     from sloshplan.pipeline.scene_batch import run_scene_batch, status_counts
 
+    jit.compile_wait_s()  # as in run: checked before any worker starts
     console = _console()
     progress = RichProgress(console) if console.is_terminal else PlainProgress(typer.echo)
     with _native_stderr_captured():

@@ -10,15 +10,18 @@ A re-plan builds the new path (the last control point, or the last point, moved 
 follows it with the IK (taking over the samples before the part of the path that moved: a
 B-spline's last control point moves only its last span), and solves the sloshing OCP from the
 previous plan's optimum: the problem has the same shape, so nothing is compiled and the toppra
-stage is skipped. The continuous-time
-check's RK4 step is compiled once (disk cache) when the planner is made, since every re-plan runs
-it. What it returns has passed the same continuous-time check of every container as `sloshplan run`; a failure is
-reported like `run` does (`result.error`, with the same exit code).
+stage is skipped. The continuous-time check's RK4 step is compiled once (disk cache) when the
+planner is made, since every re-plan runs it. A planner waits for a new shape's compile as long
+as the run's time budget allows (a `sloshplan run` waits at most SLOSHPLAN_COMPILE_WAIT_S), since
+every re-plan solves that problem. What it returns has passed the same continuous-time check of
+every container as `sloshplan run`; a failure is reported like `run` does (`result.error`, with
+the same exit code).
 """
 
 from __future__ import annotations
 
 import logging
+import math
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -26,6 +29,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
+from sloshplan import jit
 from sloshplan.errors import SceneError
 from sloshplan.pipeline.run import PipelineResult, container_constants_of, make_plan, run
 from sloshplan.pipeline.scene import load_scene, parse_scene
@@ -137,12 +141,14 @@ class Planner:
         """Compile the sloshing check of the scene's containers now (the disk cache: once per
         container and liquid), for the first plan and every re-plan (without a C compiler it stays
         on CasADi's virtual machine, only slower)."""
-        verify.keep_compiled(scene.slosh.verify_model, container_constants_of(scene), scene.tray_layout().count)
+        with jit.compile_wait(math.inf):
+            verify.keep_compiled(scene.slosh.verify_model, container_constants_of(scene), scene.tray_layout().count)
 
     def _run(self, scene: Any, *, warm: Any, previous_joints: Any = None) -> PlanResult:
         t0 = time.perf_counter()
-        pipe = run(scene, base_dir=self._base_dir, warm=warm, baselines=self._baselines,
-                   previous_joints=previous_joints)
+        with jit.compile_wait(math.inf):  # every re-plan solves this problem: have it compiled
+            pipe = run(scene, base_dir=self._base_dir, warm=warm, baselines=self._baselines,
+                       previous_joints=previous_joints)
         result = PlanResult(pipe, time.perf_counter() - t0, self._base_dir)
         if result.ok:
             self._last = result

@@ -12,6 +12,7 @@ native builds; other machines sharing the cache keep the -O1 ones.
 from __future__ import annotations
 
 import logging
+import math
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -47,7 +48,13 @@ class Prepared:
 def prepare(scene_files: Sequence[Path], echo: Callable[[str], None] | None = None) -> Prepared:
     """Plan every scene (raises its SceneError, or the plan's error), then build every compiled
     library the plans used with `jit.NATIVE_FLAGS` (raises SloshplanError when gcc fails);
-    `echo` hears of each build before it starts (they take minutes)."""
+    `echo` hears of each build before it starts (they take minutes). Every compile is waited for
+    (`jit.compile_wait`): preparing is what they are for."""
+    with jit.compile_wait(math.inf):
+        return _prepare(scene_files, echo)
+
+
+def _prepare(scene_files: Sequence[Path], echo: Callable[[str], None] | None) -> Prepared:
     scenes = [(Path(file), load_scene(file)) for file in scene_files]  # every file valid before planning
     planned = []
     refine.clear_compiled()  # problems kept in memory would not be asked for again

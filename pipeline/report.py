@@ -11,7 +11,7 @@ import logging
 from pathlib import Path
 from typing import Any, Mapping
 
-from sloshplan.jit import is_native_build
+from sloshplan.jit import COMPILE_WAIT_ENV, is_native_build
 from sloshplan.stages.export import (atomic_outdir, jsonable, law_summary, stages_summary,
                                      verification_summary, write_json)
 
@@ -69,6 +69,21 @@ def _joint_rows(result: Any) -> list[tuple[str, str]]:
             ("binding joint limits", ", ".join(m.get("binding_limits") or ()) or "none")]
 
 
+VM_REASONS = (
+    ("compile slots", "; other compiles held every compile slot for the time the run could wait"),
+    ("MB are available", "; its C compile needs more memory than the machine has available (not started)"),
+    (COMPILE_WAIT_ENV, "; its C compile goes on in the background while this run solves (later runs of this "
+                       f"shape load it; {COMPILE_WAIT_ENV} sets how long a run waits for one)"),
+    ("in the background", "; an earlier compile of this run goes on in the background (later runs load it)"),
+    ("time budget", "; its C compile did not fit the run's time budget and goes on in the background"),
+)
+"""Why an OCP ran on the virtual machine, by the text of the compile's error (first match)."""
+
+
+def _why_virtual_machine(jit_error: str) -> str:
+    return next((why for key, why in VM_REASONS if key in jit_error), "")
+
+
 def summary_rows(result: Any) -> list[tuple[str, str]]:
     """(label, value) rows for the end-of-run table."""
     rows: list[tuple[str, str]] = [("scene", str(getattr(result.scene, "name", "?")))]
@@ -85,13 +100,8 @@ def summary_rows(result: Any) -> list[tuple[str, str]]:
                    "virtual machine": "CasADi virtual machine (not compiled)"}.get(build["ocp_build"], build["ocp_build"])
             if build["ocp_build"] in ("loaded", "in memory") and is_native_build(build.get("ocp_library")):
                 how = f"{build['ocp_build']}: the build for this CPU (made by sloshplan prepare)"
-            jit_error = str(build.get("ocp_jit_error") or "")
-            if build["ocp_build"] == "virtual machine" and "time budget" in jit_error:
-                how += "; its C compile did not fit the run's time budget and goes on in the background"
-            elif build["ocp_build"] == "virtual machine" and "MB are available" in jit_error:
-                how += "; its C compile needs more memory than the machine has available (not started)"
-            elif build["ocp_build"] == "virtual machine" and "compile slots" in jit_error:
-                how += "; other compiles held every compile slot for the time the run could wait"
+            if build["ocp_build"] == "virtual machine":
+                how += _why_virtual_machine(str(build.get("ocp_jit_error") or ""))
             rows.append(("OCP problem", f"{how}, {build.get('ocp_build_wall_s', 0.0):.2f} s"))
     rows += _joint_rows(result)
     if getattr(result, "planner", None):

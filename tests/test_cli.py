@@ -79,6 +79,17 @@ def test_bad_scene_through_the_real_entry_point(tmp_path, name):
     assert list(tmp_path.iterdir()) == []
 
 
+@pytest.mark.parametrize("command", ["run", "batch"])
+def test_a_bad_compile_wait_is_bad_input_before_anything_runs(tmp_path, monkeypatch, command):
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setenv("SLOSHPLAN_COMPILE_WAIT_S", "soon")
+    scene = HERE.parent / "data" / "scenes" / "semicircle.yaml"
+    res = CliRunner().invoke(cli.app, [command, str(scene), "-o", str(tmp_path / "o")])
+    assert res.exit_code == 2, res.stderr
+    assert "SLOSHPLAN_COMPILE_WAIT_S" in _one_line(res.stderr) and res.stdout == ""
+    assert list(tmp_path.iterdir()) == []
+
+
 def test_missing_scene_file_exits_2(tmp_path):
     proc = sloshplan("run", tmp_path / "nope.yaml", cwd=tmp_path)
     assert proc.returncode == 2

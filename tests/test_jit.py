@@ -9,6 +9,7 @@ from pathlib import Path
 import pytest
 
 from sloshplan import budget, jit
+from sloshplan.errors import SceneError
 
 pytestmark = pytest.mark.skipif(__import__("shutil").which("gcc") is None, reason="needs a C compiler")
 
@@ -71,7 +72,7 @@ def test_a_background_compile_keeps_the_lock_and_a_second_run_does_not_compile_a
     assert calls == [1]
     monkeypatch.setattr(budget, "remaining_s", lambda: 0.2)  # 0.1 s of wait for the lock
     t0 = time.monotonic()
-    with pytest.raises(RuntimeError, match="still compiling"):
+    with pytest.raises(RuntimeError, match="another process is"):
         jit.keyed_library("held", "shape", source)
     assert calls == [1] and time.monotonic() - t0 < BACKGROUND_WAIT_S
     monkeypatch.setattr(budget, "remaining_s", lambda: float("inf"))
@@ -313,3 +314,134 @@ def test_a_cache_on_a_file_system_without_locks_still_compiles(tmp_path, monkeyp
     monkeypatch.setattr(jit, "available_memory_mb", lambda: 100.0)
     with pytest.raises(jit.CompileRefused):
         jit.compiled_library("int four(void) { return 4; }\n", "nolocks")
+
+
+def test_the_wait_for_compiles_comes_from_the_environment_or_the_caller(monkeypatch):
+    """SLOSHPLAN_COMPILE_WAIT_S (default COMPILE_WAIT_DEFAULT_S; 'inf' allowed), overridden inside
+    `compile_wait`; anything but seconds >= 0 is bad input naming the variable."""
+    monkeypatch.delenv(jit.COMPILE_WAIT_ENV, raising=False)
+    assert jit.compile_wait_s() == jit.COMPILE_WAIT_DEFAULT_S
+    for raw, value in (("0", 0.0), ("12.5", 12.5), (" inf ", float("inf"))):
+        monkeypatch.setenv(jit.COMPILE_WAIT_ENV, raw)
+        assert jit.compile_wait_s() == value
+    for raw in ("abc", "-1", "nan", "-inf"):
+        monkeypatch.setenv(jit.COMPILE_WAIT_ENV, raw)
+        with pytest.raises(SceneError, match=jit.COMPILE_WAIT_ENV) as err:
+            jit.compile_wait_s()
+        assert err.value.exit_code == 2
+    monkeypatch.setenv(jit.COMPILE_WAIT_ENV, "3")
+    with jit.compile_wait(float("inf")):
+        assert jit.compile_wait_s() == float("inf")
+        with jit.compile_wait(0.0):
+            assert jit.compile_wait_s() == 0.0 and jit._wait_limit_s() == 0.0
+        assert jit.compile_wait_s() == float("inf")
+    assert jit.compile_wait_s() == 3.0
+    with pytest.raises(ValueError):
+        with jit.compile_wait(-1.0):
+            pass
+
+
+def test_a_compile_longer_than_the_wait_goes_to_the_background_and_says_why(tmp_path, monkeypatch, caplog):
+    """A run with time to spare does not wait for a compile estimated past its wait for compiles:
+    CompileTimeout naming SLOSHPLAN_COMPILE_WAIT_S at once, logged as information (the expected
+    first run of a shape), not as a warning; the compile finishes in the background."""
+    monkeypatch.setenv("SLOSHPLAN_CACHE_DIR", str(tmp_path))
+    monkeypatch.setenv(jit.COMPILE_WAIT_ENV, "0.5")
+    (tmp_path / jit.COMPILE_RATE_LOG).write_text("100.0 100000000000 -O1\n")  # 1 s per kB
+    body = "\n".join(f"double w{i}(double x) {{ return x * {i}.375 - 3; }}" for i in range(400))
+    t0 = time.monotonic()
+    with budget.activate(budget.Budget(max_run_s=600.0)), caplog.at_level("INFO", logger=jit.__name__):
+        with pytest.raises(jit.CompileTimeout, match=jit.COMPILE_WAIT_ENV):
+            jit.keyed_library("waited", "shape", lambda: body)
+    assert time.monotonic() - t0 < 5.0
+    mine = [r for r in caplog.records if r.name == jit.__name__]
+    assert any("in the background" in r.getMessage() and r.levelname == "INFO" for r in mine)
+    assert not [r for r in mine if r.levelno >= 30]
+    with jit.compile_wait(float("inf")):
+        lib, hit = jit.keyed_library("waited", "shape", lambda: body)  # waits for the detached compile
+    assert hit and lib.exists()
+
+
+def test_after_a_background_compile_a_small_compile_of_the_same_run_still_runs(tmp_path, monkeypatch):
+    """The one-background-compile rule spares a compile whose C is known and short enough to be
+    waited for (the sloshing check's RK4 step); a keyed problem (C not generated yet) is refused."""
+    monkeypatch.setenv("SLOSHPLAN_CACHE_DIR", str(tmp_path))
+    monkeypatch.setenv(jit.COMPILE_WAIT_ENV, "0")
+    body = "\n".join(f"double v{i}(double x) {{ return x * {i}.625 + 4; }}" for i in range(4000))
+    with budget.activate(budget.Budget(max_run_s=600.0)):
+        with pytest.raises(jit.CompileTimeout):
+            jit.keyed_library("big", "shape", lambda: body)
+        with pytest.raises(RuntimeError, match="earlier compile of this run"):
+            jit.keyed_library("other", "shape", lambda: "int three(void) { return 3; }\n")
+        with jit.compile_wait(5.0):
+            lib, hit = jit.compiled_library("int four(void) { return 4; }\n", "small")
+    assert not hit and lib.exists()
+
+
+SAME_PLAN_REL = 1e-3  # t_end of the virtual machine's IPOPT plan vs the compiled FATROP plan
+
+
+def test_a_new_shape_plans_on_the_virtual_machine_at_once_and_the_next_run_loads_its_compile(tmp_path, monkeypatch):
+    """End to end with a run that waits for no compile: the first run of a new shape is planned and
+    verified on the virtual machine while its compile goes on in the background (the summary says
+    so); once that compile is in place the next run of the shape loads it."""
+    import yaml
+
+    from sloshplan.pipeline.report import summary_rows
+    from sloshplan.pipeline.run import run
+    from sloshplan.pipeline.scene import load_scene
+    from sloshplan.stages import refine, verify
+
+    cache = tmp_path / "cache"
+    monkeypatch.setenv("SLOSHPLAN_CACHE_DIR", str(cache))
+    monkeypatch.setenv(jit.OCP_JIT_ENV, "1")
+    monkeypatch.setenv(jit.COMPILE_WAIT_ENV, "0")
+    data = yaml.safe_load((Path(__file__).resolve().parent.parent / "data" / "scenes" / "semicircle.yaml").read_text())
+    data["optimizer"].update({"n_intervals": 24, "jit": "on"})
+    scene_file = tmp_path / "small.yaml"
+    scene_file.write_text(yaml.safe_dump(data))
+
+    def fresh_run():
+        refine.clear_compiled()
+        verify.clear_compiled()
+        try:
+            return run(load_scene(scene_file), base_dir=tmp_path, baselines=False)
+        finally:
+            refine.clear_compiled()
+            verify.clear_compiled()
+
+    first = fresh_run()
+    assert first.error is None and first.verification.passed
+    assert first.refinement.build["ocp_build"] == "virtual machine"
+    assert "goes on in the background" in dict(summary_rows(first))["OCP problem"]
+    deadline = time.monotonic() + BACKGROUND_WAIT_S
+    while time.monotonic() < deadline and (not list(cache.glob("sloshplan_fatrop_*.so")) or list(cache.glob("build-*"))):
+        time.sleep(0.2)
+    assert list(cache.glob("sloshplan_fatrop_*.so")), "the background compile did not finish"
+    second = fresh_run()
+    assert second.error is None and second.verification.passed
+    assert second.refinement.build["ocp_build"] == "loaded"
+    assert second.refinement.law.t_end_s == pytest.approx(first.refinement.law.t_end_s, rel=SAME_PLAN_REL)
+
+
+def test_a_run_does_not_wait_for_another_compile_that_says_it_needs_longer(tmp_path):
+    """The holder of a library's lock writes when it expects to be done; a process finding the
+    lock held gives up at once when that is past its wait, and waits as long as it may when the
+    file says nothing usable (an old compile's time, or nothing)."""
+    fcntl = pytest.importorskip("fcntl")
+    lock = tmp_path / "lib.lock"
+    with open(lock, "a+") as holder:
+        fcntl.flock(holder.fileno(), fcntl.LOCK_EX)
+        lock.write_text(f"{time.time() + 60.0:.3f}\n")
+        t0 = time.monotonic()
+        with pytest.raises(jit.CompileTimeout, match="s from done"):
+            with jit.exclusive_lock(lock, wait_s=5.0):
+                pass
+        assert time.monotonic() - t0 < 2.0
+        for stale in (f"{time.time() - 60.0:.3f}\n", "", "garbage\n"):
+            lock.write_text(stale)
+            t0 = time.monotonic()
+            with pytest.raises(jit.CompileTimeout, match="still compiling"):
+                with jit.exclusive_lock(lock, wait_s=0.3):
+                    pass
+            assert time.monotonic() - t0 >= 0.3
