@@ -106,6 +106,7 @@ def run(n: int, out_dir: Path, *, pairs: int = 1, previous: dict[str, Any] | Non
     work = out_dir / "batch_scale"
     os.environ["SLOSHPLAN_CACHE_DIR"] = str(cache)  # the workers inherit it
     os.environ["SLOSHPLAN_OCP_JIT"] = "1"
+    os.environ["SLOSHPLAN_COMPILE_WAIT_S"] = "inf"  # the warm-up compiles every shape; the timed batches load
     if previous is None:
         shutil.rmtree(cache, ignore_errors=True)
         shutil.rmtree(work, ignore_errors=True)
