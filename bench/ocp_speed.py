@@ -12,12 +12,14 @@ the same continuous NL verifier on every container. Run: `python -m bench.ocp_sp
 from __future__ import annotations
 
 import json
+import os
 import statistics
 import sys
 import time
 from pathlib import Path
 from typing import Any
 
+os.environ.setdefault("SLOSHPLAN_COMPILE_WAIT_S", "inf")  # (a) times the compiled problem: wait for its compile
 REPO_ROOT = Path(__file__).resolve().parents[1]
 SCENE = REPO_ROOT / "data" / "scenes" / "experiment_1a.yaml"
 REPEATS = 5

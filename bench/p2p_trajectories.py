@@ -25,6 +25,7 @@ import time
 from pathlib import Path
 
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+os.environ.setdefault("SLOSHPLAN_COMPILE_WAIT_S", "inf")  # time compiled problems, not the virtual machine
 
 import numpy as np  # noqa: E402
 import yaml  # noqa: E402
