@@ -191,8 +191,9 @@ def _cached_library(tag: str, digest: str, make_source: Callable[[], str], compi
             logger.info("compiling %s (%d kB of C) into %s; later runs of the same problem reuse it", tag,
                         len(source) // 1024, directory)
             _build_library(source, tag, library, compiler, flags, lock_fd)
-    except CompileTimeout:
+    except CompileTimeout as exc:
         _note_overrun()
+        exc.library = library
         raise
     return library, False
 
@@ -316,7 +317,9 @@ def _copy_atomically(source: Path, target: Path) -> None:
 
 class CompileTimeout(RuntimeError):
     """A compile, or the wait for another process' compile, did not fit the run's time budget
-    or its wait for compiles (COMPILE_WAIT_ENV)."""
+    or its wait for compiles (COMPILE_WAIT_ENV); `library`: the cache library it is about."""
+
+    library: Path | None = None
 
 
 _OVERRUN_IN: list[Any] = []

@@ -47,7 +47,7 @@ import numpy as np
 
 from sloshplan.arrays import freeze_fields
 from sloshplan.errors import SolverError
-from sloshplan.jit import keyed_library, ocp_jit_wanted, source_version
+from sloshplan.jit import CompileTimeout, keyed_library, ocp_jit_wanted, source_version
 from sloshplan.stages import slosh
 from sloshplan.stages.artifacts import SloshLimits, TrayLayout, TrayMotion, TrayState, Verification
 from sloshplan.stages.ocp.layout import Layout
@@ -520,6 +520,12 @@ def _shape_nlp(shape: P2pShape, options: PointToPointOptions) -> tuple[_ShapeNlp
     it was already in memory."""
     jit = _jit_enabled(options)
     nlp = _NLPS.get((shape, jit))
+    if nlp is not None and jit and "jit_error" in nlp.diagnostics:  # its library may be there by now
+        try:
+            nlp = _NLPS[(shape, jit)] = _library_nlp(shape, nlp.phase, nlp.rollout, {})
+            return nlp, False
+        except RuntimeError:
+            pass
     if nlp is not None:
         return nlp, True
     ph, rollout = _phase(shape)
@@ -528,7 +534,8 @@ def _shape_nlp(shape: P2pShape, options: PointToPointOptions) -> tuple[_ShapeNlp
         try:
             nlp = _library_nlp(shape, ph, rollout, built)
         except RuntimeError as exc:
-            logger.warning("point-to-point OCP not compiled (%s); using the CasADi virtual machine", exc)
+            logger.log(logging.INFO if isinstance(exc, CompileTimeout) else logging.WARNING,
+                       "point-to-point OCP not compiled (%s); using the CasADi virtual machine", exc)
             nlp = _ShapeNlp(shape, ph, None, built.get("nlp") or _symbolic_nlp(shape, ph), rollout,
                             {"compiled": False, "virtual_machine": True, "jit_error": str(exc)})
     if nlp is None:

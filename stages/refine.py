@@ -27,10 +27,12 @@ from __future__ import annotations
 
 import logging
 import math
+import multiprocessing
 import os
 import shutil
 import sys
 import time
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field, replace
 from functools import lru_cache
 from pathlib import Path
@@ -39,7 +41,7 @@ from typing import Any, Mapping, NamedTuple
 import numpy as np
 
 from sloshplan import budget
-from sloshplan.jit import ocp_jit_wanted, source_version
+from sloshplan.jit import CompileTimeout, keyed_library, ocp_jit_wanted, source_version
 from sloshplan.arrays import frozen
 from sloshplan.errors import InfeasibleError, SolverError, VerificationError
 from sloshplan.stages import slosh
@@ -622,8 +624,6 @@ def _library_nlp(shape: PathOcpShape, built: dict[str, Any]) -> _ShapeNlp:
     for the virtual machine to take over)."""
     import casadi as ca
 
-    from sloshplan.jit import keyed_library
-
     def source() -> str:
         nlp, warm = shape_nlp(shape)
         built["nlp"], built["warm"] = nlp, warm
@@ -633,7 +633,12 @@ def _library_nlp(shape: PathOcpShape, built: dict[str, Any]) -> _ShapeNlp:
         return cg.dump()
 
     t0 = time.perf_counter()
-    library, hit = keyed_library(f"sloshplan_{shape.solver}", f"{shape!r} code {code_version()}", source)
+    try:
+        library, hit = keyed_library(f"sloshplan_{shape.solver}", f"{shape!r} code {code_version()}", source)
+    except CompileTimeout as exc:  # compiling in the background: its bounds are there when it is
+        if "nlp" in built and exc.library is not None:
+            _save_bounds(exc.library.with_suffix(".npz"), built["nlp"])
+        raise
     bounds_file = library.with_suffix(".npz")
     if "nlp" in built or not bounds_file.exists():
         _save_bounds(bounds_file, built.get("nlp") or shape_nlp(shape)[0])
@@ -697,6 +702,21 @@ def clear_compiled() -> None:
     _SOLVERS.clear()
 
 
+def _library_since_fallback(shape: PathOcpShape, fallback: _ShapeNlp) -> tuple[_ShapeNlp, bool]:
+    """For a shape this process solves on the virtual machine because its compile failed or went
+    to the background: its library if it is in place now (kept instead, the fallback's solvers
+    dropped), else the fallback, and whether it is the one in memory. A compile still running
+    is waited for no longer than the run would wait for one."""
+    try:
+        nlp = _library_nlp(shape, {})
+    except RuntimeError:
+        return fallback, True
+    _NLPS[(shape, True)] = nlp
+    for key in [k for k in _SOLVERS if k[0] == shape and k[1]]:
+        del _SOLVERS[key]
+    return nlp, False
+
+
 def compiled_ocp(shape: PathOcpShape, options: RefineOptions, *, resume: bool = False) -> tuple[CompiledOcp, bool]:
     """The solver of `shape`, its NLP built (or loaded) once per process; whether the NLP was
     already in memory. `resume`: the IPOPT solver that starts from an optimum's multipliers.
@@ -707,6 +727,8 @@ def compiled_ocp(shape: PathOcpShape, options: RefineOptions, *, resume: bool = 
     jit = _jit_enabled(options) and shutil.which("gcc") is not None
     nlp = _NLPS.get((shape, jit))
     in_memory = nlp is not None
+    if nlp is not None and jit and "jit_error" in nlp.diagnostics:
+        nlp, in_memory = _library_since_fallback(shape, nlp)
     if nlp is None:
         built: dict[str, Any] = {}
         try:
@@ -715,7 +737,8 @@ def compiled_ocp(shape: PathOcpShape, options: RefineOptions, *, resume: bool = 
             if shape.solver == "fatrop":
                 raise SolverError(f"FATROP needs the OCP compiled to C ({exc})", solver="fatrop",
                                   status="not compiled") from exc
-            logger.warning("OCP not compiled (%s); using the CasADi virtual machine", exc)
+            logger.log(logging.INFO if isinstance(exc, CompileTimeout) else logging.WARNING,
+                       "OCP not compiled (%s); using the CasADi virtual machine", exc)
             nlp = _vm_nlp(shape, built)
             nlp = replace(nlp, diagnostics={**nlp.diagnostics, "jit_error": str(exc)})
         _NLPS[(shape, jit)] = nlp
@@ -1177,9 +1200,6 @@ def refine(path: GeometricPath, robot_path: RobotPath | None, tray: TrayLayout,
         starts += [(name, initial_law(name, MULTI_START_DURATION_S)) for name in INITIAL_LAWS]
     args = [(path, robot_path, tray, constants, limits, options, name, law) for name, law in starts]
     if len(args) > 1 and (os.cpu_count() or 1) > 1:
-        import multiprocessing
-        from concurrent.futures import ProcessPoolExecutor
-
         ctx = multiprocessing.get_context("fork" if sys.platform.startswith("linux") else "spawn")
         with ProcessPoolExecutor(max_workers=min(len(args), os.cpu_count() or 1), mp_context=ctx) as pool:
             outcomes = list(pool.map(_solve_start, args))

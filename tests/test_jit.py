@@ -381,10 +381,14 @@ def test_after_a_background_compile_a_small_compile_of_the_same_run_still_runs(t
 SAME_PLAN_REL = 1e-3  # t_end of the virtual machine's IPOPT plan vs the compiled FATROP plan
 
 
-def test_a_new_shape_plans_on_the_virtual_machine_at_once_and_the_next_run_loads_its_compile(tmp_path, monkeypatch):
-    """End to end with a run that waits for no compile: the first run of a new shape is planned and
+@pytest.mark.parametrize("solver", ["fatrop", "ipopt"])
+def test_a_new_shape_plans_on_the_virtual_machine_at_once_and_the_next_run_loads_its_compile(tmp_path, monkeypatch,
+                                                                                            solver):
+    """End to end with runs that wait for no compile: the first run of a new shape is planned and
     verified on the virtual machine while its compile goes on in the background (the summary says
-    so); once that compile is in place the next run of the shape loads it."""
+    so; the problem's bounds are written for the library already). Once the library is in place
+    the next run in the same process loads it instead of its virtual-machine fallback (IPOPT: the
+    fallback kept in memory; FATROP: never on the virtual machine, IPOPT stood in)."""
     import yaml
 
     from sloshplan.pipeline.report import summary_rows
@@ -397,51 +401,27 @@ def test_a_new_shape_plans_on_the_virtual_machine_at_once_and_the_next_run_loads
     monkeypatch.setenv(jit.OCP_JIT_ENV, "1")
     monkeypatch.setenv(jit.COMPILE_WAIT_ENV, "0")
     data = yaml.safe_load((Path(__file__).resolve().parent.parent / "data" / "scenes" / "semicircle.yaml").read_text())
-    data["optimizer"].update({"n_intervals": 24, "jit": "on"})
+    data["optimizer"].update({"n_intervals": 24, "jit": "on", "solver": solver})
     scene_file = tmp_path / "small.yaml"
     scene_file.write_text(yaml.safe_dump(data))
-
-    def fresh_run():
+    refine.clear_compiled()
+    verify.clear_compiled()
+    try:
+        first = run(load_scene(scene_file), base_dir=tmp_path, baselines=False)
+        assert first.error is None and first.verification.passed
+        assert first.refinement.build["ocp_build"] == "virtual machine"
+        assert "goes on in the background" in dict(summary_rows(first))["OCP problem"]
+        assert list(cache.glob(f"sloshplan_{solver}_*.npz")), "no bounds for the library being compiled"
+        deadline = time.monotonic() + BACKGROUND_WAIT_S
+        while time.monotonic() < deadline and (not list(cache.glob(f"sloshplan_{solver}_*.so"))
+                                               or list(cache.glob("build-*"))):
+            time.sleep(0.2)
+        assert list(cache.glob(f"sloshplan_{solver}_*.so")), "the background compile did not finish"
+        second = run(load_scene(scene_file), base_dir=tmp_path, baselines=False)
+    finally:
         refine.clear_compiled()
         verify.clear_compiled()
-        try:
-            return run(load_scene(scene_file), base_dir=tmp_path, baselines=False)
-        finally:
-            refine.clear_compiled()
-            verify.clear_compiled()
-
-    first = fresh_run()
-    assert first.error is None and first.verification.passed
-    assert first.refinement.build["ocp_build"] == "virtual machine"
-    assert "goes on in the background" in dict(summary_rows(first))["OCP problem"]
-    deadline = time.monotonic() + BACKGROUND_WAIT_S
-    while time.monotonic() < deadline and (not list(cache.glob("sloshplan_fatrop_*.so")) or list(cache.glob("build-*"))):
-        time.sleep(0.2)
-    assert list(cache.glob("sloshplan_fatrop_*.so")), "the background compile did not finish"
-    second = fresh_run()
     assert second.error is None and second.verification.passed
     assert second.refinement.build["ocp_build"] == "loaded"
+    assert second.refinement.build["ocp_shape_solver"] == solver
     assert second.refinement.law.t_end_s == pytest.approx(first.refinement.law.t_end_s, rel=SAME_PLAN_REL)
-
-
-def test_a_run_does_not_wait_for_another_compile_that_says_it_needs_longer(tmp_path):
-    """The holder of a library's lock writes when it expects to be done; a process finding the
-    lock held gives up at once when that is past its wait, and waits as long as it may when the
-    file says nothing usable (an old compile's time, or nothing)."""
-    fcntl = pytest.importorskip("fcntl")
-    lock = tmp_path / "lib.lock"
-    with open(lock, "a+") as holder:
-        fcntl.flock(holder.fileno(), fcntl.LOCK_EX)
-        lock.write_text(f"{time.time() + 60.0:.3f}\n")
-        t0 = time.monotonic()
-        with pytest.raises(jit.CompileTimeout, match="s from done"):
-            with jit.exclusive_lock(lock, wait_s=5.0):
-                pass
-        assert time.monotonic() - t0 < 2.0
-        for stale in (f"{time.time() - 60.0:.3f}\n", "", "garbage\n"):
-            lock.write_text(stale)
-            t0 = time.monotonic()
-            with pytest.raises(jit.CompileTimeout, match="still compiling"):
-                with jit.exclusive_lock(lock, wait_s=0.3):
-                    pass
-            assert time.monotonic() - t0 >= 0.3

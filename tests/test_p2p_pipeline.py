@@ -242,6 +242,39 @@ def test_compiled_nlp_is_keyed_by_shape_and_gives_the_plan_of_the_virtual_machin
     p2p.clear_compiled()
 
 
+def test_a_problem_solved_on_the_virtual_machine_while_compiling_loads_the_library_once_there(tmp_path,
+                                                                                              monkeypatch):
+    """With runs that wait for no compile, the first problem of a shape is built on the virtual
+    machine while its compile runs in the background; a later problem of the shape in the same
+    process loads the library once it is in place, not the fallback kept in memory."""
+    import shutil
+    import time
+
+    from sloshplan import jit
+    from sloshplan.stages import p2p
+
+    if shutil.which("gcc") is None:
+        pytest.skip("no C compiler")
+    monkeypatch.setenv("SLOSHPLAN_CACHE_DIR", str(tmp_path))
+    monkeypatch.setenv(jit.COMPILE_WAIT_ENV, "0")
+    p2p.clear_compiled()
+    tray, c = TrayLayout.row(1, 0.09), slosh.container_constants(0.035, 0.040)
+    points = np.array([[0.0, 0.0, 0.0], [0.1, 0.02, 0.0], [0.2, 0.0, 0.0]])
+    opts = p2p.PointToPointOptions(model="L", verify_model="L", n_per_phase=7, jit="on")
+    try:
+        first = p2p.build_point_to_point(points, (0.0, 0.5), tray, c, SloshLimits(0.005), opts)
+        assert first.build_diagnostics["virtual_machine"] and jit.COMPILE_WAIT_ENV in first.build_diagnostics["jit_error"]
+        deadline = time.monotonic() + 240.0
+        while time.monotonic() < deadline and (not list(tmp_path.glob("sloshplan_p2p_ipopt_*.so"))
+                                               or list(tmp_path.glob("build-*"))):
+            time.sleep(0.2)
+        second = p2p.build_point_to_point(points, (0.0, 0.4), tray, c, SloshLimits(0.005), opts)
+    finally:
+        p2p.clear_compiled()
+    assert second.build_diagnostics["jit_cache_hit"] and not second.build_diagnostics.get("virtual_machine")
+    assert not second.build_diagnostics["in_memory"]
+
+
 def test_hermite_simpson_and_rk4_give_the_same_plan_on_a_fine_grid():
     """Both transcriptions of the point-to-point OCP converge to the same optimum as the grid
     refines (the straight move with a turning tray, sloshing binding): within 1 % at 20 intervals
