@@ -162,6 +162,12 @@ def keyed_library(tag: str, key: str, make_source: Callable[[], str], *, compile
     return _cached_library(tag, _digest(key, compiler, flags), make_source, compiler, flags)
 
 
+def keyed_library_path(tag: str, key: str, *, compiler: str = "gcc", flags: tuple[str, ...] = ("-O1",)) -> Path:
+    """Where `keyed_library(tag, key, ...)` keeps its library (there or not yet): a process that
+    solved without it can see whether a background compile has put it in place since."""
+    return cache_directory() / f"{tag}_{_digest(key, compiler, flags)}.so"
+
+
 def _digest(text: str, compiler: str, flags: tuple[str, ...]) -> str:
     import casadi as ca
 

@@ -47,7 +47,7 @@ import numpy as np
 
 from sloshplan.arrays import freeze_fields
 from sloshplan.errors import SolverError
-from sloshplan.jit import CompileTimeout, keyed_library, ocp_jit_wanted, source_version
+from sloshplan.jit import CompileTimeout, keyed_library, keyed_library_path, ocp_jit_wanted, source_version
 from sloshplan.stages import slosh
 from sloshplan.stages.artifacts import SloshLimits, TrayLayout, TrayMotion, TrayState, Verification
 from sloshplan.stages.ocp.layout import Layout
@@ -472,6 +472,11 @@ class _ShapeNlp:
     diagnostics: Mapping[str, Any]
 
 
+def _library_key(shape: P2pShape) -> tuple[str, str]:
+    """The disk cache's tag and key of a shape's library."""
+    return "sloshplan_p2p_ipopt", f"{shape!r} code {code_version()}"
+
+
 def _library_nlp(shape: P2pShape, ph: PhaseFunctions, rollout: Any, built: dict[str, Any]) -> _ShapeNlp:
     """The shape's library from the disk cache, generated and compiled first if it is not there
     (raises RuntimeError when it cannot be compiled; `built` then holds the NLP if it was built,
@@ -486,7 +491,7 @@ def _library_nlp(shape: P2pShape, ph: PhaseFunctions, rollout: Any, built: dict[
         return cg.dump()
 
     t0 = time.perf_counter()
-    library, hit = keyed_library("sloshplan_p2p_ipopt", f"{shape!r} code {code_version()}", source)
+    library, hit = keyed_library(*_library_key(shape), source)
     diag = {"jit_cache_hit": hit, "jit_wall_s": time.perf_counter() - t0, "jit_library": str(library),
             "compiled": not hit}
     return _ShapeNlp(shape, ph, str(library), None, ca.external("p2p_rollout", str(library)), diag)
@@ -520,8 +525,9 @@ def _shape_nlp(shape: P2pShape, options: PointToPointOptions) -> tuple[_ShapeNlp
     it was already in memory."""
     jit = _jit_enabled(options)
     nlp = _NLPS.get((shape, jit))
-    if nlp is not None and jit and "jit_error" in nlp.diagnostics:  # its library may be there by now
-        try:
+    fallback = nlp is not None and jit and "jit_error" in nlp.diagnostics
+    if fallback and keyed_library_path(*_library_key(shape)).exists():
+        try:  # a background compile has put the library in place since
             nlp = _NLPS[(shape, jit)] = _library_nlp(shape, nlp.phase, nlp.rollout, {})
             return nlp, False
         except RuntimeError:

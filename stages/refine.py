@@ -41,7 +41,7 @@ from typing import Any, Mapping, NamedTuple
 import numpy as np
 
 from sloshplan import budget
-from sloshplan.jit import CompileTimeout, keyed_library, ocp_jit_wanted, source_version
+from sloshplan.jit import CompileTimeout, keyed_library, keyed_library_path, ocp_jit_wanted, source_version
 from sloshplan.arrays import frozen
 from sloshplan.errors import InfeasibleError, SolverError, VerificationError
 from sloshplan.stages import slosh
@@ -634,7 +634,7 @@ def _library_nlp(shape: PathOcpShape, built: dict[str, Any]) -> _ShapeNlp:
 
     t0 = time.perf_counter()
     try:
-        library, hit = keyed_library(f"sloshplan_{shape.solver}", f"{shape!r} code {code_version()}", source)
+        library, hit = keyed_library(*_library_key(shape), source)
     except CompileTimeout as exc:  # compiling in the background: its bounds are there when it is
         if "nlp" in built and exc.library is not None:
             _save_bounds(exc.library.with_suffix(".npz"), built["nlp"])
@@ -702,11 +702,17 @@ def clear_compiled() -> None:
     _SOLVERS.clear()
 
 
+def _library_key(shape: PathOcpShape) -> tuple[str, str]:
+    """The disk cache's tag and key of a shape's library."""
+    return f"sloshplan_{shape.solver}", f"{shape!r} code {code_version()}"
+
+
 def _library_since_fallback(shape: PathOcpShape, fallback: _ShapeNlp) -> tuple[_ShapeNlp, bool]:
-    """For a shape this process solves on the virtual machine because its compile failed or went
-    to the background: its library if it is in place now (kept instead, the fallback's solvers
-    dropped), else the fallback, and whether it is the one in memory. A compile still running
-    is waited for no longer than the run would wait for one."""
+    """For a shape this process solves on the virtual machine because its compile did not finish
+    in time: its library if a background compile has put it in place since (kept instead, the
+    fallback's solvers dropped), else the fallback; and whether it is the one in memory."""
+    if not keyed_library_path(*_library_key(shape)).exists():
+        return fallback, True
     try:
         nlp = _library_nlp(shape, {})
     except RuntimeError:

@@ -24,8 +24,9 @@ def test_keyed_library_never_generates_the_source_on_a_hit(tmp_path, monkeypatch
         calls.append(1)
         return "int one(void) { return 1; }\n"
 
+    assert not jit.keyed_library_path("k", "shape A").exists()
     lib, hit = jit.keyed_library("k", "shape A", source)
-    assert not hit and lib.exists() and calls == [1]
+    assert not hit and lib.exists() and calls == [1] and jit.keyed_library_path("k", "shape A") == lib
     again, hit = jit.keyed_library("k", "shape A", source)
     assert hit and again == lib and calls == [1]
     other, hit = jit.keyed_library("k", "shape B", source)
