@@ -133,8 +133,9 @@ class Planner:
         pipe, scene = result.pipeline, result.pipeline.scene
         if pipe.refinement is None or pipe.refinement.warm is None:
             return
-        prepare_replan(pipe.path, pipe.robot_path, scene.tray_layout(), container_constants_of(scene),
-                       scene.slosh_limits(), RefineOptions.from_scene(scene), pipe.refinement.warm)
+        with jit.compile_wait(math.inf):
+            prepare_replan(pipe.path, pipe.robot_path, scene.tray_layout(), container_constants_of(scene),
+                           scene.slosh_limits(), RefineOptions.from_scene(scene), pipe.refinement.warm)
 
     @staticmethod
     def _keep_check_compiled(scene: Any) -> None:
