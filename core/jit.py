@@ -503,6 +503,39 @@ def _check_memory(need_mb: float, others_mb: float) -> None:
                              f"compiles running) and {available:.0f} MB are available")
 
 
+def wait_for_compiles(timeout_s: float, directory: Path | None = None) -> bool:
+    """Wait until no compile holds a slot of the cache (`cache_directory()` by default): the
+    background compiles this or other processes started. Whether they all ended within
+    `timeout_s` (True at once without fcntl). For benchmarks that time compiled problems."""
+    try:
+        import fcntl
+    except ImportError:
+        return True
+    root = directory if directory is not None else cache_directory()
+    deadline = time.monotonic() + timeout_s
+    while any(_slot_busy(path, fcntl) for path in sorted(root.glob(f"{SLOT_PREFIX}*.lock"))):
+        if time.monotonic() >= deadline:
+            return False
+        time.sleep(LOCK_POLL_S)
+    return True
+
+
+def _slot_busy(path: Path, fcntl: Any) -> bool:
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except OSError:
+        return False
+    try:
+        fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)  # released with the descriptor below
+        return False
+    except BlockingIOError:
+        return True
+    except OSError:
+        return False
+    finally:
+        os.close(fd)
+
+
 def _take_slot(directory: Path, fcntl: Any) -> tuple[int | None, float]:
     """The descriptor of a free slot, locked (None: all busy), and the memory estimates (MB)
     the holders of the busy ones wrote."""

@@ -135,6 +135,29 @@ def _verify_law(path: Any, law: Any, scene: Any) -> Any:
                   model=scene.slosh.verify_model, rest_s=scene.slosh.rest_s)
 
 
+def _planned_while_compiling(result: Any) -> bool:
+    """Whether a run solved on the virtual machine while a compile of the cache goes on (its own,
+    gone to the background, or another process' it did not wait for)."""
+    build = (getattr(result.refinement, "build", None) or {}) if result.refinement is not None else {}
+    return build.get("ocp_build") == "virtual machine" and not jit.wait_for_compiles(0.0)
+
+
+def _timed_run(runner: Callable[[Any], Any], scene: Any, rec: dict[str, Any]) -> Any:
+    """Our run of `scene`, timed into rec["pipeline_wall_s"]. A first run of a new shape that
+    planned on the virtual machine while its compile went on is kept as the cold one
+    (rec["cold_wall_s"], rec["cold_ocp_build"]); the scene is then run again on the compiled
+    problem once the compile has ended, and that run is the record's."""
+    t0 = time.perf_counter()
+    result = runner(scene)
+    rec["pipeline_wall_s"] = time.perf_counter() - t0
+    if _planned_while_compiling(result) and jit.wait_for_compiles(BACKGROUND_COMPILES_WAIT_S):
+        rec["cold_wall_s"], rec["cold_ocp_build"] = rec["pipeline_wall_s"], "virtual machine"
+        t0 = time.perf_counter()
+        result = runner(scene)
+        rec["pipeline_wall_s"] = time.perf_counter() - t0
+    return result
+
+
 def bench_scene(name: str, *, runner: Callable[[Any], Any] | None = None,
                 thesis_solver: Callable[..., dict[str, Any]] | None = None,
                 thesis_style: bool = True, max_wall_time_s: float | None = THESIS_STYLE_MAX_WALL_S
@@ -148,9 +171,7 @@ def bench_scene(name: str, *, runner: Callable[[Any], Any] | None = None,
     tray = scene.tray_layout()
     rec: dict[str, Any] = {"scene": name, "containers": tray.count, "model": scene.optimizer.model,
                            "robot": scene.robot is not None, "published": PUBLISHED.get(name, {})}
-    t0 = time.perf_counter()
-    result = runner(scene)
-    rec["pipeline_wall_s"] = time.perf_counter() - t0
+    result = _timed_run(runner, scene, rec)
     rec["stages"] = {r.name: {"wall_s": r.wall_s, "status": r.status} for r in result.records}
     ref = result.refinement
     if result.error is not None:
@@ -440,6 +461,22 @@ def _warm_up(name: str, echo: Callable[[str], None]) -> None:
         _real_runner(load_scene(SCENES_DIR / f"{name}.yaml"))
     except Exception as exc:  # noqa: BLE001 - the timed run reports the failure
         logger.warning("warm-up on %s failed: %s", name, exc)
+    _let_compiles_end(echo)
+
+
+BACKGROUND_COMPILES_WAIT_S = 900.0
+"""How long the bench waits for compiles a run left in the background (gcc on a new shape:
+15-55 s at -O1 here) before it times the runs that should load them."""
+
+
+def _let_compiles_end(echo: Callable[[str], None]) -> None:
+    """Wait for the background compiles of the cache, so that the warm and moved-goal runs (and
+    the scenes after) load the libraries rather than plan on the virtual machine meanwhile."""
+    t0 = time.perf_counter()
+    if not jit.wait_for_compiles(BACKGROUND_COMPILES_WAIT_S):
+        echo(f"  background compiles still running after {BACKGROUND_COMPILES_WAIT_S:.0f} s")
+    elif time.perf_counter() - t0 > 0.5:
+        echo(f"  waited {time.perf_counter() - t0:.1f} s for background compiles")
 
 
 def _bench_one(name: str, runner: Callable[[Any], Any] | None, thesis_solver: Callable[..., dict[str, Any]] | None,
@@ -457,9 +494,10 @@ def _bench_one(name: str, runner: Callable[[Any], Any] | None, thesis_solver: Ca
         from sloshplan.pipeline.bench_replan import moved_goal_record
         from sloshplan.pipeline.scene import load_scene
 
-        rec["cold_ocp_build"] = rec["ours"].get("ocp_build")
+        rec.setdefault("cold_ocp_build", rec["ours"].get("ocp_build"))
+        _let_compiles_end(echo)
         rec["replan"] = moved_goal_record(load_scene(SCENES_DIR / f"{name}.yaml"), _real_runner,
-                                          rec.get("pipeline_wall_s"))
+                                          rec.get("cold_wall_s", rec.get("pipeline_wall_s")))
         echo(f"  warm {_fmt(rec['replan']['warm_wall_s'], '.2f')} s, moved goal "
              f"{_fmt(rec['replan']['moved_wall_s'], '.2f')} s (x{_fmt(rec['replan']['moved_over_warm'], '.2f')})")
     o, t = rec.get("ours") or {}, rec.get("thesis_style") or {}

@@ -75,6 +75,36 @@ def test_bench_reports_a_failing_scene_and_goes_on(tmp_path):
     assert "Failures:" in (tmp_path / "bench.md").read_text()
 
 
+def test_a_first_run_on_the_virtual_machine_while_compiling_is_the_cold_run_and_the_scene_runs_again(monkeypatch):
+    """The bench times compiled problems: a run that planned on the virtual machine because its
+    compile went to the background is kept as the cold run, and the scene is run again once the
+    background compiles have ended."""
+    from sloshplan import jit
+
+    def outcome(build):
+        return SimpleNamespace(refinement=SimpleNamespace(build=build))
+
+    vm, loaded = outcome({"ocp_build": "virtual machine"}), outcome({"ocp_build": "loaded"})
+    compiling, waits = [True], []
+
+    def wait_for_compiles(timeout_s):  # a compile runs until the bench waits for it
+        waits.append(timeout_s)
+        if timeout_s > 0.0:
+            compiling[0] = False
+        return not compiling[0]
+
+    monkeypatch.setattr(jit, "wait_for_compiles", wait_for_compiles)
+    runs = iter([vm, loaded])
+    rec: dict = {}
+    assert bench._timed_run(lambda scene: next(runs), None, rec) is loaded
+    assert rec["cold_ocp_build"] == "virtual machine" and rec["cold_wall_s"] >= 0.0
+    assert waits == [0.0, bench.BACKGROUND_COMPILES_WAIT_S]
+    rec, runs = {}, iter([loaded])  # a compiled (or loaded) first run is the record itself
+    assert bench._timed_run(lambda scene: next(runs), None, rec) is loaded and "cold_wall_s" not in rec
+    rec, runs = {}, iter([vm])  # on the virtual machine with no compile running (memory, no gcc)
+    assert bench._timed_run(lambda scene: next(runs), None, rec) is vm and "cold_wall_s" not in rec
+
+
 def test_scene_lists_exist():
     names = {p.stem for p in bench.SCENES_DIR.glob("*.yaml")}
     assert set(bench.QUICK_SCENES) <= names and set(bench.FULL_SCENES) <= names

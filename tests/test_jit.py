@@ -426,3 +426,19 @@ def test_a_new_shape_plans_on_the_virtual_machine_at_once_and_the_next_run_loads
     assert second.refinement.build["ocp_build"] == "loaded"
     assert second.refinement.build["ocp_shape_solver"] == solver
     assert second.refinement.law.t_end_s == pytest.approx(first.refinement.law.t_end_s, rel=SAME_PLAN_REL)
+
+
+def test_waiting_for_the_compiles_of_a_cache_ends_when_no_slot_is_held(tmp_path):
+    """`wait_for_compiles` returns False after its timeout while a compile holds a slot, and True
+    at once when none does (the bench waits so for compiles a run left in the background)."""
+    fcntl = pytest.importorskip("fcntl")
+    assert jit.wait_for_compiles(0.0, tmp_path)  # no slot files at all
+    held = open(tmp_path / f"{jit.SLOT_PREFIX}1.lock", "a+")
+    (tmp_path / f"{jit.SLOT_PREFIX}0.lock").write_text("")
+    fcntl.flock(held.fileno(), fcntl.LOCK_EX)
+    t0 = time.monotonic()
+    assert not jit.wait_for_compiles(0.3, tmp_path)
+    assert time.monotonic() - t0 >= 0.3
+    held.close()  # the compile ended
+    t0 = time.monotonic()
+    assert jit.wait_for_compiles(5.0, tmp_path) and time.monotonic() - t0 < 1.0
