@@ -191,9 +191,11 @@ def moved_goal_markdown(records: Sequence[Mapping[str, Any]]) -> list[str]:
     if not rows:
         return []
     out = ["## Cold, warm and moved-goal runs (issue 10)", "",
-           "Cold: the scene's first run in this process (its OCP problem compiled to C if its shape is new, "
-           "else loaded from the disk cache). Warm: the identical scene again. Moved: the goal (last control "
-           "point) moved 2 cm along x; the problem has the same shape, so it is not compiled again.", "",
+           "Cold: the scene's first run in this process (its OCP problem compiled to C if its shape is new and "
+           "the compile fits the run's time budget, else loaded from the disk cache; a compile past the budget "
+           "goes on in the background while the run plans on the virtual machine, and the bench waits for it "
+           "before the other runs). Warm: the identical scene again. Moved: the goal (last control point) "
+           "moved 2 cm along x; the problem has the same shape, so it is not compiled again.", "",
            "| scene | cold (s) | OCP problem, cold | warm (s) | moved goal (s) | moved / warm | moved t_end (s) | verified |",
            "|---|---|---|---|---|---|---|---|"]
     for r in rows:
