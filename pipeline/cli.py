@@ -278,7 +278,6 @@ def cache(prune_days: Optional[float] = typer.Option(None, "--prune-days", min=0
     """Show the compile cache (SLOSHPLAN_CACHE_DIR), or remove what has not been loaded for a while.
 
     A library's last use is its modification time, set on every load. A native build goes with its -O1 library."""
-    from sloshplan import jit
     from sloshplan.cache import inventory, prune
 
     if dry_run and prune_days is None:
@@ -290,6 +289,9 @@ def cache(prune_days: Optional[float] = typer.Option(None, "--prune-days", min=0
     typer.echo(f"cache: {inv.directory} ({_mb(inv.total_bytes)})")
     typer.echo(f"libraries: {len(inv.entries) - len(natives)} -O1, {len(here)} native for this CPU, "
                f"{len(natives) - len(here)} native for other CPUs")
+    unfinished = sum(not e.finished for e in inv.entries)
+    if unfinished:
+        typer.echo(f"of these not built (yet): {unfinished} (a compile still running, cut short or failed)")
     if inv.entries:
         idle = sorted(e.idle_days(now) for e in inv.entries)
         typer.echo(f"last loaded: {idle[0]:.1f} to {idle[-1]:.1f} days ago")

@@ -115,6 +115,11 @@ def test_the_cache_command_shows_the_cache_and_prunes_it(tmp_path):
     assert shown.returncode == 0, shown.stderr
     assert f"cache: {tmp_path} (0.0 MB)" in shown.stdout
     assert "libraries: 2 -O1, 0 native for this CPU, 3 native for other CPUs" in shown.stdout
+    assert "not built" not in shown.stdout
+    (tmp_path / "sloshplan_ipopt_0123456789abcdef0123.npz").write_bytes(b"b")  # its compile still runs
+    compiling = subprocess.run(cli, env=env, capture_output=True, text=True, timeout=120)
+    assert "libraries: 3 -O1" in compiling.stdout and "of these not built (yet): 1" in compiling.stdout
+    (tmp_path / "sloshplan_ipopt_0123456789abcdef0123.npz").unlink()
     assert all(p.exists() for p in files.values())
     pruned = subprocess.run([*cli, "--prune-days", str(PRUNE_DAYS)], env=env, capture_output=True, text=True,
                             timeout=120)
