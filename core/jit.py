@@ -9,9 +9,9 @@ from __future__ import annotations
 import atexit
 import contextlib
 import contextvars
-import math
 import hashlib
 import logging
+import math
 import os
 import platform
 import shlex
@@ -149,7 +149,8 @@ def compiled_library(source: str, tag: str, *, compiler: str = "gcc",
     Safe with many processes sharing the cache (batch workers): the library is built in a private
     folder and renamed into place (no process ever loads a partial file), and an exclusive lock
     per library (`<name>.lock`, released by the OS if its holder dies) makes the processes that
-    ask for the same library at once wait for the first one's build instead of compiling it again.
+    ask for the same library at once wait for the first one's build (within their wait for
+    compiles, `compile_wait_s`; else CompileTimeout) instead of compiling it again.
     """
     return _cached_library(tag, _digest(source, compiler, flags), lambda: source, compiler, flags,
                            known_kb=len(source) / 1024.0)
@@ -640,9 +641,11 @@ def exclusive_lock(path: Path, wait_s: float = float("inf")) -> Iterator[int | N
     """Hold an exclusive advisory lock on `path` (fcntl.flock; a no-op where there is no fcntl),
     waiting at most `wait_s` for it; yields the locked file descriptor (None without fcntl).
 
-    Raises RuntimeError when another process (or the compiler it left running) holds the lock
-    longer. The lock file stays (it is empty); the OS drops the lock when every holder of the
-    descriptor (this process, a detached compiler) has exited or crashed.
+    Raises CompileTimeout when another process (or the compiler it left running) holds the lock
+    longer, or at once when the holder wrote that its compile will not end within `wait_s`
+    (`_expected_finish_s`). The lock file stays (holding that time, or nothing); the OS drops the
+    lock when every holder of the descriptor (this process, a detached compiler) has exited or
+    crashed.
     """
     try:
         import fcntl
