@@ -43,6 +43,7 @@ from functools import lru_cache
 from pathlib import Path
 from typing import Any, Mapping, Protocol, Sequence
 
+import casadi as ca
 import numpy as np
 
 from sloshplan.arrays import freeze_fields
@@ -322,8 +323,6 @@ class _Symbols(SymbolicParams):
 
     def rhs(self, shape: P2pShape, zs: Any, rdd: Any, th: Any, thd: Any, thdd: Any) -> Any:
         """d/dt of the scaled sloshing states under the tray's (rdd, th, thd, thdd)."""
-        import casadi as ca
-
         off = self.blocks["offsets"]
         acc = [rdd[0], rdd[1], rdd[2]]
         exc = [slosh.container_acceleration(off[2 * i], off[2 * i + 1], acc, th, thd, thdd, ops=slosh.CASADI)
@@ -351,8 +350,6 @@ def _rk4(shape: P2pShape, sym: _Symbols, z: Any, u: Any, h: Any, substeps: int) 
 def _node_function(shape: P2pShape, sym: _Symbols) -> tuple[Any, np.ndarray, np.ndarray]:
     """All node rows g(z, P[, k]) and their bounds: sloshing height, tray kinematics (squared
     magnitude over the squared bound), the lift ratio, the linear joint rows A_k kin + b_k."""
-    import casadi as ca
-
     zn, B = ca.SX.sym("zn", shape.nx), sym.blocks
     model = slosh.get_model(shape.model)
     rows = [row for _, row in height_rows(model, sym.constants, sym.scaling, zn[N_KIN:], zn[10], B["eta_scale"][0],
@@ -385,8 +382,6 @@ def _node_function(shape: P2pShape, sym: _Symbols) -> tuple[Any, np.ndarray, np.
 def _boundary_function(shape: P2pShape) -> Any:
     """Rows at an inner leg end, q = [r_j (3), rho_j]: r - r_j (a waypoint: = 0; a box: within
     +-h_j) and |r - r_j|^2 / rho_j^2 (a sphere: <= 1); the kind is in the bounds."""
-    import casadi as ca
-
     z, q, P = ca.SX.sym("z", shape.nx), ca.SX.sym("q", N_END_PARAMS), ca.SX.sym("P", shape.params.size)
     d = z[0:3] - q[0:3]
     return ca.Function("p2p_leg_end", [z, q, P], [ca.vertcat(d, ca.sumsqr(d) / q[3] ** 2)])
@@ -395,8 +390,6 @@ def _boundary_function(shape: P2pShape) -> Any:
 def _phase(shape: P2pShape) -> tuple[PhaseFunctions, Any]:
     """The transcription pieces of a shape (see stages.ocp.transcription) and the rollout of the
     start's sloshing states."""
-    import casadi as ca
-
     sym = _Symbols.of(shape)
     nx, nc, P = shape.nx, shape.n_containers, sym.P
     z, z1, zm = ca.SX.sym("z", nx), ca.SX.sym("z1", nx), ca.SX.sym("zm", 4 * nc)
@@ -428,8 +421,6 @@ def _phase(shape: P2pShape) -> tuple[PhaseFunctions, Any]:
 def _rollout(shape: P2pShape, sym: _Symbols, z: Any, uh: Any, h: Any) -> Any:
     """p2p_rollout(zs0, [kin (12), u_scaled (4), h] per interval (17, N), P) -> the sloshing states
     (4 nc, N) at the interval ends under a prescribed motion (ROLLOUT_SUBSTEPS RK4 steps each)."""
-    import casadi as ca
-
     nc, N = shape.n_containers, shape.n_intervals
     zs_in, kin = ca.SX.sym("zs", 4 * nc), ca.SX.sym("kin", N_KIN)
     nxt = _rk4(shape, sym, ca.vertcat(kin, zs_in), uh * sym.blocks["u_ref"], h, ROLLOUT_SUBSTEPS)
@@ -481,8 +472,6 @@ def _library_nlp(shape: P2pShape, ph: PhaseFunctions, rollout: Any, built: dict[
     """The shape's library from the disk cache, generated and compiled first if it is not there
     (raises RuntimeError when it cannot be compiled; `built` then holds the NLP if it was built,
     for the virtual machine to take over)."""
-    import casadi as ca
-
     def source() -> str:
         nlp = built["nlp"] = _symbolic_nlp(shape, ph)
         cg = ca.CodeGenerator("sloshplan_p2p", {"with_header": False})
@@ -554,8 +543,6 @@ def _shape_nlp(shape: P2pShape, options: PointToPointOptions) -> tuple[_ShapeNlp
 def _nlpsol(nlp: _ShapeNlp, options: PointToPointOptions, resume: bool = False) -> Any:
     """An IPOPT nlpsol of the shape's NLP with these options (cached: nothing is generated);
     `resume`: the solver of rounds that start from an optimum and its multipliers."""
-    import casadi as ca
-
     key = (nlp.shape, nlp.library, options.max_iterations, options.tolerance, options.warm_barrier,
            options.max_wall_time_s, resume)
     if key in _SOLVERS:

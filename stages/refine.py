@@ -38,6 +38,7 @@ from functools import lru_cache
 from pathlib import Path
 from typing import Any, Mapping, NamedTuple
 
+import casadi as ca
 import numpy as np
 
 from sloshplan import budget
@@ -46,6 +47,7 @@ from sloshplan.arrays import frozen
 from sloshplan.errors import InfeasibleError, SolverError, VerificationError
 from sloshplan.stages import slosh
 from sloshplan.stages.friction_check import FrictionCheck, FrictionSpec, check_friction, tightened_margin
+from sloshplan.stages.laws import INITIAL_LAWS, initial_law
 from sloshplan.stages.ocp.layout import Layout
 from sloshplan.stages.ocp.params import ParamLayout
 from sloshplan.stages.ocp.pieces import Series, SeriesShape, evaluate
@@ -60,6 +62,7 @@ from sloshplan.stages.slosh_ocp import (CONSTANTS_BLOCK, OCP_LIMIT_MARGIN, OCP_M
                                         scaled_rhs, scaling_block)
 from sloshplan.stages.artifacts import (GeometricPath, PathMotion, RobotPath, SloshLimits, TimeLaw,
                                         TrayLayout, Verification)
+from sloshplan.stages.verify import verify
 
 logger = logging.getLogger(__name__)
 
@@ -330,8 +333,6 @@ def _excitation(shape: PathOcpShape, sym: _Symbols, s: Any, sd: Any, sdd: Any) -
 
 
 def _slosh_rhs(shape: PathOcpShape, sym: _Symbols, zs: Any, exc: list[tuple[Any, ...]]) -> Any:
-    import casadi as ca
-
     return ca.vertcat(*scaled_rhs(slosh.get_model(shape.model), sym.constants, sym.scaling, zs, exc))
 
 
@@ -373,8 +374,6 @@ KINEMATIC_KINDS = ("velocity", "velocity_sq", "acceleration", "acceleration_sq")
 
 def _kinematic_rows(shape: PathOcpShape, sym: _Symbols, zn: Any) -> list[Row]:
     """Tray speed, acceleration, yaw rate and yaw acceleration over their (margined) bounds."""
-    import casadi as ca
-
     s, sd, sdd = zn[0], zn[1], zn[2]
     r1, r2 = sym.path_derivatives(shape, s)
     lim, dth, m = sym.blocks["tray_limits"], sym.blocks["theta"][1], KINEMATIC_MARGIN
@@ -395,8 +394,6 @@ def _friction_rows(shape: PathOcpShape, sym: _Symbols, zn: Any) -> list[Row]:
     (one row: the tray only yaws, so all containers share az), non-twist (the same for every
     container, both signs), and per container the smaller of non-slip and non-tip (one demand,
     two capacities); all normalized by g."""
-    import casadi as ca
-
     if not shape.friction:
         return []
     s, sd, sdd = zn[0], zn[1], zn[2]
@@ -439,8 +436,6 @@ def _joint_rows(shape: PathOcpShape, sym: _Symbols, zn: Any) -> list[Row]:
 
 def _node_rows(shape: PathOcpShape, sym: _Symbols, zn: Any) -> list[Row]:
     """Every row set at a node: sloshing height, tray kinematics, friction, joints."""
-    import casadi as ca
-
     rows = [Row(r, -ca.inf, 0.0, "slosh") for r in _height(shape, sym, zn[3:], zn[1])]
     return rows + _kinematic_rows(shape, sym, zn) + _friction_rows(shape, sym, zn) + _joint_rows(shape, sym, zn)
 
@@ -449,8 +444,6 @@ def _node_function(shape: PathOcpShape, sym: _Symbols) -> tuple[Any, Any, np.nda
     """All node rows as one function g(z, P) with their bounds, and the same kinematic rows as
     `kinematic_ratios(z, P) -> (velocity ratio, acceleration ratio)`: the largest of each kind,
     as a fraction of its (margined) bound, for the warm start's time scaling."""
-    import casadi as ca
-
     zn = ca.SX.sym("zn", shape.nx)
     rows = _node_rows(shape, sym, zn)
     lb = np.concatenate([np.full(r.expr.numel(), r.lo) for r in rows])
@@ -466,8 +459,6 @@ def _node_function(shape: PathOcpShape, sym: _Symbols) -> tuple[Any, Any, np.nda
 
 def _phase(shape: PathOcpShape) -> tuple[PhaseFunctions, "_WarmStartFunctions"]:
     """The transcription pieces of a shape and the warm-start rollout (see stages.ocp.transcription)."""
-    import casadi as ca
-
     sym = _Symbols.of(shape)
     nx, nc, P = shape.nx, shape.n_containers, sym.P
     z, z1, zm = ca.SX.sym("z", nx), ca.SX.sym("z1", nx), ca.SX.sym("zm", 4 * nc)
@@ -510,8 +501,6 @@ class _WarmStartFunctions:
 
 def _ratios_along(shape: PathOcpShape, ratios: Any) -> Any:
     """kinematic_ratios_along(Z (nx, 4 N + 1), P) -> the largest velocity and acceleration ratio."""
-    import casadi as ca
-
     m = RATIO_SAMPLES_PER_INTERVAL * shape.n_intervals + 1
     Z, P = ca.MX.sym("z", shape.nx, m), ca.MX.sym("p", shape.params.size)
     vel, acc = ratios.map(m)(Z, ca.repmat(P, 1, m))
@@ -522,8 +511,6 @@ def _rollout(shape: PathOcpShape, sym: _Symbols, z: Any, uh: Any, h: Any) -> Any
     """rollout(zs0, [s, sd, sdd, u_scaled, h] per interval (5, N), P) -> sloshing states (4 nc, N)
     of the model under a prescribed law (ROLLOUT_SUBSTEPS RK4 steps per interval: stable up to
     omega h ~ 2.8 ROLLOUT_SUBSTEPS, i.e. long guesses on coarse grids)."""
-    import casadi as ca
-
     nc, N = shape.n_containers, shape.n_intervals
     zs_in, law_k = ca.SX.sym("zs", 4 * nc), ca.SX.sym("law_k", 3)
     zfull = ca.vertcat(law_k, zs_in)
@@ -622,8 +609,6 @@ def _library_nlp(shape: PathOcpShape, built: dict[str, Any]) -> _ShapeNlp:
     """The shape's library from the disk cache, generated and compiled first if it is not there
     (raises RuntimeError when it cannot be compiled; `built` then holds the NLP if it was built,
     for the virtual machine to take over)."""
-    import casadi as ca
-
     def source() -> str:
         nlp, warm = shape_nlp(shape)
         built["nlp"], built["warm"] = nlp, warm
@@ -660,8 +645,6 @@ def _vm_nlp(shape: PathOcpShape, built: dict[str, Any] | None = None) -> _ShapeN
 def _solver_for(nlp: _ShapeNlp, options: RefineOptions, resume: bool = False) -> NlpsolAdapter:
     """An nlpsol of the shape's NLP with these solver options (cheap: nothing is generated);
     `resume` (IPOPT): the solver of a round that starts from an optimum and its multipliers."""
-    import casadi as ca
-
     shape, b = nlp.shape, nlp.bounds
     opts = _solver_options(shape, options, b["lbg"], b["ubg"], resume)
     guard = None
@@ -984,8 +967,6 @@ def warm_start(problem: RefinementProblem, law: TimeLaw, *, eta_scale: float = 1
     """The cheapest feasible stretch of `law` or of the smooth thesis laws (poly-7, modified
     trapezoid): a kinematic (toppra) law jumps in acceleration, which a jerk-penalized OCP pays for.
     """
-    from sloshplan.stages.laws import initial_law
-
     candidates = [(law.source, law)] + [(name, initial_law(name, law.t_end_s)) for name in SMOOTH_WARM_STARTS]
     best: tuple[float, np.ndarray, str] | None = None
     for name, cand in candidates:
@@ -1156,8 +1137,6 @@ class RefinementResult:
 
 
 def _verify(problem: RefinementProblem, law: TimeLaw) -> Verification:
-    from sloshplan.stages.verify import verify
-
     return verify(PathMotion(problem.path, law), problem.tray, problem.constants, problem.limits,
                   model=problem.options.verify_model, rest_s=problem.options.rest_s)
 
@@ -1196,13 +1175,9 @@ def refine(path: GeometricPath, robot_path: RobotPath | None, tray: TrayLayout,
             return _refine_from(problem, np.asarray(warm.w), "previous plan", first_scale=warm.eta_scale)
         logger.info("the previous plan has another layout; starting from the guess")
         if guess is None:
-            from sloshplan.stages.laws import initial_law
-
             guess = initial_law("poly7", float(warm.w[0]))
     starts: list[tuple[str, TimeLaw]] = [("guess", guess)]
     if options.multi_start:
-        from sloshplan.stages.laws import INITIAL_LAWS, initial_law
-
         starts += [(name, initial_law(name, MULTI_START_DURATION_S)) for name in INITIAL_LAWS]
     args = [(path, robot_path, tray, constants, limits, options, name, law) for name, law in starts]
     if len(args) > 1 and (os.cpu_count() or 1) > 1:

@@ -12,6 +12,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any, Mapping, Sequence
 
+import casadi as ca
+
 from sloshplan.stages import slosh
 from sloshplan.stages.artifacts import SloshLimits, Verification
 
@@ -82,8 +84,6 @@ class SymbolicParams:
 
     @classmethod
     def of(cls, shape: Any) -> Any:
-        import casadi as ca
-
         P = ca.SX.sym("P", shape.params.size)
         B = shape.params.split(P)
         return cls(P, B, constants_from_block(B["constants"], shape.nl_w), scaling_from_block(B["scaling"]))

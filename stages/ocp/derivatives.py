@@ -5,14 +5,13 @@ from __future__ import annotations
 
 from typing import Any
 
+import casadi as ca
 import numpy as np
+import scipy.sparse as sps
 
 
 def assemble(n_rows: int, n_cols: int, rows: np.ndarray, cols: np.ndarray, values: Any) -> Any:
     """Sparse MX matrix from block triplets (duplicates summed) and their MX values (block order)."""
-    import casadi as ca
-    import scipy.sparse as sps
-
     key = cols.astype(np.int64) * n_rows + rows.astype(np.int64)
     uniq, inverse = np.unique(key, return_inverse=True)
     urows, ucols = (uniq % n_rows).astype(int), (uniq // n_rows).astype(int)
@@ -32,8 +31,6 @@ def assemble(n_rows: int, n_cols: int, rows: np.ndarray, cols: np.ndarray, value
 
 def local_derivatives(fun_out: Any, v: Any, lam: Any, sigma_cost: Any = None) -> tuple[Any, ...]:
     """Nonzeros and patterns of the Jacobian of `fun_out` and the upper Hessian of its Lagrangian."""
-    import casadi as ca
-
     J = ca.jacobian(fun_out, v)
     lag = ca.dot(lam, fun_out) + (sigma_cost if sigma_cost is not None else 0)
     H = ca.triu(ca.hessian(lag, v)[0])

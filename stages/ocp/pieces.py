@@ -19,6 +19,7 @@ import math
 from dataclasses import dataclass
 from typing import Any
 
+import casadi as ca
 import numpy as np
 from scipy.interpolate import PPoly, make_interp_spline
 
@@ -135,20 +136,14 @@ class _NumpyOps:
 class _CasadiOps:
     @staticmethod
     def ramp(s: Any, breaks: Any) -> Any:
-        import casadi as ca
-
         return ca.fmax(s - breaks, 0.0)
 
     @staticmethod
     def step(s: Any, breaks: Any) -> Any:
-        import casadi as ca
-
         return ca.if_else(s >= breaks, 1.0, 0.0)
 
     @staticmethod
     def combine(basis: Any, coeffs: Any, k: int, n: int, dims: int) -> Any:
-        import casadi as ca
-
         block = ca.reshape(coeffs[k * n * dims:(k + 1) * n * dims], dims, n)  # row-major (n, dims) -> (dims, n)
         return ca.mtimes(block, basis)
 

@@ -15,6 +15,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Protocol
 
+import casadi as ca
 import numpy as np
 
 from sloshplan import budget
@@ -87,8 +88,6 @@ def library_nlpsol(name: str, solver: str, library: str, opts: dict[str, Any]) -
     Python callbacks) loaded from the set-up an earlier process kept next to the library, else
     set up and then kept (written atomically; a read-only cache keeps nothing). A kept set-up
     that does not load is set up again and replaced."""
-    import casadi as ca  # here: start-up of commands that do not solve
-
     if solver not in SETUP_KEPT or any(callable(v) or isinstance(v, ca.Function) for v in opts.values()):
         return ca.nlpsol(name, solver, library, opts)
     lib = Path(library)
@@ -213,7 +212,7 @@ class IterationGuard:
         self.barrier_stall = barrier_stall
         self.function: Any = None
         self.tripped: str | None = None
-        self.callback = _guard_callback(self)
+        self.callback = _GuardCallback(self)
 
     def watch(self, function: Any) -> None:
         self.function = function
@@ -232,34 +231,31 @@ class IterationGuard:
         return self.tripped is not None
 
 
-def _guard_callback(guard: IterationGuard) -> Any:
-    """A CasADi Callback (casadi imported here: start-up of commands that do not solve)."""
-    import casadi as ca
+class _GuardCallback(ca.Callback):
+    """IPOPT's iteration callback: returns 1 (stop) once `guard.stop_now()` says so."""
 
-    class _Guard(ca.Callback):
-        def __init__(self) -> None:
-            ca.Callback.__init__(self)
-            self.construct("sloshplan_iteration_guard", {})
+    def __init__(self, guard: IterationGuard) -> None:
+        ca.Callback.__init__(self)
+        self.guard = guard
+        self.construct("sloshplan_iteration_guard", {})
 
-        def get_n_in(self) -> int:
-            return ca.nlpsol_n_out()
+    def get_n_in(self) -> int:
+        return ca.nlpsol_n_out()
 
-        def get_n_out(self) -> int:
-            return 1
+    def get_n_out(self) -> int:
+        return 1
 
-        def get_name_in(self, i: int) -> str:
-            return ca.nlpsol_out(i)
+    def get_name_in(self, i: int) -> str:
+        return ca.nlpsol_out(i)
 
-        def get_name_out(self, i: int) -> str:
-            return "ret"
+    def get_name_out(self, i: int) -> str:
+        return "ret"
 
-        def get_sparsity_in(self, i: int) -> Any:
-            return ca.Sparsity(0, 0)  # the iterate is not needed: the clock and the solver's statistics
+    def get_sparsity_in(self, i: int) -> Any:
+        return ca.Sparsity(0, 0)  # the iterate is not needed: the clock and the solver's statistics
 
-        def eval(self, arg: Any) -> list[int]:
-            return [1 if guard.stop_now() else 0]
-
-    return _Guard()
+    def eval(self, arg: Any) -> list[int]:
+        return [1 if self.guard.stop_now() else 0]
 
 
 @dataclass(frozen=True)

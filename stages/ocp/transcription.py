@@ -29,6 +29,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any
 
+import casadi as ca
 import numpy as np
 
 from sloshplan.stages.ocp.derivatives import assemble, local_derivatives
@@ -117,8 +118,6 @@ class RK4Shooting:
         return 0
 
     def interval(self, ph: PhaseFunctions) -> Any:
-        import casadi as ca
-
         z, z1 = ca.SX.sym("z", ph.nx), ca.SX.sym("z1", ph.nx)
         u, h, P = ca.SX.sym("u", ph.nu), ca.SX.sym("h"), ca.SX.sym("P", ph.n_params)
         return ca.Function("shooting", [z, z1, u, h, ca.SX.sym("zm0", 0), P], [ph.step(z, u, h, P) - z1])
@@ -214,8 +213,6 @@ class _Vars:
 
     @classmethod
     def of(cls, ph: PhaseFunctions, nm: int) -> "_Vars":
-        import casadi as ca
-
         N, nx, nu, nT, Mp = ph.n_intervals, ph.nx, ph.nu, ph.n_phases, ph.per_phase
         T, Xv, Uv, Mv = ca.MX.sym("T", nT), ca.MX.sym("X", nx * (N + 1)), ca.MX.sym("U", nu * N), ca.MX.sym("M", nm * N)
         p = ca.MX.sym("p", ph.n_nlp_params)
@@ -241,8 +238,6 @@ def _ends(ph: PhaseFunctions) -> list[int]:
 
 
 def _node_rows(ph: PhaseFunctions, v: _Vars) -> Any:
-    import casadi as ca
-
     N = ph.n_intervals
     if ph.n_node_params:
         return ph.node.map(N + 1)(v.X, ca.repmat(v.P, 1, N + 1), v.K)
@@ -251,8 +246,6 @@ def _node_rows(ph: PhaseFunctions, v: _Vars) -> Any:
 
 def _cost(ph: PhaseFunctions, v: _Vars) -> Any:
     """sum_p T_p + sum_j k_j (T_p / M | 1 / N) sum over phase p of u_j^2 (scaled)."""
-    import casadi as ca
-
     N, Mp = ph.n_intervals, ph.per_phase
     if ph.n_phases == 1 and ph.nu == 1:
         jc = v.P[ph.jerk_coef_index]
@@ -269,8 +262,6 @@ def ipopt_nlp(ph: PhaseFunctions, strategy: HermiteSimpson | RK4Shooting, lbX: n
               lbB: np.ndarray | None = None, ubB: np.ndarray | None = None) -> NlpFunctions:
     """The canonical layout w = [T, X, U, M] with block-assembled derivatives (IPOPT); lbB/ubB
     (nb, n_ends): the bounds of the boundary rows at each inner phase end."""
-    import casadi as ca
-
     N, nm = ph.n_intervals, strategy.n_mid(ph)
     interval = strategy.interval(ph)
     v = _Vars.of(ph, nm)
@@ -318,8 +309,6 @@ class _Piece:
 
     @classmethod
     def of(cls, name: str, fun: Any, zp: Any, extra: tuple[Any, ...], ps: Any, extra_first: bool) -> "_Piece":
-        import casadi as ca
-
         args = (zp, *extra, ps) if extra_first else (zp, ps, *extra)
         g = fun(*args)
         lam = ca.SX.sym(f"lam_{name}", g.numel())
@@ -331,8 +320,6 @@ class _Piece:
 def _canonical_derivatives(ph: PhaseFunctions, interval: Any, nm: int, vs: _Vars, g_all: Any) -> tuple[Any, Any]:
     """Constraint Jacobian and a Lagrangian-Hessian maker assembled from per-interval and per-node
     blocks (differentiating each small piece once is far cheaper than the whole NLP)."""
-    import casadi as ca
-
     N, nx, nu, nT = ph.n_intervals, ph.nx, ph.nu, ph.n_phases
     T, X, U, M, p = vs.T, vs.X, vs.U, vs.M, vs.P
     v = ca.SX.sym("v", 1 + 2 * nx + nu + nm)
@@ -398,8 +385,6 @@ def fatrop_nlp(ph: PhaseFunctions, strategy: HermiteSimpson | RK4Shooting, lbX: 
     Hermite-Simpson [jerk, midpoint states, next node z1] with x_{k+1} = [T_k, z1] and the
     collocation defects as equality path constraints, so FATROP solves the very NLP IPOPT does.
     Constraints come as [gap_k, path_k] per stage, then [path_N, residual]."""
-    import casadi as ca
-
     if ph.n_phases != 1 or ph.nu != 1 or ph.boundary is not None or ph.n_node_params:
         raise ValueError("FATROP's stagewise layout takes one phase with one control and no per-node "
                          "or boundary parameters")
@@ -461,8 +446,6 @@ def _stagewise_gradient(GS: Any, GL: Any, gap_lam: Any, lam_f: Any, nb: int) -> 
     own block v_k (GS[:, k], cost and rows), plus the multipliers of its gap rows xn - F(v_k) in
     the next state's block (d/dxn = I), plus lam_f at T (the objective's T term); the Jacobian is
     not evaluated again."""
-    import casadi as ca
-
     nxs, N = int(gap_lam.size1()), int(GS.size2())
     shifted = ca.vertcat(gap_lam[:, :N - 1], ca.MX.zeros(nb - nxs, N - 1))
     stages = GS + ca.horzcat(ca.MX.zeros(nb, 1), shifted)
@@ -473,8 +456,6 @@ def _stagewise_gradient(GS: Any, GL: Any, gap_lam: Any, lam_f: Any, nb: int) -> 
 def _stagewise_functions(ph: PhaseFunctions, f: dict[str, Any], nb: int, nxs: int, J_s: Any, J_l: Any,
                          H_s: Any, H_l: Any, ng_s: int, ng_l: int) -> tuple[Any, ...]:
     """The NLP's functions over w = [x_0, u_0, ..., x_{N-1}, u_{N-1}, x_N] from the stage pieces."""
-    import casadi as ca
-
     N = ph.n_intervals
     n_w, n_g = N * nb + nxs, N * ng_s + ng_l
     w, p = ca.MX.sym("x", n_w), ca.MX.sym("p", ph.n_params)
