@@ -260,6 +260,9 @@ def prepare(scenes: list[Path] = typer.Argument(..., help="Scene files (YAML).")
     for b in done.builds:
         how = f"compiled in {b.wall_s:.1f} s" if b.compiled else "already built"
         typer.echo(f"native build: {b.tag}: {b.path} ({how})")
+    for tag, name in done.not_built:
+        typer.echo(f"native build: {tag}: not built ({name} was asked for but never compiled: no C compiler, "
+                   "a compile that failed or is still running, or one a run refused while another ran)")
     if not done.builds:
         typer.echo("native build: none (the plans loaded no compiled problem: optimizer.jit off, "
                    "SLOSHPLAN_OCP_JIT=0 or no C compiler)")

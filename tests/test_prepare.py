@@ -96,3 +96,29 @@ def test_prepare_without_compiled_problems_says_there_was_nothing_to_build(tmp_p
     assert done.returncode == 0, done.stderr
     assert "planned: semicircle" in done.stdout and "native build: none" in done.stdout
     assert not list(cache.glob("native-*"))
+
+
+@pytest.mark.slow
+def test_prepare_waits_for_a_compile_that_went_to_the_background_and_builds_it(tmp_path):
+    """On a fresh machine a big shape's compile is estimated past the run's time budget, so the
+    plan solves on the virtual machine and gcc goes on in the background. `prepare` waits for
+    it, plans again on the library, and builds that natively (before: it built nothing and said
+    nothing of it). The slow rates in the cache's rate log stand in for the big shape."""
+    from sloshplan import jit
+
+    scene = _small_scene(tmp_path)
+    cache = tmp_path / "cache"
+    cache.mkdir()
+    slow = f"{2 * jit.RATE_MIN_KB:.0f} {10**12} -O1\n"  # 10 s per kB of C at -O1: any OCP is "minutes"
+    (cache / jit.COMPILE_RATE_LOG).write_text(slow * jit.RATE_SAMPLES)
+    env = {**os.environ, "SLOSHPLAN_CACHE_DIR": str(cache)}
+    env.pop("SLOSHPLAN_NATIVE", None)
+
+    done = _cli("prepare", str(scene), env=env, cwd=tmp_path)
+    assert done.returncode == 0, done.stderr
+    assert "waiting for background compiles" in done.stdout, done.stdout
+    builds = [line for line in done.stdout.splitlines() if line.startswith("native build: sloshplan_fatrop:")]
+    assert builds and all("(compiled in" in b for b in builds), done.stdout
+    assert ": not built (" not in done.stdout
+    native_dirs = list(cache.glob("native-*"))
+    assert len(native_dirs) == 1 and len(list(native_dirs[0].glob("sloshplan_fatrop_*.so"))) == len(builds)
