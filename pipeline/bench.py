@@ -350,7 +350,8 @@ def _replanner_claims(scene: str, rep: Mapping[str, Any] | None, wall_claim: str
     checks = ((wall_claim, r.get("median_wall_s") is not None and r["median_wall_s"] <= REPLAN_MEDIAN_WALL_MAX_S),
               (f"Planner.replan: median OCP solve <= {REPLAN_MEDIAN_SOLVE_MAX_S * 1e3:.0f} ms",
                r.get("median_solve_s") is not None and r["median_solve_s"] <= REPLAN_MEDIAN_SOLVE_MAX_S),
-              ("Planner.replan: every plan verified", bool(r.get("all_verified"))))
+              ("Planner.replan: every plan verified (the walk's too)",
+               bool(r.get("all_verified")) and bool((r.get("walk") or {}).get("all_verified", True))))
     return [{"scene": scene, "claim": claim, "holds": ok if rep else "not run"} for claim, ok in checks]
 
 
@@ -426,6 +427,10 @@ def run_bench(*, full: bool = False, out_dir: Path, scenes: Sequence[str] | None
 def _echo_medians(echo: Callable[[str], None], label: str, rep: Mapping[str, Any]) -> None:
     echo(f"  {label}median wall {_fmt(rep['median_wall_s'])} s, median OCP {_fmt(rep['median_solve_s'])} s, "
          f"all verified {rep['all_verified']}")
+    walk = rep.get("walk") or {}
+    if walk.get("moves"):
+        echo(f"  {label}walk: median wall {_fmt(walk['median_wall_s'])} s, median OCP {_fmt(walk['median_solve_s'])} s, "
+             f"all verified {walk['all_verified']}")
 
 
 def _replanner(wanted: bool, echo: Callable[[str], None]) -> dict[str, Any] | None:

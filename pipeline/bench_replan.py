@@ -19,6 +19,8 @@ GOAL_MOVE_M = (0.02, 0.0, 0.0)
 """The moved-goal run: the last control point (or point) 2 cm along x."""
 REPLAN_MOVES = 12
 REPLAN_MOVE_RANGE_M = (0.01, 0.05)
+WALK_DRAWS = 1000
+"""Directions drawn at most per step of the walk series (`_walk`)."""
 
 
 def _goal(scene: Any) -> np.ndarray:
@@ -55,6 +57,28 @@ def _moves(n: int, seed: int = 0) -> list[np.ndarray]:
     for k in range(n):
         d = rng.standard_normal(3)
         out.append(d / np.linalg.norm(d) * (lo + (hi - lo) * k / max(n - 1, 1)))
+    return out
+
+
+def _walk(start: np.ndarray, n: int, seed: int = 1) -> list[np.ndarray]:
+    """n goal offsets from the first goal, as a target wandering on a conveyor: each 1 to 5 cm
+    (spread evenly, random direction) from the one before, starting at `start`, and all within
+    5 cm of the first goal (a direction that would leave that ball is drawn again)."""
+    rng = np.random.default_rng(seed)
+    lo, hi = REPLAN_MOVE_RANGE_M
+    steps = [lo + (hi - lo) * k / max(n - 1, 1) for k in range(n)]
+    rng.shuffle(steps)
+    out, here = [], np.asarray(start, dtype=float)
+    for step in steps:
+        for _ in range(WALK_DRAWS):
+            d = rng.standard_normal(3)
+            nxt = here + d / np.linalg.norm(d) * step
+            if np.linalg.norm(nxt) <= hi:
+                break
+        else:
+            raise RuntimeError(f"no direction keeps a {step:.3f} m step within {hi} m of the first goal")
+        out.append(nxt)
+        here = nxt
     return out
 
 
@@ -96,8 +120,10 @@ def _medians(rows: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
 
 
 def bench_replanner(scene_file: Path, *, moves: int = REPLAN_MOVES) -> dict[str, Any]:
-    """`Planner.plan` once, then `replan` over `moves` goal moves: walls, solves, iterations, checks,
-    where the wall went, and the machine's load averages (1, 5, 15 min) before and after."""
+    """`Planner.plan` once, then `replan` over `moves` goal moves of 1-5 cm from the first goal
+    (each started from the plan before it): walls, solves, iterations, checks, where the wall
+    went, and the machine's load averages (1, 5, 15 min) before and after. Then the "walk": as
+    many re-plans, each goal 1-5 cm from the one before (`_walk`; its rows' move_m is that step)."""
     from sloshplan.pipeline.planner import Planner
 
     load_before = os.getloadavg() if hasattr(os, "getloadavg") else None
@@ -106,11 +132,16 @@ def bench_replanner(scene_file: Path, *, moves: int = REPLAN_MOVES) -> dict[str,
     first = planner.plan()
     first_wall = time.perf_counter() - t0
     goal0 = _goal(planner.scene)
-    rows = [_replan_row(planner.replan(goal0 + d), float(np.linalg.norm(d))) for d in _moves(moves)]
+    offsets = _moves(moves)
+    rows = [_replan_row(planner.replan(goal0 + d), float(np.linalg.norm(d))) for d in offsets]
+    walk, here = [], offsets[-1] if offsets else np.zeros(3)
+    for d in _walk(here, moves):
+        walk.append(_replan_row(planner.replan(goal0 + d), float(np.linalg.norm(d - here))))
+        here = d
     build = (first.pipeline.refinement.build or {}) if first.ok else {}
     return {"scene": scene_file.stem, "first_plan_wall_s": first_wall, "first_t_end_s": first.t_end_s,
             "first_ocp_build": build.get("ocp_build"), "first_ocp_build_wall_s": build.get("ocp_build_wall_s"),
-            "moves": rows, "series": 1, **_medians(rows),
+            "moves": rows, "series": 1, **_medians(rows), "walk": {"moves": walk, **_medians(walk)},
             "load_average": {"before": load_before, "after": os.getloadavg() if hasattr(os, "getloadavg") else None}}
 
 
@@ -118,8 +149,10 @@ def _merged(records: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
     """Several series of one build as one record: the first series' first plan, every series'
     re-plans, the medians over all of them, the load averages before the first and after the last."""
     rows = [m for r in records for m in r["moves"]]
+    walk = [m for r in records for m in r.get("walk", {}).get("moves", [])]
     load = {"before": records[0]["load_average"]["before"], "after": records[-1]["load_average"]["after"]}
-    return {**records[0], "moves": rows, "series": len(records), **_medians(rows), "load_average": load}
+    return {**records[0], "moves": rows, "series": len(records), **_medians(rows),
+            "walk": {"moves": walk, **_medians(walk)}, "load_average": load}
 
 
 @contextlib.contextmanager
@@ -231,6 +264,18 @@ def _prepare_lines(rep: Mapping[str, Any]) -> list[str]:
             f"round: median {_f(ratio, '.2f')}.", ""]
 
 
+def _walk_lines(rep: Mapping[str, Any]) -> list[str]:
+    walk = rep.get("walk") or {}
+    if not walk.get("moves"):
+        return []
+    steps = [100 * m["move_m"] for m in walk["moves"]]
+    return [f"The walk (a target wandering on a conveyor: {len(steps)} more re-plans, each goal "
+            f"{min(steps):.1f}-{max(steps):.1f} cm from the one before, all within 5 cm of the first goal): median "
+            f"wall {_f(walk['median_wall_s'])} s, median OCP solve {_f(walk['median_solve_s'])} s, median "
+            f"iterations {_f(walk['median_iterations'], '.0f')}; every plan verified: {walk['all_verified']}. "
+            "The table and the claims are of the moves about the first goal.", ""]
+
+
 def replanner_markdown(rep: Mapping[str, Any] | None) -> list[str]:
     if not rep:
         return []
@@ -244,7 +289,7 @@ def replanner_markdown(rep: Mapping[str, Any] | None) -> list[str]:
            f"Re-plans: median wall {_f(rep['median_wall_s'])} s (IK, OCP from the previous optimum, continuous "
            f"NL check of every container), median OCP solve {_f(rep['median_solve_s'])} s, median iterations "
            f"{_f(rep['median_iterations'], '.0f')}; every plan verified: {rep['all_verified']}.", "",
-           *_breakdown_lines(rep),
+           *_breakdown_lines(rep), *_walk_lines(rep),
            "| move (cm) | wall (s) | OCP solve (s) | iterations | t_end (s) | verified |", "|---|---|---|---|---|---|"]
     for r in rep["moves"]:
         out.append(f"| {100 * r['move_m']:.1f} | {_f(r['wall_s'])} | {_f(r['solve_time_s'])} | "

@@ -78,6 +78,45 @@ def test_the_replan_bench_table_says_where_the_wall_went():
     assert "before 1.00, 1.50, 2.00" in text and "| 2.0 | 0.300 | 0.200 | 12 | 1.8000 | True |" in text
 
 
+WALK_TOL_M = 1e-12  # the walk's steps and ball are exact up to rounding
+
+
+@pytest.mark.parametrize("seed", [0, 1, 7])
+def test_the_walk_moves_each_goal_1_to_5_cm_from_the_last_within_5_cm_of_the_first(seed):
+    """The re-plan bench's second series: every step of the walk is a goal move of 1-5 cm, the
+    steps spread over that range, and no goal leaves the 5 cm ball about the first goal."""
+    import numpy as np
+
+    from sloshplan.pipeline.bench_replan import REPLAN_MOVE_RANGE_M, _walk
+
+    lo, hi = REPLAN_MOVE_RANGE_M
+    start = np.array([0.03, -0.02, 0.025])  # 4.4 cm from the first goal
+    walk = _walk(start, 12, seed=seed)
+    steps = np.linalg.norm(np.diff(np.vstack([start, *walk]), axis=0), axis=1)
+    assert len(walk) == 12
+    assert np.all(steps >= lo - WALK_TOL_M) and np.all(steps <= hi + WALK_TOL_M)
+    assert min(steps) == pytest.approx(lo) and max(steps) == pytest.approx(hi)
+    assert all(np.linalg.norm(g) <= hi + WALK_TOL_M for g in walk)
+    assert np.array_equal(np.vstack(walk), np.vstack(_walk(start, 12, seed=seed)))  # fixed seed: the same walk
+
+
+def test_the_replan_bench_reports_the_walk_and_a_failed_walk_plan_fails_the_claim():
+    from sloshplan.pipeline.bench import native_replan_claims
+    from sloshplan.pipeline.bench_replan import replanner_markdown
+
+    walk_rows = [{"move_m": m, "ok": True, "wall_s": 0.2, "solve_time_s": 0.1, "t_end_s": 1.8, "passed": True,
+                  "iterations": [10], "error": None} for m in (0.012, 0.047)]
+    walk = {"moves": walk_rows, "median_wall_s": 0.2, "median_solve_s": 0.1, "median_iterations": 10,
+            "all_verified": True}
+    rep = {"scene": "matrix_arc", "moves": [], "first_plan_wall_s": 1.0, "first_t_end_s": 1.8,
+           "median_wall_s": 0.14, "median_solve_s": 0.04, "median_iterations": 9, "all_verified": True, "walk": walk}
+    text = "\n".join(replanner_markdown(rep))
+    assert "each goal 1.2-4.7 cm from the one before" in text and "median wall 0.200 s" in text
+    assert [c["holds"] for c in native_replan_claims(rep)] == [True, True, True]
+    rep["walk"] = {**walk, "all_verified": False}
+    assert [c["holds"] for c in native_replan_claims(rep)] == [True, True, False]
+
+
 def test_the_native_replan_bench_says_what_prepare_built_and_judges_the_same_targets():
     from sloshplan.pipeline.bench import native_replan_claims
     from sloshplan.pipeline.bench_replan import replanner_markdown
