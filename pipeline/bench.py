@@ -135,7 +135,7 @@ def _verify_law(path: Any, law: Any, scene: Any) -> Any:
                   model=scene.slosh.verify_model, rest_s=scene.slosh.rest_s)
 
 
-def _planned_while_compiling(result: Any) -> bool:
+def planned_while_compiling(result: Any) -> bool:
     """Whether a run solved on the virtual machine while a compile of the cache goes on (its own,
     gone to the background, or another process' it did not wait for)."""
     build = (getattr(result.refinement, "build", None) or {}) if result.refinement is not None else {}
@@ -150,7 +150,7 @@ def _timed_run(runner: Callable[[Any], Any], scene: Any, rec: dict[str, Any]) ->
     t0 = time.perf_counter()
     result = runner(scene)
     rec["pipeline_wall_s"] = time.perf_counter() - t0
-    if _planned_while_compiling(result) and jit.wait_for_compiles(BACKGROUND_COMPILES_WAIT_S):
+    if planned_while_compiling(result) and jit.wait_for_compiles(BACKGROUND_COMPILES_WAIT_S):
         rec["cold_wall_s"], rec["cold_ocp_build"] = rec["pipeline_wall_s"], "virtual machine"
         t0 = time.perf_counter()
         result = runner(scene)

@@ -126,11 +126,20 @@ def bench_replanner(scene_file: Path, *, moves: int = REPLAN_MOVES) -> dict[str,
     many re-plans, each goal 1-5 cm from the one before (`_walk`; its rows' move_m is that step)."""
     from sloshplan.pipeline.planner import Planner
 
+    from sloshplan import jit
+    from sloshplan.pipeline.bench import BACKGROUND_COMPILES_WAIT_S, planned_while_compiling
+
     load_before = os.getloadavg() if hasattr(os, "getloadavg") else None
-    t0 = time.perf_counter()
-    planner = Planner.from_scene(scene_file)
-    first = planner.plan()
-    first_wall = time.perf_counter() - t0
+    cold_wall = None
+    for _ in range(2):  # a first plan on the virtual machine while the shape compiled: again, on the library
+        t0 = time.perf_counter()
+        planner = Planner.from_scene(scene_file)
+        first = planner.plan()
+        first_wall = time.perf_counter() - t0
+        if cold_wall is not None or not (first.ok and planned_while_compiling(first.pipeline)
+                                         and jit.wait_for_compiles(BACKGROUND_COMPILES_WAIT_S)):
+            break
+        cold_wall = first_wall
     goal0 = _goal(planner.scene)
     offsets = _moves(moves)
     rows = [_replan_row(planner.replan(goal0 + d), float(np.linalg.norm(d))) for d in offsets]
@@ -140,6 +149,7 @@ def bench_replanner(scene_file: Path, *, moves: int = REPLAN_MOVES) -> dict[str,
         here = d
     build = (first.pipeline.refinement.build or {}) if first.ok else {}
     return {"scene": scene_file.stem, "first_plan_wall_s": first_wall, "first_t_end_s": first.t_end_s,
+            "cold_first_plan_wall_s": cold_wall,
             "first_ocp_build": build.get("ocp_build"), "first_ocp_build_wall_s": build.get("ocp_build_wall_s"),
             "moves": rows, "series": 1, **_medians(rows), "walk": {"moves": walk, **_medians(walk)},
             "load_average": {"before": load_before, "after": os.getloadavg() if hasattr(os, "getloadavg") else None}}
@@ -264,6 +274,14 @@ def _prepare_lines(rep: Mapping[str, Any]) -> list[str]:
             f"round: median {_f(ratio, '.2f')}.", ""]
 
 
+def _cold_lines(rep: Mapping[str, Any]) -> list[str]:
+    cold = rep.get("cold_first_plan_wall_s")
+    if cold is None:
+        return []
+    return [f"The shape was new: the first plan solved on the virtual machine in {cold:.2f} s while its compile "
+            "went on in the background; the bench waited for the compile and made a new planner.", ""]
+
+
 def _walk_lines(rep: Mapping[str, Any]) -> list[str]:
     walk = rep.get("walk") or {}
     if not walk.get("moves"):
@@ -284,6 +302,7 @@ def replanner_markdown(rep: Mapping[str, Any] | None) -> list[str]:
     count = f"{len(rep['moves']) // series} goal moves of 1-5 cm" + (f", {series} series" if series > 1 else "")
     out = [f"## `Planner.replan` on {rep['scene']}{which} ({count})", "",
            *_prepare_lines(rep),
+           *_cold_lines(rep),
            f"First plan: {_f(rep['first_plan_wall_s'], '.2f')} s wall (OCP problem {rep.get('first_ocp_build')}, "
            f"{_f(rep.get('first_ocp_build_wall_s'), '.2f')} s), t_end {_f(rep.get('first_t_end_s'), '.4f')} s. "
            f"Re-plans: median wall {_f(rep['median_wall_s'])} s (IK, OCP from the previous optimum, continuous "

@@ -202,3 +202,47 @@ def test_semicircle_job_is_picklable():
     assert pickle.loads(pickle.dumps(job)) == job
     path = batch.semicircle_path(job.params.path_radius_m, job.params.gamma_rad)
     assert path.length_m == pytest.approx(np.pi * job.params.path_radius_m, rel=1e-5)
+
+
+def test_the_replan_bench_plans_again_once_a_new_shape_has_compiled(monkeypatch, tmp_path):
+    """bench_replanner: a first plan that solved on the virtual machine while its shape compiled
+    is kept as the cold one; the bench waits for the compile and makes a new planner, whose
+    first plan (on the library) is the record's."""
+    from types import SimpleNamespace
+
+    from sloshplan import jit
+    from sloshplan.pipeline import bench_replan, planner
+
+    def result(ocp_build):
+        pipe = SimpleNamespace(refinement=SimpleNamespace(build={"ocp_build": ocp_build}))
+        return SimpleNamespace(ok=True, pipeline=pipe, t_end_s=1.8)
+
+    firsts = iter([result("virtual machine"), result("loaded")])
+    made = []
+
+    class FakePlanner:
+        scene = SimpleNamespace(motion=SimpleNamespace(control_points_m=[[0.0, 0.0, 0.0], [1.0, 0.0, 0.0]]))
+
+        @classmethod
+        def from_scene(cls, file):
+            made.append(file)
+            return cls()
+
+        def plan(self):
+            return next(firsts)
+
+    compiling = [True]
+
+    def wait_for_compiles(timeout_s):
+        if timeout_s > 0.0:
+            compiling[0] = False
+        return not compiling[0]
+
+    monkeypatch.setattr(planner, "Planner", FakePlanner)
+    monkeypatch.setattr(jit, "wait_for_compiles", wait_for_compiles)
+    rep = bench_replan.bench_replanner(tmp_path / "s.yaml", moves=0)
+    assert len(made) == 2 and rep["first_ocp_build"] == "loaded" and rep["cold_first_plan_wall_s"] >= 0.0
+    assert "solved on the virtual machine" in "\n".join(bench_replan.replanner_markdown(rep))
+    firsts, made[:] = iter([result("loaded")]), []  # a loaded first plan is the record at once
+    rep = bench_replan.bench_replanner(tmp_path / "s.yaml", moves=0)
+    assert len(made) == 1 and rep["cold_first_plan_wall_s"] is None
