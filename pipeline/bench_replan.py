@@ -13,6 +13,8 @@ from typing import Any, Callable, Iterator, Mapping, Sequence
 
 import numpy as np
 
+from sloshplan import jit
+
 logger = logging.getLogger(__name__)
 
 GOAL_MOVE_M = (0.02, 0.0, 0.0)
@@ -124,10 +126,8 @@ def bench_replanner(scene_file: Path, *, moves: int = REPLAN_MOVES) -> dict[str,
     (each started from the plan before it): walls, solves, iterations, checks, where the wall
     went, and the machine's load averages (1, 5, 15 min) before and after. Then the "walk": as
     many re-plans, each goal 1-5 cm from the one before (`_walk`; its rows' move_m is that step)."""
-    from sloshplan.pipeline.planner import Planner
-
-    from sloshplan import jit
     from sloshplan.pipeline.bench import BACKGROUND_COMPILES_WAIT_S, planned_while_compiling
+    from sloshplan.pipeline.planner import Planner
 
     load_before = os.getloadavg() if hasattr(os, "getloadavg") else None
     cold_wall = None
@@ -170,7 +170,6 @@ def native_builds(enabled: bool) -> Iterator[None]:
     """Inside: native builds (`sloshplan prepare`) are loaded where they exist (enabled) or never.
     The problems refine and the NL check keep in memory are dropped on entry and on exit, so the
     libraries are loaded again as a new process would load them."""
-    from sloshplan import jit
     from sloshplan.stages import refine, verify
 
     before = os.environ.get(jit.NATIVE_ENV)

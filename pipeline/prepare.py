@@ -115,3 +115,6 @@ def _prepare(scene_files: Sequence[Path], echo: Callable[[str], None] | None) ->
             raise SloshplanError(f"the native build of {entry.library.name} failed: {exc}") from exc
         builds.append(NativeBuild(entry.tag, path, not already, time.perf_counter() - t0))
     return Prepared(tuple(planned), tuple(builds), tuple(not_built))
+
+
+__all__ = ["prepare", "Prepared", "NativeBuild", "PREPARE_PASSES", "PREPARE_COMPILES_WAIT_S"]
