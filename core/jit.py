@@ -246,6 +246,12 @@ def recording() -> Iterator[list[CachedLibrary]]:
         _RECORDERS.remove(got)
 
 
+def recording_active() -> bool:
+    """Whether a `recording()` block is open in this process: work that would ask for libraries
+    in other processes (refine's multi-start pool), where nothing records them, stays in this one."""
+    return bool(_RECORDERS)
+
+
 @lru_cache(maxsize=1)
 def cpu_id() -> str:
     """A short hash of this CPU's model and instruction-set flags: a native build is only ever

@@ -42,7 +42,8 @@ import casadi as ca
 import numpy as np
 
 from sloshplan import budget
-from sloshplan.jit import CompileTimeout, keyed_library, keyed_library_path, ocp_jit_wanted, source_version
+from sloshplan.jit import (CompileTimeout, keyed_library, keyed_library_path, ocp_jit_wanted, recording_active,
+                           source_version)
 from sloshplan.arrays import frozen
 from sloshplan.errors import InfeasibleError, SolverError, VerificationError
 from sloshplan.stages import slosh
@@ -1180,7 +1181,7 @@ def refine(path: GeometricPath, robot_path: RobotPath | None, tray: TrayLayout,
     if options.multi_start:
         starts += [(name, initial_law(name, MULTI_START_DURATION_S)) for name in INITIAL_LAWS]
     args = [(path, robot_path, tray, constants, limits, options, name, law) for name, law in starts]
-    if len(args) > 1 and (os.cpu_count() or 1) > 1:
+    if len(args) > 1 and (os.cpu_count() or 1) > 1 and not recording_active():  # prepare records in-process
         ctx = multiprocessing.get_context("fork" if sys.platform.startswith("linux") else "spawn")
         with ProcessPoolExecutor(max_workers=min(len(args), os.cpu_count() or 1), mp_context=ctx) as pool:
             outcomes = list(pool.map(_solve_start, args))

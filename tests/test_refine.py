@@ -203,6 +203,43 @@ def test_multi_start_keeps_the_shortest_verified_plan():
     assert multi.verification.passed
 
 
+def test_multi_start_stays_in_this_process_while_prepare_records_the_libraries(monkeypatch):
+    """`prepare` builds natively what its plans asked for (`jit.recording`); a multi-start pool's
+    workers would ask in other processes, where nothing records. So the starts run here then."""
+    from sloshplan import jit
+    from sloshplan.stages import refine as refine_module
+
+    pools, solved = [], []
+
+    class Pool:  # stands in for ProcessPoolExecutor: counts the pools made
+        def __init__(self, **kwargs):
+            pools.append(kwargs)
+
+        def __enter__(self):
+            return self
+
+        def __exit__(self, *exc):
+            return False
+
+        def map(self, fn, args):
+            return [fn(a) for a in args]
+
+    def fail(args):
+        solved.append(args[6])
+        return refine_module._StartFailure(f"{args[6]}: no plan", "test")
+
+    monkeypatch.setattr(refine_module, "ProcessPoolExecutor", Pool)
+    monkeypatch.setattr(refine_module, "_solve_start", fail)
+    monkeypatch.setattr(refine_module.os, "cpu_count", lambda: 2)
+    options = RefineOptions(n_intervals=20, multi_start=True)
+    with pytest.raises(SolverError):
+        refine(None, None, None, None, None, options, guess=initial_law("poly5", 3.0))
+    assert len(pools) == 1 and len(solved) == 7  # outside a recording: the pool
+    with jit.recording(), pytest.raises(SolverError):
+        refine(None, None, None, None, None, options, guess=initial_law("poly5", 3.0))
+    assert len(pools) == 1 and len(solved) == 14  # recording: the same seven starts, in this process
+
+
 def test_a_plan_failing_the_nl_check_is_replanned_with_the_checker_model():
     """Semicircle (thesis sec. 3.3.1): the L_p optimum leaves ~7 mm of NL residual (limit 6 mm)."""
     from pathlib import Path
