@@ -187,7 +187,7 @@ def _cached_library(tag: str, digest: str, make_source: Callable[[], str], compi
         mark_used(*{library, found})
         return found, True
     if shutil.which(compiler) is None:
-        raise RuntimeError(f"no C compiler {compiler!r} on PATH")
+        raise NotCompiled(f"no C compiler {compiler!r} on PATH", "no compiler")
     _refuse_second_overrun(tag, None if known_kb is None else compile_estimate_s(known_kb, flags, directory))
     directory.mkdir(parents=True, exist_ok=True)
     try:
@@ -308,7 +308,7 @@ def build_native(entry: CachedLibrary) -> tuple[Path, bool]:
     if target.exists():
         return target, True
     if shutil.which(entry.compiler) is None:
-        raise RuntimeError(f"no C compiler {entry.compiler!r} on PATH")
+        raise NotCompiled(f"no C compiler {entry.compiler!r} on PATH", "no compiler")
     target.parent.mkdir(parents=True, exist_ok=True)
     with exclusive_lock(target.with_suffix(".lock"), _wait_limit_s()) as lock_fd:
         if not target.exists():
@@ -328,10 +328,36 @@ def _copy_atomically(source: Path, target: Path) -> None:
     os.replace(tmp, target)
 
 
-class CompileTimeout(RuntimeError):
+NOT_COMPILED_REASONS = ("wait", "budget", "slots", "memory", "second", "no compiler", "failed")
+"""Why a problem was not compiled (`NotCompiled.reason`): the compile (or another process'
+compile of it) would take longer than the run's wait for compiles (COMPILE_WAIT_ENV) or than
+its time budget allows, every compile slot stayed busy, the machine lacks the memory, an earlier
+compile of the run went to the background, there is no C compiler, or gcc failed."""
+
+
+class NotCompiled(RuntimeError):
+    """A library that was not built (or not waited for); `reason`: one of NOT_COMPILED_REASONS."""
+
+    reason: str = "failed"
+
+    def __init__(self, message: str, reason: str | None = None) -> None:
+        super().__init__(message)
+        if reason is not None:
+            if reason not in NOT_COMPILED_REASONS:
+                raise ValueError(f"unknown reason {reason!r}")
+            self.reason = reason
+
+
+def not_compiled_reason(exc: BaseException) -> str:
+    """The reason of a compile's error (`NotCompiled.reason`; "failed" for any other error)."""
+    return exc.reason if isinstance(exc, NotCompiled) else "failed"
+
+
+class CompileTimeout(NotCompiled):
     """A compile, or the wait for another process' compile, did not fit the run's time budget
     or its wait for compiles (COMPILE_WAIT_ENV); `library`: the cache library it is about."""
 
+    reason = "wait"
     library: Path | None = None
 
 
@@ -347,7 +373,8 @@ def _refuse_second_overrun(tag: str, estimate_s: float | None = None) -> None:
     if estimate_s is not None and estimate_s <= ESTIMATE_SKIP_FACTOR * _wait_limit_s():
         return
     if _OVERRUN_IN and _OVERRUN_IN[0] is budget.current():
-        raise RuntimeError(f"not compiling {tag}: an earlier compile of this run goes on in the background")
+        raise NotCompiled(f"not compiling {tag}: an earlier compile of this run goes on in the background",
+                          "second")
 
 
 def _note_overrun() -> None:
@@ -364,6 +391,11 @@ def _wait_limit_s() -> float:
 def _budget_binds() -> bool:
     """Whether the run's time budget, not the wait for compiles, bounds `_wait_limit_s()`."""
     return COMPILE_BUDGET_SHARE * budget.remaining_s() <= compile_wait_s()
+
+
+def _wait_reason() -> str:
+    """What bounds `_wait_limit_s()`, as a NOT_COMPILED_REASONS entry."""
+    return "budget" if _budget_binds() else "wait"
 
 
 def _wait_bound() -> str:
@@ -459,8 +491,10 @@ def available_memory_mb() -> float | None:
     return min(found) if found else None
 
 
-class CompileRefused(RuntimeError):
+class CompileRefused(NotCompiled):
     """A compile was not started: the machine has not the memory it needs."""
+
+    reason = "memory"
 
 
 @contextlib.contextmanager
@@ -490,7 +524,7 @@ def compile_slot(directory: Path, need_mb: float, wait_s: float) -> Iterator[int
             break
         if time.monotonic() >= deadline:
             raise CompileTimeout(f"all {compile_slots()} compile slots of {directory} stayed busy "
-                                 f"for the {wait_s:.1f} s the run could wait")
+                                 f"for the {wait_s:.1f} s the run could wait", "slots")
         time.sleep(LOCK_POLL_S)
     try:
         _check_memory(need_mb, others)
@@ -598,15 +632,15 @@ def _build_library(source: str, tag: str, library: Path, compiler: str, flags: t
         level = logging.WARNING if _budget_binds() else logging.INFO
         logger.log(level, "compiling %s (%.0f kB of C) takes about %.0f s here, more than %s: the run goes on "
                    "without it and it compiles in the background", tag, kb, estimate, bound)
-        raise CompileTimeout(f"{compiler} needs about {estimate:.0f} s, more than {bound}")
+        raise CompileTimeout(f"{compiler} needs about {estimate:.0f} s, more than {bound}", _wait_reason())
     try:
         _, err = proc.communicate(timeout=left if left < float("inf") else None)
     except subprocess.TimeoutExpired:
         logger.warning("compiling %s did not finish within %s; it goes on in the background "
                        "(later runs of this problem load it)", tag, bound)
-        raise CompileTimeout(f"{compiler} did not finish within {bound}") from None
+        raise CompileTimeout(f"{compiler} did not finish within {bound}", _wait_reason()) from None
     if proc.returncode != 0 or not library.exists():
-        raise RuntimeError(f"{compiler} failed: {(err or '').strip().splitlines()[:1]}")
+        raise NotCompiled(f"{compiler} failed: {(err or '').strip().splitlines()[:1]}", "failed")
 
 
 def _start_compile(source: str, kb: float, tag: str, library: Path, compiler: str, flags: tuple[str, ...],
@@ -667,11 +701,11 @@ def exclusive_lock(path: Path, wait_s: float = float("inf")) -> Iterator[int | N
             except BlockingIOError:
                 if time.monotonic() >= deadline:
                     raise CompileTimeout(f"another process is still compiling {path.stem} (waited {wait_s:.1f} s, "
-                                       f"{_wait_bound()})") from None
+                                         f"{_wait_bound()})", _wait_reason()) from None
                 left_s = _expected_finish_s(path) - time.time()
                 if left_s > ESTIMATE_SKIP_FACTOR * (deadline - time.monotonic()):
                     raise CompileTimeout(f"another process is compiling {path.stem}, about {left_s:.0f} s from done: "
-                                         f"more than {_wait_bound()}") from None
+                                         f"more than {_wait_bound()}", _wait_reason()) from None
                 time.sleep(LOCK_POLL_S)
             except OSError as exc:  # a file system without locks (NFS without a lock daemon)
                 logger.warning("no lock on %s (%s): going on without it (write-then-rename keeps the cache "

@@ -69,19 +69,17 @@ def _joint_rows(result: Any) -> list[tuple[str, str]]:
             ("binding joint limits", ", ".join(m.get("binding_limits") or ()) or "none")]
 
 
-VM_REASONS = (
-    ("compile slots", "; other compiles held every compile slot for the time the run could wait"),
-    ("MB are available", "; its C compile needs more memory than the machine has available (not started)"),
-    (COMPILE_WAIT_ENV, "; its C compile goes on in the background while this run solves (later runs of this "
-                       f"shape load it; {COMPILE_WAIT_ENV} sets how long a run waits for one)"),
-    ("in the background", "; an earlier compile of this run goes on in the background (later runs load it)"),
-    ("time budget", "; its C compile did not fit the run's time budget and goes on in the background"),
-)
-"""Why an OCP ran on the virtual machine, by the text of the compile's error (first match)."""
-
-
-def _why_virtual_machine(jit_error: str) -> str:
-    return next((why for key, why in VM_REASONS if key in jit_error), "")
+VM_REASONS = {
+    "slots": "; other compiles held every compile slot for the time the run could wait",
+    "memory": "; its C compile needs more memory than the machine has available (not started)",
+    "wait": (f"; its C compile goes on in the background while this run solves (later runs of this shape load it; "
+             f"{COMPILE_WAIT_ENV} sets how long a run waits for one)"),
+    "second": "; an earlier compile of this run goes on in the background (later runs load it)",
+    "budget": "; its C compile did not fit the run's time budget and goes on in the background",
+    "no compiler": "; no C compiler",
+    "failed": "; its C compile failed (see the log)",
+}
+"""Why an OCP ran on the virtual machine, by the compile's reason (jit.NOT_COMPILED_REASONS)."""
 
 
 def summary_rows(result: Any) -> list[tuple[str, str]]:
@@ -101,7 +99,7 @@ def summary_rows(result: Any) -> list[tuple[str, str]]:
             if build["ocp_build"] in ("loaded", "in memory") and is_native_build(build.get("ocp_library")):
                 how = f"{build['ocp_build']}: the build for this CPU (made by sloshplan prepare)"
             if build["ocp_build"] == "virtual machine":
-                how += _why_virtual_machine(str(build.get("ocp_jit_error") or ""))
+                how += VM_REASONS.get(build.get("ocp_jit_reason") or "", "")
             rows.append(("OCP problem", f"{how}, {build.get('ocp_build_wall_s', 0.0):.2f} s"))
     rows += _joint_rows(result)
     if getattr(result, "planner", None):

@@ -48,7 +48,8 @@ import numpy as np
 
 from sloshplan.arrays import freeze_fields
 from sloshplan.errors import SolverError
-from sloshplan.jit import CompileTimeout, keyed_library, keyed_library_path, ocp_jit_wanted, source_version
+from sloshplan.jit import (CompileTimeout, keyed_library, keyed_library_path, not_compiled_reason, ocp_jit_wanted,
+                           source_version)
 from sloshplan.stages import slosh
 from sloshplan.stages.artifacts import SloshLimits, TrayLayout, TrayMotion, TrayState, Verification
 from sloshplan.stages.ocp.layout import Layout
@@ -532,7 +533,8 @@ def _shape_nlp(shape: P2pShape, options: PointToPointOptions) -> tuple[_ShapeNlp
             logger.log(logging.INFO if isinstance(exc, CompileTimeout) else logging.WARNING,
                        "point-to-point OCP not compiled (%s); using the CasADi virtual machine", exc)
             nlp = _ShapeNlp(shape, ph, None, built.get("nlp") or _symbolic_nlp(shape, ph), rollout,
-                            {"compiled": False, "virtual_machine": True, "jit_error": str(exc)})
+                            {"compiled": False, "virtual_machine": True, "jit_error": str(exc),
+                             "jit_reason": not_compiled_reason(exc)})
     if nlp is None:
         nlp = _ShapeNlp(shape, ph, None, _symbolic_nlp(shape, ph), rollout,
                         {"compiled": False, "virtual_machine": True})

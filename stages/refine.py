@@ -42,8 +42,8 @@ import casadi as ca
 import numpy as np
 
 from sloshplan import budget
-from sloshplan.jit import (CompileTimeout, keyed_library, keyed_library_path, ocp_jit_wanted, recording_active,
-                           source_version)
+from sloshplan.jit import (CompileTimeout, keyed_library, keyed_library_path, not_compiled_reason, ocp_jit_wanted,
+                           recording_active, source_version)
 from sloshplan.arrays import frozen
 from sloshplan.errors import InfeasibleError, SolverError, VerificationError
 from sloshplan.stages import slosh
@@ -730,7 +730,8 @@ def compiled_ocp(shape: PathOcpShape, options: RefineOptions, *, resume: bool = 
             logger.log(logging.INFO if isinstance(exc, CompileTimeout) else logging.WARNING,
                        "OCP not compiled (%s); using the CasADi virtual machine", exc)
             nlp = _vm_nlp(shape, built)
-            nlp = replace(nlp, diagnostics={**nlp.diagnostics, "jit_error": str(exc)})
+            nlp = replace(nlp, diagnostics={**nlp.diagnostics, "jit_error": str(exc),
+                                            "jit_reason": not_compiled_reason(exc)})
         _NLPS[(shape, jit)] = nlp
     key = (shape, jit, options.max_iterations, options.tolerance, options.warm_barrier, options.mu_init,
            options.expand, options.structured_derivatives, options.max_solve_s, resume)
@@ -835,7 +836,8 @@ def build_summary(problem: RefinementProblem) -> dict[str, Any]:
     how = ("in memory" if d.get("in_memory") else "compiled" if d.get("compiled")
            else "virtual machine" if d.get("virtual_machine") else "loaded")
     return {"ocp_build": how, "ocp_build_wall_s": float(problem.build_wall_s), "ocp_jit_error": d.get("jit_error"),
-            "ocp_library": d.get("jit_library"), "ocp_shape_solver": problem.solver_name}
+            "ocp_jit_reason": d.get("jit_reason"), "ocp_library": d.get("jit_library"),
+            "ocp_shape_solver": problem.solver_name}
 
 
 def build_refinement(path: GeometricPath, robot_path: RobotPath | None, tray: TrayLayout,

@@ -89,10 +89,11 @@ def test_after_one_compile_overran_the_run_compiles_nothing_else(tmp_path, monke
     body = "\n".join(f"double h{i}(double x) {{ return x * {i}.75 + 1; }}" for i in range(4000))
     with budget.activate(budget.Budget(max_run_s=600.0)):
         monkeypatch.setattr(budget, "remaining_s", lambda: 0.01)  # this run's budget nearly used up
-        with pytest.raises(jit.CompileTimeout):
+        with pytest.raises(jit.CompileTimeout) as first:
             jit.keyed_library("first", "shape", lambda: body)
-        with pytest.raises(RuntimeError, match="earlier compile of this run"):
+        with pytest.raises(jit.NotCompiled, match="earlier compile of this run") as second:
             jit.keyed_library("second", "shape", lambda: "int two(void) { return 2; }\n")
+    assert first.value.reason == "budget" and second.value.reason == "second"
     monkeypatch.setattr(budget, "remaining_s", lambda: float("inf"))
     lib, hit = jit.keyed_library("second", "shape", lambda: "int two(void) { return 2; }\n")
     assert not hit and lib.exists()
@@ -125,9 +126,9 @@ def test_a_compile_estimated_past_the_budget_is_not_waited_for(tmp_path, monkeyp
     body = "\n".join(f"double e{i}(double x) {{ return x * {i}.125 - 2; }}" for i in range(4000))
     monkeypatch.setattr(budget, "remaining_s", lambda: 20.0)  # 10 s of wait, against ~190 s estimated
     t0 = time.monotonic()
-    with pytest.raises(jit.CompileTimeout, match="needs about"):
+    with pytest.raises(jit.CompileTimeout, match="needs about") as exc:
         jit.keyed_library("estimated", "shape", lambda: body)
-    assert time.monotonic() - t0 < 5.0
+    assert time.monotonic() - t0 < 5.0 and exc.value.reason == "budget"
     monkeypatch.setattr(budget, "remaining_s", lambda: float("inf"))
     lib, hit = jit.keyed_library("estimated", "shape", lambda: body)  # waits for the detached compile
     assert hit and lib.exists()
@@ -178,8 +179,9 @@ def test_a_compile_the_available_memory_cannot_hold_is_not_started(tmp_path, mon
     and the caller's virtual-machine fallback (a RuntimeError) takes over."""
     monkeypatch.setenv("SLOSHPLAN_CACHE_DIR", str(tmp_path))
     monkeypatch.setattr(jit, "available_memory_mb", lambda: 100.0)  # less than gcc's start-up needs
-    with pytest.raises(jit.CompileRefused, match="needs about 200 MB"):
+    with pytest.raises(jit.CompileRefused, match="needs about 200 MB") as exc:
         jit.compiled_library("int one(void) { return 1; }\n", "refused")
+    assert exc.value.reason == "memory" and jit.not_compiled_reason(exc.value) == "memory"
     assert not list(tmp_path.glob("*.so")) and not list(tmp_path.glob("build-*"))
     assert issubclass(jit.CompileRefused, RuntimeError)
 
@@ -204,9 +206,9 @@ def test_compiles_wait_for_a_free_slot_and_count_the_memory_of_running_ones(tmp_
     busy = _hold_slot(tmp_path, 0, 500.0)
     monkeypatch.setattr(budget, "remaining_s", lambda: 0.4)  # 0.2 s of wait
     t0 = time.monotonic()
-    with pytest.raises(jit.CompileTimeout, match="compile slots"):
+    with pytest.raises(jit.CompileTimeout, match="compile slots") as exc:
         jit.compiled_library(source, "slots")
-    assert 0.15 < time.monotonic() - t0 < 5.0
+    assert 0.15 < time.monotonic() - t0 < 5.0 and exc.value.reason == "slots"
 
     monkeypatch.setattr(budget, "remaining_s", lambda: float("inf"))
     monkeypatch.setattr(jit, "compile_slots", lambda: 2)
@@ -352,9 +354,9 @@ def test_a_compile_longer_than_the_wait_goes_to_the_background_and_says_why(tmp_
     body = "\n".join(f"double w{i}(double x) {{ return x * {i}.375 - 3; }}" for i in range(400))
     t0 = time.monotonic()
     with budget.activate(budget.Budget(max_run_s=600.0)), caplog.at_level("INFO", logger=jit.__name__):
-        with pytest.raises(jit.CompileTimeout, match=jit.COMPILE_WAIT_ENV):
+        with pytest.raises(jit.CompileTimeout, match=jit.COMPILE_WAIT_ENV) as exc:
             jit.keyed_library("waited", "shape", lambda: body)
-    assert time.monotonic() - t0 < 5.0
+    assert time.monotonic() - t0 < 5.0 and exc.value.reason == "wait"
     mine = [r for r in caplog.records if r.name == jit.__name__]
     assert any("in the background" in r.getMessage() and r.levelname == "INFO" for r in mine)
     assert not [r for r in mine if r.levelno >= 30]
@@ -442,3 +444,16 @@ def test_waiting_for_the_compiles_of_a_cache_ends_when_no_slot_is_held(tmp_path)
     held.close()  # the compile ended
     t0 = time.monotonic()
     assert jit.wait_for_compiles(5.0, tmp_path) and time.monotonic() - t0 < 1.0
+
+
+def test_every_reason_a_problem_was_not_compiled_has_its_words_in_the_run_summary():
+    """report.VM_REASONS covers jit.NOT_COMPILED_REASONS one to one; an error that is not a
+    NotCompiled counts as a failed compile; an unknown reason is a programming error."""
+    from sloshplan.pipeline.report import VM_REASONS
+
+    assert set(VM_REASONS) == set(jit.NOT_COMPILED_REASONS)
+    assert all(text.startswith("; ") for text in VM_REASONS.values())
+    assert jit.not_compiled_reason(RuntimeError("gcc: internal compiler error")) == "failed"
+    assert jit.not_compiled_reason(jit.NotCompiled("x", "no compiler")) == "no compiler"
+    with pytest.raises(ValueError):
+        jit.NotCompiled("x", "because")

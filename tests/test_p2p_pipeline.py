@@ -264,6 +264,7 @@ def test_a_problem_solved_on_the_virtual_machine_while_compiling_loads_the_libra
     try:
         first = p2p.build_point_to_point(points, (0.0, 0.5), tray, c, SloshLimits(0.005), opts)
         assert first.build_diagnostics["virtual_machine"] and jit.COMPILE_WAIT_ENV in first.build_diagnostics["jit_error"]
+        assert first.build_diagnostics["jit_reason"] == "wait"
         deadline = time.monotonic() + 240.0
         while time.monotonic() < deadline and (not list(tmp_path.glob("sloshplan_p2p_ipopt_*.so"))
                                                or list(tmp_path.glob("build-*"))):

@@ -344,7 +344,7 @@ def test_a_compile_past_the_budget_falls_back_to_the_vm_with_the_nlp_built_once(
     monkeypatch.undo()
     refine_module.clear_compiled()
     assert builds == [1]
-    assert "time budget" in prob.build_diagnostics["jit_error"]
+    assert "time budget" in prob.build_diagnostics["jit_error"] and prob.build_diagnostics["jit_reason"] == "budget"
     assert solve_refinement(prob, guess).t_end_s == pytest.approx(vm.t_end_s, rel=1e-9)
 
 
