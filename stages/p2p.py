@@ -496,7 +496,7 @@ def _symbolic_nlp(shape: P2pShape, ph: PhaseFunctions) -> NlpFunctions:
 
 
 def shape_nlp(shape: P2pShape) -> NlpFunctions:
-    """The canonical NLP of a shape, symbolic (as `refine.shape_nlp`; for structural checks)."""
+    """The canonical NLP of a shape, symbolic (as `path_problem.shape_nlp`; for structural checks)."""
     return _symbolic_nlp(shape, _phase(shape)[0])
 
 

@@ -5,22 +5,7 @@ tray and the limits into a `RefinementProblem` (a CasADi NLP, built once); `solv
 solves it from a guess and returns a `TimeLaw`. `refine` sequences the two with the
 continuous-time NL check (the authority) and tightens the OCP's limit until the check passes.
 
-Formulation (free final time T, N equal intervals h = T/N):
-- state z = [s, sd, sdd, (x, y, xd, yd) of each constrained container], control u = d3s/dt3,
-  piecewise constant; s, sd, sdd follow the exact cubic of constant jerk on each interval, the
-  sloshing states the model in `stages.slosh` through Hermite-Simpson collocation (midpoint states
-  as variables; the default) or direct multiple shooting with a classical RK4 step;
-- cost T + k h sum(u^2) (3.13a); s(0) = sd = sdd = 0, s(T) = 1, sd(T) = sdd(T) = 0, sloshing at
-  rest at t = 0;
-- eta_i <= eta_lim at every node (squared and normalized), residual after the stop bounded by the
-  model's free energy at T (exact for the free response: energy never increases at rest), so no
-  settle window is needed;
-- |u| <= u_max, sd >= 0, joint velocity (and acceleration) limits through q'(s), q''(s) from the
-  RobotPath, optional tray speed/acceleration bounds and the friction (non-lift, non-slip, non-tip,
-  non-twist) bounds of loosely placed containers.
-Variables are scaled (sloshing coordinates by the radial limit, their rates by omega times it,
-jerk by u_max) so that the solver sees O(1) numbers. IPOPT gets the NLP with block-assembled
-derivatives; FATROP gets the same NLP laid out stage by stage (`_build_stagewise`).
+The formulation, its rows and its compiled NLP are `stages.ocp.path_problem`.
 """
 
 from __future__ import annotations
@@ -34,40 +19,35 @@ import sys
 import time
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field, replace
-from functools import lru_cache
-from pathlib import Path
-from typing import Any, Mapping, NamedTuple
+from typing import Any, Mapping
 
 import casadi as ca
 import numpy as np
 
 from sloshplan import budget
-from sloshplan.jit import (CompileTimeout, keyed_library, keyed_library_path, not_compiled_reason, ocp_jit_wanted,
-                           recording_active, source_version)
 from sloshplan.arrays import frozen
 from sloshplan.errors import InfeasibleError, SolverError, VerificationError
+from sloshplan.jit import CompileTimeout, keyed_library_path, not_compiled_reason, ocp_jit_wanted, recording_active
 from sloshplan.stages import slosh
+from sloshplan.stages.artifacts import (GeometricPath, PathMotion, RobotPath, SloshLimits, TimeLaw,
+                                        TrayLayout, Verification)
 from sloshplan.stages.friction_check import FrictionCheck, FrictionSpec, check_friction, tightened_margin
 from sloshplan.stages.laws import INITIAL_LAWS, initial_law
 from sloshplan.stages.ocp.layout import Layout
-from sloshplan.stages.ocp.params import ParamLayout
-from sloshplan.stages.ocp.pieces import Series, SeriesShape, evaluate
+from sloshplan.stages.ocp.path_problem import (RATIO_SAMPLES_PER_INTERVAL, PathOcpShape, ShapeNlp, WarmStartFunctions,
+                                               library_key, library_nlp, vm_nlp)
+from sloshplan.stages.ocp.pieces import Series
 from sloshplan.stages.ocp.rounds import run_rounds
 from sloshplan.stages.ocp.solvers import (BARRIER_STALL, LOST_STATUSES, REGULARIZATION_LIMIT, REGULARIZED_STATUS,
                                           RESUME_PUSH, SOLVERS, STALLED_STATUS, IterationGuard, Multipliers,
                                           NlpsolAdapter, Optimum, SolveOutcome, ipopt_options, library_nlpsol)
-from sloshplan.stages.ocp.transcription import (TRANSCRIPTIONS, NlpFunctions, PhaseFunctions, fatrop_nlp,
-                                                get_transcription, ipopt_nlp)
-from sloshplan.stages.slosh_ocp import (CONSTANTS_BLOCK, OCP_LIMIT_MARGIN, OCP_MODELS, SCALING_BLOCK, SloshScaling,
-                                        SymbolicParams, constants_block, height_rows, residual_rows,
-                                        scaled_rhs, scaling_block)
-from sloshplan.stages.artifacts import (GeometricPath, PathMotion, RobotPath, SloshLimits, TimeLaw,
-                                        TrayLayout, Verification)
+from sloshplan.stages.ocp.transcription import TRANSCRIPTIONS
+from sloshplan.stages.slosh_ocp import (OCP_LIMIT_MARGIN, OCP_MODELS, SloshScaling, constants_block,
+                                        scaling_block)
 from sloshplan.stages.verify import verify
 
 logger = logging.getLogger(__name__)
 
-G_M_S2 = slosh.G_M_S2
 JERK_COSTS = ("integral", "mean")
 FATROP_MU_INIT = 1.0e-4
 """FATROP's initial barrier parameter: the start is a feasible, stretched law (as for IPOPT).
@@ -77,8 +57,6 @@ WARM_ITERATION_CAP = 80
 (Trajectory 2 through 50 mm volumes, 4 containers: 341 iterations; the default barrier from the
 same start: 62). A warm solve not done after this many iterations is restarted with the default
 barrier; the reference scenes need at most 47."""
-RATIO_SAMPLES_PER_INTERVAL = 4
-"""The warm start checks the kinematic rows at this many samples per OCP interval."""
 FATROP_REPLAN_MU_INIT = 1.0e-9
 """A plan started from a previous optimum (a re-plan) begins with this barrier parameter (FATROP;
 IPOPT's adaptive barrier strategy reads no initial value), at the scene's own tolerance (1e-8), so
@@ -89,14 +67,10 @@ that it ends where a plan from scratch of the same scene ends. matrix_arc with i
 the moved path as the start: 18-21 iterations). The plan is checked in continuous time as any other."""
 GUESS_MARGIN = 0.9
 """The time-scaled warm start is stretched until its peak is this fraction of the OCP limit."""
-ROLLOUT_SUBSTEPS = 4
 SMOOTH_WARM_STARTS = ("poly7", "modified_trapezoid")
 """Smooth laws tried besides the given one when warm-starting (see `warm_start`)."""
 MULTI_START_DURATION_S = 5.0
 """The thesis' initial laws all last 5 s (sec. 3.3.1); each is stretched further if needed."""
-KINEMATIC_MARGIN = 0.998
-"""Joint and tray velocity/acceleration bounds hold at the nodes; the OCP plans to this fraction of
-them so the law stays within the full limits between nodes (the export re-checks at 500 Hz)."""
 
 
 @dataclass(frozen=True)
@@ -190,58 +164,6 @@ def _jit_enabled(options: RefineOptions) -> bool:
     return ocp_jit_wanted(options.jit)
 
 
-# ---------------------------------------------------------------------------------------------
-# The problem's shape and its parameters
-# ---------------------------------------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class PathOcpShape:
-    """Everything the symbolic s(t) OCP depends on; scenes of one shape share one compiled problem."""
-
-    model: str
-    transcription: str
-    solver: str
-    n_intervals: int
-    n_containers: int
-    rk4_substeps: int
-    midpoint_constraints: bool
-    jerk_integral: bool
-    bounded_jerk: bool
-    tray_velocity: bool
-    tray_acceleration: bool
-    yaw_rate: bool
-    yaw_acceleration: bool
-    friction: bool
-    twist: bool
-    nl_w: int
-    path_series: SeriesShape
-    n_joints: int = 0
-    dq_series: SeriesShape | None = None
-    d2q_series: SeriesShape | None = None
-
-    @property
-    def nx(self) -> int:
-        return 3 + 4 * self.n_containers
-
-    @property
-    def layout(self) -> Layout:
-        n_mid = 4 * self.n_containers if self.transcription == "hermite-simpson" else 0
-        return Layout(self.n_intervals, self.nx, 3, n_mid)
-
-    @property
-    def params(self) -> ParamLayout:
-        nj = self.n_joints
-        return ParamLayout((
-            ("eta_scale", 1), ("jerk_coef", 1), ("u_ref", 1), ("path", self.path_series.n_params), ("theta", 2),
-            ("offsets", 2 * self.n_containers), ("constants", CONSTANTS_BLOCK), ("scaling", SCALING_BLOCK),
-            ("tray_limits", 4),
-            ("friction", 4), ("qd_max", nj), ("qdd_max", nj if self.d2q_series else 0),
-            ("dq", self.dq_series.n_params if self.dq_series else 0),
-            ("d2q", self.d2q_series.n_params if self.d2q_series else 0),
-        ))
-
-
 @dataclass(frozen=True)
 class SceneData:
     """The numbers of one scene for a shape: its series (path, joint path) and parameter values."""
@@ -298,251 +220,6 @@ def scene_data(path: GeometricPath, robot_path: RobotPath | None, tray: TrayLayo
 
 
 # ---------------------------------------------------------------------------------------------
-# The symbolic problem of a shape: chain, excitation, rows, transcription pieces
-# ---------------------------------------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class _Symbols(SymbolicParams):
-    """The path OCP shape's parameter symbols and the physics read from them."""
-
-    def path_derivatives(self, shape: PathOcpShape, s: Any) -> tuple[Any, Any]:
-        """r'(s), r''(s) (3-vectors) from the path block."""
-        return (evaluate(shape.path_series, self.blocks["path"], s, 0),
-                evaluate(shape.path_series, self.blocks["path"], s, 1))
-
-    def yaw(self, s: Any, sd: Any, sdd: Any) -> tuple[Any, Any, Any]:
-        th0, dth = self.blocks["theta"][0], self.blocks["theta"][1]
-        return th0 + dth * s, dth * sd, dth * sdd
-
-    def offset(self, i: int) -> tuple[Any, Any]:
-        return self.blocks["offsets"][2 * i], self.blocks["offsets"][2 * i + 1]
-
-
-def _chain(z: Any, u: Any, tau: Any) -> tuple[Any, Any, Any]:
-    """s, sd, sdd after tau of constant jerk u from z = [s, sd, sdd, ...] (exact cubic)."""
-    return (z[0] + z[1] * tau + z[2] * tau**2 / 2 + u * tau**3 / 6, z[1] + z[2] * tau + u * tau**2 / 2, z[2] + u * tau)
-
-
-def _excitation(shape: PathOcpShape, sym: _Symbols, s: Any, sd: Any, sdd: Any) -> list[tuple[Any, ...]]:
-    """Per constrained container: world acceleration (ax, ay, az) and yaw (th, thd, thdd)."""
-    r1, r2 = sym.path_derivatives(shape, s)
-    rdd = [r2[k] * sd**2 + r1[k] * sdd for k in range(3)]
-    th, thd, thdd = sym.yaw(s, sd, sdd)
-    return [slosh.container_acceleration(*sym.offset(i), rdd, th, thd, thdd, ops=slosh.CASADI) + (th, thd, thdd)
-            for i in range(shape.n_containers)]
-
-
-def _slosh_rhs(shape: PathOcpShape, sym: _Symbols, zs: Any, exc: list[tuple[Any, ...]]) -> Any:
-    return ca.vertcat(*scaled_rhs(slosh.get_model(shape.model), sym.constants, sym.scaling, zs, exc))
-
-
-def _rk4(shape: PathOcpShape, sym: _Symbols, z: Any, u: Any, h: Any, substeps: int) -> Any:
-    """Sloshing states after one interval: classical RK4 with `substeps` steps, the chain exact."""
-    zs, hs = z[3:], h / substeps
-    for j in range(substeps):
-        ta = j * hs
-        e0, e1, e2 = (_excitation(shape, sym, *_chain(z, u, t)) for t in (ta, ta + hs / 2, ta + hs))
-        k1 = _slosh_rhs(shape, sym, zs, e0)
-        k2 = _slosh_rhs(shape, sym, zs + hs / 2 * k1, e1)
-        k3 = _slosh_rhs(shape, sym, zs + hs / 2 * k2, e1)
-        k4 = _slosh_rhs(shape, sym, zs + hs * k3, e2)
-        zs = zs + hs / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
-    return zs
-
-
-def _height(shape: PathOcpShape, sym: _Symbols, zs: Any, sd: Any) -> list[Any]:
-    """Sloshing height rows (<= 0) of every constrained container at scale P[eta_scale]."""
-    model = slosh.get_model(shape.model)
-    thd = sym.blocks["theta"][1] * sd
-    return [row for _, row in height_rows(model, sym.constants, sym.scaling, zs, thd, sym.blocks["eta_scale"][0],
-                                          shape.n_containers)]
-
-
-class Row(NamedTuple):
-    """A set of node rows lo <= expr <= hi; `kind` says how it scales when the law is slowed by
-    lambda: 'velocity' (~ 1/lambda), 'acceleration' (~ 1/lambda^2), their squares ('velocity_sq',
-    'acceleration_sq'), or neither ('slosh', 'friction'). The warm start reads the kinematic kinds."""
-
-    expr: Any
-    lo: float
-    hi: float
-    kind: str
-
-
-KINEMATIC_KINDS = ("velocity", "velocity_sq", "acceleration", "acceleration_sq")
-
-
-def _kinematic_rows(shape: PathOcpShape, sym: _Symbols, zn: Any) -> list[Row]:
-    """Tray speed, acceleration, yaw rate and yaw acceleration over their (margined) bounds."""
-    s, sd, sdd = zn[0], zn[1], zn[2]
-    r1, r2 = sym.path_derivatives(shape, s)
-    lim, dth, m = sym.blocks["tray_limits"], sym.blocks["theta"][1], KINEMATIC_MARGIN
-    rows = []
-    if shape.tray_velocity:
-        rows.append(Row(ca.sumsqr(r1) * sd**2 / (m * lim[0]) ** 2, -ca.inf, 1.0, "velocity_sq"))
-    if shape.tray_acceleration:
-        rows.append(Row(ca.sumsqr(r2 * sd**2 + r1 * sdd) / (m * lim[1]) ** 2, -ca.inf, 1.0, "acceleration_sq"))
-    if shape.yaw_rate:
-        rows.append(Row(dth * sd / (m * lim[2]), -1.0, 1.0, "velocity"))
-    if shape.yaw_acceleration:
-        rows.append(Row(dth * sdd / (m * lim[3]), -1.0, 1.0, "acceleration"))
-    return rows
-
-
-def _friction_rows(shape: PathOcpShape, sym: _Symbols, zn: Any) -> list[Row]:
-    """The contact rows of `slosh.friction_rows`, planned to `margin` of each capacity: non-lift
-    (one row: the tray only yaws, so all containers share az), non-twist (the same for every
-    container, both signs), and per container the smaller of non-slip and non-tip (one demand,
-    two capacities); all normalized by g."""
-    if not shape.friction:
-        return []
-    s, sd, sdd = zn[0], zn[1], zn[2]
-    mu, com_h, twist_ratio, m = (sym.blocks["friction"][k] for k in range(4))
-    spec = {"radius_m": sym.constants.radius_m, "mu": mu, "com_height_m": com_h, "twist_inertia_ratio": twist_ratio}
-    r1, r2 = sym.path_derivatives(shape, s)
-    rdd = [r2[j] * sd**2 + r1[j] * sdd for j in range(3)]
-    th, thd, thdd = sym.yaw(s, sd, sdd)
-    common = slosh.friction_rows(0.0, 0.0, rdd[2], thdd, **spec)
-    demand, capacity, _ = common["non_lift"]
-    rows = [Row((demand - m * capacity) / G_M_S2, -ca.inf, 0.0, "friction")]
-    if shape.twist:
-        twist, grip, _ = common["non_twist"]
-        rows.append(Row(ca.vertcat(twist - m * grip, -twist - m * grip) / G_M_S2, -ca.inf, 0.0, "friction"))
-    for i in range(shape.n_containers):
-        ax, ay, az = slosh.container_acceleration(*sym.offset(i), rdd, th, thd, thdd, ops=slosh.CASADI)
-        rows_i = slosh.friction_rows(ax, ay, az, thdd, **spec)
-        horizontal_sq, slip_sq, _ = rows_i["non_slip"]
-        grip_sq = ca.fmin(slip_sq, rows_i["non_tip"][1])
-        rows.append(Row((horizontal_sq - m**2 * grip_sq) / G_M_S2**2, -ca.inf, 0.0, "friction"))
-    return rows
-
-
-def _joint_rows(shape: PathOcpShape, sym: _Symbols, zn: Any) -> list[Row]:
-    """Joint velocity (and acceleration) through q'(s), q''(s) over the (margined) limits."""
-    if not shape.n_joints:
-        return []
-    s, sd, sdd = zn[0], zn[1], zn[2]
-    B, m = sym.blocks, KINEMATIC_MARGIN
-    # Inline SX, not a call node: the derivatives are then taken in s alone, where a call's
-    # derivative functions also swept the ~1400 series coefficients (matrix_arc's FATROP
-    # iteration 46 -> 28 ms, the same iterates to the bit).
-    jd1 = evaluate(shape.dq_series, B["dq"], s)
-    rows = [Row(jd1 * sd / (m * B["qd_max"]), -1.0, 1.0, "velocity")]
-    if shape.d2q_series is not None:
-        jd2 = evaluate(shape.d2q_series, B["d2q"], s)
-        rows.append(Row((jd2 * sd**2 + jd1 * sdd) / (m * B["qdd_max"]), -1.0, 1.0, "acceleration"))
-    return rows
-
-
-def _node_rows(shape: PathOcpShape, sym: _Symbols, zn: Any) -> list[Row]:
-    """Every row set at a node: sloshing height, tray kinematics, friction, joints."""
-    rows = [Row(r, -ca.inf, 0.0, "slosh") for r in _height(shape, sym, zn[3:], zn[1])]
-    return rows + _kinematic_rows(shape, sym, zn) + _friction_rows(shape, sym, zn) + _joint_rows(shape, sym, zn)
-
-
-def _node_function(shape: PathOcpShape, sym: _Symbols) -> tuple[Any, Any, np.ndarray, np.ndarray]:
-    """All node rows as one function g(z, P) with their bounds, and the same kinematic rows as
-    `kinematic_ratios(z, P) -> (velocity ratio, acceleration ratio)`: the largest of each kind,
-    as a fraction of its (margined) bound, for the warm start's time scaling."""
-    zn = ca.SX.sym("zn", shape.nx)
-    rows = _node_rows(shape, sym, zn)
-    lb = np.concatenate([np.full(r.expr.numel(), r.lo) for r in rows])
-    ub = np.concatenate([np.full(r.expr.numel(), r.hi) for r in rows])
-    node = ca.Function("node_constraints", [zn, sym.P], [ca.vertcat(*[r.expr for r in rows])])
-    vel = [ca.fabs(r.expr) if r.kind == "velocity" else ca.sqrt(ca.fmax(r.expr, 0.0))
-           for r in rows if r.kind in ("velocity", "velocity_sq")]
-    acc = [ca.fabs(r.expr) if r.kind == "acceleration" else ca.sqrt(ca.fmax(r.expr, 0.0))
-           for r in rows if r.kind in ("acceleration", "acceleration_sq")]
-    ratios = ca.Function("kinematic_ratios", [zn, sym.P], [ca.mmax(ca.vertcat(0.0, *vel)), ca.mmax(ca.vertcat(0.0, *acc))])
-    return node, ratios, lb, ub
-
-
-def _phase(shape: PathOcpShape) -> tuple[PhaseFunctions, "_WarmStartFunctions"]:
-    """The transcription pieces of a shape and the warm-start rollout (see stages.ocp.transcription)."""
-    sym = _Symbols.of(shape)
-    nx, nc, P = shape.nx, shape.n_containers, sym.P
-    z, z1, zm = ca.SX.sym("z", nx), ca.SX.sym("z1", nx), ca.SX.sym("zm", 4 * nc)
-    uh, h = ca.SX.sym("u_scaled"), ca.SX.sym("h")
-    u = uh * sym.blocks["u_ref"][0]
-    chain1 = ca.vertcat(*_chain(z, u, h))
-    step = ca.Function("step", [z, uh, h, P], [ca.vertcat(chain1, _rk4(shape, sym, z, u, h, shape.rk4_substeps))])
-    f0 = _slosh_rhs(shape, sym, z[3:], _excitation(shape, sym, z[0], z[1], z[2]))
-    f1 = _slosh_rhs(shape, sym, z1[3:], _excitation(shape, sym, z1[0], z1[1], z1[2]))
-    mid = _chain(z, u, h / 2)
-    fm = _slosh_rhs(shape, sym, zm, _excitation(shape, sym, *mid))
-    defect = ca.vertcat(z1[:3] - chain1, z1[3:] - z[3:] - h / 6 * (f0 + 4 * fm + f1),
-                        zm - (z[3:] + z1[3:]) / 2 - h / 8 * (f0 - f1))
-    mid_rows = _height(shape, sym, zm, mid[1]) if shape.midpoint_constraints else []
-    collocation = ca.Function("hermite_simpson", [z, z1, uh, h, zm, P], [ca.vertcat(defect, *mid_rows)])
-    node, ratios, lbn, ubn = _node_function(shape, sym)
-    zr = ca.SX.sym("zr", nx)
-    residual = ca.Function("residual_bound", [zr, P], [ca.vertcat(*residual_rows(
-        slosh.get_model(shape.model), sym.constants, sym.scaling, zr[3:], sym.blocks["eta_scale"][0], nc))])
-    ph = PhaseFunctions(n_intervals=shape.n_intervals, nx=nx, n_params=shape.params.size, step=step,
-                        collocation=collocation, n_eq_rows=int(defect.numel()), n_mid_rows=len(mid_rows), node=node,
-                        node_lb=lbn, node_ub=ubn, residual=residual,
-                        jerk_coef_index=shape.params.offsets()["jerk_coef"].start,
-                        jerk_integral=shape.jerk_integral, bounded_jerk=shape.bounded_jerk, n_slosh=4 * nc)
-    return ph, _WarmStartFunctions(_rollout(shape, sym, z, uh, h), _ratios_along(shape, ratios))
-
-
-@dataclass(frozen=True)
-class _WarmStartFunctions:
-    """What the warm start evaluates: the model's sloshing under a prescribed law, and the node
-    rows' kinematic ratios along it (the OCP's own rows, mapped over 4 N + 1 samples)."""
-
-    rollout: Any
-    ratios: Any
-
-    @property
-    def functions(self) -> tuple[Any, Any]:
-        return self.rollout, self.ratios
-
-
-def _ratios_along(shape: PathOcpShape, ratios: Any) -> Any:
-    """kinematic_ratios_along(Z (nx, 4 N + 1), P) -> the largest velocity and acceleration ratio."""
-    m = RATIO_SAMPLES_PER_INTERVAL * shape.n_intervals + 1
-    Z, P = ca.MX.sym("z", shape.nx, m), ca.MX.sym("p", shape.params.size)
-    vel, acc = ratios.map(m)(Z, ca.repmat(P, 1, m))
-    return ca.Function("kinematic_ratios_along", [Z, P], [ca.mmax(vel), ca.mmax(acc)])
-
-
-def _rollout(shape: PathOcpShape, sym: _Symbols, z: Any, uh: Any, h: Any) -> Any:
-    """rollout(zs0, [s, sd, sdd, u_scaled, h] per interval (5, N), P) -> sloshing states (4 nc, N)
-    of the model under a prescribed law (ROLLOUT_SUBSTEPS RK4 steps per interval: stable up to
-    omega h ~ 2.8 ROLLOUT_SUBSTEPS, i.e. long guesses on coarse grids)."""
-    nc, N = shape.n_containers, shape.n_intervals
-    zs_in, law_k = ca.SX.sym("zs", 4 * nc), ca.SX.sym("law_k", 3)
-    zfull = ca.vertcat(law_k, zs_in)
-    nxt = _rk4(shape, sym, zfull, uh * sym.blocks["u_ref"][0], h, ROLLOUT_SUBSTEPS)
-    one = ca.Function("rollout_step", [zs_in, ca.vertcat(law_k, uh, h), sym.P], [nxt])
-    acc = one.mapaccum("rollout_acc", N)
-    zs0, inputs, Pm = ca.MX.sym("zs0", 4 * nc), ca.MX.sym("inputs", 5, N), ca.MX.sym("p", shape.params.size)
-    return ca.Function("rollout", [zs0, inputs, Pm], [acc(zs0, inputs, ca.repmat(Pm, 1, N))])
-
-
-def _node_bounds(shape: PathOcpShape) -> tuple[np.ndarray, np.ndarray]:
-    """0 <= s <= 1, sd >= 0; rest (sloshing at rest) at t = 0; s = 1 at rest at T."""
-    nx, N, inf = shape.nx, shape.n_intervals, np.inf
-    lbX, ubX = -inf * np.ones((nx, N + 1)), inf * np.ones((nx, N + 1))
-    lbX[0, :], ubX[0, :] = 0.0, 1.0
-    lbX[1, :] = 0.0
-    lbX[:, 0] = ubX[:, 0] = 0.0
-    lbX[0, N] = ubX[0, N] = 1.0
-    lbX[1:3, N] = ubX[1:3, N] = 0.0
-    return lbX, ubX
-
-
-def shape_nlp(shape: PathOcpShape) -> tuple[NlpFunctions, "_WarmStartFunctions"]:
-    """The NLP of a shape in its solver's layout, and the warm start's functions (symbolic)."""
-    ph, warm = _phase(shape)
-    strategy = get_transcription(shape.transcription)
-    build = fatrop_nlp if shape.solver == "fatrop" else ipopt_nlp
-    return build(ph, strategy, *_node_bounds(shape)), warm
-
-
-# ---------------------------------------------------------------------------------------------
 # Compiled once per shape: in this process (memory) and across runs (the disk cache)
 # ---------------------------------------------------------------------------------------------
 
@@ -553,18 +230,8 @@ class CompiledOcp:
 
     shape: PathOcpShape
     adapter: NlpsolAdapter
-    warm: "_WarmStartFunctions"
+    warm: "WarmStartFunctions"
     diagnostics: Mapping[str, Any]
-
-
-_CODE_FILES = ("refine.py", "slosh.py", "slosh_ocp.py", "ocp/pieces.py", "ocp/transcription.py",
-               "ocp/derivatives.py", "ocp/params.py")
-
-
-@lru_cache(maxsize=1)
-def code_version() -> str:
-    """Hash of the sources the generated problem depends on (a new version never loads an old library)."""
-    return source_version(Path(__file__).resolve().parent, _CODE_FILES)
 
 
 def _solver_options(shape: PathOcpShape, options: RefineOptions, lbg: np.ndarray, ubg: np.ndarray,
@@ -585,65 +252,7 @@ def _solver_options(shape: PathOcpShape, options: RefineOptions, lbg: np.ndarray
                          RESUME_PUSH if resume else None)
 
 
-@dataclass(frozen=True)
-class _ShapeNlp:
-    """A shape's NLP, obtained once per process: its compiled library (or, on the virtual machine,
-    its symbolic functions), bounds in the solver's layout and the warm start's functions."""
-
-    shape: PathOcpShape
-    library: str | None
-    nlp: NlpFunctions | None
-    warm: "_WarmStartFunctions"
-    bounds: Mapping[str, np.ndarray]  # lbx, ubx, lbg, ubg, index (empty: canonical layout)
-    diagnostics: Mapping[str, Any]
-
-
-def _save_bounds(path: Path, nlp: NlpFunctions) -> None:
-    arrays = {"lbx": nlp.lbx, "ubx": nlp.ubx, "lbg": nlp.lbg, "ubg": nlp.ubg,
-              "index": nlp.index if nlp.index is not None else np.zeros(0, np.int64)}
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.npz")
-    np.savez(tmp, **arrays)
-    os.replace(tmp, path)  # atomic: a concurrent run never reads a partial file
-
-
-def _library_nlp(shape: PathOcpShape, built: dict[str, Any]) -> _ShapeNlp:
-    """The shape's library from the disk cache, generated and compiled first if it is not there
-    (raises RuntimeError when it cannot be compiled; `built` then holds the NLP if it was built,
-    for the virtual machine to take over)."""
-    def source() -> str:
-        nlp, warm = shape_nlp(shape)
-        built["nlp"], built["warm"] = nlp, warm
-        cg = ca.CodeGenerator("sloshplan_ocp", {"with_header": False})
-        for fn in (*nlp.functions, *warm.functions):
-            cg.add(fn)
-        return cg.dump()
-
-    t0 = time.perf_counter()
-    try:
-        library, hit = keyed_library(*_library_key(shape), source)
-    except CompileTimeout as exc:  # compiling in the background: its bounds are there when it is
-        if "nlp" in built and exc.library is not None:
-            _save_bounds(exc.library.with_suffix(".npz"), built["nlp"])
-        raise
-    bounds_file = library.with_suffix(".npz")
-    if "nlp" in built or not bounds_file.exists():
-        _save_bounds(bounds_file, built.get("nlp") or shape_nlp(shape)[0])
-    with np.load(bounds_file) as data:
-        bounds = {k: np.array(data[k]) for k in data.files}
-    diag = {"jit_cache_hit": hit, "jit_wall_s": time.perf_counter() - t0, "jit_library": str(library),
-            "compiled": not hit}
-    warm = _WarmStartFunctions(*(ca.external(name, str(library)) for name in ("rollout", "kinematic_ratios_along")))
-    return _ShapeNlp(shape, str(library), None, warm, bounds, diag)
-
-
-def _vm_nlp(shape: PathOcpShape, built: dict[str, Any] | None = None) -> _ShapeNlp:
-    nlp, warm = (built["nlp"], built["warm"]) if built and "nlp" in built else shape_nlp(shape)
-    bounds = {"lbx": nlp.lbx, "ubx": nlp.ubx, "lbg": nlp.lbg, "ubg": nlp.ubg, "index": np.zeros(0, np.int64)}
-    return _ShapeNlp(shape, None, nlp, warm, bounds, {"jit_cache_hit": False, "compiled": False,
-                                                         "virtual_machine": True})
-
-
-def _solver_for(nlp: _ShapeNlp, options: RefineOptions, resume: bool = False) -> NlpsolAdapter:
+def _solver_for(nlp: ShapeNlp, options: RefineOptions, resume: bool = False) -> NlpsolAdapter:
     """An nlpsol of the shape's NLP with these solver options (cheap: nothing is generated);
     `resume` (IPOPT): the solver of a round that starts from an optimum and its multipliers."""
     shape, b = nlp.shape, nlp.bounds
@@ -676,7 +285,7 @@ def _solver_for(nlp: _ShapeNlp, options: RefineOptions, resume: bool = False) ->
     return NlpsolAdapter(shape.solver, function, b["lbx"], b["ubx"], b["lbg"], b["ubg"], index, guard)
 
 
-_NLPS: dict[tuple[PathOcpShape, bool], _ShapeNlp] = {}
+_NLPS: dict[tuple[PathOcpShape, bool], ShapeNlp] = {}
 _SOLVERS: dict[tuple[Any, ...], NlpsolAdapter] = {}
 
 
@@ -686,19 +295,14 @@ def clear_compiled() -> None:
     _SOLVERS.clear()
 
 
-def _library_key(shape: PathOcpShape) -> tuple[str, str]:
-    """The disk cache's tag and key of a shape's library."""
-    return f"sloshplan_{shape.solver}", f"{shape!r} code {code_version()}"
-
-
-def _library_since_fallback(shape: PathOcpShape, fallback: _ShapeNlp) -> tuple[_ShapeNlp, bool]:
+def _library_since_fallback(shape: PathOcpShape, fallback: ShapeNlp) -> tuple[ShapeNlp, bool]:
     """For a shape this process solves on the virtual machine because its compile did not finish
     in time: its library if a background compile has put it in place since (kept instead, the
     fallback's solvers dropped), else the fallback; and whether it is the one in memory."""
-    if not keyed_library_path(*_library_key(shape)).exists():
+    if not keyed_library_path(*library_key(shape)).exists():
         return fallback, True
     try:
-        nlp = _library_nlp(shape, {})
+        nlp = library_nlp(shape, {})
     except RuntimeError:
         return fallback, True
     _NLPS[(shape, True)] = nlp
@@ -722,14 +326,14 @@ def compiled_ocp(shape: PathOcpShape, options: RefineOptions, *, resume: bool = 
     if nlp is None:
         built: dict[str, Any] = {}
         try:
-            nlp = _library_nlp(shape, built) if jit else _vm_nlp(shape)
+            nlp = library_nlp(shape, built) if jit else vm_nlp(shape)
         except RuntimeError as exc:
             if shape.solver == "fatrop":
                 raise SolverError(f"FATROP needs the OCP compiled to C ({exc})", solver="fatrop",
                                   status="not compiled") from exc
             logger.log(logging.INFO if isinstance(exc, CompileTimeout) else logging.WARNING,
                        "OCP not compiled (%s); using the CasADi virtual machine", exc)
-            nlp = _vm_nlp(shape, built)
+            nlp = vm_nlp(shape, built)
             nlp = replace(nlp, diagnostics={**nlp.diagnostics, "jit_error": str(exc),
                                             "jit_reason": not_compiled_reason(exc)})
         _NLPS[(shape, jit)] = nlp

@@ -13,6 +13,7 @@ from sloshplan.stages import refine as refine_mod
 from sloshplan.stages import slosh
 from sloshplan.stages.artifacts import GeometricPath, SloshLimits, TrayLayout
 from sloshplan.stages.laws import initial_law
+from sloshplan.stages.ocp import path_problem
 from sloshplan.stages.ocp.layout import Layout
 from sloshplan.stages.ocp.params import ParamLayout
 from sloshplan.stages.ocp.pieces import Series
@@ -162,7 +163,7 @@ def _refine_point(transcription: str) -> dict[str, np.ndarray]:
     tray, c = TrayLayout.row(2, 0.09), slosh.container_constants(0.035, 0.040)
     opts = RefineOptions(model="NL", n_intervals=20, transcription=transcription, tray_velocity_m_s=1.0)
     d = scene_data(arc(), None, tray, c, SloshLimits(0.015), opts, (0, 1), "ipopt")
-    nlp, _ = refine_mod.shape_nlp(d.shape)
+    nlp, _ = path_problem.shape_nlp(d.shape)
     rng = np.random.default_rng(3)
     w = rng.uniform(0.1, 1.0, nlp.lbx.size)
     lam = rng.standard_normal(nlp.lbg.size)
@@ -373,3 +374,12 @@ def test_the_shared_ipopt_options_are_accepted_and_reach_the_optimum(warm_start,
     _, out = projection_solve(None, options=options)
     assert out.success, out.status
     np.testing.assert_allclose(out.w, [1.4, 0.6], atol=MULTIPLIER_ABS)
+
+
+def test_the_compiled_problem_is_keyed_by_the_modules_that_generate_it_not_by_refine():
+    """The libraries' key hashes the sources of the generated problem (`path_problem.CODE_FILES`,
+    all present); refine.py composes and solves, so an edit there loads the libraries built."""
+    stages_dir = Path(path_problem.__file__).resolve().parent.parent
+    assert all((stages_dir / name).is_file() for name in path_problem.CODE_FILES)
+    assert "ocp/path_problem.py" in path_problem.CODE_FILES and "refine.py" not in path_problem.CODE_FILES
+    assert len(path_problem.code_version()) >= 16

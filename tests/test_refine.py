@@ -330,6 +330,7 @@ def test_a_compile_past_the_budget_falls_back_to_the_vm_with_the_nlp_built_once(
 
     from sloshplan import budget
     from sloshplan.stages import refine as refine_module
+    from sloshplan.stages.ocp import path_problem
 
     if shutil.which("gcc") is None:
         pytest.skip("no C compiler")
@@ -337,8 +338,8 @@ def test_a_compile_past_the_budget_falls_back_to_the_vm_with_the_nlp_built_once(
     args, guess, vm = small_arc_on_the_vm()
     refine_module.clear_compiled()
     builds = []
-    real_shape_nlp = refine_module.shape_nlp
-    monkeypatch.setattr(refine_module, "shape_nlp", lambda shape: builds.append(1) or real_shape_nlp(shape))
+    real_shape_nlp = path_problem.shape_nlp
+    monkeypatch.setattr(path_problem, "shape_nlp", lambda shape: builds.append(1) or real_shape_nlp(shape))
     monkeypatch.setattr(budget, "remaining_s", lambda: 0.02)  # 10 ms for gcc: never enough
     prob = build_refinement(*args, RefineOptions(n_intervals=40, jit="on"))
     monkeypatch.undo()
