@@ -333,6 +333,9 @@ NOT_COMPILED_REASONS = ("wait", "budget", "slots", "memory", "second", "no compi
 compile of it) would take longer than the run's wait for compiles (COMPILE_WAIT_ENV) or than
 its time budget allows, every compile slot stayed busy, the machine lacks the memory, an earlier
 compile of the run went to the background, there is no C compiler, or gcc failed."""
+DEFERRED_REASONS = ("wait", "budget", "slots", "second")
+"""The NOT_COMPILED_REASONS after which a compile goes on (or another one first), so that a later
+run loads the library; after the others (memory, no compiler, failed) the next run is as this one."""
 
 
 class NotCompiled(RuntimeError):
@@ -400,7 +403,7 @@ def _wait_reason() -> str:
 
 def _wait_bound() -> str:
     """What bounds `_wait_limit_s()`, for messages."""
-    if _budget_binds():
+    if _wait_reason() == "budget":
         return "the run's time budget"
     return f"the {compile_wait_s():g} s a run waits for a compile ({COMPILE_WAIT_ENV})"
 

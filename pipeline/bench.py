@@ -135,17 +135,12 @@ def _verify_law(path: Any, law: Any, scene: Any) -> Any:
                   model=scene.slosh.verify_model, rest_s=scene.slosh.rest_s)
 
 
-DEFERRED_COMPILE_REASONS = ("wait", "budget", "slots", "second")
-"""The jit.NOT_COMPILED_REASONS after which a compile goes on (or another one first): a later
-run loads the library. The others (memory, no compiler, failed) leave the next run as it was."""
-
-
 def planned_while_compiling(result: Any) -> bool:
     """Whether a run solved on the virtual machine because a compile went on in the background
     (its own, or another process' it did not wait for), whether or not that compile has ended
     by the end of the run."""
     build = (getattr(result.refinement, "build", None) or {}) if result.refinement is not None else {}
-    return build.get("ocp_build") == "virtual machine" and build.get("ocp_jit_reason") in DEFERRED_COMPILE_REASONS
+    return build.get("ocp_build") == "virtual machine" and build.get("ocp_jit_reason") in jit.DEFERRED_REASONS
 
 
 def _timed_run(runner: Callable[[Any], Any], scene: Any, rec: dict[str, Any]) -> Any:

@@ -451,7 +451,7 @@ def test_every_reason_a_problem_was_not_compiled_has_its_words_in_the_run_summar
     NotCompiled counts as a failed compile; an unknown reason is a programming error."""
     from sloshplan.pipeline.report import VM_REASONS
 
-    assert set(VM_REASONS) == set(jit.NOT_COMPILED_REASONS)
+    assert set(VM_REASONS) == set(jit.NOT_COMPILED_REASONS) and set(jit.DEFERRED_REASONS) < set(VM_REASONS)
     assert all(text.startswith("; ") for text in VM_REASONS.values())
     assert jit.not_compiled_reason(RuntimeError("gcc: internal compiler error")) == "failed"
     assert jit.not_compiled_reason(jit.NotCompiled("x", "no compiler")) == "no compiler"
