@@ -383,3 +383,15 @@ def test_the_compiled_problem_is_keyed_by_the_modules_that_generate_it_not_by_re
     assert all((stages_dir / name).is_file() for name in path_problem.CODE_FILES)
     assert "ocp/path_problem.py" in path_problem.CODE_FILES and "refine.py" not in path_problem.CODE_FILES
     assert len(path_problem.code_version()) >= 16
+
+
+def test_the_point_to_point_problem_is_keyed_by_its_problem_module_not_by_the_stage():
+    """As for the path problem: p2p.py (options, rounds, glue) is out of the key, the modules
+    that generate the point-to-point problem are in, all present."""
+    from sloshplan.stages.ocp import p2p_problem
+
+    stages_dir = Path(p2p_problem.__file__).resolve().parent.parent
+    assert all((stages_dir / name).is_file() for name in p2p_problem.CODE_FILES)
+    assert "ocp/p2p_problem.py" in p2p_problem.CODE_FILES and "p2p.py" not in p2p_problem.CODE_FILES
+    shape = p2p_problem.P2pShape("NL", "rk4", 2, 4, 1, 1, False, False, False, False, False, 0, 10)
+    assert p2p_problem.library_key(shape)[1].endswith(p2p_problem.code_version())
