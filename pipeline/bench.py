@@ -24,7 +24,7 @@ from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
 
 from sloshplan import jit
-from sloshplan.pipeline.run import container_constants_of
+from sloshplan.pipeline.run import container_constants_of, planned_while_compiling
 
 logger = logging.getLogger(__name__)
 
@@ -133,14 +133,6 @@ def _verify_law(path: Any, law: Any, scene: Any) -> Any:
 
     return verify(PathMotion(path, law), scene.tray_layout(), container_constants_of(scene), scene.slosh_limits(),
                   model=scene.slosh.verify_model, rest_s=scene.slosh.rest_s)
-
-
-def planned_while_compiling(result: Any) -> bool:
-    """Whether a run solved on the virtual machine because a compile went on in the background
-    (its own, or another process' it did not wait for), whether or not that compile has ended
-    by the end of the run."""
-    build = (getattr(result.refinement, "build", None) or {}) if result.refinement is not None else {}
-    return build.get("ocp_build") == "virtual machine" and build.get("ocp_jit_reason") in jit.DEFERRED_REASONS
 
 
 def _timed_run(runner: Callable[[Any], Any], scene: Any, rec: dict[str, Any]) -> Any:

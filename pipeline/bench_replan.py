@@ -126,8 +126,9 @@ def bench_replanner(scene_file: Path, *, moves: int = REPLAN_MOVES) -> dict[str,
     (each started from the plan before it): walls, solves, iterations, checks, where the wall
     went, and the machine's load averages (1, 5, 15 min) before and after. Then the "walk": as
     many re-plans, each goal 1-5 cm from the one before (`_walk`; its rows' move_m is that step)."""
-    from sloshplan.pipeline.bench import BACKGROUND_COMPILES_WAIT_S, planned_while_compiling
+    from sloshplan.pipeline.bench import BACKGROUND_COMPILES_WAIT_S
     from sloshplan.pipeline.planner import Planner
+    from sloshplan.pipeline.run import planned_while_compiling
 
     load_before = os.getloadavg() if hasattr(os, "getloadavg") else None
     cold_wall = None

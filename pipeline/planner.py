@@ -3,6 +3,7 @@
     from sloshplan import Planner
     planner = Planner.from_scene("data/scenes/matrix_arc.yaml")
     first = planner.plan()                        # .t_end_s, .solve_time_s, .verification.passed
+    planner.wait_until_compiled()                 # a new shape: block until its compiled problem is in
     moved = planner.replan(goal_m=[x, y, z])      # warm-started from the last plan
     moved.export("out/moved")
 
@@ -13,7 +14,9 @@ previous plan's optimum: the problem has the same shape, so nothing is compiled 
 stage is skipped. The continuous-time check's RK4 step is compiled once (disk cache) when the
 planner is made, since every re-plan runs it. A planner waits for a new shape's compile as long
 as the run's time budget allows (a `sloshplan run` waits at most SLOSHPLAN_COMPILE_WAIT_S), since
-every re-plan solves that problem. What it returns has passed the same continuous-time check of
+every re-plan solves that problem; a longer one goes on in the background while the first plan
+solves on CasADi's virtual machine (`compiling` says so, `wait_until_compiled()` blocks until the
+library is in and plans again on it). What it returns has passed the same continuous-time check of
 every container as `sloshplan run`; a failure is reported like `run` does (`result.error`, with
 the same exit code).
 """
@@ -31,7 +34,7 @@ import numpy as np
 
 from sloshplan import jit
 from sloshplan.errors import SceneError
-from sloshplan.pipeline.run import PipelineResult, container_constants_of, make_plan, run
+from sloshplan.pipeline.run import PipelineResult, container_constants_of, make_plan, planned_while_compiling, run
 from sloshplan.pipeline.scene import load_scene, parse_scene
 from sloshplan.stages import verify
 from sloshplan.stages.refine import RefineOptions, prepare_replan
@@ -111,11 +114,30 @@ class Planner:
 
     def plan(self) -> PlanResult:
         """Plan the current scene from scratch (toppra, then the OCP); then set up the solver the
-        re-plans will use."""
+        re-plans will use (not while the problem compiles in the background: `compiling`)."""
         result = self._run(self._scene, warm=None)
-        if result.ok:
+        if result.ok and not planned_while_compiling(result.pipeline):
             self._prepare_replan(result)
         return result
+
+    @property
+    def compiling(self) -> bool:
+        """Whether the last plan solved on CasADi's virtual machine while its problem's compile
+        went on in the background (a new shape's first plan): its re-plans are slower until
+        `wait_until_compiled`, or until the library is in place (the next re-plan then loads it)."""
+        return self._last is not None and planned_while_compiling(self._last.pipeline)
+
+    def wait_until_compiled(self, timeout_s: float = math.inf) -> bool:
+        """Wait at most `timeout_s` (s) for the cache's compiles going on in the background, then plan
+        the current scene again on the compiled problem, so that the re-plans start from its
+        optimum (`last` is that plan). False when the compile did not end in time or the plan
+        again failed; True at once when there is nothing to wait for (`compiling` is False)."""
+        if not self.compiling:
+            return True
+        if not jit.wait_for_compiles(timeout_s):
+            return False
+        again = self.plan()
+        return again.ok and not self.compiling
 
     def replan(self, goal_m: Sequence[float]) -> PlanResult:
         """Move the goal (the last control point, or the last point) to `goal_m` (m) and plan again

@@ -19,7 +19,7 @@ from typing import Any, Callable, Mapping
 
 import numpy as np
 
-from sloshplan import budget
+from sloshplan import budget, jit
 from sloshplan.arrays import frozen_mapping
 from sloshplan.errors import SloshplanError, UnreachableError, VerificationError
 from sloshplan.robot.joint_rows import JointRows
@@ -89,6 +89,7 @@ class PipelineResult:
     def law(self) -> Any:
         return self.refinement.law if self.refinement is not None else None
 
+
     @property
     def t_end_s(self) -> float | None:
         """Duration of the plan to export: the point-to-point motion if it was kept, else the law's."""
@@ -98,6 +99,15 @@ class PipelineResult:
 
     def record(self, name: str) -> StageRecord | None:
         return next((r for r in self.records if r.name == name), None)
+
+
+def planned_while_compiling(result: Any) -> bool:
+    """Whether a run's OCP solved on CasADi's virtual machine because its compile went on in the
+    background (the run's own, or another process' it did not wait for), whether or not that
+    compile has ended since."""
+    ref = getattr(result, "refinement", None)
+    build = (getattr(ref, "build", None) or {}) if ref is not None else {}
+    return build.get("ocp_build") == "virtual machine" and build.get("ocp_jit_reason") in jit.DEFERRED_REASONS
 
 
 def _error_diagnostics(exc: SloshplanError) -> dict[str, Any]:

@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+import shutil
 from pathlib import Path
 
 import numpy as np
 import pytest
+import yaml
 
 from sloshplan import Planner
 from sloshplan.errors import SceneError
@@ -13,6 +15,8 @@ from sloshplan.pipeline.planner import moved_goal
 from sloshplan.pipeline.run import run
 
 SMALL_ROBOT = Path(__file__).resolve().parent / "pipeline_scenes" / "small_robot.yaml"
+SEMICIRCLE = Path(__file__).resolve().parent.parent / "data" / "scenes" / "semicircle.yaml"
+COMPILE_WAIT_S = 300.0  # the small shape compiles in seconds; a hang fails here, not in CI's timeout
 SAME_T_END_REL = 1e-6
 """A re-plan from the previous optimum ends where a plan from scratch of the moved scene ends (the
 same local optimum, both solved to the scene's tolerance; measured on matrix_arc: 2e-8)."""
@@ -181,3 +185,62 @@ def test_the_two_builds_alternate_and_are_compared_move_by_move(monkeypatch, tmp
     assert o1["series"] == native["series"] == 2 and len(native["moves"]) == 6
     assert o1["median_solve_s"] == 0.2 and native["median_solve_s"] == 0.1
     assert native["solve_ratio_median"] == 0.5 and native["prepare"]["builds"] == []
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(shutil.which("gcc") is None, reason="needs a C compiler")
+def test_a_planner_waits_for_a_compile_that_went_to_the_background_then_replans_on_it(tmp_path, monkeypatch):
+    """A new shape whose compile is estimated past the time budget: the first plan solves on the
+    virtual machine while gcc goes on (`compiling`); `wait_until_compiled` waits for it and plans
+    again on the library, and the re-plans solve that problem (FATROP) from its optimum. The slow
+    rates in the cache's rate log stand in for a big shape."""
+    from sloshplan import jit
+    from sloshplan.stages import refine, verify
+
+    data = yaml.safe_load(SEMICIRCLE.read_text())
+    data["optimizer"].update({"n_intervals": 24, "jit": "on"})
+    scene = tmp_path / "small.yaml"
+    scene.write_text(yaml.safe_dump(data))
+    cache = tmp_path / "cache"
+    cache.mkdir()
+    slow = f"{2 * jit.RATE_MIN_KB:.0f} {10**12} -O1\n"  # 10 s per kB of C at -O1: any OCP is "minutes"
+    (cache / jit.COMPILE_RATE_LOG).write_text(slow * jit.RATE_SAMPLES)
+    monkeypatch.setenv("SLOSHPLAN_CACHE_DIR", str(cache))
+    monkeypatch.setenv(jit.NATIVE_ENV, "0")
+    refine.clear_compiled()
+    verify.clear_compiled()
+
+    planner = Planner.from_scene(scene)
+    first = planner.plan()
+    assert first.ok and planner.compiling
+    assert first.pipeline.refinement.build["ocp_build"] == "virtual machine"
+    assert planner.wait_until_compiled(COMPILE_WAIT_S)
+    again = planner.last
+    assert again is not first and again.ok and not planner.compiling
+    assert again.pipeline.refinement.build["ocp_build"] == "loaded"
+    assert again.pipeline.refinement.build["ocp_shape_solver"] == "fatrop"
+    assert planner.wait_until_compiled(0.0)  # nothing left to wait for
+    moved = planner.replan(np.asarray(planner.scene.motion.control_points_m[-1]) + [0.01, 0.0, 0.0])
+    assert moved.ok and moved.verification.passed
+    assert moved.pipeline.refinement.history[0]["start"] == "previous plan"
+    assert moved.pipeline.refinement.build["ocp_shape_solver"] == "fatrop"
+
+
+def test_a_plan_made_while_its_problem_compiles_sets_up_no_replan_solver(planner_and_first, monkeypatch):
+    """Setting the re-plan solver up needs the library: while it compiles in the background that
+    would block `plan()` until the compile ends (about 45 s on matrix_arc); `wait_until_compiled`
+    does that when asked."""
+    from types import SimpleNamespace
+
+    from sloshplan.pipeline import planner as planner_mod
+
+    planner, first = planner_and_first
+    setups = []
+    monkeypatch.setattr(planner_mod.Planner, "_prepare_replan", staticmethod(lambda result: setups.append(result)))
+    for reason, expected in (("wait", 0), (None, 1)):
+        build = {"ocp_build": "virtual machine" if reason else "loaded", "ocp_jit_reason": reason}
+        fake = planner_mod.PlanResult(SimpleNamespace(ok=True, error=None, refinement=SimpleNamespace(build=build)), 1.0)
+        monkeypatch.setattr(planner, "_run", lambda scene, warm, fake=fake: fake)
+        setups.clear()
+        assert planner.plan() is fake
+        assert len(setups) == expected
