@@ -239,7 +239,8 @@ def test_a_plan_made_while_its_problem_compiles_sets_up_no_replan_solver(planner
     monkeypatch.setattr(planner_mod.Planner, "_prepare_replan", staticmethod(lambda result: setups.append(result)))
     for reason, expected in (("wait", 0), (None, 1)):
         build = {"ocp_build": "virtual machine" if reason else "loaded", "ocp_jit_reason": reason}
-        fake = planner_mod.PlanResult(SimpleNamespace(ok=True, error=None, refinement=SimpleNamespace(build=build)), 1.0)
+        pipe = SimpleNamespace(ok=True, error=None, refinement=SimpleNamespace(build=build))
+        fake = planner_mod.PlanResult(pipe, 1.0)
         monkeypatch.setattr(planner, "_run", lambda scene, warm, fake=fake: fake)
         setups.clear()
         assert planner.plan() is fake
