@@ -89,7 +89,6 @@ class PipelineResult:
     def law(self) -> Any:
         return self.refinement.law if self.refinement is not None else None
 
-
     @property
     def t_end_s(self) -> float | None:
         """Duration of the plan to export: the point-to-point motion if it was kept, else the law's."""
