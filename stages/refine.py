@@ -287,12 +287,14 @@ def _solver_for(nlp: ShapeNlp, options: RefineOptions, resume: bool = False) -> 
 
 _NLPS: dict[tuple[PathOcpShape, bool], ShapeNlp] = {}
 _SOLVERS: dict[tuple[Any, ...], NlpsolAdapter] = {}
+_FATROP_FALLBACKS: set[PathOcpShape] = set()  # FATROP shapes this process has solved with IPOPT instead
 
 
 def clear_compiled() -> None:
     """Forget every problem this process built or loaded (as a new process would start)."""
     _NLPS.clear()
     _SOLVERS.clear()
+    _FATROP_FALLBACKS.clear()
 
 
 def _library_since_fallback(shape: PathOcpShape, fallback: ShapeNlp) -> tuple[ShapeNlp, bool]:
@@ -460,7 +462,10 @@ def build_refinement(path: GeometricPath, robot_path: RobotPath | None, tray: Tr
     except SolverError as exc:
         if solver_name != "fatrop":
             raise
-        logger.warning("%s; solving with IPOPT instead", exc.one_line())
+        # once per shape and process at WARNING: a Planner re-plans on IPOPT until the library lands
+        logger.log(logging.INFO if data.shape in _FATROP_FALLBACKS else logging.WARNING,
+                   "%s; solving with IPOPT instead", exc.one_line())
+        _FATROP_FALLBACKS.add(data.shape)
         options = replace(options, solver="ipopt")
         data = scene_data(path, robot_path, tray, constants, limits, options, constrained, "ipopt")
         compiled, in_memory = compiled_ocp(data.shape, options)

@@ -206,3 +206,34 @@ def test_a_warm_started_fatrop_plan_ends_where_a_cold_one_does(compiled):
     assert warm.verification.passed and cold.verification.passed
     assert [h["eta_scale"] for h in warm.history][-1] == pytest.approx(cold.history[-1]["eta_scale"])
     assert warm.law.t_end_s == pytest.approx(cold.law.t_end_s, rel=WARM_SAME_T_END_REL)
+
+
+def test_fatrop_on_ipopt_while_its_library_compiles_is_a_warning_once_per_shape(compiled, monkeypatch, caplog):
+    """A Planner re-plans a new FATROP shape on IPOPT until the library lands: the first build
+    warns, the next ones of the same shape say it at INFO (one warning, not one per re-plan)."""
+    import logging
+
+    from sloshplan.jit import CompileTimeout
+
+    def compiling(shape, built):
+        raise CompileTimeout("gcc needs about 55 s, more than the run's time budget", "budget")
+
+    monkeypatch.setattr(refine_mod, "library_nlp", compiling)
+    refine_mod.clear_compiled()
+    tray, c = two_containers()
+    opts = replace(compiled, solver="fatrop", transcription="rk4")
+    levels = []
+    for goal_shift in (0.0, 0.01, 0.02):
+        path = GeometricPath(clamped_uniform_knots(5, 3), ARCH_CONTROL_POINTS_M + [0.0, goal_shift, 0.0], 3, 0.0,
+                             np.pi / 2)
+        caplog.clear()
+        with caplog.at_level(logging.INFO, logger="sloshplan.stages.refine"):
+            problem = build_refinement(path, None, tray, c, SloshLimits(0.015), opts)
+        assert problem.compiled.shape.solver == "ipopt"
+        levels.append([r.levelno for r in caplog.records if "solving with IPOPT instead" in r.getMessage()])
+    assert levels == [[logging.WARNING], [logging.INFO], [logging.INFO]]
+    refine_mod.clear_compiled()  # as a new process: it warns again
+    with caplog.at_level(logging.INFO, logger="sloshplan.stages.refine"):
+        caplog.clear()
+        build_refinement(arch_path(), None, tray, c, SloshLimits(0.015), opts)
+    assert [r.levelno for r in caplog.records if "solving with IPOPT instead" in r.getMessage()] == [logging.WARNING]
