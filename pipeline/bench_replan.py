@@ -22,7 +22,7 @@ GOAL_MOVE_M = (0.02, 0.0, 0.0)
 REPLAN_MOVES = 12
 REPLAN_MOVE_RANGE_M = (0.01, 0.05)
 WALK_DRAWS = 1000
-"""Directions drawn at most per step of the walk series (`_walk`)."""
+"""Directions drawn at most per step of the walk series (`goal_walk`)."""
 
 
 def _goal(scene: Any) -> np.ndarray:
@@ -62,7 +62,7 @@ def _moves(n: int, seed: int = 0) -> list[np.ndarray]:
     return out
 
 
-def _walk(start: np.ndarray, n: int, seed: int = 1) -> list[np.ndarray]:
+def goal_walk(start: np.ndarray, n: int, seed: int = 1) -> list[np.ndarray]:
     """n goal offsets from the first goal, as a target wandering on a conveyor: each 1 to 5 cm
     (spread evenly, random direction) from the one before, starting at `start`, and all within
     5 cm of the first goal (a direction that would leave that ball is drawn again)."""
@@ -125,7 +125,7 @@ def bench_replanner(scene_file: Path, *, moves: int = REPLAN_MOVES) -> dict[str,
     """`Planner.plan` once, then `replan` over `moves` goal moves of 1-5 cm from the first goal
     (each started from the plan before it): walls, solves, iterations, checks, where the wall
     went, and the machine's load averages (1, 5, 15 min) before and after. Then the "walk": as
-    many re-plans, each goal 1-5 cm from the one before (`_walk`; its rows' move_m is that step)."""
+    many re-plans, each goal 1-5 cm from the one before (`goal_walk`; its rows' move_m is that step)."""
     from sloshplan.pipeline.bench import BACKGROUND_COMPILES_WAIT_S
     from sloshplan.pipeline.planner import Planner
     from sloshplan.pipeline.run import planned_while_compiling
@@ -145,7 +145,7 @@ def bench_replanner(scene_file: Path, *, moves: int = REPLAN_MOVES) -> dict[str,
     offsets = _moves(moves)
     rows = [_replan_row(planner.replan(goal0 + d), float(np.linalg.norm(d))) for d in offsets]
     walk, here = [], offsets[-1] if offsets else np.zeros(3)
-    for d in _walk(here, moves):
+    for d in goal_walk(here, moves):
         walk.append(_replan_row(planner.replan(goal0 + d), float(np.linalg.norm(d - here))))
         here = d
     build = (first.pipeline.refinement.build or {}) if first.ok else {}

@@ -91,17 +91,17 @@ def test_the_walk_moves_each_goal_1_to_5_cm_from_the_last_within_5_cm_of_the_fir
     steps spread over that range, and no goal leaves the 5 cm ball about the first goal."""
     import numpy as np
 
-    from sloshplan.pipeline.bench_replan import REPLAN_MOVE_RANGE_M, _walk
+    from sloshplan.pipeline.bench_replan import REPLAN_MOVE_RANGE_M, goal_walk
 
     lo, hi = REPLAN_MOVE_RANGE_M
     start = np.array([0.03, -0.02, 0.025])  # 4.4 cm from the first goal
-    walk = _walk(start, 12, seed=seed)
+    walk = goal_walk(start, 12, seed=seed)
     steps = np.linalg.norm(np.diff(np.vstack([start, *walk]), axis=0), axis=1)
     assert len(walk) == 12
     assert np.all(steps >= lo - WALK_TOL_M) and np.all(steps <= hi + WALK_TOL_M)
     assert min(steps) == pytest.approx(lo) and max(steps) == pytest.approx(hi)
     assert all(np.linalg.norm(g) <= hi + WALK_TOL_M for g in walk)
-    assert np.array_equal(np.vstack(walk), np.vstack(_walk(start, 12, seed=seed)))  # fixed seed: the same walk
+    assert np.array_equal(np.vstack(walk), np.vstack(goal_walk(start, 12, seed=seed)))  # fixed seed: the same walk
 
 
 def test_the_replan_bench_reports_the_walk_and_a_failed_walk_plan_fails_the_claim():
