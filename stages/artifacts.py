@@ -137,9 +137,19 @@ class GeometricPath:
         """r(s) (m), shape (..., 3)."""
         return self._spline(np.clip(s, 0.0, 1.0))
 
+    @cached_property
+    def _derivative_splines(self) -> dict[int, BSpline]:
+        return {}  # order -> the spline of d^order r / ds^order, made on first use
+
+    def _derivative_spline(self, order: int) -> BSpline:
+        found = self._derivative_splines.get(order)
+        if found is None:
+            found = self._derivative_splines[order] = self._spline.derivative(order)
+        return found
+
     def derivative(self, s: np.ndarray | float, order: int) -> np.ndarray:
         """d^order r / ds^order (m), shape (..., 3)."""
-        return self._spline.derivative(order)(np.clip(s, 0.0, 1.0)) if order > 0 else self.position_m(s)
+        return self._derivative_spline(order)(np.clip(s, 0.0, 1.0)) if order > 0 else self.position_m(s)
 
     @property
     def dtheta_ds_rad(self) -> float:
@@ -154,15 +164,16 @@ class GeometricPath:
         """Arc length of r(s) (m), Gauss-Legendre on each knot span."""
         nodes, weights = np.polynomial.legendre.leggauss(16)
         spans = np.unique(np.asarray(self.knots))
+        a, b = spans[:-1, None], spans[1:, None]
+        speed = np.linalg.norm(self.derivative(0.5 * (b - a) * nodes + 0.5 * (a + b), 1), axis=-1)  # (spans, 16)
         total = 0.0
-        for a, b in zip(spans[:-1], spans[1:]):
-            s = 0.5 * (b - a) * nodes + 0.5 * (a + b)
-            total += 0.5 * (b - a) * float(np.sum(weights * np.linalg.norm(self.derivative(s, 1), axis=-1)))
+        for k in range(speed.shape[0]):  # span by span, as the sum was always taken
+            total += 0.5 * float(b[k, 0] - a[k, 0]) * float(np.sum(weights * speed[k]))
         return total
 
     def ppoly(self, order: int = 0) -> PPoly:
         """Piecewise-polynomial form of d^order r/ds^order (for exact CasADi expressions)."""
-        spline = self._spline.derivative(order) if order > 0 else self._spline
+        spline = self._derivative_spline(order) if order > 0 else self._spline
         per_axis = [PPoly.from_spline(BSpline(spline.t, spline.c[:, d], spline.k)) for d in range(3)]
         return PPoly(np.stack([pp.c for pp in per_axis], axis=-1), per_axis[0].x)
 
