@@ -25,7 +25,8 @@ WALK_DRAWS = 1000
 """Directions drawn at most per step of the walk series (`goal_walk`)."""
 
 
-def _goal(scene: Any) -> np.ndarray:
+def goal_of(scene: Any) -> np.ndarray:
+    """The scene's goal (m): its last control point, or its last point."""
     m = scene.motion
     return np.asarray((m.control_points_m or m.points_m)[-1], dtype=float)
 
@@ -41,7 +42,7 @@ def moved_goal_record(scene: Any, runner: Callable[[Any], Any], cold_wall_s: flo
     from sloshplan.pipeline.planner import moved_goal
 
     warm_s, warm = _wall(runner, scene)
-    moved_s, moved = _wall(runner, moved_goal(scene, _goal(scene) + np.asarray(GOAL_MOVE_M)))
+    moved_s, moved = _wall(runner, moved_goal(scene, goal_of(scene) + np.asarray(GOAL_MOVE_M)))
     ref = moved.refinement
     return {"cold_wall_s": cold_wall_s, "warm_wall_s": warm_s, "moved_wall_s": moved_s,
             "moved_over_warm": moved_s / warm_s if warm_s > 0 else None,
@@ -51,7 +52,7 @@ def moved_goal_record(scene: Any, runner: Callable[[Any], Any], cold_wall_s: flo
             "warm_ocp_build": None if warm.refinement is None else (warm.refinement.build or {}).get("ocp_build")}
 
 
-def _moves(n: int, seed: int = 0) -> list[np.ndarray]:
+def goal_moves(n: int, seed: int = 0) -> list[np.ndarray]:
     """n goal displacements of 1 to 5 cm in random directions (fixed seed)."""
     rng = np.random.default_rng(seed)
     lo, hi = REPLAN_MOVE_RANGE_M
@@ -141,8 +142,8 @@ def bench_replanner(scene_file: Path, *, moves: int = REPLAN_MOVES) -> dict[str,
                                          and jit.wait_for_compiles(BACKGROUND_COMPILES_WAIT_S)):
             break
         cold_wall = first_wall
-    goal0 = _goal(planner.scene)
-    offsets = _moves(moves)
+    goal0 = goal_of(planner.scene)
+    offsets = goal_moves(moves)
     rows = [_replan_row(planner.replan(goal0 + d), float(np.linalg.norm(d))) for d in offsets]
     walk, here = [], offsets[-1] if offsets else np.zeros(3)
     for d in goal_walk(here, moves):
@@ -343,5 +344,5 @@ if __name__ == "__main__":
     raise SystemExit(main())
 
 
-__all__ = ["moved_goal_record", "bench_replanner", "bench_replan_builds", "native_builds", "moved_goal_markdown",
+__all__ = ["goal_of", "goal_moves", "goal_walk", "moved_goal_record", "bench_replanner", "bench_replan_builds", "native_builds", "moved_goal_markdown",
            "replanner_markdown", "main"]

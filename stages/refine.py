@@ -191,7 +191,8 @@ def joints_to_bound(path: GeometricPath, robot_path: RobotPath, options: RefineO
     |q'_j(s) sd| <= ratio_j(s) m qd_max_j with ratio_j = |q'_j| min(v_max / |r'|, w_max / |theta'|) / qd_max_j,
     so a joint with ratio_j <= 1 on all of [0, 1] has rows that cut nothing (kept from IMPLIED_JOINT_RATIO up;
     and options.bound_joints always). The optimum is the same; matrix_arc keeps 2 of 6 joints
-    (ratios 1.86, 0.32, 0.96, 0, 0.33, 0.29), and its re-plans solve in 0.84 of the time."""
+    (ratios 1.86, 0.32, 0.96, 0, 0.33, 0.29), and its re-plans solve in 0.74 of the time, the same
+    iterations (bench/joint_rows.py, docs/JOINT_ROWS.md)."""
     every = tuple(range(robot_path.n_joints))
     if robot_path.qdd_max_rad_s2 is not None:
         return every
@@ -206,7 +207,7 @@ def joints_to_bound(path: GeometricPath, robot_path: RobotPath, options: RefineO
     sd_max = np.min(bounds, axis=0)
     # the spline of Series.from_samples, which the OCP's rows read
     dq = make_interp_spline(np.asarray(robot_path.s), np.asarray(robot_path.dq_ds_rad), k=3, axis=0)(s)
-    with np.errstate(invalid="ignore"):
+    with np.errstate(invalid="ignore", divide="ignore"):
         ratio = np.max(np.abs(dq) * sd_max[:, None], axis=0) / np.asarray(robot_path.qd_max_rad_s)
     return tuple(j for j in every if j in kept or not ratio[j] <= IMPLIED_JOINT_RATIO)
 
