@@ -17,7 +17,6 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
-os.environ.setdefault("SLOSHPLAN_COMPILE_WAIT_S", "inf")  # time compiled problems: wait for their compiles
 REPO_ROOT = Path(__file__).resolve().parents[1]
 SCENES_DIR = REPO_ROOT / "data" / "scenes"
 ROBOT_SCENES = ("experiment_1a", "experiment_1b", "experiment_2", "matrix_arc", "matrix_arc_nofriction",
@@ -115,6 +114,8 @@ def markdown(plan_rows: list[dict[str, Any]], replan_rows: list[dict[str, Any]])
         lines.append(f"| {r['scene']} | {n[0]['joint_rows']} | {e[0]['t_end_s']:.8f} / {n[0]['t_end_s']:.8f} | "
                      f"{'+'.join(map(str, e[0]['iterations']))} / {'+'.join(map(str, n[0]['iterations']))} | "
                      f"{se:.3f} / {sn:.3f} | {_ratio(sn, se)} | {all(x['passed'] for x in e + n)} |")
+    if not replan_rows:
+        return "\n".join(lines) + "\n"
     ratios = [row["needed joints"]["solve_s"] / row["every joint"]["solve_s"] for row in replan_rows]
     lines += ["", f"## {REPLAN_SCENE} re-planned over {len(replan_rows)} goal moves of 1-5 cm", "",
               f"Median OCP solve: every joint {med(r['every joint']['solve_s'] for r in replan_rows):.3f} s, "
@@ -131,6 +132,7 @@ def markdown(plan_rows: list[dict[str, Any]], replan_rows: list[dict[str, Any]])
 
 
 if __name__ == "__main__":
+    os.environ.setdefault("SLOSHPLAN_COMPILE_WAIT_S", "inf")  # time compiled problems: wait for their compiles
     sys.path.insert(0, str(REPO_ROOT))
     text = markdown(plans(), replans())
     (REPO_ROOT / "docs" / "JOINT_ROWS.md").write_text(text)

@@ -3,7 +3,9 @@ tray's speed and yaw-rate rows already hold under their limits; the optimum stay
 
 from __future__ import annotations
 
+import sys
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -95,3 +97,19 @@ def test_the_optimum_without_the_implied_rows_is_the_optimum_with_them():
     ratio = np.abs(dq_ds)[None, :] * law.evaluate(t, 1)[:, None] / (KINEMATIC_MARGIN * rp.qd_max_rad_s)
     assert ratio.max() <= 1.0 + ROW_TOL
     assert ratio[:, 0].max() == pytest.approx(1.0, abs=ACTIVE_TOL)
+
+
+def test_the_bench_compares_both_variants_on_a_robot_scene():
+    """bench/joint_rows.py on ur5_waypoints, one repeat: both variants verified, the same t_end,
+    fewer joints kept, and its table row."""
+    root = str(Path(__file__).resolve().parents[1])
+    if root not in sys.path:  # bench/ is a folder of the repository, not an installed package
+        sys.path.insert(0, root)
+    from bench import joint_rows
+
+    rows = joint_rows.plans(("ur5_waypoints",), repeats=1)
+    every, needed = rows[0]["every joint"][0], rows[0]["needed joints"][0]
+    assert every["joint_rows"] == list(range(6)) and 0 < len(needed["joint_rows"]) < 6
+    assert every["passed"] and needed["passed"]
+    assert needed["t_end_s"] == pytest.approx(every["t_end_s"], rel=SAME_OPTIMUM_REL)
+    assert f"| ur5_waypoints | {needed['joint_rows']} |" in joint_rows.markdown(rows, [])
