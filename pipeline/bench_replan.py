@@ -344,5 +344,5 @@ if __name__ == "__main__":
     raise SystemExit(main())
 
 
-__all__ = ["goal_of", "goal_moves", "goal_walk", "moved_goal_record", "bench_replanner", "bench_replan_builds", "native_builds", "moved_goal_markdown",
-           "replanner_markdown", "main"]
+__all__ = ["goal_of", "goal_moves", "goal_walk", "moved_goal_record", "bench_replanner", "bench_replan_builds",
+           "native_builds", "moved_goal_markdown", "replanner_markdown", "main"]
