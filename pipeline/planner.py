@@ -145,7 +145,8 @@ class Planner:
         scene = moved_goal(self._scene, goal_m)
         last = self._last.pipeline if self._last is not None and self._last.ok else None
         warm = None if last is None or last.refinement is None else last.refinement.warm
-        result = self._run(scene, warm=warm, previous_joints=None if last is None else last.robot_path)
+        result = self._run(scene, warm=warm, previous_joints=None if last is None else last.robot_path,
+                           robot=None if last is None else last.robot)
         if result.ok:
             self._scene = scene
         return result
@@ -167,11 +168,11 @@ class Planner:
         with jit.compile_wait(math.inf):
             verify.keep_compiled(scene.slosh.verify_model, container_constants_of(scene), scene.tray_layout().count)
 
-    def _run(self, scene: Any, *, warm: Any, previous_joints: Any = None) -> PlanResult:
+    def _run(self, scene: Any, *, warm: Any, previous_joints: Any = None, robot: Any = None) -> PlanResult:
         t0 = time.perf_counter()
         with jit.compile_wait(math.inf):  # every re-plan solves this problem: have it compiled
             pipe = run(scene, base_dir=self._base_dir, warm=warm, baselines=self._baselines,
-                       previous_joints=previous_joints)
+                       previous_joints=previous_joints, robot=robot)
         result = PlanResult(pipe, time.perf_counter() - t0, self._base_dir)
         if result.ok:
             self._last = result

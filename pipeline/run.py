@@ -182,20 +182,21 @@ def container_constants_of(scene: Any) -> Any:
 
 def run(scene: Any, *, until: str | None = None, progress: Progress | None = None,
         base_dir: Path | None = None, warm: Any = None, baselines: bool = True,
-        previous_joints: Any = None) -> PipelineResult:
+        previous_joints: Any = None, robot: Any = None) -> PipelineResult:
     """Run the planning stages on a loaded scene, up to and including `until` (default: all).
 
     `base_dir` (the scene file's folder) resolves a relative URDF path. `warm` (a previous plan's
     `refine.WarmStart`, same problem shape) starts the OCP from that plan: the toppra stage is
     skipped. `baselines` False skips the same-duration baseline laws. `previous_joints` (the joint
     path of a previous plan of this scene's robot, before its goal moved) lets the joints stage take
-    over the samples the new path shares with it (`joints.reusable_samples`). Never raises a
+    over the samples the new path shares with it (`joints.reusable_samples`); `robot`, the robot
+    the scene's `robot:` section loads, already loaded (a re-plan: only the goal moved). Never raises a
     SloshplanError from a stage: it is recorded with its stage and returned in `result.error`.
     Programming errors (anything else) propagate.
     """
     if until is not None and until not in STAGES:
         raise ValueError(f"until must be one of {STAGES}, got {until!r}")
-    state = _RunState(scene, base_dir, warm, baselines, previous_joints, progress)
+    state = _RunState(scene, base_dir, warm, baselines, previous_joints, progress, robot)
     with budget.activate(scene_budget(scene)):
         return _run_stages(state, until)
 
@@ -234,6 +235,7 @@ class _RunState:
     want_baselines: bool
     previous_joints: Any
     progress: Progress | None
+    robot: Any = None
     records: list[StageRecord] = field(default_factory=list)
     art: dict[str, Any] = field(default_factory=lambda: {"start_time_ns": time.time_ns()})
 
@@ -282,8 +284,10 @@ class _RunState:
         from sloshplan.stages.joints import follow_path
 
         r, scene = self.scene.robot, self.scene
-        kwargs = r.load_kwargs(base_dir=self.base_dir)
-        robot = load_robot(kwargs.pop("model"), **kwargs)
+        robot = self.robot
+        if robot is None:
+            kwargs = r.load_kwargs(base_dir=self.base_dir)
+            robot = load_robot(kwargs.pop("model"), **kwargs)
         self.art["robot"] = robot
         if getattr(scene.motion, "kind", "path") != "path":
             check_points_reachable(robot, scene)

@@ -105,11 +105,8 @@ class SloshSimulation:
 # ---------------------------------------------------------------------------------------------
 
 
-def _model_inputs(motion: TrayMotion, offsets_m: np.ndarray, t_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Right-hand-side inputs at `t_s`: rows [ax_0, ay_0, ..., ax_n-1, ay_n-1, az, th, thd, thdd].
-
-    Returns (inputs (2n + 4, k), tray yaw rate (k,)).
-    """
+def _inputs_at(motion: TrayMotion, offsets_m: np.ndarray, t_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Right-hand-side inputs at every one of `t_s` (see `_model_inputs`)."""
     st = motion.state(t_s)
     th, thd, thdd = (np.asarray(a, dtype=float)[:, None] for a in (st.theta_rad, st.thd_rad_s, st.thdd_rad_s2))
     rdd = np.asarray(st.rdd_m_s2, dtype=float)
@@ -124,6 +121,25 @@ def _model_inputs(motion: TrayMotion, offsets_m: np.ndarray, t_s: np.ndarray) ->
     u[2 * n + 2] = thd[:, 0]
     u[2 * n + 3] = thdd[:, 0]
     return u, thd[:, 0]
+
+
+def _model_inputs(motion: TrayMotion, offsets_m: np.ndarray, t_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Right-hand-side inputs at the increasing times `t_s`: rows [ax_0, ay_0, ..., ax_n-1, ay_n-1,
+    az, th, thd, thdd]. Returns (inputs (2n + 4, k), tray yaw rate (k,)).
+
+    A TrayMotion is at rest after t_end: when its inputs at the first time after t_end and at the
+    last time are the same numbers, that column stands for every time in between (the rest after
+    the motion is most of a check's grid); otherwise (a motion that keeps moving) every time is
+    evaluated. Either way the numbers are those of evaluating every time."""
+    moving = int(np.searchsorted(t_s, motion.t_end_s, side="right"))
+    if t_s.size - moving < 3:
+        return _inputs_at(motion, offsets_m, t_s)
+    u, thd = _inputs_at(motion, offsets_m, np.concatenate([t_s[:moving + 1], t_s[-1:]]))
+    if not np.array_equal(u[:, -2], u[:, -1]):  # row 2n + 2 is the yaw rate
+        return _inputs_at(motion, offsets_m, t_s)
+    rest = t_s.size - moving
+    return (np.concatenate([u[:, :-1], np.repeat(u[:, -1:], rest - 1, axis=1)], axis=1),
+            np.concatenate([thd[:-1], np.repeat(thd[-1:], rest - 1)]))
 
 
 def _initial_state(model: slosh.SloshModel, n: int, theta0_rad: float) -> np.ndarray:

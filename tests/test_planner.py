@@ -44,6 +44,7 @@ def test_plan_then_replan_a_moved_goal(planner_and_first, tmp_path):
     # the IK took over the samples before the last span, and its joint path is the one from scratch
     assert 0 < records["joints"].diagnostics["reused_samples"] < moved.pipeline.robot_path.s.size
     assert np.array_equal(moved.pipeline.robot_path.q_rad, scratch.robot_path.q_rad)
+    assert moved.pipeline.robot is first.pipeline.robot  # the loaded robot is kept, not read again
     out = moved.export(tmp_path / "moved")
     assert (out / "report.json").exists() and (out / "joints.csv").exists()
 

@@ -217,3 +217,35 @@ def test_chunked_in_place_rk4_matches_the_step_function_step_by_step(motion, mon
         assert np.max(np.abs(chunked[k + 1] - x)) <= CHUNKED_VS_STEPWISE_ABS
     assert chunked.shape == (steps + 1, x0.size) and np.array_equal(chunked[0], x0)
     assert np.max(np.abs(chunked[-1] - x0)) > 1e-4  # the states moved: not a trivial agreement
+
+
+class _KeepsTurning:
+    """A yaw that keeps turning after its t_end (outside the TrayMotion promise)."""
+
+    t_end_s = 0.5
+
+    def state(self, t_s):
+        from sloshplan.stages.artifacts import TrayState
+
+        t = np.asarray(t_s, dtype=float)
+        z3 = np.zeros((t.size, 3))
+        return TrayState(t, z3, z3, z3, 0.3 * t, np.full(t.size, 0.3), np.zeros(t.size))
+
+
+def test_model_inputs_after_the_motion_are_those_of_every_time(motion):
+    """The check's inputs hold one column for the rest after t_end; they are bit for bit those of
+    evaluating every time, for a path law, a sampled motion, and a motion that keeps moving after
+    its t_end (which the shortcut must notice)."""
+    from sloshplan.stages import verify as verify_module
+
+    t = np.arange(0.0, motion.t_end_s + 1.0, 0.25e-3)
+    st = motion.state(np.arange(0.0, motion.t_end_s + 1e-9, 0.01))
+    sampled = SampledMotion(t_s=np.arange(0.0, motion.t_end_s + 1e-9, 0.01), r_m=st.r_m, theta_rad=st.theta_rad)
+    offsets = np.asarray(TrayLayout.row(3, 0.09).offsets_m, dtype=float)
+    for m in (motion, sampled, _KeepsTurning()):
+        u, thd = verify_module._model_inputs(m, offsets, t)
+        u_all, thd_all = verify_module._inputs_at(m, offsets, t)
+        assert np.array_equal(u, u_all) and np.array_equal(thd, thd_all)
+        assert u.shape == (2 * 3 + 4, t.size)
+    moving = np.abs(verify_module._model_inputs(motion, offsets, t)[0][0])
+    assert moving[t <= motion.t_end_s].max() > 0.1 and moving[t > motion.t_end_s].max() == 0.0
