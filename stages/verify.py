@@ -127,10 +127,10 @@ def _model_inputs(motion: TrayMotion, offsets_m: np.ndarray, t_s: np.ndarray) ->
     """Right-hand-side inputs at the increasing times `t_s`: rows [ax_0, ay_0, ..., ax_n-1, ay_n-1,
     az, th, thd, thdd]. Returns (inputs (2n + 4, k), tray yaw rate (k,)).
 
-    A TrayMotion is at rest after t_end: when its inputs at the first time after t_end and at the
-    last time are the same numbers, that column stands for every time in between (the rest after
-    the motion is most of a check's grid); otherwise (a motion that keeps moving) every time is
-    evaluated. Either way the numbers are those of evaluating every time."""
+    A TrayMotion holds still after t_end (its protocol), so when its inputs at the first time after
+    t_end and at the last time are the same numbers, that column stands for every time in between
+    (the rest after the motion is most of a check's grid: matrix_arc's inputs 6.5 -> 3.0 ms, the
+    same bits); a motion whose inputs differ there (one that keeps moving) is evaluated at every time."""
     moving = int(np.searchsorted(t_s, motion.t_end_s, side="right"))
     if t_s.size - moving < 3:
         return _inputs_at(motion, offsets_m, t_s)
