@@ -18,6 +18,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_valida
 
 from sloshplan import budget as rbudget
 from sloshplan.errors import SceneError
+from sloshplan.inputs import SCENE_FILE_MAX_BYTES, decode_text, read_input
 from sloshplan.robot.urdf import ERD_PREFIX
 from sloshplan.stages.artifacts import ContainerSpec, SloshLimits, TrayLayout
 from sloshplan.stages.path import MotionSpec
@@ -654,15 +655,8 @@ def parse_scene(data: Any, *, file: str | None = None) -> Scene:
 def load_scene(path: str | Path) -> Scene:
     """Read and validate a scene YAML file. Any problem -> SceneError naming the file and key."""
     file = str(path)
-    p = Path(path)
-    if not p.is_file():
-        raise SceneError(f"{file}: no such scene file", file=file)
-    try:
-        text = p.read_text(encoding="utf-8")
-    except (OSError, UnicodeDecodeError) as exc:
-        raise SceneError(f"{file}: cannot read the scene file ({exc.__class__.__name__}: {exc})",
-                         file=file) from None
-    return scene_from_text(text, file=file)
+    data = read_input(path, max_bytes=SCENE_FILE_MAX_BYTES, what="scene file")
+    return scene_from_text(decode_text(data, file, what="scene file"), file=file)
 
 
 def scene_from_text(text: str, *, file: str) -> Scene:

@@ -29,6 +29,7 @@ from pathlib import Path, PurePosixPath
 from typing import Any, Callable, Iterable, Mapping, Protocol, Sequence
 
 from sloshplan.errors import SceneError, SloshplanError
+from sloshplan.inputs import SCENE_FILE_MAX_BYTES, decode_text, read_input
 
 logger = logging.getLogger(__name__)
 
@@ -177,8 +178,8 @@ def prepare_jobs(files: Sequence[Path], outdir: Path, *,
     for index, path in enumerate(files):
         file, name = str(path), None
         try:
-            data = path.read_bytes()
-            scene = scene_from_text(_decode(data, file), file=file)
+            data = read_input(path, max_bytes=SCENE_FILE_MAX_BYTES, what="scene file")
+            scene = scene_from_text(decode_text(data, file, what="scene file"), file=file)
             name = safe_name(str(scene.name))
             if name in owner:
                 raise SceneError(f"{file}: scene name {scene.name!r} gives the output folder {name}/, "
@@ -206,13 +207,6 @@ def prepare_jobs(files: Sequence[Path], outdir: Path, *,
     return jobs, rows
 
 
-def _decode(data: bytes, file: str) -> str:
-    try:
-        return data.decode("utf-8")
-    except UnicodeDecodeError as exc:
-        raise SceneError(f"{file}: cannot read the scene file (not UTF-8: {exc})", file=file) from None
-
-
 # ---------------------------------------------------------------------------------------------
 # Worker side: plain data in, plain data out
 # ---------------------------------------------------------------------------------------------
@@ -231,7 +225,7 @@ def plan_scene_job(job: SceneJob) -> dict[str, Any]:
     with tempfile.TemporaryDirectory(prefix="sloshplan-batch-") as tmp:
         out = Path(tmp) / job.name
         try:
-            scene = scene_from_text(_decode(job.data, job.file), file=job.file)
+            scene = scene_from_text(decode_text(job.data, job.file, what="scene file"), file=job.file)
             result = plan_scene_and_export(scene, out, scene_file=job.file, scene_sha256=job.sha256,
                                            base_dir=Path(job.base_dir), report_outdir=job.report_outdir)
         except SloshplanError as exc:

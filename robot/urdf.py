@@ -23,6 +23,7 @@ from typing import Mapping
 import numpy as np
 
 from sloshplan.errors import InputFileError, SceneError
+from sloshplan.inputs import URDF_FILE_MAX_BYTES, read_input
 from sloshplan.robot.dh import rotation_to_rpy, rpy_to_rotation
 
 logger = logging.getLogger(__name__)
@@ -87,8 +88,9 @@ def resolve_model_path(model: str) -> Path:
 
 
 def _parse(path: Path) -> ET.Element:
+    data = read_input(path, max_bytes=URDF_FILE_MAX_BYTES, what="URDF file", key="robot.model")
     try:
-        root = ET.parse(path).getroot()
+        root = ET.fromstring(data)
     except ET.ParseError as exc:
         raise InputFileError(f"{path}: not valid XML ({exc})", file=str(path)) from None
     if root.tag != "robot":

@@ -9,15 +9,19 @@ from __future__ import annotations
 
 import logging
 import math
+import re
+from array import array
 from dataclasses import dataclass
 from functools import cached_property
 from pathlib import Path
+from typing import Iterator
 
 import numpy as np
 from scipy.interpolate import BSpline, make_interp_spline
 
 from sloshplan.arrays import freeze_fields
 from sloshplan.errors import InputFileError
+from sloshplan.inputs import MOTION_FILE_MAX_BYTES, decode_text, read_input
 from sloshplan.stages.artifacts import TrayState
 
 logger = logging.getLogger(__name__)
@@ -100,6 +104,17 @@ def _fail(path: Path | str, problem: str) -> InputFileError:
     return InputFileError(f"{path}: {problem}", file=str(path))
 
 
+_LINE = re.compile(r"[^\r\n]*(?:\r\n|\r|\n|$)")
+
+
+def _lines(text: str) -> Iterator[str]:
+    """The lines of `text` (ended by \\n, \\r\\n or \\r) one at a time: a long log is never
+    copied into a list of lines."""
+    for match in _LINE.finditer(text):
+        if match.end() > match.start():
+            yield match.group()
+
+
 def read_motion_csv(path: Path | str) -> SampledMotion:
     """Read a tray-motion CSV (header `t_s,x_m,y_m,z_m,theta_rad`) into a `SampledMotion`.
 
@@ -107,16 +122,13 @@ def read_motion_csv(path: Path | str) -> SampledMotion:
     non-numeric or non-finite value, time not strictly increasing, fewer than six rows).
     """
     path = Path(path)
-    try:
-        text = path.read_text(encoding="utf-8-sig")
-    except FileNotFoundError:
-        raise _fail(path, "no such file") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise _fail(path, f"cannot read ({exc.__class__.__name__}: {exc})") from None
-    lines = text.splitlines()
-    if not lines or not lines[0].strip():
+    text = decode_text(read_input(path, max_bytes=MOTION_FILE_MAX_BYTES, what="tray-motion CSV"), path,
+                       what="tray-motion CSV")
+    lines = _lines(text)
+    header = next(lines, "")
+    if not header.strip():
         raise _fail(path, f"empty file; expected the header {','.join(MOTION_COLUMNS)}")
-    names = [name.strip() for name in lines[0].split(",")]
+    names = [name.strip() for name in header.split(",")]
     expected = list(MOTION_COLUMNS)
     if names != expected:
         missing = [n for n in expected if n not in names]
@@ -128,9 +140,9 @@ def read_motion_csv(path: Path | str) -> SampledMotion:
         else:
             problem = "columns out of order"
         raise _fail(path, f"{problem} (the header must be {','.join(MOTION_COLUMNS)})")
-    rows: list[list[float]] = []
+    flat = array("d")  # 8 bytes a value, where a list of float objects takes about 40
     last_t = -math.inf
-    for line_no, line in enumerate(lines[1:], start=2):
+    for line_no, line in enumerate(lines, start=2):
         if not line.strip():
             continue
         fields = line.split(",")
@@ -147,12 +159,13 @@ def read_motion_csv(path: Path | str) -> SampledMotion:
             values.append(value)
         if values[0] <= last_t:
             raise _fail(path, f"line {line_no}: t_s not increasing ({values[0]:g} after {last_t:g})")
-        if not rows and values[0] < 0:
+        if not flat and values[0] < 0:
             raise _fail(path, f"line {line_no}: t_s must start at or after 0 (got {values[0]:g})")
         last_t = values[0]
-        rows.append(values)
-    if len(rows) < MIN_SAMPLES:
-        raise _fail(path, f"{len(rows)} data rows; need at least {MIN_SAMPLES} (quintic spline)")
-    data = np.asarray(rows)
+        flat.extend(values)
+    n_rows = len(flat) // len(MOTION_COLUMNS)
+    if n_rows < MIN_SAMPLES:
+        raise _fail(path, f"{n_rows} data rows; need at least {MIN_SAMPLES} (quintic spline)")
+    data = np.frombuffer(flat, dtype=float).reshape(n_rows, len(MOTION_COLUMNS)).copy()
     logger.info("%s: %d samples over %.3f s", path, data.shape[0], data[-1, 0] - data[0, 0])
     return SampledMotion(t_s=data[:, 0], r_m=data[:, 1:4], theta_rad=data[:, 4], source=str(path))

@@ -98,7 +98,7 @@ def test_non_numeric_value_and_missing_file(tmp_path):
     motion.write_text(HEADER + "\n" + "\n".join(rows) + "\n")
     with pytest.raises(InputFileError, match=r"line 5: x_m is not a number \('abc'\)"):
         read_motion_csv(motion)
-    with pytest.raises(InputFileError, match="no such file"):
+    with pytest.raises(InputFileError, match="no such tray-motion CSV"):
         read_motion_csv(tmp_path / "absent.csv")
     motion.write_text("")
     with pytest.raises(InputFileError, match="empty file"):
