@@ -269,7 +269,7 @@ def run_batch(jobs: Sequence[Any], job_fn: Callable[[Any], Any] = run_job, *, ex
         from sloshplan.pipeline.runner import LOCAL_DASK, open_runner
 
         where = None if executor == "process" else (scheduler or LOCAL_DASK)
-        with open_runner(workers, where) as runner:
+        with open_runner(workers, where, jobs=len(jobs)) as runner:
             return _gather(jobs, job_fn, runner.executor, progress, description)
     own = isinstance(executor, str)
     ex = make_executor(executor, workers, address=scheduler) if own else executor

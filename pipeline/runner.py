@@ -22,6 +22,7 @@ from dataclasses import dataclass
 from typing import Any, Iterator
 
 from sloshplan.errors import SceneError
+from sloshplan.jit import available_memory_mb
 
 logger = logging.getLogger(__name__)
 
@@ -29,6 +30,10 @@ LOCAL_DASK = "local"
 """The --scheduler value that starts a Dask LocalCluster on this machine."""
 DASK_CONNECT_TIMEOUT_S = 30.0
 """How long to wait for a remote Dask scheduler before giving up (s)."""
+WORKER_PEAK_MB = 300.0
+"""The memory one worker process is counted at (MB) before a pool on this machine is started:
+the peak resident memory of `sloshplan run` on the heaviest reference scenes is 218 MB
+(trajectory_2_8), 258 MB (matrix_arc) and 281 MB (experiment_2)."""
 
 
 @dataclass(frozen=True)
@@ -58,14 +63,38 @@ def check_workers(workers: int) -> int:
     return workers
 
 
+def check_local_memory(processes: int, available_mb: float | None = None) -> None:
+    """SceneError naming --workers when `processes` workers on this machine, WORKER_PEAK_MB each,
+    need more memory than it has available (`jit.available_memory_mb`; unknown: not checked).
+    One process is always let through, as `sloshplan run` is."""
+    if processes <= 1:
+        return
+    available = available_memory_mb() if available_mb is None else available_mb
+    need = processes * WORKER_PEAK_MB
+    if available is None or need <= available:
+        return
+    fits = int(available // WORKER_PEAK_MB)
+    advice = f"use --workers {fits} or fewer" if fits >= 1 else "free some memory first"
+    raise SceneError(f"--workers: {processes} worker processes need about {need / 1024:.1f} GB "
+                     f"({WORKER_PEAK_MB:.0f} MB each), more than the {available / 1024:.1f} GB this machine "
+                     f"has available; {advice}", key="--workers")
+
+
 @contextlib.contextmanager
-def open_runner(workers: int = 2, scheduler: str | None = None, *, quiet: bool = True) -> Iterator[Runner]:
+def open_runner(workers: int = 2, scheduler: str | None = None, *, quiet: bool = True,
+                jobs: int | None = None) -> Iterator[Runner]:
     """A Runner for `workers` local processes, or for Dask at `scheduler` (see the module text).
 
-    `quiet` silences the native stderr of local pool workers. Raises SceneError (exit 2) when
-    Dask is asked for and not installed, or its scheduler cannot be reached.
+    `quiet` silences the native stderr of local pool workers; `jobs` (how many will be submitted)
+    bounds the processes a local pool starts (it starts them as work arrives). Raises SceneError
+    (exit 2) when the processes on this machine would not fit its memory (`check_local_memory`),
+    when Dask is asked for and not installed, or when its scheduler cannot be reached.
     """
     check_workers(workers)
+    if scheduler is None:
+        check_local_memory(min(workers, jobs) if jobs is not None else workers)
+    elif scheduler == LOCAL_DASK:
+        check_local_memory(workers)  # a LocalCluster starts all its workers at once
     if scheduler is None:
         pool = ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"),
                                    initializer=quiet_native_stderr if quiet else None)

@@ -306,7 +306,7 @@ def run_scene_batch(paths: Sequence[str | Path], outdir: str | Path, *, workers:
     label = "nothing to plan"
     try:
         if jobs:
-            with open_runner(workers, scheduler) as runner:
+            with open_runner(workers, scheduler, jobs=len(jobs)) as runner:
                 label = runner.label
                 _run_jobs(runner, jobs, rows, len(files), outdir, progress, job_fn)
         elif progress is not None:

@@ -255,3 +255,27 @@ def test_a_worker_process_that_dies_costs_only_its_own_scene(tmp_path):
     assert res.exit_code == 1
     assert sorted(p.name for p in (tmp_path / "out").iterdir()) == [
         "a-ok", "b-ok", "d-ok", "e-ok", "summary.csv", "summary.md"]
+
+
+def test_workers_that_would_not_fit_the_memory_are_bad_input(tmp_path, monkeypatch):
+    """The pool is sized before it starts: min(--workers, scenes) processes of WORKER_PEAK_MB each
+    against the memory available; one process always goes (as `sloshplan run`)."""
+    from sloshplan.errors import SceneError
+    from sloshplan.pipeline import runner
+
+    mb = runner.WORKER_PEAK_MB
+    runner.check_local_memory(3, available_mb=3 * mb)
+    runner.check_local_memory(1, available_mb=0.0)
+    runner.check_local_memory(64, available_mb=None)  # unknown: not checked
+    with pytest.raises(SceneError, match=r"--workers: 4 worker processes need about .* use --workers 3 or fewer"):
+        runner.check_local_memory(4, available_mb=3.5 * mb)
+    scenes = tmp_path / "scenes"
+    scenes.mkdir()
+    text = GOOD["turn-in-place"].read_text()
+    for name in ("a", "b", "c"):
+        (scenes / f"{name}.yaml").write_text(text.replace("name: turn-in-place", f"name: {name}"))
+    monkeypatch.setattr(runner, "available_memory_mb", lambda: 2.5 * mb)
+    with pytest.raises(SceneError, match="use --workers 2 or fewer") as info:
+        scene_batch.run_scene_batch([scenes], tmp_path / "out", workers=1000)
+    assert info.value.key == "--workers"
+    assert not (tmp_path / "out").exists()
