@@ -172,6 +172,11 @@ def solve_window(limit_s: float) -> Iterator[None]:
         _STATE.solve_deadline, _STATE.in_solve = saved
 
 
+def solve_left_s() -> float:
+    """Seconds left in the current solve window (inf outside one)."""
+    return _STATE.solve_deadline - time.monotonic() if _STATE.in_solve else math.inf
+
+
 def solve_expired() -> bool:
     """Whether the current (or last) solve window's deadline has passed."""
     return time.monotonic() >= _STATE.solve_deadline

@@ -665,8 +665,9 @@ def _solve_from(problem: RefinementProblem, w0: np.ndarray, eta_scale: float,
             out, restarted = _solve_warm_then_cold(problem, w0, eta_scale)
         timed_out = budget.solve_expired() or out.wall_s >= limit
     if timed_out and (out.solver == "fatrop" or not out.success):
-        raise SolverError(f"the sloshing OCP reached its wall-time limit ({key}) after {out.iterations} iterations, "
-                          f"{out.wall_s:.1f} s", solver=out.solver,
+        spent = (f"after {out.iterations} iterations, {out.wall_s:.1f} s" if out.iterations >= 0 else
+                 f"after {out.wall_s:.1f} s (FATROP takes no time limit: its solve was abandoned there)")
+        raise SolverError(f"the sloshing OCP reached its wall-time limit ({key}) {spent}", solver=out.solver,
                           status=out.status if out.solver != "fatrop" else "max_solve_s exceeded",
                           iterations=out.iterations, t_end_s=float(out.w[0]), wall_s=out.wall_s)
     return out, restarted

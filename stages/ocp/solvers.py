@@ -9,7 +9,9 @@ from __future__ import annotations
 import contextlib
 import hashlib
 import logging
+import math
 import os
+import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -258,6 +260,29 @@ class _GuardCallback(ca.Callback):
         return [1 if self.guard.stop_now() else 0]
 
 
+NONFINITE_UNGUARDED = ("fatrop",)
+"""Solvers that never return from a start where the NLP is not finite: FATROP 1.1.8 from a start
+with an Inf constraint value (and so a NaN Hessian) ran for 10 minutes without an iteration
+(the semicircle scene with a 1 nm radius); it takes no iteration callback and no time limit.
+Their adapter evaluates the objective and the constraints at the start first (1.9 ms on
+matrix_arc, 1% of a re-plan) and returns NONFINITE_START_STATUS without calling the solver."""
+NONFINITE_START_STATUS = "Nonfinite_Start"
+"""The status of a solve not started: the objective or a constraint is NaN or infinite at the start."""
+UNINTERRUPTIBLE = ("fatrop",)
+"""Solvers with no iteration callback and no time limit (FATROP 1.1.8). Inside a solve window
+(`budget.solve_window`) their call runs in a thread that the adapter waits for until the window's
+deadline; past it the solve is abandoned (ABANDONED_STATUS) and the thread runs on, as a daemon,
+until the solver returns or the process ends. Measured: FATROP on the semicircle scene with a
+1e-9 m fill height ran for 10 minutes inside its 9th iteration, every value finite."""
+ABANDONED_STATUS = "Maximum_WallTime_Exceeded"
+"""The status of a solve abandoned at its window's deadline (IPOPT's name for its own stop there)."""
+BUSY_STATUS = "Solver_Busy"
+"""The status of a solve refused because an abandoned solve of the same solver still runs (its
+memory and statistics are in use); the round goes to the fallback solver."""
+_ABANDONED: dict[int, threading.Thread] = {}
+"""id of an nlpsol Function -> the thread of its abandoned solve."""
+
+
 @dataclass(frozen=True)
 class NlpsolAdapter:
     """A CasADi nlpsol Function with its bounds; `index` maps the canonical vector to the
@@ -285,8 +310,13 @@ class NlpsolAdapter:
         if self.guard is not None:
             self.guard.tripped = None
         t0 = time.perf_counter()
-        sol = self.function(x0=x0, lbx=self.lbx, ubx=self.ubx, lbg=self.lbg, ubg=self.ubg, p=params, **start)
+        refused = self._refusal(x0, params)
+        sol = None if refused else self._call(dict(x0=x0, lbx=self.lbx, ubx=self.ubx, lbg=self.lbg, ubg=self.ubg,
+                                                   p=params, **start))
         wall = time.perf_counter() - t0
+        if sol is None:
+            return SolveOutcome(w=np.asarray(w0, float), success=False, status=refused or ABANDONED_STATUS,
+                                iterations=0 if refused else -1, wall_s=wall, cost=math.nan, solver=self.name)
         stats = self.function.stats()
         tripped = None if self.guard is None else self.guard.tripped
         status = tripped or status_text(self.name, stats)
@@ -298,6 +328,48 @@ class NlpsolAdapter:
                             success=bool(stats.get("success", False)), status=status,
                             iterations=int(stats.get("iter_count", -1)), wall_s=wall, cost=float(sol["f"]),
                             solver=self.name, multipliers=ends)
+
+    def _refusal(self, x0: np.ndarray, params: np.ndarray) -> str | None:
+        """The status of a solve that is not started (None: start it)."""
+        running = _ABANDONED.get(id(self.function))
+        if running is not None and running.is_alive():
+            logger.warning("%s: an abandoned solve of this problem still runs; not solving", self.name)
+            return BUSY_STATUS
+        if self.name in NONFINITE_UNGUARDED and not self._finite_at(x0, params):
+            logger.info("%s: the NLP is not finite at the start; not solving", self.name)
+            return NONFINITE_START_STATUS
+        return None
+
+    def _call(self, args: dict[str, Any]) -> Any:
+        """The solver's result, or None when an UNINTERRUPTIBLE solver's call outlived the solve
+        window (the call is abandoned to its thread)."""
+        left = budget.solve_left_s()
+        if self.name not in UNINTERRUPTIBLE or not math.isfinite(left):
+            return self.function(**args)
+        box: dict[str, Any] = {}
+
+        def work() -> None:
+            try:
+                box["sol"] = self.function(**args)
+            except BaseException as exc:  # handed to the caller's thread
+                box["exc"] = exc
+
+        thread = threading.Thread(target=work, name=f"sloshplan-{self.name}-solve", daemon=True)
+        thread.start()
+        thread.join(max(left, 0.0))
+        if thread.is_alive():
+            _ABANDONED[id(self.function)] = thread
+            logger.warning("%s: the solve outlived its window (%.1f s); abandoned to its thread", self.name, left)
+            return None
+        if "exc" in box:
+            raise box["exc"]
+        return box["sol"]
+
+    def _finite_at(self, x0: np.ndarray, params: np.ndarray) -> bool:
+        """Whether the objective and every constraint are finite at `x0` (the solver's layout)."""
+        f = self.function.get_function("nlp_f")(x0, params)
+        g = self.function.get_function("nlp_g")(x0, params)
+        return bool(np.all(np.isfinite(np.asarray(f))) and np.all(np.isfinite(np.asarray(g))))
 
     def _to_solver(self, v: np.ndarray) -> np.ndarray:
         return np.asarray(v) if self.index is None else np.asarray(v)[self.index]
@@ -313,4 +385,5 @@ class NlpsolAdapter:
 __all__ = ["SOLVERS", "SETUP_KEPT", "SETUP_SUFFIX", "library_nlpsol", "SolveOutcome", "Multipliers", "Optimum",
            "SolverAdapter", "NlpsolAdapter", "IterationGuard", "REGULARIZATION_LIMIT", "REGULARIZED_STATUS",
            "BARRIER_STALL", "STALLED_STATUS", "LOST_STATUSES", "barrier_stalled", "status_text", "ipopt_options",
-           "RESUME_PUSH", "RESUME_KEYS", "MUMPS_PIVOT_ORDER", "MUMPS_MEM_PERCENT", "WARM_MULT_PUSH"]
+           "RESUME_PUSH", "RESUME_KEYS", "MUMPS_PIVOT_ORDER", "MUMPS_MEM_PERCENT", "WARM_MULT_PUSH",
+           "NONFINITE_UNGUARDED", "NONFINITE_START_STATUS", "UNINTERRUPTIBLE", "ABANDONED_STATUS", "BUSY_STATUS"]
