@@ -211,15 +211,27 @@ class Friction(_Model):
     twist_inertia_ratio: Annotated[float, Range(gt=0, hi=2.0, description="J / (m R^2), 0 < ratio <= 2")] = 0.5
 
 
+MIN_LIQUID_SIZE_M = 1.0e-3
+"""The smallest container radius and fill height (m) the sloshing model is used for: below a few
+millimetres (water's capillary length is 2.7 mm) surface tension, which the model leaves out,
+holds the liquid. Far below it the model's frequency and damping run away (a 1 nm radius: omega
+1.3e5 rad/s; a 1 nm fill: zeta 8e4) and no OCP grid resolves them."""
+
+
 class Container(_Model):
-    radius_m: Annotated[float, Range(gt=0, hi=1.0, description="inner radius (m), 0 < R <= 1")]
-    fill_height_m: Annotated[float, Range(gt=0, hi=2.0, description="liquid height at rest (m), 0 < h <= 2")]
+    radius_m: Annotated[float, Range(gt=0, hi=1.0, description="inner radius (m), 1 mm <= R <= 1 m")]
+    fill_height_m: Annotated[float, Range(gt=0, hi=2.0, description="liquid height at rest (m), 1 mm <= h <= 2 m")]
     liquid: Liquid = Field(default_factory=Liquid)
     wall_height_m: Annotated[float, Range(gt=0, hi=2.0, description="wall height (m), 0 < H <= 2")] | None = None
     friction: Friction | None = None
 
     @model_validator(mode="after")
-    def _fill_below_wall(self) -> "Container":
+    def _sizes(self) -> "Container":
+        for key in ("radius_m", "fill_height_m"):
+            value = getattr(self, key)
+            if value < MIN_LIQUID_SIZE_M:
+                raise _Keyed(key, f"{value:g} m is below {1e3 * MIN_LIQUID_SIZE_M:g} mm, where surface tension, "
+                                  "which the sloshing model leaves out, holds the liquid")
         if self.wall_height_m is not None and not self.fill_height_m < self.wall_height_m:
             raise _Keyed("fill_height_m", f"must be below wall_height_m = {self.wall_height_m} "
                                           f"(got {self.fill_height_m})")
@@ -650,6 +662,17 @@ def parse_scene(data: Any, *, file: str | None = None) -> Scene:
         more = f" (and {len(errors) - 1} more error{'s' if len(errors) > 2 else ''})" if len(errors) > 1 else ""
         head = f"{key}: " if key else ""
         raise SceneError(f"{prefix}{head}{msg}{more}", key=key or None, file=file) from None
+
+
+def validate_container(data: Mapping[str, Any], *, keys: Mapping[str, str]) -> Container:
+    """A scene's `container` block from `data`, with the scene's ranges; SceneError naming
+    keys[path] (say a CLI option for radius_m) for the first bad value."""
+    try:
+        return Container.model_validate(dict(data))
+    except ValidationError as exc:
+        key, msg = _describe(exc.errors()[0])
+        name = keys.get(key, key)
+        raise SceneError(f"{name}: {msg}", key=name) from None
 
 
 def load_scene(path: str | Path) -> Scene:

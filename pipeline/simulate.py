@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from sloshplan.errors import InputFileError, SceneError
+from sloshplan.pipeline.scene import validate_container
 from sloshplan.stages import slosh
 from sloshplan.stages.artifacts import TrayLayout
 from sloshplan.stages.motion import read_motion_csv
@@ -23,6 +24,9 @@ from sloshplan.stages.verify import ENVELOPE, VERIFY_MODELS, envelope_heights, s
 
 logger = logging.getLogger(__name__)
 
+CONTAINER_OPTIONS = {"radius_m": "--radius-m", "fill_height_m": "--fill-height-m",
+                     "liquid.density_kg_m3": "density_kg_m3", "liquid.viscosity_pa_s": "viscosity_pa_s"}
+"""The scene's container keys as simulate_file names them (its CLI options where it has them)."""
 MIN_REST_S = 3.0
 """The output covers at least this long after the motion (CONTRACT.md)."""
 
@@ -98,6 +102,8 @@ def simulate_file(motion_csv: Path, *, radius_m: float, fill_height_m: float,
     fill = _positive(fill_height_m, "--fill-height-m")
     density = _positive(density_kg_m3, "density_kg_m3")
     viscosity = _positive(viscosity_pa_s, "viscosity_pa_s")
+    validate_container({"radius_m": radius, "fill_height_m": fill,
+                        "liquid": {"density_kg_m3": density, "viscosity_pa_s": viscosity}}, keys=CONTAINER_OPTIONS)
     name = _model_name(model)
     rest = max(float(rest_s), MIN_REST_S)
     _positive(sample_hz, "sample_hz")

@@ -109,6 +109,11 @@ class SloshConstants:
         return self.radius_m**2 / self.nu_kin_m2_s / T99_LN
 
 
+HYPERBOLIC_OVERFLOW = 700.0
+"""Past this depth xi h / R the bottom's share of the damping (eq. 2.4), 0.318 / sinh(..), is below
+1e-300 and sinh overflows a double (at 710): it is taken as 0 (a container hundreds of radii deep)."""
+
+
 def container_constants(radius_m: float, fill_height_m: float, *, density_kg_m3: float = 1000.0,
                         viscosity_pa_s: float = 1.0e-3, g_m_s2: float = G_M_S2) -> SloshConstants:
     """First-mode constants from the container radius, fill height and liquid (eqs. 2.2-2.7)."""
@@ -121,8 +126,9 @@ def container_constants(radius_m: float, fill_height_m: float, *, density_kg_m3:
     omega = math.sqrt(g_m_s2 * xi / R * th)
     mass_ratio = 2.0 * R / (xi * h * (xi**2 - 1.0)) * th
     nu_kin = viscosity_pa_s / density_kg_m3
-    zeta = 0.92 * math.sqrt(nu_kin / math.sqrt(g_m_s2 * R**3)) * (
-        1.0 + 0.318 / math.sinh(xi * h / R) * (1.0 + (1.0 - h / R) / math.cosh(xi * h / R)))
+    depth = xi * h / R
+    wall = 0.0 if depth > HYPERBOLIC_OVERFLOW else 0.318 / math.sinh(depth) * (1.0 + (1.0 - h / R) / math.cosh(depth))
+    zeta = 0.92 * math.sqrt(nu_kin / math.sqrt(g_m_s2 * R**3)) * (1.0 + wall)
     return SloshConstants(radius_m=R, fill_height_m=h, nu_kin_m2_s=nu_kin, g_m_s2=g_m_s2,
                           omega_rad_s=omega, mass_ratio=mass_ratio, zeta=zeta, c_shape=xi * th)
 

@@ -58,6 +58,8 @@ def test_contract_scene_parses_with_defaults():
 @pytest.mark.parametrize("path,value,key,fragment", [
     ("container.radius_m", -0.01, "container.radius_m", "must be > 0 (got -0.01)"),
     ("container.fill_height_m", 0.0, "container.fill_height_m", "must be > 0"),
+    ("container.radius_m", 1e-9, "container.radius_m", "1e-09 m is below 1 mm, where surface tension"),
+    ("container.fill_height_m", 0.0009, "container.fill_height_m", "0.0009 m is below 1 mm"),
     ("container.wall_height_m", 0.03, "container.fill_height_m", "below wall_height_m"),
     ("slosh.residual_ratio", 1.5, "slosh.residual_ratio", "<= 1"),
     ("slosh.eta_limit_m", float("nan"), "slosh.eta_limit_m", "finite"),

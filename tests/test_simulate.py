@@ -119,6 +119,11 @@ def test_bad_input_leaves_an_existing_output_untouched(tmp_path):
     ({"radius_m": -0.01}, "--radius-m", "must be positive"),
     ({"fill_height_m": float("nan")}, "--fill-height-m", "must be positive"),
     ({"model": "XL"}, "--model", "choose one of L, NL, Lp, NLp, Lvd, NLvd, envelope"),
+    # the scene's ranges (a 1 nm radius overflowed sinh in the damping: an internal error before)
+    ({"radius_m": 1e-9, "fill_height_m": 1e9}, "--fill-height-m", "must be <= 2 (got 1000000000.0)"),
+    ({"radius_m": 1e-9}, "--radius-m", "1e-09 m is below 1 mm"),
+    ({"radius_m": 1.5}, "--radius-m", "must be <= 1"),
+    ({"density_kg_m3": 1e6}, "density_kg_m3", "must be <= 30000"),
 ])
 def test_bad_arguments(tmp_path, kwargs, key, text):
     motion = write_csv(tmp_path / "motion.csv")

@@ -29,3 +29,16 @@ def test_matrix_arc_constants():
     # MATRIX rounds xi to 1.8412; 4e-6 relative difference.
     assert c.gain_nl == pytest.approx(1.523098, rel=MATRIX_XI_ROUNDING_REL)
     assert c.frequency_hz == pytest.approx(c.omega_rad_s / (2 * math.pi))
+
+
+def test_a_container_hundreds_of_radii_deep_has_finite_constants():
+    """Past a depth xi h / R of HYPERBOLIC_OVERFLOW the bottom's damping term (0.318 / sinh) is
+    taken as 0 instead of overflowing; below it nothing changed, and the two sides meet."""
+    from sloshplan.stages.slosh import HYPERBOLIC_OVERFLOW, XI_11
+
+    deep = container_constants(1e-3, 2.0)  # xi h / R = 3682
+    assert all(math.isfinite(v) for v in (deep.omega_rad_s, deep.zeta, deep.mass_ratio))
+    r = 0.01
+    below = container_constants(r, HYPERBOLIC_OVERFLOW * r / XI_11 * (1 - 1e-12))
+    above = container_constants(r, HYPERBOLIC_OVERFLOW * r / XI_11 * (1 + 1e-12))
+    assert above.zeta == pytest.approx(below.zeta, rel=1e-12)
