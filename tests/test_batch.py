@@ -266,7 +266,8 @@ def test_workers_that_would_not_fit_the_memory_are_bad_input(tmp_path, monkeypat
     mb = runner.WORKER_PEAK_MB
     runner.check_local_memory(3, available_mb=3 * mb)
     runner.check_local_memory(1, available_mb=0.0)
-    runner.check_local_memory(64, available_mb=None)  # unknown: not checked
+    monkeypatch.setattr(runner, "available_memory_mb", lambda: None)  # the machine's memory unknown
+    runner.check_local_memory(10_000)  # not checked
     with pytest.raises(SceneError, match=r"--workers: 4 worker processes need about .* use --workers 3 or fewer"):
         runner.check_local_memory(4, available_mb=3.5 * mb)
     scenes = tmp_path / "scenes"
