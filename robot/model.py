@@ -390,7 +390,7 @@ def _resolve(model: str) -> tuple[Path, str | None, DHChain | None, str]:
         path = resolve_model_path(model)
         return path, None, None, model[len(ERD_PREFIX):].replace("/", "_")
     path = Path(model)
-    if not path.is_file():
+    if not path.exists():  # a folder, a FIFO or a device: extract_chain's read names what it is
         shipped = ", ".join(SHIPPED)
         raise InputFileError(f"{model}: no such URDF file (shipped robots: {shipped}; or "
                              f"{ERD_PREFIX}<name>)", file=model)

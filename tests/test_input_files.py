@@ -119,3 +119,17 @@ def test_the_cli_refuses_an_oversized_scene_in_one_line(tmp_path):
     assert proc.returncode == 2, proc.stderr
     assert proc.stderr.strip() == f"sloshplan: bad input: {big}: larger than 1 MiB, the most a scene file may be"
     assert not (tmp_path / "out").exists()
+
+
+def test_robot_model_naming_a_folder_or_a_fifo_says_what_it_is(tmp_path):
+    from sloshplan.robot.model import load_robot
+
+    fifo = tmp_path / "arm.urdf"
+    os.mkfifo(fifo)
+    with pytest.raises(InputFileError, match=r"^robot\.model: .*arm\.urdf: not a regular file") as info:
+        load_robot(str(fifo))
+    assert info.value.key == "robot.model"
+    with pytest.raises(InputFileError, match=r"is a folder, not a URDF file"):
+        load_robot(str(tmp_path))
+    with pytest.raises(InputFileError, match="no such URDF file"):
+        load_robot(str(tmp_path / "absent.urdf"))
