@@ -675,11 +675,16 @@ def validate_container(data: Mapping[str, Any], *, keys: Mapping[str, str]) -> C
         raise SceneError(f"{name}: {msg}", key=name) from None
 
 
+def read_scene_file(path: str | Path) -> tuple[bytes, str]:
+    """A scene file's bytes and its text (at most SCENE_FILE_MAX_BYTES read); InputFileError
+    naming the file when it is missing, not a regular file, too large or not UTF-8."""
+    data = read_input(path, max_bytes=SCENE_FILE_MAX_BYTES, what="scene file")
+    return data, decode_text(data, path, what="scene file")
+
+
 def load_scene(path: str | Path) -> Scene:
     """Read and validate a scene YAML file. Any problem -> SceneError naming the file and key."""
-    file = str(path)
-    data = read_input(path, max_bytes=SCENE_FILE_MAX_BYTES, what="scene file")
-    return scene_from_text(decode_text(data, file, what="scene file"), file=file)
+    return scene_from_text(read_scene_file(path)[1], file=str(path))
 
 
 def scene_from_text(text: str, *, file: str) -> Scene:

@@ -29,7 +29,7 @@ from pathlib import Path, PurePosixPath
 from typing import Any, Callable, Iterable, Mapping, Protocol, Sequence
 
 from sloshplan.errors import SceneError, SloshplanError
-from sloshplan.inputs import SCENE_FILE_MAX_BYTES, decode_text, read_input
+from sloshplan.inputs import decode_text
 
 logger = logging.getLogger(__name__)
 
@@ -169,7 +169,7 @@ def prepare_jobs(files: Sequence[Path], outdir: Path, *,
     Two files whose scenes share an output folder name: the first one (input order) is planned,
     the later ones are bad-input rows naming the first, so nothing is overwritten silently.
     """
-    from sloshplan.pipeline.scene import scene_from_text
+    from sloshplan.pipeline.scene import read_scene_file, scene_from_text
     from sloshplan.stages.export import check_outdir, safe_name
 
     jobs: list[SceneJob] = []
@@ -178,8 +178,8 @@ def prepare_jobs(files: Sequence[Path], outdir: Path, *,
     for index, path in enumerate(files):
         file, name = str(path), None
         try:
-            data = read_input(path, max_bytes=SCENE_FILE_MAX_BYTES, what="scene file")
-            scene = scene_from_text(decode_text(data, file, what="scene file"), file=file)
+            data, text = read_scene_file(path)
+            scene = scene_from_text(text, file=file)
             name = safe_name(str(scene.name))
             if name in owner:
                 raise SceneError(f"{file}: scene name {scene.name!r} gives the output folder {name}/, "

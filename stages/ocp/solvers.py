@@ -260,20 +260,18 @@ class _GuardCallback(ca.Callback):
         return [1 if self.guard.stop_now() else 0]
 
 
-NONFINITE_UNGUARDED = ("fatrop",)
-"""Solvers that never return from a start where the NLP is not finite: FATROP 1.1.8 from a start
-with an Inf constraint value (and so a NaN Hessian) ran for 10 minutes without an iteration
-(the semicircle scene with a 1 nm radius); it takes no iteration callback and no time limit.
-Their adapter evaluates the objective and the constraints at the start first (1.9 ms on
-matrix_arc, 1% of a re-plan) and returns NONFINITE_START_STATUS without calling the solver."""
+UNINTERRUPTIBLE = ("fatrop",)
+"""Solvers with no iteration callback and no time limit (FATROP 1.1.8), which may never return:
+from a start with an Inf constraint value (and so a NaN Hessian) FATROP ran for 10 minutes at
+iteration 0 (the semicircle scene with a 1 nm radius), and on a 1e-9 m fill height past 100 s
+(then killed) inside its 9th iteration, every value finite. Their adapter (1) evaluates the objective and the
+constraints at the start first (1.7 ms on matrix_arc, 1% of a re-plan) and returns
+NONFINITE_START_STATUS without calling the solver, and (2) inside a solve window
+(`budget.solve_window`) runs the call in a thread it waits for until the window's deadline; past
+it the solve is abandoned (ABANDONED_STATUS) and the thread runs on, as a daemon, until the
+solver returns or the process ends."""
 NONFINITE_START_STATUS = "Nonfinite_Start"
 """The status of a solve not started: the objective or a constraint is NaN or infinite at the start."""
-UNINTERRUPTIBLE = ("fatrop",)
-"""Solvers with no iteration callback and no time limit (FATROP 1.1.8). Inside a solve window
-(`budget.solve_window`) their call runs in a thread that the adapter waits for until the window's
-deadline; past it the solve is abandoned (ABANDONED_STATUS) and the thread runs on, as a daemon,
-until the solver returns or the process ends. Measured: FATROP on the semicircle scene with a
-1e-9 m fill height ran for 10 minutes inside its 9th iteration, every value finite."""
 ABANDONED_STATUS = "Maximum_WallTime_Exceeded"
 """The status of a solve abandoned at its window's deadline (IPOPT's name for its own stop there)."""
 BUSY_STATUS = "Solver_Busy"
@@ -332,10 +330,12 @@ class NlpsolAdapter:
     def _refusal(self, x0: np.ndarray, params: np.ndarray) -> str | None:
         """The status of a solve that is not started (None: start it)."""
         running = _ABANDONED.get(id(self.function))
-        if running is not None and running.is_alive():
-            logger.warning("%s: an abandoned solve of this problem still runs; not solving", self.name)
-            return BUSY_STATUS
-        if self.name in NONFINITE_UNGUARDED and not self._finite_at(x0, params):
+        if running is not None:
+            if running.is_alive():
+                logger.warning("%s: an abandoned solve of this problem still runs; not solving", self.name)
+                return BUSY_STATUS
+            del _ABANDONED[id(self.function)]
+        if self.name in UNINTERRUPTIBLE and not self._finite_at(x0, params):
             logger.info("%s: the NLP is not finite at the start; not solving", self.name)
             return NONFINITE_START_STATUS
         return None
@@ -367,8 +367,9 @@ class NlpsolAdapter:
 
     def _finite_at(self, x0: np.ndarray, params: np.ndarray) -> bool:
         """Whether the objective and every constraint are finite at `x0` (the solver's layout)."""
-        f = self.function.get_function("nlp_f")(x0, params)
-        g = self.function.get_function("nlp_g")(x0, params)
+        x, p = ca.DM(x0), ca.DM(params)  # converted once for both
+        f = self.function.get_function("nlp_f")(x, p)
+        g = self.function.get_function("nlp_g")(x, p)
         return bool(np.all(np.isfinite(np.asarray(f))) and np.all(np.isfinite(np.asarray(g))))
 
     def _to_solver(self, v: np.ndarray) -> np.ndarray:
@@ -386,4 +387,4 @@ __all__ = ["SOLVERS", "SETUP_KEPT", "SETUP_SUFFIX", "library_nlpsol", "SolveOutc
            "SolverAdapter", "NlpsolAdapter", "IterationGuard", "REGULARIZATION_LIMIT", "REGULARIZED_STATUS",
            "BARRIER_STALL", "STALLED_STATUS", "LOST_STATUSES", "barrier_stalled", "status_text", "ipopt_options",
            "RESUME_PUSH", "RESUME_KEYS", "MUMPS_PIVOT_ORDER", "MUMPS_MEM_PERCENT", "WARM_MULT_PUSH",
-           "NONFINITE_UNGUARDED", "NONFINITE_START_STATUS", "UNINTERRUPTIBLE", "ABANDONED_STATUS", "BUSY_STATUS"]
+           "NONFINITE_START_STATUS", "UNINTERRUPTIBLE", "ABANDONED_STATUS", "BUSY_STATUS"]
