@@ -25,6 +25,7 @@ from pathlib import Path
 from typing import Any, Callable, Iterator
 
 from sloshplan import budget
+from sloshplan.elf import library_damage
 from sloshplan.errors import SceneError
 
 logger = logging.getLogger(__name__)
@@ -182,7 +183,7 @@ def _cached_library(tag: str, digest: str, make_source: Callable[[], str], compi
     for recorder in _RECORDERS:
         if all(entry.library != library for entry in recorder):
             recorder.append(CachedLibrary(tag, library, make_source, compiler))
-    if library.exists():
+    if library.exists() and not _discard_damaged(library):
         found = loadable_native(library) or library
         mark_used(*{library, found})
         return found, True
@@ -192,7 +193,7 @@ def _cached_library(tag: str, digest: str, make_source: Callable[[], str], compi
     directory.mkdir(parents=True, exist_ok=True)
     try:
         with exclusive_lock(directory / f"{tag}_{digest}.lock", _wait_limit_s()) as lock_fd:
-            if library.exists():  # built by another process while this one waited for the lock
+            if library.exists() and not _discard_damaged(library):  # built while this one waited
                 return library, True
             source = make_source()
             logger.info("compiling %s (%d kB of C) into %s; later runs of the same problem reuse it", tag,
@@ -296,7 +297,28 @@ def loadable_native(library: Path) -> Path | None:
     if os.environ.get(NATIVE_ENV, "1").strip().lower() in ("0", "off", "false", "no"):
         return None
     path = native_path(library)
-    return path if path.exists() else None
+    return path if path.exists() and not _discard_damaged(path) else None
+
+
+def _discard_damaged(library: Path) -> bool:
+    """Whether the cache library at `library` is damaged (`elf.library_damage`: cut short, not a
+    library, another machine's); such a library is removed (with a warning) so that it is built
+    again, never loaded: loading a cut-short one kills the process."""
+    try:
+        seen = library.stat()
+    except OSError:
+        return False
+    reason = library_damage(library)
+    if reason is None:
+        return False
+    logger.warning("the compile cache's %s is %s: removing it, to build it again", library, reason)
+    try:
+        now = library.stat()
+        if (now.st_ino, now.st_dev) == (seen.st_ino, seen.st_dev):  # not replaced by a fresh build since
+            library.unlink()
+    except OSError as exc:
+        logger.warning("could not remove %s (%s)", library, exc)
+    return True
 
 
 def build_native(entry: CachedLibrary) -> tuple[Path, bool]:
@@ -305,13 +327,13 @@ def build_native(entry: CachedLibrary) -> tuple[Path, bool]:
     was already there. Later `keyed_library` / `compiled_library` calls return it instead of the
     -O1 build. Raises RuntimeError when the compiler fails."""
     target = native_path(entry.library)
-    if target.exists():
+    if target.exists() and not _discard_damaged(target):
         return target, True
     if shutil.which(entry.compiler) is None:
         raise NotCompiled(f"no C compiler {entry.compiler!r} on PATH", "no compiler")
     target.parent.mkdir(parents=True, exist_ok=True)
     with exclusive_lock(target.with_suffix(".lock"), _wait_limit_s()) as lock_fd:
-        if not target.exists():
+        if not target.exists() or _discard_damaged(target):
             source = entry.make_source()
             logger.info("compiling %s (%d kB of C) for this CPU (%s) into %s", entry.tag, len(source) // 1024,
                         " ".join(NATIVE_FLAGS), target.parent)

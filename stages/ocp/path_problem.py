@@ -26,8 +26,10 @@ derivatives; FATROP gets the same NLP laid out stage by stage (`transcription.fa
 
 from __future__ import annotations
 
+import logging
 import os
 import time
+import zipfile
 from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
@@ -44,6 +46,8 @@ from sloshplan.stages.ocp.pieces import SeriesShape, evaluate
 from sloshplan.stages.ocp.transcription import NlpFunctions, PhaseFunctions, fatrop_nlp, get_transcription, ipopt_nlp
 from sloshplan.stages.slosh_ocp import (CONSTANTS_BLOCK, SCALING_BLOCK, SymbolicParams, height_rows, residual_rows,
                                         scaled_rhs)
+
+logger = logging.getLogger(__name__)
 
 G_M_S2 = slosh.G_M_S2
 RATIO_SAMPLES_PER_INTERVAL = 4
@@ -387,6 +391,23 @@ def _save_bounds(path: Path, nlp: NlpFunctions) -> None:
     os.replace(tmp, path)  # atomic: a concurrent run never reads a partial file
 
 
+BOUNDS_KEYS = ("lbx", "ubx", "lbg", "ubg", "index")
+"""The arrays of a library's bounds file (`<library>.npz`)."""
+
+
+def load_bounds(path: Path) -> dict[str, np.ndarray] | None:
+    """A library's bounds file, or None when it is not there or does not read as one (a damaged
+    cache: it is then written again from the shape)."""
+    if not path.exists():
+        return None
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            return {k: np.array(data[k]) for k in BOUNDS_KEYS}
+    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as exc:
+        logger.warning("the compile cache's %s does not read (%s): writing it again", path, exc)
+        return None
+
+
 def library_nlp(shape: PathOcpShape, built: dict[str, Any]) -> ShapeNlp:
     """The shape's library from the disk cache, generated and compiled first if it is not there
     (raises RuntimeError when it cannot be compiled; `built` then holds the NLP if it was built,
@@ -407,10 +428,10 @@ def library_nlp(shape: PathOcpShape, built: dict[str, Any]) -> ShapeNlp:
             _save_bounds(exc.library.with_suffix(".npz"), built["nlp"])
         raise
     bounds_file = library.with_suffix(".npz")
-    if "nlp" in built or not bounds_file.exists():
+    bounds = None if "nlp" in built else load_bounds(bounds_file)
+    if bounds is None:
         _save_bounds(bounds_file, built.get("nlp") or shape_nlp(shape)[0])
-    with np.load(bounds_file) as data:
-        bounds = {k: np.array(data[k]) for k in data.files}
+        bounds = load_bounds(bounds_file)
     diag = {"jit_cache_hit": hit, "jit_wall_s": time.perf_counter() - t0, "jit_library": str(library),
             "compiled": not hit}
     warm = WarmStartFunctions(*(ca.external(name, str(library)) for name in ("rollout", "kinematic_ratios_along")))
@@ -431,4 +452,4 @@ def library_key(shape: PathOcpShape) -> tuple[str, str]:
 
 __all__ = ["PathOcpShape", "Row", "KINEMATIC_KINDS", "KINEMATIC_MARGIN", "RATIO_SAMPLES_PER_INTERVAL", "ROLLOUT_SUBSTEPS",
            "WarmStartFunctions", "ShapeNlp", "CODE_FILES", "code_version", "shape_nlp", "library_nlp", "vm_nlp",
-           "library_key"]
+           "library_key", "load_bounds", "BOUNDS_KEYS"]
