@@ -95,11 +95,22 @@ def casadi_jit_options(compiler: str = "gcc", flags: list[str] | tuple[str, ...]
 def cache_directory() -> Path:
     """Where compiled OCP derivative libraries are kept across runs (SLOSHPLAN_CACHE_DIR,
     else $XDG_CACHE_HOME/sloshplan/jit, else ~/.cache/sloshplan/jit)."""
-    root = os.environ.get("SLOSHPLAN_CACHE_DIR")
+    root = os.environ.get(CACHE_DIR_ENV)
     if root:
-        return Path(root)
-    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
-    return Path(base) / "sloshplan" / "jit"
+        path = Path(root)
+    else:
+        base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+        path = Path(base) / "sloshplan" / "jit"
+    for folder in (path, *path.parents):  # the first part that exists must be a folder
+        if folder.exists():
+            if not folder.is_dir():
+                raise SceneError(f"{CACHE_DIR_ENV}: the compile cache folder {path} cannot be made: {folder} is "
+                                 "not a folder", key=CACHE_DIR_ENV)
+            break
+    return path
+
+
+CACHE_DIR_ENV = "SLOSHPLAN_CACHE_DIR"
 
 
 OCP_JIT_ENV = "SLOSHPLAN_OCP_JIT"
@@ -448,10 +459,7 @@ def compile_estimate_s(kb: float, flags: tuple[str, ...], directory: Path) -> fl
     """Seconds a compile of `kb` kB of C with `flags` takes on this machine: kB times the slowest
     of the last RATE_SAMPLES measured rates (s/kB) in `directory`'s rate log, or times
     DEFAULT_RATE_S_PER_KB before there is one."""
-    try:
-        lines = (directory / COMPILE_RATE_LOG).read_text().splitlines()
-    except OSError:
-        lines = []
+    lines = _tail(directory / COMPILE_RATE_LOG, RATE_LOG_TAIL_BYTES).splitlines()
     key = " ".join(flags)
     rates = []
     for line in lines:
@@ -460,9 +468,26 @@ def compile_estimate_s(kb: float, flags: tuple[str, ...], directory: Path) -> fl
             size, ns = float(parts[0]), float(parts[1])
         except (IndexError, ValueError):
             continue
-        if size >= RATE_MIN_KB and (parts[2] if len(parts) > 2 else "") == key:
+        if size >= RATE_MIN_KB and 0.0 < ns < math.inf and (parts[2] if len(parts) > 2 else "") == key:
             rates.append(ns * 1e-9 / size)
     return kb * (max(rates[-RATE_SAMPLES:]) if rates else DEFAULT_RATE_S_PER_KB)
+
+
+RATE_LOG_TAIL_BYTES = 65536
+"""Only the end of the rate log is read (its last lines are the ones used)."""
+
+
+def _tail(path: Path, max_bytes: int) -> str:
+    """The whole lines in the last `max_bytes` of a text file ('' when it cannot be read; bytes
+    that are not UTF-8 replaced)."""
+    try:
+        with open(path, "rb") as fh:
+            start = max(0, fh.seek(0, 2) - max_bytes)
+            fh.seek(start)
+            text = fh.read(max_bytes).decode("utf-8", errors="replace")
+    except OSError:
+        return ""
+    return text.partition("\n")[2] if start > 0 else text
 
 
 COMPILE_MB_BASE = 200.0

@@ -136,3 +136,28 @@ def test_a_run_over_a_damaged_cache_plans_verifies_and_mends_it(tmp_path):
     assert reports[1]["t_end_s"] == pytest.approx(reports[0]["t_end_s"], rel=1e-9)
     assert reports[1]["stages"]["refine"]["diagnostics"]["ocp_build"] == "compiled"
     assert library_damage(library) is None and load_bounds(library.with_suffix(".npz")) is not None
+
+
+def test_a_garbled_or_huge_rate_log_gives_a_finite_estimate(tmp_path):
+    log = tmp_path / jit.COMPILE_RATE_LOG
+    default = jit.compile_estimate_s(100.0, ("-O1",), tmp_path)
+    assert default == pytest.approx(100.0 * jit.DEFAULT_RATE_S_PER_KB)
+    log.write_bytes(np.random.default_rng(2).bytes(3000) + b"\n100 -5e9 -O1\n100 nan -O1\n100 inf -O1\n")
+    assert jit.compile_estimate_s(100.0, ("-O1",), tmp_path) == default  # nothing usable in it
+    # A log far longer than what is read: only its last lines count, the first one read whole or not at all.
+    log.write_text("1000 1e12 -O1\n" * 20000 + "1000 2e9 -O1\n" * 10)
+    assert log.stat().st_size > 2 * jit.RATE_LOG_TAIL_BYTES
+    assert jit.compile_estimate_s(100.0, ("-O1",), tmp_path) == pytest.approx(100.0 * 2e9 * 1e-9 / 1000)
+
+
+@pytest.mark.parametrize("below", ["", "sub"])
+def test_a_cache_folder_that_cannot_be_made_is_bad_input_naming_it(tmp_path, below):
+    a_file = tmp_path / "a_file"
+    a_file.write_text("not a folder")
+    out = subprocess.run([sys.executable, "-m", "sloshplan.pipeline.cli", "run", str(SCENES / "trajectory_1a_4.yaml"),
+                          "-o", str(tmp_path / "out")], capture_output=True, text=True, timeout=RUN_GUARD_S,
+                         env={**os.environ, jit.CACHE_DIR_ENV: str(a_file / below) if below else str(a_file)})
+    assert out.returncode == 2
+    lines = out.stderr.strip().splitlines()
+    assert len(lines) == 1 and jit.CACHE_DIR_ENV in lines[0] and "is not a folder" in lines[0], out.stderr
+    assert not (tmp_path / "out").exists()
