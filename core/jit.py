@@ -27,6 +27,7 @@ from typing import Any, Callable, Iterator
 from sloshplan import budget
 from sloshplan.elf import library_damage
 from sloshplan.errors import SceneError
+from sloshplan.outputs import check_output_folder
 
 logger = logging.getLogger(__name__)
 
@@ -101,12 +102,7 @@ def cache_directory() -> Path:
     else:
         base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
         path = Path(base) / "sloshplan" / "jit"
-    for folder in (path, *path.parents):  # the first part that exists must be a folder
-        if folder.exists():
-            if not folder.is_dir():
-                raise SceneError(f"{CACHE_DIR_ENV}: the compile cache folder {path} cannot be made: {folder} is "
-                                 "not a folder", key=CACHE_DIR_ENV)
-            break
+    check_output_folder(path, CACHE_DIR_ENV)
     return path
 
 

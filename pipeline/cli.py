@@ -27,6 +27,7 @@ import typer  # noqa: E402
 from sloshplan import budget  # noqa: E402  (its clock starts with the process)
 from sloshplan import jit  # noqa: E402
 from sloshplan.errors import SceneError, SloshplanError  # noqa: E402
+from sloshplan.outputs import check_output_folder  # noqa: E402
 
 logger = logging.getLogger(__name__)
 
@@ -348,6 +349,7 @@ def bench(full: bool = typer.Option(False, "--full", help="The whole reference s
           scheduler: Optional[str] = typer.Option(None, "--scheduler",
                                                   help="--sweep: Dask scheduler tcp://HOST:PORT, or 'local'.")) -> None:
     """Run the reference benchmarks side by side with the thesis-style formulation."""
+    check_output_folder(out_dir, "--out-dir")
     if sweep:
         from sloshplan.pipeline.batch import N_PARAMETER_SETS, run_sweep
         from sloshplan.pipeline.runner import check_workers

@@ -18,7 +18,6 @@ import hashlib
 import io
 import json
 import logging
-import os
 import statistics
 import tempfile
 import time
@@ -30,6 +29,7 @@ from typing import Any, Callable, Iterable, Mapping, Protocol, Sequence
 
 from sloshplan.errors import SceneError, SloshplanError
 from sloshplan.inputs import decode_text
+from sloshplan.outputs import write_file_atomic
 
 logger = logging.getLogger(__name__)
 
@@ -460,19 +460,8 @@ def summary_markdown(result: BatchResult) -> str:
     return "\n".join(lines) + "\n"
 
 
-def _write_atomic(path: Path, text: str) -> None:
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8", newline="") as fh:
-            fh.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
 def write_summary(result: BatchResult) -> None:
     """OUTDIR/summary.csv and OUTDIR/summary.md, each written whole then renamed into place."""
     result.outdir.mkdir(parents=True, exist_ok=True)
-    _write_atomic(result.outdir / "summary.csv", summary_csv(result.rows))
-    _write_atomic(result.outdir / "summary.md", summary_markdown(result))
+    for name, text in (("summary.csv", summary_csv(result.rows)), ("summary.md", summary_markdown(result))):
+        write_file_atomic(result.outdir / name, "OUTDIR", lambda fh, text=text: fh.write(text), newline="")

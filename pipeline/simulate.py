@@ -9,13 +9,12 @@ from __future__ import annotations
 
 import logging
 import math
-import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
 
-from sloshplan.errors import InputFileError, SceneError
+from sloshplan.errors import SceneError
+from sloshplan.outputs import check_output_file, write_file_atomic
 from sloshplan.pipeline.scene import validate_container
 from sloshplan.stages import slosh
 from sloshplan.stages.artifacts import TrayLayout
@@ -28,6 +27,8 @@ CONTAINER_OPTIONS = {"radius_m": "--radius-m", "fill_height_m": "--fill-height-m
                      "liquid.density_kg_m3": "density_kg_m3", "liquid.viscosity_pa_s": "viscosity_pa_s"}
 """The scene's container keys as simulate_file names them (its CLI options where it has them)."""
 MIN_REST_S = 3.0
+OUT_KEY = "-o"
+"""The option that names the output file (in its messages)."""
 """The output covers at least this long after the motion (CONTRACT.md)."""
 
 
@@ -72,20 +73,13 @@ def _model_name(model: str) -> str:
                          f"{', '.join(VERIFY_MODELS)}", key="--model") from None
 
 
-def _write_atomic(path: Path, header: str, table: np.ndarray) -> None:
-    """Write the CSV beside `path` under a temporary name, then rename it into place."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8", newline="\n") as fh:
-            fh.write(header + "\n")
-            fmt = ",".join(["%.6f"] + ["%.9e"] * (table.shape[1] - 1))
-            np.savetxt(fh, table, fmt=fmt, delimiter=",")
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+def _write_table(path: Path, header: str, table: np.ndarray) -> None:
+    """Write the CSV whole (`outputs.write_file_atomic`: beside `path`, then renamed into place)."""
+    def write(fh) -> None:
+        fh.write(header + "\n")
+        np.savetxt(fh, table, fmt=",".join(["%.6f"] + ["%.9e"] * (table.shape[1] - 1)), delimiter=",")
+
+    write_file_atomic(path, OUT_KEY, write, newline="\n")
 
 
 def simulate_file(motion_csv: Path, *, radius_m: float, fill_height_m: float,
@@ -98,6 +92,7 @@ def simulate_file(motion_csv: Path, *, radius_m: float, fill_height_m: float,
     t = 0 to at least t_end + max(rest_s, 3 s). Raises SceneError / InputFileError (exit code 2)
     on bad arguments or a bad file, before anything is written. Returns `out_csv`.
     """
+    check_output_file(Path(out_csv), OUT_KEY)
     radius = _positive(radius_m, "--radius-m")
     fill = _positive(fill_height_m, "--fill-height-m")
     density = _positive(density_kg_m3, "density_kg_m3")
@@ -128,7 +123,7 @@ def simulate_file(motion_csv: Path, *, radius_m: float, fill_height_m: float,
     table = np.column_stack([t_s, eta])[::step]
     header = ",".join(["t_s"] + [f"eta_{i}_m" for i in range(tray.count)])
     out = Path(out_csv)
-    _write_atomic(out, header, table)
+    _write_table(out, header, table)
     logger.info("%s: %s on %d containers, %d rows, peak %.2f mm", out, name, tray.count, table.shape[0],
                 1e3 * float(np.max(eta)))
     return out

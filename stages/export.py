@@ -32,6 +32,7 @@ import numpy as np
 from sloshplan import budget
 from sloshplan.arrays import frozen_mapping
 from sloshplan.errors import SceneError, VerificationError
+from sloshplan.outputs import make_public
 from sloshplan.stages.artifacts import (ContainerSpec, GeometricPath, PathMotion, RobotPath, TimeLaw, TrayMotion,
                                         TrayLayout, Verification)
 
@@ -314,6 +315,7 @@ def atomic_outdir(outdir: Path) -> Iterator[Path]:
         _restore_interrupted_swap(outdir)
         remove_stale_partials(outdir)
         tmp = Path(tempfile.mkdtemp(prefix=_partial_prefix(outdir), dir=outdir.parent))
+        make_public(tmp)  # the output folder reads as any folder the user makes (mkdtemp's is 0700)
         lock_fd = os.open(tmp / PARTIAL_LOCK, os.O_CREAT | os.O_RDWR, 0o600)
         fcntl.flock(lock_fd, fcntl.LOCK_EX)
     try:
