@@ -354,6 +354,17 @@ class Robot:
 # ---------------------------------------------------------------------------------------------
 
 
+def _check_ranges(path: Path, names: tuple[str, ...], q_min: np.ndarray, q_max: np.ndarray,
+                  unbounded: Any) -> None:
+    """InputFileError naming the URDF and the joint whose lower limit is above its upper one once
+    the scene's robot.joint_limits are applied (no posture of that joint is allowed: every plan
+    would end in 'no pose reaches the point')."""
+    for j, jn in enumerate(names):
+        if jn not in unbounded and not q_min[j] <= q_max[j]:
+            raise InputFileError(f"{path}: joint {jn}: its lower limit {q_min[j]:g} is above its upper limit "
+                                 f"{q_max[j]:g} (rad or m; robot.joint_limits.{jn} can set them)", file=str(path))
+
+
 def _apply_limit_overrides(names: tuple[str, ...], q_min, q_max, qd_max, qdd_max,
                            overrides: Mapping[str, Mapping[str, Any]]) -> None:
     for name, lim in overrides.items():
@@ -444,6 +455,7 @@ def load_robot(model: str, *, base_xyz_m: Sequence[float] = (0.0, 0.0, 0.0),
     qdd_max = np.full(len(names), np.inf)
     if joint_limits:
         _apply_limit_overrides(names, q_min, q_max, qd_max, qdd_max, joint_limits)
+    _check_ranges(path, names, q_min, q_max, chain.unbounded)
     qd_max = qd_max * float(velocity_scale)
     rest = None
     if q_rest_rad is not None and len(names) > 6:

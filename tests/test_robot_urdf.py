@@ -100,6 +100,20 @@ def test_chain_fk_equals_full_urdf(name):
         assert np.max(np.abs(np.asarray(Rc) - R)) <= CASADI_TOL
 
 
+def test_a_joint_whose_lower_limit_is_above_its_upper_is_bad_input_unless_the_scene_sets_it(tmp_path):
+    text = resolve_model_path("example-robot-data:ur5").read_text()
+    bad = text.replace('lower="-6.28318530718" upper="6.28318530718"', 'lower="1" upper="-1"', 1)
+    assert bad != text
+    urdf = tmp_path / "swapped.urdf"
+    urdf.write_text(bad)
+    with pytest.raises(SceneError) as err:
+        load_robot(str(urdf), tip_frame="tool0")
+    assert err.value.exit_code == 2 and "shoulder_pan_joint" in str(err.value) and "swapped.urdf" in str(err.value)
+    fixed = {"shoulder_pan_joint": {"has_position_limits": True, "min_position": -3.0, "max_position": 3.0}}
+    robot = load_robot(str(urdf), tip_frame="tool0", joint_limits=fixed)
+    assert (robot.q_min_rad[0], robot.q_max_rad[0]) == (-3.0, 3.0)
+
+
 def test_kinova_continuous_joints_are_unbounded():
     robot = load_robot("example-robot-data:kinova", tip_frame="j2s6s200_end_effector")
     names = ("j2s6s200_joint_1", "j2s6s200_joint_4", "j2s6s200_joint_6")
