@@ -93,6 +93,10 @@ def casadi_jit_options(compiler: str = "gcc", flags: list[str] | tuple[str, ...]
                             "cleanup": False}}
 
 
+CACHE_DIR_ENV = "SLOSHPLAN_CACHE_DIR"
+"""The environment variable that names the compile cache's folder."""
+
+
 def cache_directory() -> Path:
     """Where compiled OCP derivative libraries are kept across runs (SLOSHPLAN_CACHE_DIR,
     else $XDG_CACHE_HOME/sloshplan/jit, else ~/.cache/sloshplan/jit)."""
@@ -104,9 +108,6 @@ def cache_directory() -> Path:
         path = Path(base) / "sloshplan" / "jit"
     check_output_folder(path, CACHE_DIR_ENV)
     return path
-
-
-CACHE_DIR_ENV = "SLOSHPLAN_CACHE_DIR"
 
 
 OCP_JIT_ENV = "SLOSHPLAN_OCP_JIT"

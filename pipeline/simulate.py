@@ -27,9 +27,9 @@ CONTAINER_OPTIONS = {"radius_m": "--radius-m", "fill_height_m": "--fill-height-m
                      "liquid.density_kg_m3": "density_kg_m3", "liquid.viscosity_pa_s": "viscosity_pa_s"}
 """The scene's container keys as simulate_file names them (its CLI options where it has them)."""
 MIN_REST_S = 3.0
+"""The output covers at least this long after the motion (CONTRACT.md)."""
 OUT_KEY = "-o"
 """The option that names the output file (in its messages)."""
-"""The output covers at least this long after the motion (CONTRACT.md)."""
 
 
 def parse_offsets(text: str) -> list[tuple[float, float]]:

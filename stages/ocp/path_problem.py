@@ -26,6 +26,7 @@ derivatives; FATROP gets the same NLP laid out stage by stage (`transcription.fa
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
 import time
@@ -383,12 +384,24 @@ class ShapeNlp:
     diagnostics: Mapping[str, Any]
 
 
-def _save_bounds(path: Path, nlp: NlpFunctions) -> None:
-    arrays = {"lbx": nlp.lbx, "ubx": nlp.ubx, "lbg": nlp.lbg, "ubg": nlp.ubg,
-              "index": nlp.index if nlp.index is not None else np.zeros(0, np.int64)}
+def _bounds_of(nlp: NlpFunctions) -> dict[str, np.ndarray]:
+    return {"lbx": nlp.lbx, "ubx": nlp.ubx, "lbg": nlp.lbg, "ubg": nlp.ubg,
+            "index": nlp.index if nlp.index is not None else np.zeros(0, np.int64)}
+
+
+def _save_bounds(path: Path, nlp: NlpFunctions) -> dict[str, np.ndarray]:
+    """Write the NLP's bounds file beside its library (a cache that cannot take it: a warning);
+    returns the bounds."""
+    arrays = _bounds_of(nlp)
     tmp = path.with_name(f".{path.name}.{os.getpid()}.npz")
-    np.savez(tmp, **arrays)
-    os.replace(tmp, path)  # atomic: a concurrent run never reads a partial file
+    try:
+        np.savez(tmp, **arrays)
+        os.replace(tmp, path)  # atomic: a concurrent run never reads a partial file
+    except OSError as exc:
+        logger.warning("could not write the bounds file %s (%s)", path, exc)
+        with contextlib.suppress(OSError):
+            os.unlink(tmp)
+    return arrays
 
 
 BOUNDS_KEYS = ("lbx", "ubx", "lbg", "ubg", "index")
@@ -430,8 +443,7 @@ def library_nlp(shape: PathOcpShape, built: dict[str, Any]) -> ShapeNlp:
     bounds_file = library.with_suffix(".npz")
     bounds = None if "nlp" in built else load_bounds(bounds_file)
     if bounds is None:
-        _save_bounds(bounds_file, built.get("nlp") or shape_nlp(shape)[0])
-        bounds = load_bounds(bounds_file)
+        bounds = _save_bounds(bounds_file, built.get("nlp") or shape_nlp(shape)[0])
     diag = {"jit_cache_hit": hit, "jit_wall_s": time.perf_counter() - t0, "jit_library": str(library),
             "compiled": not hit}
     warm = WarmStartFunctions(*(ca.external(name, str(library)) for name in ("rollout", "kinematic_ratios_along")))
