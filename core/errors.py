@@ -87,6 +87,11 @@ class VerificationError(SloshplanError):
         self.verification = verification
 
 
+class ModelDivergedError(VerificationError):
+    """A sloshing model's heights are not finite on a motion (it ran away): no check of it holds
+    (exit 3 in a plan; `sloshplan simulate` names its motion file, exit 2)."""
+
+
 class BudgetError(SloshplanError):
     """A run's time or memory budget ran out (exit 3: no plan within the budget). `key` names
     the scene key that sets the limit or the size (e.g. budget.max_run_s, export.rate_hz)."""

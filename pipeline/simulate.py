@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from sloshplan.errors import SceneError
+from sloshplan.errors import InputFileError, ModelDivergedError, SceneError
 from sloshplan.outputs import check_output_file, write_file_atomic
 from sloshplan.pipeline.scene import validate_container
 from sloshplan.stages import slosh
@@ -112,13 +112,16 @@ def simulate_file(motion_csv: Path, *, radius_m: float, fill_height_m: float,
         raise SceneError(f"--offsets-m: {exc}", key="--offsets-m") from None
     motion = read_motion_csv(Path(motion_csv))
     constants = slosh.container_constants(radius, fill, density_kg_m3=density, viscosity_pa_s=viscosity)
-    if name == ENVELOPE:
-        t_s, eta, _ = envelope_heights(motion, tray, constants, rest_s=rest, sample_hz=sample_hz,
-                                       error_estimate=False)
-    else:
-        sim = simulate(motion, tray, constants, model=name, rest_s=rest, sample_hz=sample_hz,
-                       error_estimate=False)
-        t_s, eta = sim.t_s, sim.eta_m
+    try:
+        if name == ENVELOPE:
+            t_s, eta, _ = envelope_heights(motion, tray, constants, rest_s=rest, sample_hz=sample_hz,
+                                           error_estimate=False)
+        else:
+            sim = simulate(motion, tray, constants, model=name, rest_s=rest, sample_hz=sample_hz,
+                           error_estimate=False)
+            t_s, eta = sim.t_s, sim.eta_m
+    except ModelDivergedError as exc:  # the motion file is what it ran away on
+        raise InputFileError(f"{motion_csv}: {exc.one_line()}", file=str(motion_csv)) from None
     step = int(round(decimate))
     table = np.column_stack([t_s, eta])[::step]
     header = ",".join(["t_s"] + [f"eta_{i}_m" for i in range(tray.count)])

@@ -33,7 +33,7 @@ import numpy as np
 
 from sloshplan import budget
 from sloshplan.arrays import freeze_fields
-from sloshplan.errors import SolverError
+from sloshplan.errors import ModelDivergedError, SolverError
 from sloshplan.jit import compile_functions
 from sloshplan.stages import slosh
 from sloshplan.stages.artifacts import (ContainerCheck, SloshLimits, TrayLayout, TrayMotion,
@@ -373,6 +373,17 @@ def _time_grid(t_end_s: float, rest_s: float, sample_hz: float, n: int = 1, n_st
     return np.arange(steps + 1) * dt, dt
 
 
+def _check_finite(model_name: str, t_s: np.ndarray, eta_m: np.ndarray) -> None:
+    """ModelDivergedError where a height is not finite: the model ran away on this motion (far
+    beyond what it describes, or what a robot can do), so nothing can be said of its sloshing."""
+    bad = ~np.isfinite(eta_m)
+    if bad.any():
+        k, c = np.argwhere(bad)[0]
+        raise ModelDivergedError(f"the {model_name} sloshing model diverges on this motion: container {c}'s height "
+                                 f"is not finite from t = {t_s[k]:.4f} s (a tray acceleration far beyond a robot's?)",
+                                 model=model_name, t_s=float(t_s[k]), container=int(c))
+
+
 def simulate(motion: TrayMotion, tray: TrayLayout, constants: SloshConstants, *, model: str = "NL",
              rest_s: float = 3.0, sample_hz: float = 2000.0, integrator: str = "rk4",
              error_estimate: bool = True, initial_state: np.ndarray | None = None) -> SloshSimulation:
@@ -419,6 +430,7 @@ def simulate(motion: TrayMotion, tray: TrayLayout, constants: SloshConstants, *,
         diagnostics.update(extra)
         states = flat.reshape(steps + 1, n, m.n_states)
         eta = _heights(m, constants, states, thd)
+    _check_finite(m.name, t_grid, eta)
     diagnostics["wall_s"] = time.perf_counter() - wall0
     logger.debug("simulated %s on %d containers, %d steps, %.3f s", m.name, n, steps, diagnostics["wall_s"])
     return SloshSimulation(model=m.name, t_s=t_grid, eta_m=eta, states=states, t_end_s=t_end,

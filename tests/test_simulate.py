@@ -141,3 +141,22 @@ def test_parse_offsets():
         with pytest.raises(SceneError) as info:
             parse_offsets(junk)
         assert info.value.key == "--offsets-m" and "\n" not in info.value.one_line()
+
+
+@pytest.mark.parametrize("model", ["NL", "envelope"])
+def test_a_motion_the_model_runs_away_on_is_bad_input_naming_the_file(tmp_path, model):
+    """Samples that jump up to 80 cm in 10 ms, down as well as sideways (accelerations of the order of
+    1e4 m/s^2, the effective gravity turned over): the model's heights leave the floats; a one-line
+    error naming the file, and nothing written."""
+    rows = np.array([[0.1, -0.045761, -0.024432, -0.007592, -0.037561],
+                     [0.11, 0.032391, 0.035729, -0.015545, -0.043562],
+                     [0.111, -0.015951, 0.019550, -0.047457, -0.047802],
+                     [0.112, -0.047341, 0.030491, -0.005946, 0.012470],
+                     [1.112, 0.316337, -0.452260, 0.314444, -0.042766],
+                     [1.122, 0.076226, 0.339449, -0.266041, 0.135697]])
+    motion = write_csv(tmp_path / "jumps.csv", rows)
+    out = tmp_path / "eta.csv"
+    with pytest.raises(InputFileError) as err:
+        simulate_file(motion, radius_m=0.03, fill_height_m=0.05, model=model, out_csv=out)
+    assert "jumps.csv" in str(err.value) and "diverges" in str(err.value) and err.value.exit_code == 2
+    assert not out.exists() and not list(tmp_path.glob(".*tmp"))
