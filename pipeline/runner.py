@@ -13,11 +13,12 @@ batch (`pipeline.scene_batch`) and the thesis sweep (`pipeline.batch`) both run 
 
 from __future__ import annotations
 
+import asyncio
 import contextlib
 import logging
 import multiprocessing
 import os
-from concurrent.futures import Executor, ProcessPoolExecutor
+from concurrent.futures import Executor, ProcessPoolExecutor, ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Any, Iterator
 
@@ -108,6 +109,21 @@ def open_runner(workers: int = 2, scheduler: str | None = None, *, quiet: bool =
         yield Runner(client.get_executor(pure=False), slots, f"{label}: {slots} worker thread(s)")
 
 
+def _probe_scheduler(address: str, timeout_s: float) -> None:
+    """Open and close one Dask connection to `address` (its handshake included) within
+    `timeout_s`, in a thread of its own event loop; raises what it met (TimeoutError past it).
+    Client(address, timeout=...) itself waited for ever on a port that answers but is not a Dask
+    scheduler (an HTTP server: no reply to the handshake)."""
+    from distributed.comm import connect
+
+    async def probe() -> None:
+        comm = await asyncio.wait_for(connect(address, timeout=timeout_s), timeout_s)
+        await comm.close()
+
+    with ThreadPoolExecutor(1, thread_name_prefix="sloshplan-dask-probe") as pool:
+        pool.submit(asyncio.run, probe()).result()
+
+
 @contextlib.contextmanager
 def _dask_client(workers: int, scheduler: str) -> Iterator[tuple[Any, str]]:
     """A connected dask.distributed Client (and its LocalCluster for 'local'), closed afterwards."""
@@ -122,12 +138,15 @@ def _dask_client(workers: int, scheduler: str) -> Iterator[tuple[Any, str]]:
                                    dashboard_address=None)
             client, label = Client(cluster), f"Dask LocalCluster ({workers} processes)"
         else:
+            _probe_scheduler(scheduler, DASK_CONNECT_TIMEOUT_S)
             client, label = Client(scheduler, timeout=DASK_CONNECT_TIMEOUT_S), f"Dask {scheduler}"
-    except (OSError, TimeoutError, ValueError) as exc:
+    except Exception as exc:  # noqa: BLE001  a peer that is not a Dask scheduler fails in many ways
+        # (an HTTP server's reply read as a frame length asked for exabytes: MemoryError)
         if cluster is not None:
             cluster.close()
+        why = str(exc) or f"no Dask handshake within {DASK_CONNECT_TIMEOUT_S:g} s"
         raise SceneError(f"--scheduler {scheduler}: cannot connect to a Dask scheduler "
-                         f"({type(exc).__name__}: {exc})", key="--scheduler") from None
+                         f"({type(exc).__name__}: {why})", key="--scheduler") from None
     try:
         yield client, label
     finally:
