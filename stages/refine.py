@@ -68,6 +68,10 @@ that it ends where a plan from scratch of the same scene ends. matrix_arc with i
 the moved path as the start: 18-21 iterations). The plan is checked in continuous time as any other."""
 GUESS_MARGIN = 0.9
 """The time-scaled warm start is stretched until its peak is this fraction of the OCP limit."""
+GUESS_RUNAWAY = 1.0e6
+"""A prescribed law whose model rollout leaves this many times the sloshing limit does not fit,
+and its residual bound is not computed: the model has run away (the bound's energy overflowed
+float64 on a 10-interval NL rollout of a too-short law)."""
 SMOOTH_WARM_STARTS = ("poly7", "modified_trapezoid")
 """Smooth laws tried besides the given one when warm-starting (see `warm_start`)."""
 MULTI_START_DURATION_S = 5.0
@@ -547,6 +551,8 @@ def _guess_peak(problem: RefinementProblem, nodes: np.ndarray, jerk: np.ndarray,
     inputs = np.vstack([nodes[:, :-1], jerk[None, :] / problem.u_ref, h * np.ones((1, N))])
     zs = np.asarray(problem.rollout(np.zeros(4 * nc), inputs, problem.params()))  # (4 nc, N)
     zs = np.hstack([np.zeros((4 * nc, 1)), zs])
+    if not np.max(np.abs(zs), initial=0.0) <= GUESS_RUNAWAY * problem.limit_over_ref:  # NaN too
+        return math.inf, zs
     model = problem.model
     c = problem.constants
     worst = 0.0

@@ -16,7 +16,7 @@ from pathlib import Path
 from typing import Any
 
 import yaml
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 from typer.testing import CliRunner
 
@@ -220,8 +220,23 @@ def _run(tmp: Path, scene: dict) -> int:
     return res.exit_code
 
 
+RUNAWAY_GUESS = {  # found by a random (not derandomized) run of this test: the feasible-guess search
+    # rolled the NL model out on a 10-interval grid too coarse for it; its energy overflowed float64
+    # (a RuntimeWarning, so an internal error here): now exit 3, the grid named as too coarse
+    "name": "a", "tray": {"containers_xy_m": [[0.0, 0.0]]},
+    "container": {"radius_m": 0.03125, "fill_height_m": 0.0625},
+    "motion": {"kind": "path", "degree": 2, "theta_rad": [0.0, 0.0],
+               "control_points_m": [[0.0, 0.0, 1.0], [0.05, 0.0, 1.0], [0.1, 0.0, 1.0], [0.15, 0.0, 1.0],
+                                    [0.4, 0.0, 1.21875]]},
+    "slosh": {"eta_limit_m": 0.015625, "rest_s": 1.0},
+    "limits": {"tray_velocity_m_s": 0.5, "tray_acceleration_m_s2": 2.0},
+    "optimizer": {"model": "NL", "n_intervals": 10, "max_rounds": 1, "max_solve_s": 10.0},
+    "export": {"rate_hz": 50.0, "hold_s": 0.0, "plots": False, "mcap": False}, "budget": {"max_run_s": 20.0}}
+
+
 @settings(max_examples=RUN_EXAMPLES // 2, **COMMON)
 @given(scene=valid_scenes())
+@example(scene=RUNAWAY_GUESS)
 def test_run_of_generated_valid_scenes_ends_cleanly(tmp_path_factory, scene):
     _run(tmp_path_factory.mktemp("r"), scene)
 
