@@ -124,6 +124,18 @@ def _probe_scheduler(address: str, timeout_s: float) -> None:
         pool.submit(asyncio.run, probe()).result()
 
 
+def _remote_client(client_class: Any, scheduler: str) -> Any:
+    """A Client of the running scheduler at `scheduler`, or SceneError naming --scheduler."""
+    try:
+        _probe_scheduler(scheduler, DASK_CONNECT_TIMEOUT_S)
+        return client_class(scheduler, timeout=DASK_CONNECT_TIMEOUT_S)
+    except Exception as exc:  # noqa: BLE001  a peer that is not a Dask scheduler fails in many ways
+        # (an HTTP server's reply read as a frame length asked for exabytes: MemoryError)
+        why = str(exc) or f"no Dask handshake within {DASK_CONNECT_TIMEOUT_S:g} s"
+        raise SceneError(f"--scheduler {scheduler}: cannot connect to a Dask scheduler "
+                         f"({type(exc).__name__}: {why})", key="--scheduler") from None
+
+
 @contextlib.contextmanager
 def _dask_client(workers: int, scheduler: str) -> Iterator[tuple[Any, str]]:
     """A connected dask.distributed Client (and its LocalCluster for 'local'), closed afterwards."""
@@ -138,15 +150,12 @@ def _dask_client(workers: int, scheduler: str) -> Iterator[tuple[Any, str]]:
                                    dashboard_address=None)
             client, label = Client(cluster), f"Dask LocalCluster ({workers} processes)"
         else:
-            _probe_scheduler(scheduler, DASK_CONNECT_TIMEOUT_S)
-            client, label = Client(scheduler, timeout=DASK_CONNECT_TIMEOUT_S), f"Dask {scheduler}"
-    except Exception as exc:  # noqa: BLE001  a peer that is not a Dask scheduler fails in many ways
-        # (an HTTP server's reply read as a frame length asked for exabytes: MemoryError)
+            client, label = _remote_client(Client, scheduler), f"Dask {scheduler}"
+    except (OSError, TimeoutError, ValueError) as exc:
         if cluster is not None:
             cluster.close()
-        why = str(exc) or f"no Dask handshake within {DASK_CONNECT_TIMEOUT_S:g} s"
-        raise SceneError(f"--scheduler {scheduler}: cannot connect to a Dask scheduler "
-                         f"({type(exc).__name__}: {why})", key="--scheduler") from None
+        raise SceneError(f"--scheduler {scheduler}: cannot start a Dask LocalCluster "
+                         f"({type(exc).__name__}: {exc})", key="--scheduler") from None
     try:
         yield client, label
     finally:
