@@ -104,6 +104,13 @@ def peak_reduction_percent(eta_max_nopt_m: float, eta_max_opt_m: float) -> float
     return 100.0 * (eta_max_nopt_m - eta_max_opt_m) / eta_max_nopt_m
 
 
+def _finite_extreme(values: list[float], pick) -> float | None:
+    """min or max (`pick`) of the finite values, None when there is none (no container of the
+    baseline sloshes: gamma is undefined for every one, e.g. a purely vertical move)."""
+    finite = [v for v in values if math.isfinite(v)]
+    return float(pick(finite)) if finite else None
+
+
 def baseline_comparison(path: GeometricPath, tray: TrayLayout, constants: SloshConstants,
                         limits: SloshLimits, optimized_verification: Verification,
                         baselines: Mapping[str, TimeLaw], *, model: str = "NL",
@@ -128,10 +135,10 @@ def baseline_comparison(path: GeometricPath, tray: TrayLayout, constants: SloshC
         out["baselines"][name] = {
             "t_end_s": law.t_end_s, "passed": ver.passed, "eta_max_m": peaks,
             "eta_residual_max_m": [c.eta_residual_max_m for c in ver.containers],
-            "gamma_percent": gamma, "gamma_min_percent": float(np.nanmin(gamma)),
-            "gamma_max_percent": float(np.nanmax(gamma)),
+            "gamma_percent": gamma, "gamma_min_percent": _finite_extreme(gamma, min),
+            "gamma_max_percent": _finite_extreme(gamma, max),
             "joint_speed_ratio": law.diagnostics.get("joint_speed_ratio"),
         }
-        logger.info("baseline %s: peak %.2f mm, gamma %.1f-%.1f %%", name, 1e3 * max(peaks),
+        logger.info("baseline %s: peak %.2f mm, gamma %s-%s %%", name, 1e3 * max(peaks),
                     out["baselines"][name]["gamma_min_percent"], out["baselines"][name]["gamma_max_percent"])
     return out

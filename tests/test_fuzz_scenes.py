@@ -234,9 +234,20 @@ RUNAWAY_GUESS = {  # found by a random (not derandomized) run of this test: the 
     "export": {"rate_hz": 50.0, "hold_s": 0.0, "plots": False, "mcap": False}, "budget": {"max_run_s": 20.0}}
 
 
+VERTICAL_MOVE = {  # found the same way: straight up, so nothing sloshes, not even the baselines; the
+    # peak cut vs each baseline (eq. 5.9) is then undefined for every container (np.nanmin of
+    # all-NaN warned): now no peak-cut figure
+    **RUNAWAY_GUESS,
+    "motion": {"kind": "path", "degree": 2, "theta_rad": [0.0, 0.0],
+               "control_points_m": [[0.0, 0.0, 1.0], [0.0, 0.0, 1.25], [0.0, 0.0, 1.5]]},
+    "slosh": {"eta_limit_m": 0.03125, "rest_s": 1.0},
+    "limits": {"tray_velocity_m_s": 1.0, "tray_acceleration_m_s2": 2.0}}
+
+
 @settings(max_examples=RUN_EXAMPLES // 2, **COMMON)
 @given(scene=valid_scenes())
 @example(scene=RUNAWAY_GUESS)
+@example(scene=VERTICAL_MOVE)
 def test_run_of_generated_valid_scenes_ends_cleanly(tmp_path_factory, scene):
     _run(tmp_path_factory.mktemp("r"), scene)
 
