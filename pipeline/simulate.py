@@ -15,7 +15,7 @@ import numpy as np
 
 from sloshplan.errors import InputFileError, ModelDivergedError, SceneError
 from sloshplan.outputs import check_output_file, write_file_atomic
-from sloshplan.pipeline.scene import validate_container
+from sloshplan.pipeline.scene import TRAY_BOUND_M, validate_container
 from sloshplan.stages import slosh
 from sloshplan.stages.artifacts import TrayLayout
 from sloshplan.stages.motion import read_motion_csv
@@ -49,6 +49,9 @@ def parse_offsets(text: str) -> list[tuple[float, float]]:
             raise SceneError(f"{key}: container {k}: not a number in {item.strip()!r}", key=key) from None
         if not (math.isfinite(x) and math.isfinite(y)):
             raise SceneError(f"{key}: container {k}: offsets must be finite, got {item.strip()!r}", key=key)
+        if math.hypot(x, y) > TRAY_BOUND_M:
+            raise SceneError(f"{key}: container {k}: {math.hypot(x, y):.6g} m from O', farther than any tray is "
+                             f"long ({TRAY_BOUND_M:g} m, as in a scene): a length in mm typed as m?", key=key)
         offsets.append((x, y))
     return offsets
 

@@ -137,7 +137,7 @@ def test_bad_arguments(tmp_path, kwargs, key, text):
 def test_parse_offsets():
     assert parse_offsets("0.1,0;-0.1,0.05") == [(0.1, 0.0), (-0.1, 0.05)]
     assert parse_offsets(" 0 , 0 ;") == [(0.0, 0.0)]
-    for junk in ("", "0.1", "0.1,0;abc,1", "1,2,3", "nan,0", "0.1,0;;0.2,0"):
+    for junk in ("", "0.1", "0.1,0;abc,1", "1,2,3", "nan,0", "0.1,0;;0.2,0", "1e308,0", "0,5.001"):
         with pytest.raises(SceneError) as info:
             parse_offsets(junk)
         assert info.value.key == "--offsets-m" and "\n" not in info.value.one_line()
