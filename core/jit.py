@@ -24,7 +24,7 @@ from functools import lru_cache
 from pathlib import Path
 from typing import Any, Callable, Iterator
 
-from sloshplan import budget
+from sloshplan import budget, switches
 from sloshplan.elf import library_damage
 from sloshplan.errors import SceneError
 from sloshplan.outputs import check_output_folder
@@ -110,7 +110,7 @@ def cache_directory() -> Path:
     return path
 
 
-OCP_JIT_ENV = "SLOSHPLAN_OCP_JIT"
+OCP_JIT_ENV = switches.OCP_JIT_ENV
 """Environment switch of the OCP compile when a scene says `optimizer.jit: auto` (0/off: the
 CasADi virtual machine; the test suite sets it)."""
 
@@ -119,7 +119,7 @@ def ocp_jit_wanted(option: str) -> bool:
     """Compile an OCP? `option` is optimizer.jit: on / off, or auto: on unless OCP_JIT_ENV says off."""
     if option != "auto":
         return option == "on"
-    return os.environ.get(OCP_JIT_ENV, "1").strip().lower() not in ("0", "off", "false", "no")
+    return switches.switch(OCP_JIT_ENV) == "on"
 
 
 def source_version(package_dir: Path, names: tuple[str, ...]) -> str:
@@ -225,7 +225,7 @@ iteration at -O1, 13.7 at -O2, 12.9 at -O3, 13.5 at -O1 -march=native, 12.0 at -
 -march=native, 11.9 / 11.4 at -O3 -march=native; the same iterations, t_end within 5e-12 s.
 gcc took 48, 90, 134, 53, 110 and 111 s (peak memory 0.8-0.9 GB). Too slow for a run's first
 plan of a shape; worth it for a line that plans one shape all day."""
-NATIVE_ENV = "SLOSHPLAN_NATIVE"
+NATIVE_ENV = switches.NATIVE_ENV
 """0/off: never load native builds (the -O1 library, as on a machine without them)."""
 
 
@@ -302,7 +302,7 @@ def native_path(library: Path) -> Path:
 
 def loadable_native(library: Path) -> Path | None:
     """The native build of `library` for this CPU if there is one (and NATIVE_ENV allows it)."""
-    if os.environ.get(NATIVE_ENV, "1").strip().lower() in ("0", "off", "false", "no"):
+    if switches.switch(NATIVE_ENV) == "off":
         return None
     path = native_path(library)
     return path if path.exists() and not _discard_damaged(path) else None

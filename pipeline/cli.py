@@ -28,6 +28,7 @@ from sloshplan import budget  # noqa: E402  (its clock starts with the process)
 from sloshplan import jit  # noqa: E402
 from sloshplan.errors import SceneError, SloshplanError  # noqa: E402
 from sloshplan.outputs import check_output_folder  # noqa: E402
+from sloshplan.switches import check_switches  # noqa: E402
 
 logger = logging.getLogger(__name__)
 
@@ -56,6 +57,7 @@ def _guarded(fn: Callable[..., Any]) -> Callable[..., Any]:
     @functools.wraps(fn)
     def wrapper(*args: Any, **kwargs: Any) -> Any:
         try:
+            check_switches()  # a typo in an on/off variable is bad input before anything starts
             return fn(*args, **kwargs)
         except typer.Exit:
             raise

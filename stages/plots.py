@@ -30,7 +30,7 @@ from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 
-from sloshplan import budget
+from sloshplan import budget, switches
 from sloshplan.stages.artifacts import PathMotion
 from sloshplan.stages.slosh import FRICTION_ROWS
 
@@ -286,7 +286,7 @@ def write_plots(outdir: Path, plan: Any, js: Any = None) -> list[str]:
     return _render(figure_jobs(plan, js), outdir)
 
 
-FORK_ENV = "SLOSHPLAN_PLOT_FORK"
+FORK_ENV = switches.PLOT_FORK_ENV
 """0: draw every figure in the exporting process (default: a forked child draws CHILD_SHARE)."""
 CHILD_SHARE = 2 / 3
 """The share of the figures a forked child draws while the exporting process writes the other
@@ -301,7 +301,7 @@ def _can_fork(n_jobs: int) -> bool:
     """Fork only where it is safe and worth it: Linux, one thread (a child of a threaded process
     may inherit a lock another thread holds), two figures or more, not switched off."""
     return (n_jobs >= 2 and sys.platform.startswith("linux") and threading.active_count() == 1
-            and os.environ.get(FORK_ENV, "1").strip().lower() not in ("0", "off", "false", "no"))
+            and switches.switch(FORK_ENV) == "on")
 
 
 PR_SET_PDEATHSIG = 1

@@ -31,7 +31,7 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from sloshplan import budget
+from sloshplan import budget, switches
 from sloshplan.arrays import freeze_fields
 from sloshplan.errors import ModelDivergedError, SolverError
 from sloshplan.jit import compile_functions
@@ -59,7 +59,7 @@ RK4_CHUNK_STEPS = 2000
 
 RK4_ORDER = 4
 
-JIT_ENV = "SLOSHPLAN_CASADI_JIT"
+JIT_ENV = switches.CASADI_JIT_ENV
 JIT_MIN_CONTAINER_STEPS = 10_000
 """auto: compile the RK4 step when containers x steps reaches this. Measured on this machine: the
 compile takes 0.19 / 0.30 / 0.59 s for 1 / 4 / 8 NL containers (then it is in the disk cache); a
@@ -198,10 +198,10 @@ def keep_compiled(model_name: str, constants: SloshConstants, n: int) -> bool:
 def jit_wanted(n: int, steps: int, model_name: str | None = None, constants: SloshConstants | None = None) -> bool:
     """Compile the RK4 step to machine code? Env SLOSHPLAN_CASADI_JIT = auto (default) | 0 | 1;
     auto: long runs, and the checks `keep_compiled` names."""
-    mode = os.environ.get(JIT_ENV, "auto").strip().lower()
-    if mode in ("0", "off", "false", "no"):
+    mode = switches.switch(JIT_ENV)
+    if mode == "off":
         return False
-    if mode in ("1", "on", "true", "yes"):
+    if mode == "on":
         return _compiler_available()
     if (model_name, constants, n) in _KEPT_COMPILED:
         return True
