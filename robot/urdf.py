@@ -42,6 +42,18 @@ EXAMPLE_ROBOT_DATA = {
 CHAIN_JOINT_TYPES = ("revolute", "continuous", "prismatic", "fixed")
 #: How many names an error message lists before "...".
 MAX_LISTED = 40
+#: A joint origin farther than this from its parent link (m) is a scale error, as a path point
+#: beyond the scene's workspace bound (100 m): 1e300 m ran the IK's SVD into NaN (an internal error).
+ORIGIN_BOUND_M = 100.0
+#: An origin's roll, pitch or yaw beyond this (rad) is not an angle a description means.
+ANGLE_BOUND_RAD = 100.0
+#: A joint axis shorter than this (or longer than its inverse) is not a direction: pinocchio
+#: normalizes the axis, and from "0 0 0" it built a joint that scales instead of rotating.
+AXIS_NORM_RANGE = (1.0e-6, 1.0e6)
+#: The <limit> attributes read as numbers (pinocchio refused a NaN or inf with "not a valid URDF").
+LIMIT_ATTRIBUTES = ("lower", "upper", "velocity", "effort")
+#: Of those, the magnitudes (>= 0; velocity 0 reads as "not given", see robot.model).
+NONNEGATIVE_LIMITS = ("velocity", "effort")
 
 
 @dataclass(frozen=True)
@@ -102,6 +114,50 @@ def _floats(text: str | None, default: tuple[float, ...]) -> np.ndarray:
     return np.array([float(v) for v in text.split()] if text else default, dtype=float)
 
 
+def _vector(path: Path, joint: ET.Element, tag: str, attr: str, default: tuple[float, ...]) -> np.ndarray:
+    """The joint's <tag attr="x y z"> as three finite numbers (`default` when absent); InputFileError
+    naming the joint otherwise."""
+    element = joint.find(tag)
+    text = None if element is None else element.get(attr)
+    try:
+        v = _floats(text, default)
+    except ValueError:
+        v = np.full(0, np.nan)
+    if v.shape != (3,) or not np.all(np.isfinite(v)):
+        raise InputFileError(f"{path}: joint {joint.get('name')!r}: <{tag} {attr}={text!r}> is not three finite "
+                             "numbers", file=str(path))
+    return v
+
+
+def _check_joint(path: Path, joint: ET.Element) -> None:
+    """A chain joint's origin, axis and limits: numbers in the ranges a robot description can mean."""
+    where = f"{path}: joint {joint.get('name')!r}"
+    xyz = _vector(path, joint, "origin", "xyz", (0.0, 0.0, 0.0))
+    if math.hypot(*xyz) > ORIGIN_BOUND_M:
+        raise InputFileError(f"{where}: origin {math.hypot(*xyz):.3g} m from its parent link, beyond "
+                             f"{ORIGIN_BOUND_M:g} m (a length in mm typed as m?)", file=str(path))
+    rpy = _vector(path, joint, "origin", "rpy", (0.0, 0.0, 0.0))
+    if np.max(np.abs(rpy)) > ANGLE_BOUND_RAD:
+        raise InputFileError(f"{where}: origin rpy beyond {ANGLE_BOUND_RAD:g} rad (an angle in degrees?)",
+                             file=str(path))
+    if joint.get("type") == "fixed":
+        return
+    norm = math.hypot(*_vector(path, joint, "axis", "xyz", (1.0, 0.0, 0.0)))
+    if not AXIS_NORM_RANGE[0] <= norm <= AXIS_NORM_RANGE[1]:
+        raise InputFileError(f"{where}: axis of length {norm:.3g} is not a direction", file=str(path))
+    limit = joint.find("limit")
+    for attr in LIMIT_ATTRIBUTES:
+        text = None if limit is None else limit.get(attr)
+        try:
+            ok = text is None or math.isfinite(float(text))
+        except ValueError:
+            ok = False
+        if not ok:
+            raise InputFileError(f"{where}: <limit {attr}={text!r}> is not a finite number", file=str(path))
+        if text is not None and attr in NONNEGATIVE_LIMITS and float(text) < 0:
+            raise InputFileError(f"{where}: <limit {attr}={text!r}> is negative", file=str(path))
+
+
 def _axis_rotation(axis: np.ndarray, angle: float) -> np.ndarray:
     a = axis / np.linalg.norm(axis)
     K = np.array([[0.0, -a[2], a[1]], [a[2], 0.0, -a[0]], [-a[1], a[0], 0.0]])
@@ -127,7 +183,7 @@ def _locked_origin(joint: ET.Element, value: float) -> tuple[str, str]:
     xyz = _floats(None if origin is None else origin.get("xyz"), (0.0, 0.0, 0.0))
     rpy = _floats(None if origin is None else origin.get("rpy"), (0.0, 0.0, 0.0))
     axis_el = joint.find("axis")
-    axis = _floats(None if axis_el is None else axis_el.get("xyz"), (1.0, 0.0, 0.0))
+    axis = _floats(None if axis_el is None else axis_el.get("xyz"), (1.0, 0.0, 0.0))  # checked: _check_joint
     R = rpy_to_rotation(tuple(rpy))
     if joint.get("type") == "prismatic":
         xyz = xyz + R @ (axis / np.linalg.norm(axis)) * value
@@ -201,6 +257,7 @@ def extract_chain(path: Path, *, tip_frame: str | None = None, base_frame: str |
         if kind not in CHAIN_JOINT_TYPES:
             raise InputFileError(f"{path}: joint {name!r} on the chain is {kind}; supported: "
                                  f"{', '.join(CHAIN_JOINT_TYPES)}", file=str(path))
+        _check_joint(path, j)
         if j.find("mimic") is not None and name not in locked:
             key = "robot.locked_joints_rad"
             raise SceneError(f"{key}: joint {name!r} on the chain mimics {j.find('mimic').get('joint')!r}; "

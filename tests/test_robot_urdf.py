@@ -114,6 +114,38 @@ def test_a_joint_whose_lower_limit_is_above_its_upper_is_bad_input_unless_the_sc
     assert (robot.q_min_rad[0], robot.q_max_rad[0]) == (-3.0, 3.0)
 
 
+@pytest.mark.parametrize("old, new, words", [
+    ('xyz="0.0 0.0 0.089159"', 'xyz="1e300 0.0 0.089159"', ["origin 1e+300 m", "beyond 100 m"]),  # was LinAlgError
+    ('xyz="0.0 0.0 0.089159"', 'xyz="0.0 nan 0.089159"', ["<origin xyz=", "three finite numbers"]),
+    ('xyz="0.0 0.0 0.089159"', 'xyz="0.0 0.089159"', ["<origin xyz=", "three finite numbers"]),
+    ('rpy="0.0 0.0 0.0" xyz="0.0 0.0 0.089159"', 'rpy="0.0 1e20 0.0" xyz="0.0 0.0 0.089159"', ["rpy beyond 100 rad"]),
+    ('<axis xyz="0 0 1"/>\n    <limit effort="150.0"', '<axis xyz="0 0 0"/>\n    <limit effort="150.0"',
+     ["axis of length 0 is not a direction"]),  # pinocchio built a joint that scales instead of rotating
+    ('<axis xyz="0 0 1"/>\n    <limit effort="150.0"', '<axis xyz="0 0 1e-300"/>\n    <limit effort="150.0"',
+     ["axis of length 1e-300"]),
+    ('<axis xyz="0 0 1"/>\n    <limit effort="150.0"', '<axis xyz="0 z 1"/>\n    <limit effort="150.0"',
+     ["<axis xyz='0 z 1'>"]),
+    ('upper="6.28318530718" velocity="3.15"', 'upper="inf" velocity="3.15"', ["<limit upper='inf'>"]),
+    ('upper="6.28318530718" velocity="3.15"', 'upper="6.28318530718" velocity="nan"', ["<limit velocity='nan'>"]),
+    ('upper="6.28318530718" velocity="3.15"', 'upper="6.28318530718" velocity="-3.15"', ["velocity='-3.15'> is negative"]),
+])
+def test_a_chain_joint_whose_origin_axis_or_limits_are_not_numbers_a_robot_can_mean_is_bad_input(tmp_path, old, new,
+                                                                                              words):
+    text = resolve_model_path("example-robot-data:ur5").read_text()
+    i = text.index('name="shoulder_pan_joint"')
+    head, tail = text[:i], text[i:]
+    assert old in tail
+    urdf = tmp_path / "edited.urdf"
+    urdf.write_text(head + tail.replace(old, new, 1))
+    with pytest.raises(SceneError) as err:
+        load_robot(str(urdf), tip_frame="tool0")
+    message = str(err.value)
+    assert err.value.exit_code == 2 and "shoulder_pan_joint" in message and "edited.urdf" in message
+    for w in words:
+        assert w in message, message
+    load_robot(str(resolve_model_path("example-robot-data:ur5")), tip_frame="tool0")  # the file as shipped loads
+
+
 def test_kinova_continuous_joints_are_unbounded():
     robot = load_robot("example-robot-data:kinova", tip_frame="j2s6s200_end_effector")
     names = ("j2s6s200_joint_1", "j2s6s200_joint_4", "j2s6s200_joint_6")
