@@ -99,13 +99,15 @@ CACHE_DIR_ENV = "SLOSHPLAN_CACHE_DIR"
 
 def cache_directory() -> Path:
     """Where compiled OCP derivative libraries are kept across runs (SLOSHPLAN_CACHE_DIR,
-    else $XDG_CACHE_HOME/sloshplan/jit, else ~/.cache/sloshplan/jit)."""
-    root = os.environ.get(CACHE_DIR_ENV)
+    else $XDG_CACHE_HOME/sloshplan/jit, else ~/.cache/sloshplan/jit). A leading ~ is the home
+    folder, as in a shell (a service's environment file does not expand it: a folder named "~"
+    in the working directory was made)."""
+    root = os.environ.get(CACHE_DIR_ENV, "").strip()
     if root:
-        path = Path(root)
+        path = Path(os.path.expanduser(root))
     else:
-        base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
-        path = Path(base) / "sloshplan" / "jit"
+        base = os.environ.get("XDG_CACHE_HOME", "").strip() or os.path.join("~", ".cache")
+        path = Path(os.path.expanduser(base)) / "sloshplan" / "jit"
     check_output_folder(path, CACHE_DIR_ENV)
     return path
 

@@ -161,3 +161,18 @@ def test_a_cache_folder_that_cannot_be_made_is_bad_input_naming_it(tmp_path, bel
     lines = out.stderr.strip().splitlines()
     assert len(lines) == 1 and jit.CACHE_DIR_ENV in lines[0] and "is not a folder" in lines[0], out.stderr
     assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.parametrize("value, expected", [("~/cache", "home/cache"), ("  ~/cache  ", "home/cache"),
+                                             ("", "home/.cache/sloshplan/jit"), ("   ", "home/.cache/sloshplan/jit")])
+def test_the_cache_folder_reads_a_leading_tilde_as_home(tmp_path, monkeypatch, value, expected):
+    # A service's environment file passes "~/cache" as it is: that made a folder named "~" in the working folder.
+    monkeypatch.setenv("HOME", str(tmp_path / "home"))
+    monkeypatch.delenv("XDG_CACHE_HOME", raising=False)
+    monkeypatch.setenv(jit.CACHE_DIR_ENV, value)
+    monkeypatch.chdir(tmp_path)
+    assert jit.cache_directory() == tmp_path / expected
+    monkeypatch.delenv(jit.CACHE_DIR_ENV)
+    monkeypatch.setenv("XDG_CACHE_HOME", "~/xdg")
+    assert jit.cache_directory() == tmp_path / "home/xdg/sloshplan/jit"
+    assert not (tmp_path / "~").exists()
