@@ -9,6 +9,7 @@ SI units everywhere; key names carry their unit (``radius_m``, ``theta_rad``).
 from __future__ import annotations
 
 import logging
+import os
 from pathlib import Path
 from typing import Annotated, Any, Literal, Mapping
 
@@ -132,8 +133,11 @@ class RobotModel(_Model):
         return self
 
     def load_kwargs(self, *, base_dir: Path | None = None) -> dict[str, Any]:
-        """Keyword arguments for :func:`sloshplan.robot.load_robot` (model path made absolute)."""
+        """Keyword arguments for :func:`sloshplan.robot.load_robot` (model path made absolute: a
+        leading ~ is the home folder, another relative path is relative to `base_dir`)."""
         model = self.model
+        if model.startswith("~"):
+            model = os.path.expanduser(model)
         if (model not in SHIPPED_ROBOT_JOINTS and not model.startswith(ERD_PREFIX) and base_dir is not None
                 and not Path(model).is_absolute()):
             model = str((base_dir / model).resolve())

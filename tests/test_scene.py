@@ -131,6 +131,15 @@ def test_joint_limits_moveit_style():
     assert info.value.key == "robot.joint_limits.joint_1.max_position"
 
 
+def test_a_urdf_path_is_relative_to_the_scene_file_and_a_leading_tilde_is_home(tmp_path, monkeypatch):
+    monkeypatch.setenv("HOME", str(tmp_path / "home"))
+    at = lambda model: parse_scene(with_("robot.model", model)).robot.load_kwargs(base_dir=tmp_path / "scenes")  # noqa: E731
+    assert at("~/robots/arm.urdf")["model"] == str(tmp_path / "home/robots/arm.urdf")  # was scenes/~/robots/...
+    assert at("robots/arm.urdf")["model"] == str(tmp_path / "scenes/robots/arm.urdf")
+    assert at("/abs/arm.urdf")["model"] == "/abs/arm.urdf"
+    assert at("comau-smartsix")["model"] == "comau-smartsix"
+
+
 def test_load_scene_file_errors(tmp_path):
     missing = tmp_path / "nope.yaml"
     with pytest.raises(SceneError, match="no such scene file") as info:
