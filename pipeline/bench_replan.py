@@ -103,7 +103,7 @@ def _replan_row(r: Any, move_m: float) -> dict[str, Any]:
             "passed": bool(r.verification.passed) if r.verification is not None else False,
             "iterations": [h["iterations"] for h in ref.history] if ref is not None else None,
             "stages_s": {x.name: x.wall_s for x in r.pipeline.records}, "breakdown_s": _breakdown(r),
-            "error": None if r.ok else r.error.one_line()}
+            "error": None if r.ok else r.error.one_line(), "from_scratch": getattr(r, "warm_failure", None) is not None}
 
 
 def _median(rows: Sequence[Mapping[str, Any]], get: Callable[[Mapping[str, Any]], Any]) -> float | None:
@@ -314,7 +314,7 @@ def replanner_markdown(rep: Mapping[str, Any] | None) -> list[str]:
     for r in rep["moves"]:
         out.append(f"| {100 * r['move_m']:.1f} | {_f(r['wall_s'])} | {_f(r['solve_time_s'])} | "
                    f"{'+'.join(map(str, r['iterations'] or [])) or '-'} | {_f(r['t_end_s'], '.4f')} | "
-                   f"{r['passed'] if r['ok'] else r['error']} |")
+                   f"{r['passed'] if r['ok'] else r['error']}{' (from scratch)' if r.get('from_scratch') else ''} |")
     return out + [""]
 
 

@@ -26,17 +26,18 @@ from __future__ import annotations
 import logging
 import math
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, Sequence
 
 import numpy as np
 
 from sloshplan import jit
-from sloshplan.errors import SceneError
+from sloshplan.errors import SceneError, SolverError, VerificationError
 from sloshplan.pipeline.run import PipelineResult, container_constants_of, make_plan, planned_while_compiling, run
 from sloshplan.pipeline.scene import load_scene, parse_scene
 from sloshplan.stages import verify
+from sloshplan.stages.ocp.rounds import TIME_LIMIT_STATUSES
 from sloshplan.stages.refine import RefineOptions, prepare_replan
 
 logger = logging.getLogger(__name__)
@@ -49,6 +50,7 @@ class PlanResult:
     pipeline: PipelineResult
     wall_s: float
     base_dir: Path | None = None
+    warm_failure: str | None = None  # a re-plan planned from scratch: why its warm start failed (one line)
 
     @property
     def ok(self) -> bool:
@@ -141,12 +143,21 @@ class Planner:
 
     def replan(self, goal_m: Sequence[float]) -> PlanResult:
         """Move the goal (the last control point, or the last point) to `goal_m` (m) and plan again
-        from the last verified plan (from scratch if there is none)."""
+        from the last verified plan (from scratch if there is none). When the sloshing OCP does not
+        get there from that plan (a goal moved far: more than REPLAN_MAX_ITERATIONS iterations a
+        solve, or a failed round), the moved scene is planned from scratch, as `run` plans it
+        (`warm_failure` says why; the wall counts both)."""
         scene = moved_goal(self._scene, goal_m)
         last = self._last.pipeline if self._last is not None and self._last.ok else None
         warm = None if last is None or last.refinement is None else last.refinement.warm
-        result = self._run(scene, warm=warm, previous_joints=None if last is None else last.robot_path,
-                           robot=None if last is None else last.robot)
+        joints = {"previous_joints": None if last is None else last.robot_path,
+                  "robot": None if last is None else last.robot}
+        result = self._run(scene, warm=warm, **joints)
+        if warm is not None and _warm_start_lost(result.pipeline):
+            why = result.error.one_line()
+            logger.info("the re-plan from the last plan failed (%s); planning the moved scene from scratch", why)
+            again = self._run(scene, warm=None, **joints)
+            result = replace(again, wall_s=result.wall_s + again.wall_s, warm_failure=why)
         if result.ok:
             self._scene = scene
         return result
@@ -177,6 +188,17 @@ class Planner:
         if result.ok:
             self._last = result
         return result
+
+
+def _warm_start_lost(pipe: PipelineResult) -> bool:
+    """Whether a re-plan failed in its sloshing OCP for want of a start (a solve that did not
+    converge, a check that never passed), not for its input or its time (a plan from scratch
+    would then fail as well, or take as long again)."""
+    if pipe.ok or pipe.failed_stage != "refine":
+        return False
+    if isinstance(pipe.error, SolverError):
+        return pipe.error.status not in TIME_LIMIT_STATUSES
+    return isinstance(pipe.error, VerificationError)
 
 
 def moved_goal(scene: Any, goal_m: Sequence[float]) -> Any:

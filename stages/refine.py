@@ -66,6 +66,13 @@ that it ends where a plan from scratch of the same scene ends. matrix_arc with i
 1.3e-8 relative of the cold solve (stopped at tolerance 1e-6, as before: 9-17 iterations but t_end
 1.1e-5 to 2.1e-5 relative longer; a smaller bound push, or the sloshing states re-simulated along
 the moved path as the start: 18-21 iterations). The plan is checked in continuous time as any other."""
+REPLAN_MAX_ITERATIONS = 60
+"""A re-plan's solves (started from the previous plan's optimum) stop after this many iterations:
+past it the start is lost and `Planner.replan` plans the moved scene from scratch instead, which
+costs about as much as a first plan. matrix_arc's goal moved 1-5 cm: 9-27 iterations; 10, 20 and
+30 cm: 27, 47 and 49; 42 cm: 110; 60 cm: 182; back near the path's start: 466 (4.3 s) where a
+plan from scratch took 59 + 21 (0.8 s). Such a re-plan also hands no round to IPOPT: the plan from
+scratch has that fallback."""
 GUESS_MARGIN = 0.9
 """The time-scaled warm start is stretched until its peak is this fraction of the OCP limit."""
 GUESS_RUNAWAY = 1.0e6
@@ -805,10 +812,11 @@ def _verify(problem: RefinementProblem, law: TimeLaw) -> Verification:
 
 def replan_options(options: RefineOptions, warm: WarmStart) -> RefineOptions:
     """The options a plan started from `warm` solves with: its model, its joints' velocity rows
-    (and any the new path needs), and FATROP's re-plan barrier (FATROP_REPLAN_MU_INIT) unless
-    options.mu_init sets one."""
+    (and any the new path needs), at most REPLAN_MAX_ITERATIONS iterations a solve, and FATROP's
+    re-plan barrier (FATROP_REPLAN_MU_INIT) unless options.mu_init sets one."""
     joints = tuple(sorted(set(options.bound_joints) | set(warm.joints)))
-    options = replace(options, model=warm.model, bound_joints=joints)
+    options = replace(options, model=warm.model, bound_joints=joints,
+                      max_iterations=min(options.max_iterations, REPLAN_MAX_ITERATIONS))
     fatrop = options.solver == "fatrop" and _jit_enabled(options) and shutil.which("gcc") is not None
     if not fatrop:  # as resolve_solver, without its warning; IPOPT reads no initial barrier
         return options
@@ -837,7 +845,8 @@ def refine(path: GeometricPath, robot_path: RobotPath | None, tray: TrayLayout,
     if warm is not None:
         problem = build_refinement(path, robot_path, tray, constants, limits, replan_options(options, warm))
         if warm.w.size == problem.layout.size:
-            return _refine_from(problem, np.asarray(warm.w), "previous plan", first_scale=warm.eta_scale)
+            return _refine_from(problem, np.asarray(warm.w), "previous plan", first_scale=warm.eta_scale,
+                                solver_fallback=False)
         logger.info("the previous plan has another layout; starting from the guess")
         if guess is None:
             guess = initial_law("poly7", float(warm.w[0]))
@@ -902,6 +911,7 @@ class _PathRounds:
 
     problem: RefinementProblem
     smooth_alternatives: bool
+    solver_fallback: bool = True  # a failed FATROP round goes to IPOPT (not in a re-plan: REPLAN_MAX_ITERATIONS)
 
     @property
     def model_name(self) -> str:
@@ -931,7 +941,7 @@ class _PathRounds:
 
     def with_fallback_solver(self) -> "_PathRounds | None":
         # FATROP has no feasibility restoration phase: let IPOPT have this round (and the rest).
-        if self.problem.solver_name != "fatrop":
+        if not self.solver_fallback or self.problem.solver_name != "fatrop":
             return None
         return self._rebuilt(replace(self.problem.options, solver="ipopt"))
 
@@ -969,9 +979,9 @@ class _PathRounds:
 
 
 def _refine_from(problem: RefinementProblem, guess: TimeLaw | np.ndarray, start_name: str, *,
-                 first_scale: float = OCP_LIMIT_MARGIN) -> RefinementResult:
+                 first_scale: float = OCP_LIMIT_MARGIN, solver_fallback: bool = True) -> RefinementResult:
     options = problem.options
-    out = run_rounds(_PathRounds(problem, start_name == "guess"), guess, start_name=start_name,
+    out = run_rounds(_PathRounds(problem, start_name == "guess", solver_fallback), guess, start_name=start_name,
                      verify_model=options.verify_model, max_rounds=options.max_rounds,
                      switch_to_verify_model=options.switch_to_verify_model, first_scale=first_scale)
     law = out.plan

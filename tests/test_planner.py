@@ -68,6 +68,38 @@ def test_an_unreachable_goal_is_reported_like_run(planner_and_first):
     assert planner.scene is before  # a failed re-plan keeps the last scene
 
 
+def test_a_replan_whose_warm_start_is_lost_plans_the_moved_scene_from_scratch(planner_and_first, monkeypatch):
+    """Past REPLAN_MAX_ITERATIONS (here 1) the start is lost: the moved scene is planned as `run`
+    plans it (toppra, then the OCP from its guess), and the result says why the warm start failed."""
+    from sloshplan.stages import refine as refine_mod
+
+    planner, first = planner_and_first
+    goal = np.asarray(planner.scene.motion.control_points_m[-1]) + [0.01, 0.01, 0.0]
+    monkeypatch.setattr(refine_mod, "REPLAN_MAX_ITERATIONS", 1)
+    moved = planner.replan(goal)
+    assert moved.ok and moved.verification.passed
+    assert moved.warm_failure is not None and "round 1" in moved.warm_failure, moved.warm_failure
+    assert moved.pipeline.refinement.history[0]["start"] == "guess"
+    assert {r.name: r for r in moved.pipeline.records}["timing"].status != "skipped"
+    scratch = run(moved_goal(first.scene, goal), base_dir=SMALL_ROBOT.parent)
+    assert moved.t_end_s == pytest.approx(scratch.law.t_end_s, rel=SAME_T_END_REL)
+    np.testing.assert_allclose(planner.scene.motion.control_points_m[-1], goal)
+    monkeypatch.setattr(refine_mod, "REPLAN_MAX_ITERATIONS", 60)
+    again = planner.replan(goal + [0.005, 0.0, 0.0])  # from that plan, warm again
+    assert again.ok and again.warm_failure is None
+    assert again.pipeline.refinement.history[0]["start"] == "previous plan"
+
+
+def test_an_unreachable_goal_fails_once_not_twice(planner_and_first, monkeypatch):
+    """A failure before the OCP (the IK) is not retried from scratch: it would fail the same way."""
+    planner, _ = planner_and_first
+    calls = []
+    real = planner._run
+    monkeypatch.setattr(planner, "_run", lambda *a, **k: calls.append(k.get("warm")) or real(*a, **k))
+    result = planner.replan([5.0, 5.0, 5.0])
+    assert not result.ok and result.warm_failure is None and len(calls) == 1
+
+
 def test_the_replan_bench_table_says_where_the_wall_went():
     from sloshplan.pipeline.bench_replan import replanner_markdown
 

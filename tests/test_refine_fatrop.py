@@ -208,6 +208,23 @@ def test_a_warm_started_fatrop_plan_ends_where_a_cold_one_does(compiled):
     assert warm.law.t_end_s == pytest.approx(cold.law.t_end_s, rel=WARM_SAME_T_END_REL)
 
 
+def test_a_re_plan_stops_at_its_iteration_cap_and_hands_no_round_to_ipopt(compiled, monkeypatch):
+    """A start that is lost (a goal moved far) costs at most REPLAN_MAX_ITERATIONS; the plan from
+    scratch `Planner.replan` falls back to has the IPOPT fallback, the re-plan does not."""
+    tray, c = two_containers()
+    limits = SloshLimits(0.015)
+    options = replace(compiled, transcription="rk4", solver="fatrop", jerk_weight_s6=1.0e-2)
+    first = refine(arch_path(), None, tray, c, limits, options, guess=initial_law("poly5", 2.0))
+    assert refine_mod.replan_options(options, first.warm).max_iterations == refine_mod.REPLAN_MAX_ITERATIONS
+    monkeypatch.setattr(refine_mod, "REPLAN_MAX_ITERATIONS", 2)
+    moved_points = ARCH_CONTROL_POINTS_M + np.outer(np.arange(5) == 4, [0.02, 0.0, 0.0])
+    moved = GeometricPath(clamped_uniform_knots(5, 3), moved_points, 3, 0.0, np.pi / 2)
+    with pytest.raises(SolverError) as err:
+        refine(moved, None, tray, c, limits, options, guess=None, warm=first.warm)
+    assert err.value.solver == "fatrop" and err.value.status == "fatrop_code_1_MaxIterExceeded"
+    assert err.value.details["iterations"] <= 2 + 1  # FATROP counts its iterations 0..max_iter
+
+
 def test_fatrop_on_ipopt_while_its_library_compiles_is_a_warning_once_per_shape(compiled, monkeypatch, caplog):
     """A Planner re-plans a new FATROP shape on IPOPT until the library lands: the first build
     warns, the next ones of the same shape say it at INFO (one warning, not one per re-plan)."""

@@ -218,4 +218,4 @@ def run_rounds(problem: RoundsProblem, start: Any, *, start_name: str, verify_mo
         f"limit {ver.eta_limit_m * 1e3:.2f} mm)", verification=ver, history=history)
 
 
-__all__ = ["RoundRecord", "RoundsProblem", "RoundsOutcome", "run_rounds"]
+__all__ = ["RoundRecord", "RoundsProblem", "RoundsOutcome", "run_rounds", "TIME_LIMIT_STATUSES"]

@@ -168,11 +168,21 @@ class SolverAdapter(Protocol):
     def solve(self, w0: np.ndarray, params: np.ndarray, multipliers: Multipliers | None = None) -> SolveOutcome: ...
 
 
+FATROP_RETURN_FLAGS = ("Success", "MaxIterExceeded", "StopAtTinyStep", "StopAtAcceptablePoint", "LocalInfeasibility",
+                       "FeasiblePointFound", "DivergingIterates", "ErrorInStepComputation", "InvalidOption",
+                       "InternalError", "Unknown")
+"""FATROP's return codes in order (its IpSolverReturnFlag; 1 when a solve reaches fatrop.max_iter)."""
+
+
 def status_text(solver_name: str, stats: dict[str, Any]) -> str:
-    """The solver's return status as text (FATROP reports an integer code, 0 on success)."""
+    """The solver's return status as text (FATROP reports an integer code, 0 on success:
+    `fatrop_code_<n>_<its name>`)."""
     status = stats.get("return_status", stats.get("success"))
     if solver_name == "fatrop":
-        return "Solve_Succeeded" if stats.get("success", False) else f"fatrop_code_{status}"
+        if stats.get("success", False):
+            return "Solve_Succeeded"
+        known = type(status) is int and 0 <= status < len(FATROP_RETURN_FLAGS)
+        return f"fatrop_code_{status}" + (f"_{FATROP_RETURN_FLAGS[status]}" if known else "")
     return str(status)
 
 
@@ -386,5 +396,6 @@ class NlpsolAdapter:
 __all__ = ["SOLVERS", "SETUP_KEPT", "SETUP_SUFFIX", "library_nlpsol", "SolveOutcome", "Multipliers", "Optimum",
            "SolverAdapter", "NlpsolAdapter", "IterationGuard", "REGULARIZATION_LIMIT", "REGULARIZED_STATUS",
            "BARRIER_STALL", "STALLED_STATUS", "LOST_STATUSES", "barrier_stalled", "status_text", "ipopt_options",
+           "FATROP_RETURN_FLAGS",
            "RESUME_PUSH", "RESUME_KEYS", "MUMPS_PIVOT_ORDER", "MUMPS_MEM_PERCENT", "WARM_MULT_PUSH",
            "NONFINITE_START_STATUS", "UNINTERRUPTIBLE", "ABANDONED_STATUS", "BUSY_STATUS"]
