@@ -202,6 +202,12 @@ class Liquid(_Model):
         "dynamic viscosity (Pa s), 0 < mu <= 1000"))] = 1.0e-3
 
 
+MIN_COM_HEIGHT_M = 1.0e-3
+"""The lowest centre of mass above the tray (m) a loose container is given: the non-tip row
+divides by it (R / h_G), and a subnormal 1.3e-308 m made that capacity infinite and the OCP's
+rows NaN (reported as a grid too coarse)."""
+
+
 class Friction(_Model):
     """Loosely placed containers: Coulomb friction on the tray (non-lift, non-slip, non-tip and
     non-twist constraints)."""
@@ -209,7 +215,8 @@ class Friction(_Model):
     mu: Annotated[float, Range(gt=0, hi=10.0, description="Coulomb friction coefficient, 0 < mu <= 10")]
     mass_kg: Annotated[float, Range(gt=0, hi=1000.0, description=(
         "container mass with its liquid (kg), 0 < m <= 1000"))]
-    com_height_m: Annotated[float, Range(gt=0, hi=2.0, description="centre of mass above the tray (m), 0 < h <= 2")]
+    com_height_m: Annotated[float, Range(lo=MIN_COM_HEIGHT_M, hi=2.0, description=(
+        "centre of mass above the tray (m), 0.001 <= h <= 2"))]
     # Polar moment of inertia about the container's axis over m R^2 (0.5: a solid cylinder, an upper
     # bound, since the liquid does not turn with the walls); the non-twist row needs it.
     twist_inertia_ratio: Annotated[float, Range(gt=0, hi=2.0, description="J / (m R^2), 0 < ratio <= 2")] = 0.5

@@ -252,8 +252,24 @@ def test_run_of_generated_valid_scenes_ends_cleanly(tmp_path_factory, scene):
     _run(tmp_path_factory.mktemp("r"), scene)
 
 
+SUBNORMAL_COM = {  # found the same way (a "scale" edit): a centre of mass 1.3e-308 m above the tray made
+    # the non-tip capacity (R / h_G)^2 infinite and the OCP's rows NaN; IPOPT stopped at
+    # Invalid_Number_Detected, blamed on the grid, and CasADi's NaN warnings went to stderr: now exit 2
+    **RUNAWAY_GUESS,
+    "container": {"radius_m": 0.03125, "fill_height_m": 0.0625,
+                  "friction": {"mu": 1.0, "mass_kg": 1.0, "com_height_m": 1.270527337026383e-308}},
+    "motion": {"kind": "path", "degree": 2, "theta_rad": [0.0, 0.0], "path_samples": 51,
+               "control_points_m": [[0.1508, -0.6, 1.2176], [0.309971, -0.571156, 1.309497],
+                                    [0.455164, -0.486296, 1.393324]]},
+    "slosh": {"eta_limit_m": 0.03125, "rest_s": 1.0},
+    "limits": {"tray_velocity_m_s": 1.0, "tray_acceleration_m_s2": 2.0},
+    "robot": {"model": "comau-smartsix", "tool_xyz_m": [0.0, 0.0, 0.108],
+              "q_seed_rad": [1.319143, -0.329823, -2.086285, 0.0, -1.756462, 1.822449]}}
+
+
 @settings(max_examples=RUN_EXAMPLES // 2, **COMMON)
 @given(scene=broken_scenes())
+@example(scene=SUBNORMAL_COM)
 def test_run_of_broken_scenes_ends_cleanly(tmp_path_factory, scene):
     _run(tmp_path_factory.mktemp("rb"), scene)
 
