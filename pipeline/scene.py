@@ -382,10 +382,15 @@ def _in_volume(points: np.ndarray, centre: np.ndarray, half: Any) -> np.ndarray:
 # ---------------------------------------------------------------------------------------------
 
 
+MIN_RESIDUAL_RATIO = 1.0e-3
+"""The smallest residual limit, as a fraction of the sloshing limit: 15 um of a 15 mm limit, far
+below what the model resolves. 5e-324 divided the feasible-guess search by zero (an internal error)."""
+
+
 class Slosh(_Model):
     eta_limit_m: Annotated[float, Range(gt=0, hi=1.0, description="sloshing height limit (m), 0 < eta <= 1")]
-    residual_ratio: Annotated[float, Range(gt=0, hi=1.0, description=(
-        "limit after the stop / eta_limit_m, 0 < r <= 1"))] = 0.2
+    residual_ratio: Annotated[float, Range(lo=MIN_RESIDUAL_RATIO, hi=1.0, description=(
+        "limit after the stop / eta_limit_m, 0.001 <= r <= 1"))] = 0.2
     verify_model: Literal["NL", "L", "Lp", "NLp", "Lvd", "NLvd", "envelope"] = "NL"
     rest_s: Annotated[float, Range(gt=0, hi=120.0, description=(
         "how long after the stop the check looks (s), 0 < t <= 120"))] = 3.0

@@ -62,6 +62,9 @@ def test_contract_scene_parses_with_defaults():
     ("container.fill_height_m", 0.0009, "container.fill_height_m", "0.0009 m is below 1 mm"),
     ("container.wall_height_m", 0.03, "container.fill_height_m", "below wall_height_m"),
     ("slosh.residual_ratio", 1.5, "slosh.residual_ratio", "<= 1"),
+    ("slosh.residual_ratio", 5e-324, "slosh.residual_ratio", ">= 0.001"),  # divided the guess search by zero
+    ("container.friction", {"mu": 0.4, "mass_kg": 0.2, "com_height_m": 1.27e-308}, "container.friction.com_height_m",
+     ">= 0.001"),  # made the non-tip rows NaN
     ("slosh.eta_limit_m", float("nan"), "slosh.eta_limit_m", "finite"),
     ("slosh.eta_limit_m", float("inf"), "slosh.eta_limit_m", "finite"),
     ("slosh.eta_limit_m", "0.015", "slosh.eta_limit_m", "must be a number"),
