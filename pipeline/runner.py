@@ -44,6 +44,7 @@ class Runner:
     executor: Executor
     slots: int
     label: str
+    own_processes: bool = False  # each job runs in a worker process that runs nothing else (may be ended)
 
 
 def quiet_native_stderr() -> None:
@@ -100,7 +101,7 @@ def open_runner(workers: int = 2, scheduler: str | None = None, *, quiet: bool =
         pool = ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"),
                                    initializer=quiet_native_stderr if quiet else None)
         try:
-            yield Runner(pool, workers, f"{workers} local process{'es' if workers > 1 else ''}")
+            yield Runner(pool, workers, f"{workers} local process{'es' if workers > 1 else ''}", own_processes=True)
         finally:
             pool.shutdown(wait=True, cancel_futures=True)
         return

@@ -13,11 +13,15 @@ command's exit code.
 
 from __future__ import annotations
 
+import contextlib
 import csv
+import faulthandler
+import functools
 import hashlib
 import io
 import json
 import logging
+import math
 import statistics
 import tempfile
 import time
@@ -46,6 +50,14 @@ STATUSES = (PLANNED, SKIPPED, NO_PLAN, BAD_INPUT, ERROR, NOT_RUN)
 """Row statuses: planned now; skipped (already planned from the same content); no plan meets the
 limits (exit 3); bad input (exit 2); error (a bug or a lost worker, exit 1); not run (interrupted)."""
 OK_STATUSES = (PLANNED, SKIPPED)
+WATCHDOG_FACTOR = 2.0
+WATCHDOG_GRACE_S = 60.0
+"""A local worker process still on its scene WATCHDOG_FACTOR x its budget.max_run_s +
+WATCHDOG_GRACE_S after it started is ended by a watchdog thread (faulthandler: the worker's Python
+stacks go to its stderr, then it exits). The budget's checks, its backstop timer and the solve
+limits end every run within its budget (a compile goes on in the background); the watchdog is
+for the one they would miss, a native library that never returns, which would hang the batch.
+The pool then breaks, and that scene is planned again alone and ends as an error row."""
 
 
 @dataclass(frozen=True)
@@ -59,6 +71,7 @@ class SceneJob:
     sha256: str          # of `data`
     base_dir: str        # the scene file's folder (resolves a relative URDF path on the worker)
     report_outdir: str   # OUTDIR/<name> as report.json should name it
+    watchdog_s: float = math.inf  # a local worker still on it after this long ends (`watched`)
 
 
 @dataclass(frozen=True)
@@ -203,13 +216,34 @@ def prepare_jobs(files: Sequence[Path], outdir: Path, *,
             rows[index] = _skipped_row(name, file, report)
             continue
         jobs.append(SceneJob(index=index, file=file, name=name, data=data, sha256=sha,
-                             base_dir=str(path.resolve().parent), report_outdir=str(folder)))
+                             base_dir=str(path.resolve().parent), report_outdir=str(folder),
+                             watchdog_s=WATCHDOG_FACTOR * float(scene.budget.max_run_s) + WATCHDOG_GRACE_S))
     return jobs, rows
 
 
 # ---------------------------------------------------------------------------------------------
 # Worker side: plain data in, plain data out
 # ---------------------------------------------------------------------------------------------
+
+
+@contextlib.contextmanager
+def _watchdog(limit_s: float) -> Any:
+    """Inside: this process ends (faulthandler, exit code 1) if still inside after `limit_s`."""
+    if not math.isfinite(limit_s):
+        yield
+        return
+    faulthandler.dump_traceback_later(limit_s, exit=True)
+    try:
+        yield
+    finally:
+        faulthandler.cancel_dump_traceback_later()
+
+
+def watched(job_fn: Callable[[SceneJob], dict[str, Any]], job: SceneJob) -> dict[str, Any]:
+    """`job_fn(job)` under the job's watchdog: for a worker process that runs nothing else (a
+    local pool's), never in a process that serves other work (a Dask worker, the client)."""
+    with _watchdog(job.watchdog_s):
+        return job_fn(job)
 
 
 def plan_scene_job(job: SceneJob) -> dict[str, Any]:
@@ -356,7 +390,8 @@ def _run_jobs(runner: Any, jobs: Sequence[SceneJob], rows: dict[int, dict[str, A
     if progress is not None:
         progress.start(total, len(jobs), runner.label)
         _report_known(progress, rows, total, min(runner.slots, len(jobs)))
-    futures: dict[Future, SceneJob] = {runner.executor.submit(job_fn, job): job for job in jobs}
+    fn = functools.partial(watched, job_fn) if runner.own_processes else job_fn
+    futures: dict[Future, SceneJob] = {runner.executor.submit(fn, job): job for job in jobs}
     pending = len(futures)
     lost: list[SceneJob] = []
     for fut in as_completed(futures):
@@ -380,11 +415,12 @@ def _run_alone(job: SceneJob, outdir: Path, job_fn: Callable[[SceneJob], dict[st
     from sloshplan.pipeline.runner import open_runner
 
     with open_runner(1, None) as runner:
-        fut = runner.executor.submit(job_fn, job)
+        fut = runner.executor.submit(functools.partial(watched, job_fn), job)
         wait([fut])
     if isinstance(fut.exception(), BrokenProcessPool):
         return make_row(job.name, job.file, ERROR, 1, "internal error: the worker process died planning "
-                        "this scene (killed, out of memory, or a crash in a native library)")
+                        "this scene (killed, out of memory, a crash in a native library, or still "
+                        f"running after its watchdog's {job.watchdog_s:.0f} s)")
     return collect_result(fut, job, outdir)
 
 

@@ -257,6 +257,29 @@ def test_a_worker_process_that_dies_costs_only_its_own_scene(tmp_path):
         "a-ok", "b-ok", "d-ok", "e-ok", "summary.csv", "summary.md"]
 
 
+def test_a_scene_whose_worker_never_returns_ends_as_an_error_row_at_its_watchdog(tmp_path, monkeypatch):
+    """A job still running WATCHDOG_FACTOR x budget.max_run_s + WATCHDOG_GRACE_S after it started
+    ends its worker: one error row naming the watchdog, the other scenes planned, the batch ends."""
+    import time
+
+    import batch_crash_job
+
+    monkeypatch.setattr(scene_batch, "WATCHDOG_GRACE_S", 1.0)  # the limit is worked out here, in the client
+    scenes = tmp_path / "scenes"
+    scenes.mkdir()
+    text = GOOD["turn-in-place"].read_text() + "\nbudget: {max_run_s: 1.0}\n"
+    for name in ("a-ok", "hang-me", "c-ok"):
+        (scenes / f"{name}.yaml").write_text(text.replace("name: turn-in-place", f"name: {name}"))
+    t0 = time.perf_counter()
+    res = scene_batch.run_scene_batch([scenes], tmp_path / "out", workers=2, job_fn=batch_crash_job.hang_or_answer)
+    wall = time.perf_counter() - t0
+    rows = {r["scene"]: r for r in res.rows}
+    assert (rows["hang-me"]["status"], rows["hang-me"]["exit_code"]) == (ERROR, 1)
+    assert "watchdog's 3 s" in rows["hang-me"]["message"], rows["hang-me"]["message"]
+    assert {rows[n]["status"] for n in ("a-ok", "c-ok")} == {PLANNED}
+    assert wall < 120.0  # twice the 3 s watchdog (in the pool, then alone) and the pools' start-up; not 3600 s
+
+
 def test_workers_that_would_not_fit_the_memory_are_bad_input(tmp_path, monkeypatch):
     """The pool is sized before it starts: min(--workers, scenes) processes of WORKER_PEAK_MB each
     against the memory available; one process always goes (as `sloshplan run`)."""
