@@ -217,10 +217,27 @@ def joints_to_bound(path: GeometricPath, robot_path: RobotPath, options: RefineO
         bounds.append(np.full(s.size, options.yaw_rate_rad_s / abs(path.dtheta_ds_rad)))
     sd_max = np.min(bounds, axis=0)
     # the spline of Series.from_samples, which the OCP's rows read
-    dq = make_interp_spline(np.asarray(robot_path.s), np.asarray(robot_path.dq_ds_rad), k=3, axis=0)(s)
+    rows = joint_series_samples(np.asarray(robot_path.s).size)
+    dq = make_interp_spline(np.asarray(robot_path.s)[rows], np.asarray(robot_path.dq_ds_rad)[rows], k=3, axis=0)(s)
     with np.errstate(invalid="ignore", divide="ignore"):
         ratio = np.max(np.abs(dq) * sd_max[:, None], axis=0) / np.asarray(robot_path.qd_max_rad_s)
     return tuple(j for j in every if j in kept or not ratio[j] <= IMPLIED_JOINT_RATIO)
+
+
+JOINT_SERIES_MAX_SAMPLES = 401
+"""The joint path's q'(s) and q''(s) enter the OCP as cubic splines through at most this many of
+the IK's samples (every k-th, both ends kept; the default motion.path_samples is 201, so as fine
+as the default or finer). Each node's joint rows sum over every breakpoint, so the samples are the
+OCP's size: motion.path_samples 100000 built a 12 GB symbolic problem that used up the 60 s
+budget. The export's 500 Hz re-check still reads the joint path itself."""
+
+
+def joint_series_samples(n_samples: int) -> np.ndarray:
+    """Indices of the IK samples the OCP's joint splines go through (all, up to the maximum)."""
+    if n_samples <= JOINT_SERIES_MAX_SAMPLES:
+        return np.arange(n_samples)
+    step = math.ceil((n_samples - 1) / (JOINT_SERIES_MAX_SAMPLES - 1))
+    return np.unique(np.append(np.arange(0, n_samples, step), n_samples - 1))
 
 
 def _series(path: GeometricPath, robot_path: RobotPath | None, joints: tuple[int, ...]
@@ -228,9 +245,10 @@ def _series(path: GeometricPath, robot_path: RobotPath | None, joints: tuple[int
     d1 = Series.from_ppoly(path.ppoly(1))
     if robot_path is None or not joints:
         return d1, None, None
-    sg, cols = np.asarray(robot_path.s), list(joints)
-    dq = Series.from_samples(sg, np.asarray(robot_path.dq_ds_rad)[:, cols])
-    d2q = (Series.from_samples(sg, np.asarray(robot_path.d2q_ds2_rad)[:, cols])
+    rows, cols = joint_series_samples(np.asarray(robot_path.s).size), list(joints)
+    sg = np.asarray(robot_path.s)[rows]
+    dq = Series.from_samples(sg, np.asarray(robot_path.dq_ds_rad)[np.ix_(rows, cols)])
+    d2q = (Series.from_samples(sg, np.asarray(robot_path.d2q_ds2_rad)[np.ix_(rows, cols)])
            if robot_path.qdd_max_rad_s2 is not None else None)
     return d1, dq, d2q
 

@@ -13,6 +13,7 @@ import pytest
 from sloshplan.stages import slosh
 from sloshplan.stages.artifacts import GeometricPath, RobotPath, SloshLimits, TrayLayout
 from sloshplan.stages.laws import initial_law
+from sloshplan.stages.ocp.pieces import Series
 from sloshplan.stages.ocp.path_problem import KINEMATIC_MARGIN
 from sloshplan.stages.path import clamped_uniform_knots
 from sloshplan.stages.refine import (IMPLIED_JOINT_RATIO, RefineOptions, WarmStart, build_refinement,
@@ -113,3 +114,28 @@ def test_the_bench_compares_both_variants_on_a_robot_scene():
     assert every["passed"] and needed["passed"]
     assert needed["t_end_s"] == pytest.approx(every["t_end_s"], rel=SAME_OPTIMUM_REL)
     assert f"| ur5_waypoints | {needed['joint_rows']} |" in joint_rows.markdown(rows, [])
+
+
+def test_the_ocp_joint_splines_go_through_at_most_joint_series_max_samples_of_the_ik():
+    """motion.path_samples 100000 built a 12 GB symbolic problem (every node's joint rows sum over
+    every breakpoint): the OCP reads every k-th sample, both ends kept, and all up to the maximum."""
+    from sloshplan.stages.refine import JOINT_SERIES_MAX_SAMPLES, joint_series_samples, scene_data
+
+    assert JOINT_SERIES_MAX_SAMPLES >= 2 * 201 - 1  # the default path_samples keeps every sample, twice over
+    np.testing.assert_array_equal(joint_series_samples(201), np.arange(201))
+    for n in (JOINT_SERIES_MAX_SAMPLES + 1, 1000, 100_000):
+        rows = joint_series_samples(n)
+        assert rows[0] == 0 and rows[-1] == n - 1 and np.all(np.diff(rows) > 0)
+        assert rows.size <= JOINT_SERIES_MAX_SAMPLES and np.max(np.diff(rows)) <= 2 * n / JOINT_SERIES_MAX_SAMPLES
+    s = np.linspace(0.0, 1.0, 20_001)
+    dq = np.column_stack([np.sin(3.0 * s), np.cos(2.0 * s)])
+    rp = RobotPath(s=s, q_rad=np.zeros((s.size, 2)), dq_ds_rad=dq, d2q_ds2_rad=np.zeros((s.size, 2)),
+                   joint_names=("j0", "j1"), q_min_rad=np.full(2, -3.0), q_max_rad=np.full(2, 3.0),
+                   qd_max_rad_s=np.ones(2), qdd_max_rad_s2=None)
+    tray, c = TrayLayout.row(1, 0.1), slosh.container_constants(0.035, 0.04)
+    data = scene_data(straight_path(), rp, tray, c, SloshLimits(0.015), RefineOptions(), (0,), "ipopt")
+    assert data.shape.dq_series.n_breaks <= JOINT_SERIES_MAX_SAMPLES
+    series = Series.from_samples(s[joint_series_samples(s.size)], dq[joint_series_samples(s.size)])
+    probe = np.linspace(0.0, 1.0, 997)
+    exact = np.column_stack([np.sin(3.0 * probe), np.cos(2.0 * probe)])
+    np.testing.assert_allclose(series.evaluate(probe), exact, atol=1e-9)  # the same function, coarser grid
