@@ -360,11 +360,12 @@ def _copy_atomically(source: Path, target: Path) -> None:
     os.replace(tmp, target)
 
 
-NOT_COMPILED_REASONS = ("wait", "budget", "slots", "memory", "second", "no compiler", "failed")
+NOT_COMPILED_REASONS = ("wait", "budget", "slots", "memory", "size", "second", "no compiler", "failed")
 """Why a problem was not compiled (`NotCompiled.reason`): the compile (or another process'
 compile of it) would take longer than the run's wait for compiles (COMPILE_WAIT_ENV) or than
-its time budget allows, every compile slot stayed busy, the machine lacks the memory, an earlier
-compile of the run went to the background, there is no C compiler, or gcc failed."""
+its time budget allows, every compile slot stayed busy, the machine lacks the memory, its C is
+past COMPILE_MAX_KB, an earlier compile of the run went to the background, there is no C
+compiler, or gcc failed."""
 DEFERRED_REASONS = ("wait", "budget", "slots", "second")
 """The NOT_COMPILED_REASONS after which a compile goes on (or another one first), so that a later
 run loads the library; after the others (memory, no compiler, failed) the next run is as this one."""
@@ -546,6 +547,19 @@ class CompileRefused(NotCompiled):
     reason = "memory"
 
 
+COMPILE_MAX_KB = 32768.0
+"""C past this size (kB) is not compiled at all: the problem stays on CasADi's virtual machine.
+The reference shapes are 1.5-5.5 MB of C, 32 constrained containers 19.7 MB (3 GB of gcc, minutes);
+a 1000-waypoint point-to-point scene made 66 MB, and its background gcc held 6.5 GB and a core for
+more than ten minutes after its run had ended (exit 3)."""
+
+
+class CompileTooLarge(NotCompiled):
+    """A compile was not started: its C is past COMPILE_MAX_KB."""
+
+    reason = "size"
+
+
 @contextlib.contextmanager
 def compile_slot(directory: Path, need_mb: float, wait_s: float) -> Iterator[int | None]:
     """Hold one of `compile_slots()` compile slots of `directory` for a compile estimated at
@@ -664,6 +678,9 @@ def _build_library(source: str, tag: str, library: Path, compiler: str, flags: t
     meanwhile waits for this build (within its own wait) instead of starting a second compile.
     """
     kb = max(len(source) / 1024.0, 1e-3)
+    if kb > COMPILE_MAX_KB:
+        logger.info("not compiling %s: %.0f kB of C, past the %.0f kB this planner compiles", tag, kb, COMPILE_MAX_KB)
+        raise CompileTooLarge(f"its C ({kb / 1024:.0f} MB) is past the {COMPILE_MAX_KB / 1024:.0f} MB compiled")
     root = library.parent.parent if is_native_build(library) else library.parent
     estimate = compile_estimate_s(kb, flags, library.parent)
     with compile_slot(root, compile_memory_mb(kb), _wait_limit_s()) as slot_fd:

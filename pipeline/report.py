@@ -72,6 +72,7 @@ def _joint_rows(result: Any) -> list[tuple[str, str]]:
 VM_REASONS = {
     "slots": "; other compiles held every compile slot for the time the run could wait",
     "memory": "; its C compile needs more memory than the machine has available (not started)",
+    "size": "; its C is too large to compile (jit.COMPILE_MAX_KB; not started)",
     "wait": (f"; its C compile goes on in the background while this run solves (later runs of this shape load it; "
              f"{COMPILE_WAIT_ENV} sets how long a run waits for one)"),
     "second": "; an earlier compile of this run goes on in the background (later runs load it)",

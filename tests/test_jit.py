@@ -186,6 +186,21 @@ def test_a_compile_the_available_memory_cannot_hold_is_not_started(tmp_path, mon
     assert issubclass(jit.CompileRefused, RuntimeError)
 
 
+def test_c_past_the_compile_size_limit_is_not_compiled(tmp_path, monkeypatch):
+    """A 66 MB problem's background gcc held 6.5 GB and a core for more than ten minutes after
+    its run ended: past COMPILE_MAX_KB nothing is written or started, the virtual machine takes over."""
+    monkeypatch.setenv("SLOSHPLAN_CACHE_DIR", str(tmp_path))
+    assert jit.COMPILE_MAX_KB >= 20 * 1024  # the 32-container problem (19.7 MB of C) still compiles
+    source = "int one(void) { return 1; }\n" + "/* padding */\n" * 200
+    monkeypatch.setattr(jit, "COMPILE_MAX_KB", len(source) / 1024.0 / 2)
+    with pytest.raises(jit.CompileTooLarge, match="is past the") as exc:
+        jit.compiled_library(source, "too_large")
+    assert exc.value.reason == "size" and jit.not_compiled_reason(exc.value) == "size"
+    assert not list(tmp_path.glob("*.so")) and not list(tmp_path.glob("build-*"))
+    monkeypatch.setattr(jit, "COMPILE_MAX_KB", len(source) / 1024.0 * 2)
+    assert jit.compiled_library(source, "too_large")[0].exists()  # below the limit: compiled
+
+
 def _hold_slot(directory, index: int, estimate_mb: float):
     import fcntl
 
