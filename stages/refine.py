@@ -195,6 +195,22 @@ IMPLIED_CHECK_SAMPLES = 4001
 """Points of s in [0, 1] on which `joints_to_bound` evaluates the OCP's own q'(s) and r'(s)."""
 
 
+JOINT_SERIES_MAX_SAMPLES = 401
+"""The joint path's q'(s) and q''(s) enter the OCP as cubic splines through at most this many of
+the IK's samples (every k-th, both ends kept; the default motion.path_samples is 201, so as fine
+as the default or finer). Each node's joint rows sum over every breakpoint, so the samples are the
+OCP's size: motion.path_samples 100000 built a 12 GB symbolic problem that used up the 60 s
+budget. The export's 500 Hz re-check still reads the joint path itself."""
+
+
+def joint_series_samples(n_samples: int) -> np.ndarray:
+    """Indices of the IK samples the OCP's joint splines go through (all, up to the maximum)."""
+    if n_samples <= JOINT_SERIES_MAX_SAMPLES:
+        return np.arange(n_samples)
+    step = math.ceil((n_samples - 1) / (JOINT_SERIES_MAX_SAMPLES - 1))
+    return np.unique(np.append(np.arange(0, n_samples, step), n_samples - 1))
+
+
 def joints_to_bound(path: GeometricPath, robot_path: RobotPath, options: RefineOptions) -> tuple[int, ...]:
     """The joints whose velocity rows the OCP needs: every joint when the robot has acceleration
     limits (their rows use all of q'(s)); else those whose speed the tray's rows do not already
@@ -222,22 +238,6 @@ def joints_to_bound(path: GeometricPath, robot_path: RobotPath, options: RefineO
     with np.errstate(invalid="ignore", divide="ignore"):
         ratio = np.max(np.abs(dq) * sd_max[:, None], axis=0) / np.asarray(robot_path.qd_max_rad_s)
     return tuple(j for j in every if j in kept or not ratio[j] <= IMPLIED_JOINT_RATIO)
-
-
-JOINT_SERIES_MAX_SAMPLES = 401
-"""The joint path's q'(s) and q''(s) enter the OCP as cubic splines through at most this many of
-the IK's samples (every k-th, both ends kept; the default motion.path_samples is 201, so as fine
-as the default or finer). Each node's joint rows sum over every breakpoint, so the samples are the
-OCP's size: motion.path_samples 100000 built a 12 GB symbolic problem that used up the 60 s
-budget. The export's 500 Hz re-check still reads the joint path itself."""
-
-
-def joint_series_samples(n_samples: int) -> np.ndarray:
-    """Indices of the IK samples the OCP's joint splines go through (all, up to the maximum)."""
-    if n_samples <= JOINT_SERIES_MAX_SAMPLES:
-        return np.arange(n_samples)
-    step = math.ceil((n_samples - 1) / (JOINT_SERIES_MAX_SAMPLES - 1))
-    return np.unique(np.append(np.arange(0, n_samples, step), n_samples - 1))
 
 
 def _series(path: GeometricPath, robot_path: RobotPath | None, joints: tuple[int, ...]
