@@ -107,7 +107,9 @@ def open_runner(workers: int = 2, scheduler: str | None = None, *, quiet: bool =
         return
     with _dask_client(workers, scheduler) as (client, label):
         slots = max(1, sum(client.nthreads().values()))
-        yield Runner(client.get_executor(pure=False), slots, f"{label}: {slots} worker thread(s)")
+        # A LocalCluster's workers are this batch's own processes (one thread each): they may be ended.
+        yield Runner(client.get_executor(pure=False), slots, f"{label}: {slots} worker thread(s)",
+                     own_processes=scheduler == LOCAL_DASK)
 
 
 def _probe_scheduler(address: str, timeout_s: float) -> None:

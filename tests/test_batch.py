@@ -280,6 +280,25 @@ def test_a_scene_whose_worker_never_returns_ends_as_an_error_row_at_its_watchdog
     assert wall < 120.0  # twice the 3 s watchdog (in the pool, then alone) and the pools' start-up; not 3600 s
 
 
+def test_a_hung_scene_on_a_dask_local_cluster_ends_as_an_error_row(tmp_path, monkeypatch):
+    """The LocalCluster's workers are the batch's own processes: the watchdog ends the hung one,
+    Dask starts it again and gives the task up after its allowed failures; the rest plans."""
+    pytest.importorskip("distributed")
+    import batch_crash_job
+
+    monkeypatch.setattr(scene_batch, "WATCHDOG_GRACE_S", 1.0)
+    scenes = tmp_path / "scenes"
+    scenes.mkdir()
+    text = GOOD["turn-in-place"].read_text() + "\nbudget: {max_run_s: 1.0}\n"
+    for name in ("a-ok", "hang-me"):
+        (scenes / f"{name}.yaml").write_text(text.replace("name: turn-in-place", f"name: {name}"))
+    res = scene_batch.run_scene_batch([scenes], tmp_path / "out", workers=2, scheduler="local",
+                                      job_fn=batch_crash_job.hang_or_answer)
+    rows = {r["scene"]: r for r in res.rows}
+    assert (rows["hang-me"]["status"], rows["a-ok"]["status"]) == (ERROR, PLANNED), rows
+    assert "KilledWorker" in rows["hang-me"]["message"], rows["hang-me"]["message"]
+
+
 def test_workers_that_would_not_fit_the_memory_are_bad_input(tmp_path, monkeypatch):
     """The pool is sized before it starts: min(--workers, scenes) processes of WORKER_PEAK_MB each
     against the memory available; one process always goes (as `sloshplan run`)."""
