@@ -241,7 +241,8 @@ def _watchdog(limit_s: float) -> Any:
 
 def watched(job_fn: Callable[[SceneJob], dict[str, Any]], job: SceneJob) -> dict[str, Any]:
     """`job_fn(job)` under the job's watchdog: for a worker process that runs nothing else (a
-    local pool's), never in a process that serves other work (a Dask worker, the client)."""
+    local pool's, a Dask LocalCluster's), never in one that serves other work (a remote Dask
+    worker, the client)."""
     with _watchdog(job.watchdog_s):
         return job_fn(job)
 
