@@ -120,6 +120,8 @@ def make_row(scene: str, file: str, status: str, exit_code: int, message: str = 
 
 def discover_scene_files(paths: Sequence[str | Path]) -> list[Path]:
     """The scene files named by `paths` (files, or folders' *.yaml / *.yml, sorted), each once.
+    A folder's entry that is not a regular file (a dangling link, a FIFO) is kept, so that it
+    becomes a bad-input row naming it instead of being left out without a word.
 
     Raises SceneError (exit 2) for a path that does not exist or a folder without scene files.
     """
@@ -129,10 +131,10 @@ def discover_scene_files(paths: Sequence[str | Path]) -> list[Path]:
         raise SceneError("batch: no scene files or folders given", key="SCENE_OR_DIR")
     for p in map(Path, paths):
         if p.is_dir():
-            files = sorted(f for f in p.iterdir() if f.is_file() and f.suffix.lower() in SCENE_SUFFIXES)
+            files = sorted(f for f in p.iterdir() if not f.is_dir() and f.suffix.lower() in SCENE_SUFFIXES)
             if not files:
                 raise SceneError(f"{p}: no scene files (*.yaml, *.yml) in this folder", file=str(p))
-        elif p.is_file():
+        elif p.exists():  # a file, or a FIFO or device named on purpose: its row says what it is
             files = [p]
         else:
             raise SceneError(f"{p}: no such scene file or folder", file=str(p))

@@ -299,6 +299,28 @@ def test_a_hung_scene_on_a_dask_local_cluster_ends_as_an_error_row(tmp_path, mon
     assert "KilledWorker" in rows["hang-me"]["message"], rows["hang-me"]["message"]
 
 
+def test_a_dangling_link_or_fifo_in_a_scene_folder_is_a_bad_input_row_not_left_out(tmp_path):
+    """Only regular files were picked from a folder: a dangling `scene.yaml` link or a FIFO was
+    skipped without a row. Now each is a bad-input row naming it; a folder named *.yaml is not a scene."""
+    import os
+
+    import batch_crash_job
+
+    scenes = tmp_path / "scenes"
+    scenes.mkdir()
+    (scenes / "a-ok.yaml").write_text(GOOD["turn-in-place"].read_text().replace("name: turn-in-place", "name: a-ok"))
+    (scenes / "dangling.yaml").symlink_to(tmp_path / "gone.yaml")
+    os.mkfifo(scenes / "pipe.yaml")
+    (scenes / "folder.yaml").mkdir()
+    res = scene_batch.run_scene_batch([scenes], tmp_path / "out", workers=1, job_fn=batch_crash_job.crash_or_answer)
+    rows = {Path(r["file"]).name: r for r in res.rows}
+    assert set(rows) == {"a-ok.yaml", "dangling.yaml", "pipe.yaml"}
+    assert rows["a-ok.yaml"]["status"] == PLANNED
+    assert rows["dangling.yaml"]["status"] == BAD_INPUT and "no such scene file" in rows["dangling.yaml"]["message"]
+    assert rows["pipe.yaml"]["status"] == BAD_INPUT and "not a regular file" in rows["pipe.yaml"]["message"]
+    assert res.exit_code == 2
+
+
 def test_workers_that_would_not_fit_the_memory_are_bad_input(tmp_path, monkeypatch):
     """The pool is sized before it starts: min(--workers, scenes) processes of WORKER_PEAK_MB each
     against the memory available; one process always goes (as `sloshplan run`)."""
