@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import logging
 import math
-import os
 import shutil
 import time
 from dataclasses import dataclass, field
@@ -187,7 +186,7 @@ def keep_compiled(model_name: str, constants: SloshConstants, n: int) -> bool:
     it in this process, whatever its length (unless SLOSHPLAN_CASADI_JIT=0). For a planner that
     checks the same containers again and again. Returns whether the step is compiled."""
     names = ENVELOPE_MODELS if model_name.lower() == ENVELOPE else (slosh.get_model(model_name).name,)
-    if os.environ.get(JIT_ENV, "auto").strip().lower() in ("0", "off", "false", "no") or not _compiler_available():
+    if switches.switch(JIT_ENV) == "off" or not _compiler_available():
         return False
     for name in names:
         _KEPT_COMPILED.add((name, constants, n))
