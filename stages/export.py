@@ -42,9 +42,10 @@ LIMIT_TOL_REL = 1.0e-6
 """Relative slack on joint limits in the post-resampling re-check (round-off only)."""
 
 IK_BRANCH_TOL_RAD = 1.0e-3
+"""IK on the export grid may move a joint this far from the planned q(s) (rad); more = a branch jump,
+or samples of q(s) too coarse for the path there (`_ik_jump_error` tells which)."""
 IK_STEP_TOL_RAD = 0.05
 """Largest joint change between consecutive samples of IK along a motion (a branch change beyond)."""
-"""IK on the export grid may move a joint this far from the planned q(s) (rad); more = a branch jump."""
 
 TIME_EPS_S = 1.0e-9
 """Two sample times closer than this are the same sample (s)."""
@@ -508,9 +509,21 @@ def _robot_kinematics(robot: Any, plan: Plan, s: np.ndarray, sd: np.ndarray, sdd
     jump = np.max(np.abs(q - q_guess), axis=1) if q.size else np.zeros(0)
     if jump.size and jump.max() > IK_BRANCH_TOL_RAD:
         k = int(np.argmax(jump))
-        raise VerificationError(f"IK on the export grid left the planned joint path by {jump[k]:.3g} rad at "
-                                f"s = {s[k]:.6f} (branch change?)", check="ik", s=float(s[k]))
+        raise _ik_jump_error(robot, plan.robot_path, float(s[k]), r[k], float(th[k]), q[k], float(jump[k]))
     return q, qd, qdd
+
+
+def _ik_jump_error(robot: Any, rp: RobotPath, s: float, r: np.ndarray, theta: float, q: np.ndarray,
+                   jump_rad: float) -> VerificationError:
+    """The error of IK at s landing `jump_rad` from q(s): samples too coarse when IK from the
+    nearest planned sample lands on the same q (the same branch), else a branch change."""
+    i = int(np.argmin(np.abs(np.asarray(rp.s) - s)))
+    near = robot.ik_solve(r, theta, np.asarray(rp.q_rad)[i])
+    where = f"IK on the export grid left the planned joint path by {jump_rad:.3g} rad at s = {s:.6f}"
+    if near.converged and float(np.max(np.abs(near.q_rad - q))) <= IK_BRANCH_TOL_RAD:
+        return VerificationError(f"{where}: its {np.asarray(rp.s).size} samples are too coarse for the path there "
+                                 f"(raise motion.path_samples)", check="ik", s=s)
+    return VerificationError(f"{where} (branch change?)", check="ik", s=s)
 
 
 def joint_samples(plan: Plan, t_s: np.ndarray) -> JointSamples:

@@ -276,7 +276,7 @@ TWIST_TOL = 1e-9
 """J(q) qd equals the tray's twist [r' sd; theta' sd e_z] (m/s, rad/s)."""
 
 
-def _comau_plan(options):
+def _comau_plan(options, n_samples: int = 41):
     from sloshplan.robot import load_robot
     from sloshplan.stages.artifacts import GeometricPath, RobotPath
 
@@ -284,7 +284,7 @@ def _comau_plan(options):
     ctrl = np.array([[0.1508, -0.6, 1.2176], [0.309971, -0.571156, 1.309497], [0.455164, -0.486296, 1.393324],
                      [0.570504, -0.353739, 1.459916], [0.64468, -0.186487, 1.502742]])
     path = GeometricPath(np.r_[np.zeros(5), np.ones(5)], ctrl, 4, 0.0, 0.5)
-    s = np.linspace(0.0, 1.0, 41)
+    s = np.linspace(0.0, 1.0, n_samples)
     q = np.array([1.319143, -0.329823, -2.086285, 0.0, -1.756462, 1.822449])
     qs, dqs = [], []
     for si in s:
@@ -300,6 +300,15 @@ def _comau_plan(options):
 
     return replace(base, path=path, robot=robot, robot_path=rp,
                    verification=base.verification), robot
+
+
+def test_joint_path_samples_too_coarse_for_the_path_are_named_not_called_a_branch_change(tmp_path):
+    """IK on the export grid 2.7 mrad off a 201-sample q(s) near the end of a 320-control-point path
+    was reported as a 'branch change?'; on the planned branch it is the samples' spacing."""
+    plan, _ = _comau_plan(NO_FILES, n_samples=2)
+    with pytest.raises(VerificationError, match=r"its 2 samples are too coarse .*raise motion.path_samples") as err:
+        export_plan(tmp_path / "o", plan)
+    assert "branch" not in str(err.value) and not (tmp_path / "o").exists()
 
 
 def test_robot_joints_reproduce_the_tray_pose(tmp_path):
