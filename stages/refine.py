@@ -19,7 +19,7 @@ import sys
 import time
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field, replace
-from typing import Any, Mapping
+from typing import Any, Callable, Mapping
 
 import casadi as ca
 import numpy as np
@@ -28,7 +28,8 @@ from scipy.interpolate import make_interp_spline
 from sloshplan import budget
 from sloshplan.arrays import frozen
 from sloshplan.errors import InfeasibleError, SolverError, VerificationError
-from sloshplan.jit import CompileTimeout, keyed_library_path, not_compiled_reason, ocp_jit_wanted, recording_active
+from sloshplan.jit import (DEFERRED_REASONS, CompileTimeout, keyed_library_path, not_compiled_reason, ocp_jit_wanted,
+                           recording_active)
 from sloshplan.stages import slosh
 from sloshplan.stages.artifacts import (GeometricPath, PathMotion, RobotPath, SloshLimits, TimeLaw,
                                         TrayLayout, Verification)
@@ -73,6 +74,13 @@ costs about as much as a first plan. matrix_arc's goal moved 1-5 cm: 9-27 iterat
 30 cm: 27, 47 and 49; 42 cm: 110; 60 cm: 182; back near the path's start: 466 (4.3 s) where a
 plan from scratch took 59 + 21 (0.8 s). Such a re-plan also hands no round to IPOPT: the plan from
 scratch has that fallback."""
+RK4_OMEGA_STEP_MAX = 2.5
+"""Largest omega h of one RK4 step of the OCP's sloshing states over its start's duration (omega:
+the containers' natural frequency; RK4 is stable to 2.83 on the imaginary axis). The start is the
+friction- and sloshing-feasible stretch, which the optimum undercuts (by 1.5x on matrix_arc at
+low friction). A longer start gets RK4 substeps (`stable_substeps`): matrix_arc at friction mu
+0.002 lasts 24 s, omega h 3.6 at 150 intervals, and FATROP never converged (abandoned at
+max_solve_s, from any start); with 3 substeps it plans 24.04 s in 0.8 s."""
 GUESS_MARGIN = 0.9
 """The time-scaled warm start is stretched until its peak is this fraction of the OCP limit."""
 GUESS_RUNAWAY = 1.0e6
@@ -513,7 +521,18 @@ def build_summary(problem: RefinementProblem) -> dict[str, Any]:
     return {"ocp_build": how, "ocp_build_wall_s": float(problem.build_wall_s), "ocp_jit_error": d.get("jit_error"),
             "ocp_jit_reason": d.get("jit_reason"), "ocp_library": d.get("jit_library"),
             "ocp_shape_solver": problem.solver_name,
+            "ocp_rk4_substeps": problem.options.rk4_substeps if problem.options.transcription == "rk4" else None,
             "ocp_joint_rows": None if problem.robot_path is None else [int(j) for j in problem.data.joints]}
+
+
+def compiling_note(problem: RefinementProblem) -> str:
+    """What a solve that ran out of time on CasADi's virtual machine while the shape's C compile
+    goes on in the background should add to its message ('' otherwise): a later run is faster."""
+    build = build_summary(problem)
+    if build["ocp_build"] != "virtual machine" or build["ocp_jit_reason"] not in DEFERRED_REASONS:
+        return ""
+    return (" on CasADi's virtual machine, while this problem's C compile goes on in the background (a run after "
+            "it loads the compiled problem; SLOSHPLAN_COMPILE_WAIT_S makes a run wait for it)")
 
 
 def build_refinement(path: GeometricPath, robot_path: RobotPath | None, tray: TrayLayout,
@@ -596,21 +615,63 @@ def _guess_peak(problem: RefinementProblem, nodes: np.ndarray, jerk: np.ndarray,
     return worst, zs
 
 
-def _kinematic_stretch(problem: RefinementProblem, law: TimeLaw) -> float:
-    """Smallest factor by which `law` must be slowed to meet the OCP's (margined) kinematic rows,
-    evaluated by the OCP's own row functions at RATIO_SAMPLES_PER_INTERVAL samples per interval."""
+def _law_samples(problem: RefinementProblem, law: TimeLaw, duration_s: float) -> np.ndarray:
+    """The node states (s, sd, sdd; sloshing 0) of `law` stretched to `duration_s` at the
+    RATIO_SAMPLES_PER_INTERVAL samples per interval the warm start's row functions take."""
     m = RATIO_SAMPLES_PER_INTERVAL * problem.options.n_intervals + 1
+    lam = duration_s / law.t_end_s
     t = np.linspace(0.0, law.t_end_s, m)
     Z = np.zeros((problem.n_states, m))
-    Z[0], Z[1], Z[2] = np.clip(law.evaluate(t, 0), 0.0, 1.0), law.evaluate(t, 1), law.evaluate(t, 2)
-    vel, acc = (float(v) for v in problem.compiled.warm.ratios(Z, problem.params()))
+    Z[0], Z[1], Z[2] = np.clip(law.evaluate(t, 0), 0.0, 1.0), law.evaluate(t, 1) / lam, law.evaluate(t, 2) / lam**2
+    return Z
+
+
+def _row_values(problem: RefinementProblem, law: TimeLaw, duration_s: float) -> tuple[float, float, float]:
+    """The largest velocity and acceleration ratio and the largest friction row (<= 0 holds) of
+    `law` stretched to `duration_s`, by the OCP's own row functions."""
+    vel, acc, contact = problem.compiled.warm.ratios(_law_samples(problem, law, duration_s), problem.params())
+    return float(vel), float(acc), float(contact)
+
+
+def _kinematic_stretch(problem: RefinementProblem, law: TimeLaw) -> float:
+    """Smallest factor by which `law` must be slowed to meet the OCP's (margined) kinematic rows."""
+    vel, acc, _ = _row_values(problem, law, law.t_end_s)
     return max(vel, math.sqrt(acc), 1e-3)  # velocity rows ~ 1/lambda, acceleration rows ~ 1/lambda^2
+
+
+def _shortest_duration(fits: Callable[[float], bool], start_s: float, what: str, key: str) -> float:
+    """The shortest duration from `start_s` up for which `fits` holds: grown by 1.5x until it
+    does, then bisected to 1e-3 relative (`start_s` itself when it fits)."""
+    lo = hi = start_s
+    grow = 0
+    while not fits(hi):
+        lo, hi = hi, hi * 1.5
+        grow += 1
+        if grow > 30:
+            raise InfeasibleError(f"no time scaling of the initial law meets {what}", constraint=key)
+    if grow:
+        while hi - lo > 1e-3 * hi:  # bisection on the duration
+            mid = 0.5 * (lo + hi)
+            lo, hi = (lo, mid) if fits(mid) else (mid, hi)
+    return hi
+
+
+def rows_duration(problem: RefinementProblem, law: TimeLaw) -> float:
+    """The shortest duration (s) of `law` stretched (or shrunk) in time that meets the OCP's
+    kinematic rows and its friction rows (no sloshing: no model rollout)."""
+    duration = law.t_end_s * _kinematic_stretch(problem, law)
+    if not problem.compiled.shape.friction:
+        return duration
+    return _shortest_duration(lambda d: _row_values(problem, law, d)[2] <= 0.0, duration, "the friction rows",
+                              "container.friction.mu")
 
 
 def feasible_guess(problem: RefinementProblem, law: TimeLaw, *, eta_scale: float = 1.0
                    ) -> tuple[np.ndarray, float]:
     """`law` stretched (or shrunk) in time to the shortest duration that meets the kinematic
-    bounds and keeps the model's node sloshing within GUESS_MARGIN of the OCP limit.
+    bounds and the friction rows (`rows_duration`), and keeps the model's node sloshing within
+    GUESS_MARGIN of the OCP limit. A start that broke the friction rows left FATROP far from
+    feasible: matrix_arc at mu 0.002 started at T = 2.6 s for a 24 s plan.
 
     Returns the initial NLP vector and that duration (s).
     """
@@ -620,18 +681,7 @@ def feasible_guess(problem: RefinementProblem, law: TimeLaw, *, eta_scale: float
     def fits(duration: float) -> bool:
         return _guess_peak(problem, *_law_on_grid(law, duration, N), duration)[0] <= target
 
-    lo = hi = law.t_end_s * _kinematic_stretch(problem, law)
-    grow = 0
-    while not fits(hi):
-        lo, hi = hi, hi * 1.5
-        grow += 1
-        if grow > 30:
-            raise InfeasibleError("no time scaling of the initial law meets the sloshing limit",
-                                  constraint="slosh.eta_limit_m")
-    if grow:
-        while hi - lo > 1e-3 * hi:  # bisection on the duration
-            mid = 0.5 * (lo + hi)
-            lo, hi = (lo, mid) if fits(mid) else (mid, hi)
+    hi = _shortest_duration(fits, rows_duration(problem, law), "the sloshing limit", "slosh.eta_limit_m")
     nodes, jerk = _law_on_grid(law, hi, N)
     _, zs = _guess_peak(problem, nodes, jerk, hi)
     X = np.vstack([nodes, zs])
@@ -698,7 +748,8 @@ def _solve_from(problem: RefinementProblem, w0: np.ndarray, eta_scale: float,
     if timed_out and (out.solver == "fatrop" or not out.success):
         spent = (f"after {out.iterations} iterations, {out.wall_s:.1f} s" if out.iterations >= 0 else
                  f"after {out.wall_s:.1f} s (FATROP takes no time limit: its solve was abandoned there)")
-        raise SolverError(f"the sloshing OCP reached its wall-time limit ({key}) {spent}", solver=out.solver,
+        raise SolverError(f"the sloshing OCP reached its wall-time limit ({key}) {spent}{compiling_note(problem)}",
+                          solver=out.solver,
                           status=out.status if out.solver != "fatrop" else "max_solve_s exceeded",
                           iterations=out.iterations, t_end_s=float(out.w[0]), wall_s=out.wall_s)
     return out, restarted
@@ -801,6 +852,7 @@ class WarmStart:
     eta_scale: float
     model: str
     joints: tuple[int, ...] = ()
+    rk4_substeps: int = 1  # a re-plan keeps them too (`stable_substeps`)
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "w", frozen(self.w, shape=(None,), name="w"))
@@ -830,10 +882,11 @@ def _verify(problem: RefinementProblem, law: TimeLaw) -> Verification:
 
 def replan_options(options: RefineOptions, warm: WarmStart) -> RefineOptions:
     """The options a plan started from `warm` solves with: its model, its joints' velocity rows
-    (and any the new path needs), at most REPLAN_MAX_ITERATIONS iterations a solve, and FATROP's
-    re-plan barrier (FATROP_REPLAN_MU_INIT) unless options.mu_init sets one."""
+    (and any the new path needs), its RK4 substeps, at most REPLAN_MAX_ITERATIONS iterations a
+    solve, and FATROP's re-plan barrier (FATROP_REPLAN_MU_INIT) unless options.mu_init sets one."""
     joints = tuple(sorted(set(options.bound_joints) | set(warm.joints)))
     options = replace(options, model=warm.model, bound_joints=joints,
+                      rk4_substeps=max(options.rk4_substeps, warm.rk4_substeps),
                       max_iterations=min(options.max_iterations, REPLAN_MAX_ITERATIONS))
     fatrop = options.solver == "fatrop" and _jit_enabled(options) and shutil.which("gcc") is not None
     if not fatrop:  # as resolve_solver, without its warning; IPOPT reads no initial barrier
@@ -903,11 +956,35 @@ class _StartFailure:
     status: str
 
 
+def stable_substeps(omega_rad_s: float, duration_s: float, n_intervals: int, at_least: int = 1) -> int:
+    """RK4 substeps per interval that keep omega h <= RK4_OMEGA_STEP_MAX over `duration_s`."""
+    return max(int(at_least), math.ceil(omega_rad_s * duration_s / (n_intervals * RK4_OMEGA_STEP_MAX)))
+
+
+def _with_stable_steps(problem: RefinementProblem, law: TimeLaw) -> RefinementProblem:
+    """`problem`, or the same OCP with the RK4 substeps (`stable_substeps`) its start from `law`
+    needs (another shape: compiled once, as any other). First for the start's kinematic and
+    friction stretch (`rows_duration`), then for the whole start, whose sloshing rollout is stable
+    to ROLLOUT_SUBSTEPS times as long a step."""
+    if problem.options.transcription != "rk4":
+        return problem
+    for duration_of in (rows_duration, lambda p, lw: feasible_guess(p, lw)[1]):
+        options = problem.options
+        duration = duration_of(problem, law)
+        k = stable_substeps(problem.constants.omega_rad_s, duration, options.n_intervals, options.rk4_substeps)
+        if k > options.rk4_substeps:
+            logger.info("the start lasts %.3g s: %d RK4 substeps an interval keep omega h <= %g", duration, k,
+                        RK4_OMEGA_STEP_MAX)
+            problem = build_refinement(problem.path, problem.robot_path, problem.tray, problem.constants,
+                                       problem.limits, replace(options, rk4_substeps=k))
+    return problem
+
+
 def _solve_start(args: tuple) -> "RefinementResult | _StartFailure":
     """One start of the multi-start (a process-pool job): the result, or why it failed."""
     path, robot_path, tray, constants, limits, options, name, law = args
     try:
-        problem = build_refinement(path, robot_path, tray, constants, limits, options)
+        problem = _with_stable_steps(build_refinement(path, robot_path, tray, constants, limits, options), law)
         return _refine_from(problem, law, name)
     except (SolverError, VerificationError, InfeasibleError) as exc:
         logger.info("start %s failed: %s", name, exc)
@@ -1004,8 +1081,9 @@ def _refine_from(problem: RefinementProblem, guess: TimeLaw | np.ndarray, start_
                      switch_to_verify_model=options.switch_to_verify_model, first_scale=first_scale)
     law = out.plan
     diag = dict(law.diagnostics)
+    last = out.problem.problem
     warm = WarmStart(np.asarray(diag.pop("w_opt")), out.records[-1].eta_scale, out.records[-1].model,
-                     out.problem.problem.data.joints)
+                     last.data.joints, last.options.rk4_substeps)
     diag.pop("multipliers", None)
     diag.update({"rounds": len(out.records), "start": start_name})
     final = TimeLaw(law.breaks_s, law.coeffs, source="ocp", status=law.status, diagnostics=diag)

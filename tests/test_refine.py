@@ -447,3 +447,79 @@ def test_trajectory_2_through_volumes_needs_at_most_150_iterations_a_round():
     assert res.ok and res.verification.passed
     rounds = res.refinement.history
     assert max(h["iterations"] for h in rounds) <= ROUND_ITERATION_CAP, [h["iterations"] for h in rounds]
+
+
+# --- long plans: the start meets the friction rows, and RK4 gets substeps --------------------
+
+SEMICIRCLE_CONTROL_POINTS_M = np.array([
+    [0.0, 0.0, 0.0], [0.0, 1.38e-06, 0.044880214], [0.0, 0.013425835, 0.134650324], [0.0, 0.073842249, 0.260100226],
+    [0.0, 0.218995934, 0.375860028], [0.0, 0.4, 0.417170509], [0.0, 0.581004066, 0.375860028],
+    [0.0, 0.726157751, 0.260100226], [0.0, 0.786574165, 0.134650324], [0.0, 0.79999862, 0.044880214],
+    [0.0, 0.8, 0.0]])
+RK4_STABILITY_OMEGA_H = 2.83  # RK4 on the imaginary axis
+STRETCH_TIGHT = 0.97  # a 3 % faster start breaks the friction rows it was stretched to meet
+
+
+def _slippery_semicircle(solver: str = "ipopt"):
+    from sloshplan.stages.refine import FrictionSpec
+
+    path = GeometricPath(clamped_uniform_knots(11, 4), SEMICIRCLE_CONTROL_POINTS_M, 4, 0.0, 0.0)
+    opts = RefineOptions(model="Lp", transcription="rk4", solver=solver, n_intervals=40, jit="off",
+                         friction=FrictionSpec(mu=0.005, com_height_m=0.04), jerk_weight_s6=1e-3)
+    return path, TrayLayout.row(1, 0.09), slosh.container_constants(0.049, 0.08), SloshLimits(0.03, 0.2), opts
+
+
+def test_the_start_is_stretched_until_it_meets_the_friction_rows():
+    """The start's stretch meets the friction rows (the OCP's own, at 4 samples an interval) by the
+    dense friction check (2 kHz) as well, and no shorter one does: a start that broke them left
+    FATROP far from feasible (matrix_arc at mu 0.002 started at 2.6 s for a 24 s plan)."""
+    from sloshplan.stages.friction_check import check_friction
+    from sloshplan.stages.refine import rows_duration
+
+    path, tray, c, limits, opts = _slippery_semicircle()
+    prob = build_refinement(path, None, tray, c, limits, opts)
+    duration = rows_duration(prob, initial_law("poly5", 3.0))
+    ratio = {k: check_friction(PathMotion(path, initial_law("poly5", k * duration)), tray, c.radius_m,
+                               opts.friction).worst_ratio for k in (1.0, STRETCH_TIGHT)}
+    assert duration > 3.0 and ratio[1.0] <= 1.0 < ratio[STRETCH_TIGHT]
+    assert feasible_guess(prob, initial_law("poly5", 3.0))[1] >= duration
+
+
+def test_rk4_substeps_keep_omega_h_stable_over_the_start():
+    from sloshplan.stages.refine import RK4_OMEGA_STEP_MAX, stable_substeps
+
+    assert stable_substeps(20.0, 30.0, 150) == 2 and stable_substeps(20.0, 10.0, 150) == 1
+    assert stable_substeps(20.0, 10.0, 150, at_least=3) == 3
+    assert 20.0 * 30.0 / (150 * stable_substeps(20.0, 30.0, 150)) <= RK4_OMEGA_STEP_MAX
+
+
+@pytest.mark.slow
+def test_a_slow_plan_of_rk4_shooting_gets_substeps_and_passes():
+    """mu 0.005 on the semicircle at 40 intervals: a 13 s plan, omega h 6 at one RK4 step (past its
+    stability; the OCP never converged); with the substeps the plan passes both dense checks."""
+    from sloshplan.stages.refine import RK4_OMEGA_STEP_MAX
+
+    path, tray, c, limits, opts = _slippery_semicircle()
+    res = refine(path, None, tray, c, limits, opts, guess=initial_law("poly5", 3.0))
+    k = res.warm.rk4_substeps
+    omega_h = c.omega_rad_s * res.law.t_end_s / opts.n_intervals
+    assert res.verification.passed and res.friction is not None and res.friction.passed
+    assert omega_h > RK4_STABILITY_OMEGA_H and omega_h / k <= RK4_OMEGA_STEP_MAX
+
+
+def test_a_time_limit_on_the_vm_while_compiling_says_a_later_run_is_faster():
+    """matrix_arc at mu 0.002 on an empty cache: IPOPT on the virtual machine ran out of its 30 s
+    while FATROP's problem compiled in the background; the message said only the time limit."""
+    from types import SimpleNamespace
+
+    from sloshplan.jit import DEFERRED_REASONS
+    from sloshplan.stages.refine import compiling_note
+
+    def problem(**diag):
+        return SimpleNamespace(build_diagnostics=diag, build_wall_s=0.1, solver_name="ipopt", robot_path=None,
+                               options=RefineOptions())
+
+    for reason in DEFERRED_REASONS:
+        assert "compile goes on in the background" in compiling_note(problem(virtual_machine=True, jit_reason=reason))
+    assert compiling_note(problem(virtual_machine=True, jit_reason="no compiler")) == ""
+    assert compiling_note(problem(compiled=True)) == ""

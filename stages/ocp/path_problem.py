@@ -256,9 +256,10 @@ def _node_rows(shape: PathOcpShape, sym: _Symbols, zn: Any) -> list[Row]:
 
 
 def _node_function(shape: PathOcpShape, sym: _Symbols) -> tuple[Any, Any, np.ndarray, np.ndarray]:
-    """All node rows as one function g(z, P) with their bounds, and the same kinematic rows as
-    `kinematic_ratios(z, P) -> (velocity ratio, acceleration ratio)`: the largest of each kind,
-    as a fraction of its (margined) bound, for the warm start's time scaling."""
+    """All node rows as one function g(z, P) with their bounds, and the same rows as
+    `kinematic_ratios(z, P) -> (velocity ratio, acceleration ratio, friction row)`: the largest
+    kinematic ratio of each kind, as a fraction of its (margined) bound, and the largest friction
+    row (<= 0 holds; -1 without friction rows), for the warm start's time scaling."""
     zn = ca.SX.sym("zn", shape.nx)
     rows = _node_rows(shape, sym, zn)
     lb = np.concatenate([np.full(r.expr.numel(), r.lo) for r in rows])
@@ -268,7 +269,9 @@ def _node_function(shape: PathOcpShape, sym: _Symbols) -> tuple[Any, Any, np.nda
            for r in rows if r.kind in ("velocity", "velocity_sq")]
     acc = [ca.fabs(r.expr) if r.kind == "acceleration" else ca.sqrt(ca.fmax(r.expr, 0.0))
            for r in rows if r.kind in ("acceleration", "acceleration_sq")]
-    ratios = ca.Function("kinematic_ratios", [zn, sym.P], [ca.mmax(ca.vertcat(0.0, *vel)), ca.mmax(ca.vertcat(0.0, *acc))])
+    contact = [r.expr for r in rows if r.kind == "friction"]
+    ratios = ca.Function("kinematic_ratios", [zn, sym.P], [ca.mmax(ca.vertcat(0.0, *vel)), ca.mmax(ca.vertcat(0.0, *acc)),
+                                                          ca.mmax(ca.vertcat(-1.0, *contact))])
     return node, ratios, lb, ub
 
 
@@ -304,7 +307,8 @@ def _phase(shape: PathOcpShape) -> tuple[PhaseFunctions, "WarmStartFunctions"]:
 @dataclass(frozen=True)
 class WarmStartFunctions:
     """What the warm start evaluates: the model's sloshing under a prescribed law, and the node
-    rows' kinematic ratios along it (the OCP's own rows, mapped over 4 N + 1 samples)."""
+    rows' kinematic ratios and largest friction row along it (the OCP's own rows, mapped over
+    4 N + 1 samples)."""
 
     rollout: Any
     ratios: Any
@@ -315,21 +319,22 @@ class WarmStartFunctions:
 
 
 def _ratios_along(shape: PathOcpShape, ratios: Any) -> Any:
-    """kinematic_ratios_along(Z (nx, 4 N + 1), P) -> the largest velocity and acceleration ratio."""
+    """kinematic_ratios_along(Z (nx, 4 N + 1), P) -> the largest velocity and acceleration ratio
+    and the largest friction row."""
     m = RATIO_SAMPLES_PER_INTERVAL * shape.n_intervals + 1
     Z, P = ca.MX.sym("z", shape.nx, m), ca.MX.sym("p", shape.params.size)
-    vel, acc = ratios.map(m)(Z, ca.repmat(P, 1, m))
-    return ca.Function("kinematic_ratios_along", [Z, P], [ca.mmax(vel), ca.mmax(acc)])
+    vel, acc, contact = ratios.map(m)(Z, ca.repmat(P, 1, m))
+    return ca.Function("kinematic_ratios_along", [Z, P], [ca.mmax(vel), ca.mmax(acc), ca.mmax(contact)])
 
 
 def _rollout(shape: PathOcpShape, sym: _Symbols, z: Any, uh: Any, h: Any) -> Any:
     """rollout(zs0, [s, sd, sdd, u_scaled, h] per interval (5, N), P) -> sloshing states (4 nc, N)
-    of the model under a prescribed law (ROLLOUT_SUBSTEPS RK4 steps per interval: stable up to
-    omega h ~ 2.8 ROLLOUT_SUBSTEPS, i.e. long guesses on coarse grids)."""
+    of the model under a prescribed law (ROLLOUT_SUBSTEPS RK4 steps per OCP substep: stable up to
+    omega h ~ 2.8 ROLLOUT_SUBSTEPS rk4_substeps, i.e. long guesses on coarse grids)."""
     nc, N = shape.n_containers, shape.n_intervals
     zs_in, law_k = ca.SX.sym("zs", 4 * nc), ca.SX.sym("law_k", 3)
     zfull = ca.vertcat(law_k, zs_in)
-    nxt = _rk4(shape, sym, zfull, uh * sym.blocks["u_ref"][0], h, ROLLOUT_SUBSTEPS)
+    nxt = _rk4(shape, sym, zfull, uh * sym.blocks["u_ref"][0], h, ROLLOUT_SUBSTEPS * shape.rk4_substeps)
     one = ca.Function("rollout_step", [zs_in, ca.vertcat(law_k, uh, h), sym.P], [nxt])
     acc = one.mapaccum("rollout_acc", N)
     zs0, inputs, Pm = ca.MX.sym("zs0", 4 * nc), ca.MX.sym("inputs", 5, N), ca.MX.sym("p", shape.params.size)
