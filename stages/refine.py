@@ -81,6 +81,12 @@ friction- and sloshing-feasible stretch, which the optimum undercuts (by 1.5x on
 low friction). A longer start gets RK4 substeps (`stable_substeps`): matrix_arc at friction mu
 0.002 lasts 24 s, omega h 3.6 at 150 intervals, and FATROP never converged (abandoned at
 max_solve_s, from any start); with 3 substeps it plans 24.04 s in 0.8 s."""
+FRICTION_START_SOLVERS = ("fatrop",)
+"""Solvers whose start is stretched until it meets the friction rows too. FATROP has no
+feasibility restoration: matrix_arc at mu 0.002 (3 RK4 substeps) solved in 22 s from the start
+that breaks them (2.6 s long, for a 24 s plan), in 0.8 s from the one that meets them (36 s).
+IPOPT does better from the short start: experiment_1a at mu 0.01 took 137 iterations from it to
+11.66 s, and had not converged after 426 (30 s) from the 16 s start that meets the rows."""
 GUESS_MARGIN = 0.9
 """The time-scaled warm start is stretched until its peak is this fraction of the OCP limit."""
 GUESS_RUNAWAY = 1.0e6
@@ -656,11 +662,11 @@ def _shortest_duration(fits: Callable[[float], bool], start_s: float, what: str,
     return hi
 
 
-def rows_duration(problem: RefinementProblem, law: TimeLaw) -> float:
+def rows_duration(problem: RefinementProblem, law: TimeLaw, *, friction: bool = True) -> float:
     """The shortest duration (s) of `law` stretched (or shrunk) in time that meets the OCP's
-    kinematic rows and its friction rows (no sloshing: no model rollout)."""
+    kinematic rows and (`friction`) its friction rows (no sloshing: no model rollout)."""
     duration = law.t_end_s * _kinematic_stretch(problem, law)
-    if not problem.compiled.shape.friction:
+    if not (friction and problem.compiled.shape.friction):
         return duration
     return _shortest_duration(lambda d: _row_values(problem, law, d)[2] <= 0.0, duration, "the friction rows",
                               "container.friction.mu")
@@ -669,9 +675,8 @@ def rows_duration(problem: RefinementProblem, law: TimeLaw) -> float:
 def feasible_guess(problem: RefinementProblem, law: TimeLaw, *, eta_scale: float = 1.0
                    ) -> tuple[np.ndarray, float]:
     """`law` stretched (or shrunk) in time to the shortest duration that meets the kinematic
-    bounds and the friction rows (`rows_duration`), and keeps the model's node sloshing within
-    GUESS_MARGIN of the OCP limit. A start that broke the friction rows left FATROP far from
-    feasible: matrix_arc at mu 0.002 started at T = 2.6 s for a 24 s plan.
+    bounds (and, for FRICTION_START_SOLVERS, the friction rows: `rows_duration`), and keeps the
+    model's node sloshing within GUESS_MARGIN of the OCP limit.
 
     Returns the initial NLP vector and that duration (s).
     """
@@ -681,7 +686,8 @@ def feasible_guess(problem: RefinementProblem, law: TimeLaw, *, eta_scale: float
     def fits(duration: float) -> bool:
         return _guess_peak(problem, *_law_on_grid(law, duration, N), duration)[0] <= target
 
-    hi = _shortest_duration(fits, rows_duration(problem, law), "the sloshing limit", "slosh.eta_limit_m")
+    rows = rows_duration(problem, law, friction=problem.solver_name in FRICTION_START_SOLVERS)
+    hi = _shortest_duration(fits, rows, "the sloshing limit", "slosh.eta_limit_m")
     nodes, jerk = _law_on_grid(law, hi, N)
     _, zs = _guess_peak(problem, nodes, jerk, hi)
     X = np.vstack([nodes, zs])

@@ -469,10 +469,12 @@ def _slippery_semicircle(solver: str = "ipopt"):
     return path, TrayLayout.row(1, 0.09), slosh.container_constants(0.049, 0.08), SloshLimits(0.03, 0.2), opts
 
 
-def test_the_start_is_stretched_until_it_meets_the_friction_rows():
-    """The start's stretch meets the friction rows (the OCP's own, at 4 samples an interval) by the
-    dense friction check (2 kHz) as well, and no shorter one does: a start that broke them left
-    FATROP far from feasible (matrix_arc at mu 0.002 started at 2.6 s for a 24 s plan)."""
+def test_the_start_is_stretched_until_it_meets_the_friction_rows(monkeypatch):
+    """The stretch meets the friction rows (the OCP's own, at 4 samples an interval) by the dense
+    friction check (2 kHz) as well, and no shorter one does. FATROP starts there (a start that
+    broke them left it far from feasible: matrix_arc at mu 0.002 started at 2.6 s for a 24 s
+    plan); IPOPT, which does better from the shorter start, does not."""
+    from sloshplan.stages import refine as refine_mod
     from sloshplan.stages.friction_check import check_friction
     from sloshplan.stages.refine import rows_duration
 
@@ -482,6 +484,8 @@ def test_the_start_is_stretched_until_it_meets_the_friction_rows():
     ratio = {k: check_friction(PathMotion(path, initial_law("poly5", k * duration)), tray, c.radius_m,
                                opts.friction).worst_ratio for k in (1.0, STRETCH_TIGHT)}
     assert duration > 3.0 and ratio[1.0] <= 1.0 < ratio[STRETCH_TIGHT]
+    assert feasible_guess(prob, initial_law("poly5", 3.0))[1] < STRETCH_TIGHT * duration  # IPOPT's start
+    monkeypatch.setattr(refine_mod, "FRICTION_START_SOLVERS", (prob.solver_name,))
     assert feasible_guess(prob, initial_law("poly5", 3.0))[1] >= duration
 
 
