@@ -242,11 +242,12 @@ def _friction(plt: Any, plan: Any, out: Path) -> str | None:
     fig, ax = plt.subplots(figsize=(9.5, 4.5))
     for j, row in enumerate(FRICTION_ROWS):
         worst = ratios[:, :, j].max(axis=1)
-        line, = ax.plot(t, worst, lw=1.0, label=row.replace("_", "-"))
         best = max(check.containers, key=lambda c: c.ratio_max[row])
+        # each row's worst point in the legend, not beside it: worst points fall together (matrix_arc
+        # at mu 0.002: non-lift's and non-tip's, both near 0 late in the move, labels overlapping)
+        line, = ax.plot(t, worst, lw=1.0, label=f"{row.replace('_', '-')}: {best.ratio_max[row]:.4f} "
+                                                f"(container {best.index}, t = {best.t_max_s[row]:.3f} s)")
         ax.plot([best.t_max_s[row]], [best.ratio_max[row]], "o", ms=4, color=line.get_color())
-        ax.annotate(f"{best.ratio_max[row]:.4f} (container {best.index})", (best.t_max_s[row], best.ratio_max[row]),
-                    fontsize=7, xytext=(3, 3), textcoords="offset points")
     ax.axhline(1.0, color="k", ls="--", lw=1.0, label="limit")
     ax.set_ylim(0.0, max(1.1, min(float(check.worst_ratio) * 1.05, 10.0)))
     ax.set_xlabel("t (s)")
