@@ -672,6 +672,13 @@ def rows_duration(problem: RefinementProblem, law: TimeLaw, *, friction: bool = 
                               "container.friction.mu")
 
 
+def sloshing_fits(problem: RefinementProblem, law: TimeLaw, duration_s: float, eta_scale: float = 1.0) -> bool:
+    """Whether the model's node sloshing of `law` stretched to `duration_s` stays within
+    GUESS_MARGIN of the OCP limit (one rollout)."""
+    nodes, jerk = _law_on_grid(law, duration_s, problem.options.n_intervals)
+    return _guess_peak(problem, nodes, jerk, duration_s)[0] <= GUESS_MARGIN * eta_scale
+
+
 def feasible_guess(problem: RefinementProblem, law: TimeLaw, *, eta_scale: float = 1.0
                    ) -> tuple[np.ndarray, float]:
     """`law` stretched (or shrunk) in time to the shortest duration that meets the kinematic
@@ -681,13 +688,9 @@ def feasible_guess(problem: RefinementProblem, law: TimeLaw, *, eta_scale: float
     Returns the initial NLP vector and that duration (s).
     """
     N = problem.options.n_intervals
-    target = GUESS_MARGIN * eta_scale
-
-    def fits(duration: float) -> bool:
-        return _guess_peak(problem, *_law_on_grid(law, duration, N), duration)[0] <= target
-
     rows = rows_duration(problem, law, friction=problem.solver_name in FRICTION_START_SOLVERS)
-    hi = _shortest_duration(fits, rows, "the sloshing limit", "slosh.eta_limit_m")
+    hi = _shortest_duration(lambda d: sloshing_fits(problem, law, d, eta_scale), rows, "the sloshing limit",
+                            "slosh.eta_limit_m")
     nodes, jerk = _law_on_grid(law, hi, N)
     _, zs = _guess_peak(problem, nodes, jerk, hi)
     X = np.vstack([nodes, zs])
@@ -969,21 +972,45 @@ def stable_substeps(omega_rad_s: float, duration_s: float, n_intervals: int, at_
 
 def _with_stable_steps(problem: RefinementProblem, law: TimeLaw) -> RefinementProblem:
     """`problem`, or the same OCP with the RK4 substeps (`stable_substeps`) its start from `law`
-    needs (another shape: compiled once, as any other). First for the start's kinematic and
-    friction stretch (`rows_duration`), then for the whole start, whose sloshing rollout is stable
-    to ROLLOUT_SUBSTEPS times as long a step."""
+    needs (another shape: compiled once, as any other). Nothing changes when the law stretched to
+    the longest start its substeps keep stable already meets the rows and the sloshing; else the
+    substeps are chosen for the start's kinematic and friction stretch (`rows_duration`), then,
+    if the sloshing still does not fit, for the whole start (`feasible_guess`; the rollout's RK4
+    is stable to ROLLOUT_SUBSTEPS times as long a step)."""
     if problem.options.transcription != "rk4":
         return problem
-    for duration_of in (rows_duration, lambda p, lw: feasible_guess(p, lw)[1]):
-        options = problem.options
-        duration = duration_of(problem, law)
-        k = stable_substeps(problem.constants.omega_rad_s, duration, options.n_intervals, options.rk4_substeps)
-        if k > options.rk4_substeps:
-            logger.info("the start lasts %.3g s: %d RK4 substeps an interval keep omega h <= %g", duration, k,
-                        RK4_OMEGA_STEP_MAX)
-            problem = build_refinement(problem.path, problem.robot_path, problem.tray, problem.constants,
-                                       problem.limits, replace(options, rk4_substeps=k))
-    return problem
+    if _start_fits(problem, law, _longest_stable_s(problem)):  # the common case: two row evaluations
+        return problem
+    problem = _with_substeps(problem, rows_duration(problem, law))
+    if sloshing_fits(problem, law, _longest_stable_s(problem)):
+        return problem
+    return _with_substeps(problem, feasible_guess(problem, law)[1])
+
+
+def _longest_stable_s(problem: RefinementProblem) -> float:
+    """The longest start (s) the problem's RK4 substeps keep within RK4_OMEGA_STEP_MAX."""
+    o = problem.options
+    return o.n_intervals * RK4_OMEGA_STEP_MAX * o.rk4_substeps / problem.constants.omega_rad_s
+
+
+def _start_fits(problem: RefinementProblem, law: TimeLaw, duration_s: float) -> bool:
+    """Whether `law` stretched to `duration_s` meets the kinematic and friction rows and the
+    sloshing fits (so the start, the shortest such stretch, lasts at most that long)."""
+    vel, acc, contact = _row_values(problem, law, duration_s)
+    rows = vel <= 1.0 and acc <= 1.0 and (not problem.compiled.shape.friction or contact <= 0.0)
+    return rows and sloshing_fits(problem, law, duration_s)
+
+
+def _with_substeps(problem: RefinementProblem, duration_s: float) -> RefinementProblem:
+    """`problem`, rebuilt with more RK4 substeps when a start of `duration_s` needs them."""
+    options = problem.options
+    k = stable_substeps(problem.constants.omega_rad_s, duration_s, options.n_intervals, options.rk4_substeps)
+    if k == options.rk4_substeps:
+        return problem
+    logger.info("the start lasts %.3g s: %d RK4 substeps an interval keep omega h <= %g", duration_s, k,
+                RK4_OMEGA_STEP_MAX)
+    return build_refinement(problem.path, problem.robot_path, problem.tray, problem.constants, problem.limits,
+                            replace(options, rk4_substeps=k))
 
 
 def _solve_start(args: tuple) -> "RefinementResult | _StartFailure":
