@@ -371,6 +371,13 @@ DEFERRED_REASONS = ("wait", "budget", "slots", "second")
 run loads the library; after the others (memory, no compiler, failed) the next run is as this one."""
 
 
+def deferred(virtual_machine: bool, reason: str | None) -> bool:
+    """Whether a problem solves on CasADi's virtual machine (`virtual_machine`) because its C
+    compile went on in the background (`reason`, a NOT_COMPILED_REASONS word): built so now or kept
+    in memory since, whether or not that compile has ended by now."""
+    return bool(virtual_machine) and reason in DEFERRED_REASONS
+
+
 class NotCompiled(RuntimeError):
     """A library that was not built (or not waited for); `reason`: one of NOT_COMPILED_REASONS."""
 

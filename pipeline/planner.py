@@ -19,6 +19,12 @@ solves on CasADi's virtual machine (`compiling` says so, `wait_until_compiled()`
 library is in and plans again on it). What it returns has passed the same continuous-time check of
 every container as `sloshplan run`; a failure is reported like `run` does (`result.error`, with
 the same exit code).
+
+A re-plan is waited on by a line, so it waits for a compile no longer than a run does
+(SLOSHPLAN_COMPILE_WAIT_S, default 5 s): a moved goal that needs another shape (the moved path
+needs velocity rows of one more joint) solves on the virtual machine while that shape compiles in
+the background (on matrix_arc 6-8 s, then about 1 s a re-plan, instead of a 30 s wait), and the
+first re-plan after the library is in loads it (`compiling` says which).
 """
 
 from __future__ import annotations
@@ -125,7 +131,8 @@ class Planner:
     @property
     def compiling(self) -> bool:
         """Whether the last plan solved on CasADi's virtual machine while its problem's compile
-        went on in the background (a new shape's first plan): its re-plans are slower until
+        went on in the background (a new shape's first plan, or a re-plan whose moved goal needs
+        another shape, which then solves with IPOPT for a FATROP scene): its re-plans are slower until
         `wait_until_compiled`, or until the library is in place (the next re-plan then loads it)."""
         return self._last is not None and planned_while_compiling(self._last.pipeline)
 
@@ -152,11 +159,12 @@ class Planner:
         warm = None if last is None or last.refinement is None else last.refinement.warm
         joints = {"previous_joints": None if last is None else last.robot_path,
                   "robot": None if last is None else last.robot}
-        result = self._run(scene, warm=warm, **joints)
+        wait_s = jit.compile_wait_s()  # a run's wait, not a plan's: a line waits for the re-plan
+        result = self._run(scene, warm=warm, wait_s=wait_s, **joints)
         if warm is not None and _warm_start_lost(result.pipeline):
             why = result.error.one_line()
             logger.info("the re-plan from the last plan failed (%s); planning the moved scene from scratch", why)
-            again = self._run(scene, warm=None, **joints)
+            again = self._run(scene, warm=None, wait_s=wait_s, **joints)
             result = replace(again, wall_s=result.wall_s + again.wall_s, warm_failure=why)
         if result.ok:
             self._scene = scene
@@ -179,9 +187,12 @@ class Planner:
         with jit.compile_wait(math.inf):
             verify.keep_compiled(scene.slosh.verify_model, container_constants_of(scene), scene.tray_layout().count)
 
-    def _run(self, scene: Any, *, warm: Any, previous_joints: Any = None, robot: Any = None) -> PlanResult:
+    def _run(self, scene: Any, *, warm: Any, previous_joints: Any = None, robot: Any = None,
+             wait_s: float = math.inf) -> PlanResult:
+        """Run the pipeline on `scene`, waiting at most `wait_s` (s) for a compile (a plan: inf,
+        within the time budget, since every re-plan solves its problem)."""
         t0 = time.perf_counter()
-        with jit.compile_wait(math.inf):  # every re-plan solves this problem: have it compiled
+        with jit.compile_wait(wait_s):
             pipe = run(scene, base_dir=self._base_dir, warm=warm, baselines=self._baselines,
                        previous_joints=previous_joints, robot=robot)
         result = PlanResult(pipe, time.perf_counter() - t0, self._base_dir)

@@ -99,7 +99,9 @@ def summary_rows(result: Any) -> list[tuple[str, str]]:
                    "virtual machine": "CasADi virtual machine (not compiled)"}.get(build["ocp_build"], build["ocp_build"])
             if build["ocp_build"] in ("loaded", "in memory") and is_native_build(build.get("ocp_library")):
                 how = f"{build['ocp_build']}: the build for this CPU (made by sloshplan prepare)"
-            if build["ocp_build"] == "virtual machine":
+            if build["ocp_build"] == "in memory" and build.get("ocp_virtual_machine"):
+                how = "in memory, on the CasADi virtual machine (not compiled)"
+            if build.get("ocp_virtual_machine"):
                 how += VM_REASONS.get(build.get("ocp_jit_reason") or "", "")
             rows.append(("OCP problem", f"{how}, {build.get('ocp_build_wall_s', 0.0):.2f} s"))
     rows += _joint_rows(result)

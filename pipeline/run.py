@@ -106,7 +106,7 @@ def planned_while_compiling(result: Any) -> bool:
     compile has ended since."""
     ref = getattr(result, "refinement", None)
     build = (getattr(ref, "build", None) or {}) if ref is not None else {}
-    return build.get("ocp_build") == "virtual machine" and build.get("ocp_jit_reason") in jit.DEFERRED_REASONS
+    return jit.deferred(build.get("ocp_virtual_machine", False), build.get("ocp_jit_reason"))
 
 
 def _error_diagnostics(exc: SloshplanError) -> dict[str, Any]:

@@ -28,7 +28,7 @@ from scipy.interpolate import make_interp_spline
 from sloshplan import budget
 from sloshplan.arrays import frozen
 from sloshplan.errors import InfeasibleError, SolverError, VerificationError
-from sloshplan.jit import (DEFERRED_REASONS, CompileTimeout, keyed_library_path, not_compiled_reason, ocp_jit_wanted,
+from sloshplan.jit import (CompileTimeout, deferred, keyed_library_path, not_compiled_reason, ocp_jit_wanted,
                            recording_active)
 from sloshplan.stages import slosh
 from sloshplan.stages.artifacts import (GeometricPath, PathMotion, RobotPath, SloshLimits, TimeLaw,
@@ -524,7 +524,8 @@ def build_summary(problem: RefinementProblem) -> dict[str, Any]:
     d = problem.build_diagnostics
     how = ("in memory" if d.get("in_memory") else "compiled" if d.get("compiled")
            else "virtual machine" if d.get("virtual_machine") else "loaded")
-    return {"ocp_build": how, "ocp_build_wall_s": float(problem.build_wall_s), "ocp_jit_error": d.get("jit_error"),
+    return {"ocp_build": how, "ocp_virtual_machine": bool(d.get("virtual_machine")),
+            "ocp_build_wall_s": float(problem.build_wall_s), "ocp_jit_error": d.get("jit_error"),
             "ocp_jit_reason": d.get("jit_reason"), "ocp_library": d.get("jit_library"),
             "ocp_shape_solver": problem.solver_name,
             "ocp_rk4_substeps": problem.options.rk4_substeps if problem.options.transcription == "rk4" else None,
@@ -535,7 +536,7 @@ def compiling_note(problem: RefinementProblem) -> str:
     """What a solve that ran out of time on CasADi's virtual machine while the shape's C compile
     goes on in the background should add to its message ('' otherwise): a later run is faster."""
     build = build_summary(problem)
-    if build["ocp_build"] != "virtual machine" or build["ocp_jit_reason"] not in DEFERRED_REASONS:
+    if not deferred(build["ocp_virtual_machine"], build["ocp_jit_reason"]):
         return ""
     return (" on CasADi's virtual machine, while this problem's C compile goes on in the background (a run after "
             "it loads the compiled problem; SLOSHPLAN_COMPILE_WAIT_S makes a run wait for it)")

@@ -84,7 +84,8 @@ def test_a_first_run_on_the_virtual_machine_while_compiling_is_the_cold_run_and_
     def outcome(build):
         return SimpleNamespace(refinement=SimpleNamespace(build=build))
 
-    vm, loaded = outcome({"ocp_build": "virtual machine", "ocp_jit_reason": "wait"}), outcome({"ocp_build": "loaded"})
+    vm = outcome({"ocp_build": "virtual machine", "ocp_virtual_machine": True, "ocp_jit_reason": "wait"})
+    loaded = outcome({"ocp_build": "loaded"})
     compiling, waits = [True], []
 
     def wait_for_compiles(timeout_s):  # a compile runs until the bench waits for it
@@ -101,10 +102,10 @@ def test_a_first_run_on_the_virtual_machine_while_compiling_is_the_cold_run_and_
     assert waits == [bench.BACKGROUND_COMPILES_WAIT_S]
     rec, runs = {}, iter([loaded])  # a compiled (or loaded) first run is the record itself
     assert bench._timed_run(lambda scene: next(runs), None, rec) is loaded and "cold_wall_s" not in rec
-    refused = outcome({"ocp_build": "virtual machine", "ocp_jit_reason": "memory"})
+    refused = outcome({"ocp_build": "virtual machine", "ocp_virtual_machine": True, "ocp_jit_reason": "memory"})
     rec, runs = {}, iter([refused])  # on the virtual machine with no compile to come (memory, no gcc)
     assert bench._timed_run(lambda scene: next(runs), None, rec) is refused and "cold_wall_s" not in rec
-    done = outcome({"ocp_build": "virtual machine", "ocp_jit_reason": "budget"})
+    done = outcome({"ocp_build": "virtual machine", "ocp_virtual_machine": True, "ocp_jit_reason": "budget"})
     rec, runs, compiling[0] = {}, iter([done, loaded]), False  # its compile ended before the run did
     assert bench._timed_run(lambda scene: next(runs), None, rec) is loaded and rec["cold_wall_s"] >= 0.0
 
@@ -218,7 +219,9 @@ def test_the_replan_bench_plans_again_once_a_new_shape_has_compiled(monkeypatch,
     from sloshplan.pipeline import bench_replan, planner
 
     def result(ocp_build):
-        pipe = SimpleNamespace(refinement=SimpleNamespace(build={"ocp_build": ocp_build, "ocp_jit_reason": "wait"}))
+        build = {"ocp_build": ocp_build, "ocp_virtual_machine": ocp_build == "virtual machine",
+                 "ocp_jit_reason": "wait"}
+        pipe = SimpleNamespace(refinement=SimpleNamespace(build=build))
         return SimpleNamespace(ok=True, pipeline=pipe, t_end_s=1.8)
 
     firsts = iter([result("virtual machine"), result("loaded")])

@@ -259,6 +259,65 @@ def test_a_planner_waits_for_a_compile_that_went_to_the_background_then_replans_
     assert moved.pipeline.refinement.build["ocp_shape_solver"] == "fatrop"
 
 
+@pytest.mark.slow
+@pytest.mark.skipif(shutil.which("gcc") is None, reason="needs a C compiler")
+def test_a_replan_that_needs_a_new_shape_does_not_wait_for_its_compile(tmp_path, monkeypatch):
+    """A moved goal whose path needs velocity rows of more joints is another shape. The re-plan
+    waits for its compile no longer than a run does (SLOSHPLAN_COMPILE_WAIT_S): it solves on the
+    virtual machine while gcc goes on (`compiling`), and once the library is in, the re-plans
+    load it. Here the joints' implied-speed ratio at 0 stands in for a goal that needs more joints,
+    and a wait of 0 s for a compile longer than the wait."""
+    from sloshplan import jit
+    from sloshplan.stages import refine, verify
+
+    data = yaml.safe_load(SMALL_ROBOT.read_text())
+    data["optimizer"].update({"n_intervals": 24, "jit": "on"})
+    scene = tmp_path / "small.yaml"
+    scene.write_text(yaml.safe_dump(data))
+    cache = tmp_path / "cache"
+    monkeypatch.setenv("SLOSHPLAN_CACHE_DIR", str(cache))
+    monkeypatch.setenv(jit.NATIVE_ENV, "0")
+    refine.clear_compiled()
+    verify.clear_compiled()
+    planner = Planner.from_scene(scene)
+    first = planner.plan()
+    assert first.ok and not planner.compiling and first.pipeline.refinement.build["ocp_build"] == "compiled"
+    joints = first.pipeline.refinement.build["ocp_joint_rows"]
+
+    monkeypatch.setenv(jit.COMPILE_WAIT_ENV, "0")  # a run would not wait for this compile (a plan does)
+    monkeypatch.setattr(refine, "IMPLIED_JOINT_RATIO", 0.0)
+    goal = np.asarray(planner.scene.motion.control_points_m[-1]) + [0.01, 0.0, 0.0]
+    moved = planner.replan(goal)
+    build = moved.pipeline.refinement.build
+    assert moved.ok and moved.verification.passed and planner.compiling
+    assert build["ocp_virtual_machine"] and build["ocp_jit_reason"] in jit.DEFERRED_REASONS
+    assert set(build["ocp_joint_rows"]) > set(joints)  # another shape
+    assert moved.pipeline.refinement.history[0]["start"] == "previous plan"
+
+    assert planner.wait_until_compiled(COMPILE_WAIT_S)
+    again = planner.replan(goal + [0.0, 0.01, 0.0])
+    build = again.pipeline.refinement.build
+    assert again.ok and again.verification.passed and not planner.compiling
+    assert not build["ocp_virtual_machine"] and build["ocp_build"] in ("loaded", "in memory")
+    assert set(build["ocp_joint_rows"]) > set(joints)
+
+
+def test_a_problem_kept_in_memory_on_the_virtual_machine_still_counts_as_compiling():
+    """A re-plan that finds the shape's virtual-machine problem in memory (its compile still in the
+    background) planned while compiling, as the run that built it did."""
+    from types import SimpleNamespace
+
+    from sloshplan.pipeline.run import planned_while_compiling
+
+    def pipe(build):
+        return SimpleNamespace(refinement=SimpleNamespace(build=build))
+
+    kept = {"ocp_build": "in memory", "ocp_virtual_machine": True, "ocp_jit_reason": "second"}
+    assert planned_while_compiling(pipe(kept))
+    assert not planned_while_compiling(pipe({**kept, "ocp_jit_reason": "memory"}))  # no compile to come
+    assert not planned_while_compiling(pipe({**kept, "ocp_virtual_machine": False, "ocp_jit_reason": None}))
+
+
 def test_a_plan_made_while_its_problem_compiles_sets_up_no_replan_solver(planner_and_first, monkeypatch):
     """Setting the re-plan solver up needs the library: while it compiles in the background that
     would block `plan()` until the compile ends (about 45 s on matrix_arc); `wait_until_compiled`
@@ -271,7 +330,8 @@ def test_a_plan_made_while_its_problem_compiles_sets_up_no_replan_solver(planner
     setups = []
     monkeypatch.setattr(planner_mod.Planner, "_prepare_replan", staticmethod(lambda result: setups.append(result)))
     for reason, expected in (("wait", 0), (None, 1)):
-        build = {"ocp_build": "virtual machine" if reason else "loaded", "ocp_jit_reason": reason}
+        build = {"ocp_build": "virtual machine" if reason else "loaded", "ocp_virtual_machine": bool(reason),
+                 "ocp_jit_reason": reason}
         pipe = SimpleNamespace(ok=True, error=None, refinement=SimpleNamespace(build=build))
         fake = planner_mod.PlanResult(pipe, 1.0)
         monkeypatch.setattr(planner, "_run", lambda scene, warm, fake=fake: fake)
