@@ -220,6 +220,25 @@ def test_the_two_builds_alternate_and_are_compared_move_by_move(monkeypatch, tmp
     assert native["solve_ratio_median"] == 0.5 and native["prepare"]["builds"] == []
 
 
+def _compiled_small(source: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> tuple[Path, Path]:
+    """`source` at 24 intervals with its OCP compiled (a shape that compiles in seconds), a fresh
+    compile cache under `tmp_path` (no native builds), nothing compiled in memory: (scene, cache)."""
+    from sloshplan import jit
+    from sloshplan.stages import refine, verify
+
+    data = yaml.safe_load(source.read_text())
+    data["optimizer"].update({"n_intervals": 24, "jit": "on"})
+    scene = tmp_path / "small.yaml"
+    scene.write_text(yaml.safe_dump(data))
+    cache = tmp_path / "cache"
+    cache.mkdir()
+    monkeypatch.setenv("SLOSHPLAN_CACHE_DIR", str(cache))
+    monkeypatch.setenv(jit.NATIVE_ENV, "0")
+    refine.clear_compiled()
+    verify.clear_compiled()
+    return scene, cache
+
+
 @pytest.mark.slow
 @pytest.mark.skipif(shutil.which("gcc") is None, reason="needs a C compiler")
 def test_a_planner_waits_for_a_compile_that_went_to_the_background_then_replans_on_it(tmp_path, monkeypatch):
@@ -228,21 +247,10 @@ def test_a_planner_waits_for_a_compile_that_went_to_the_background_then_replans_
     again on the library, and the re-plans solve that problem (FATROP) from its optimum. The slow
     rates in the cache's rate log stand in for a big shape."""
     from sloshplan import jit
-    from sloshplan.stages import refine, verify
 
-    data = yaml.safe_load(SEMICIRCLE.read_text())
-    data["optimizer"].update({"n_intervals": 24, "jit": "on"})
-    scene = tmp_path / "small.yaml"
-    scene.write_text(yaml.safe_dump(data))
-    cache = tmp_path / "cache"
-    cache.mkdir()
+    scene, cache = _compiled_small(SEMICIRCLE, tmp_path, monkeypatch)
     slow = f"{2 * jit.RATE_MIN_KB:.0f} {10**12} -O1\n"  # 10 s per kB of C at -O1: any OCP is "minutes"
     (cache / jit.COMPILE_RATE_LOG).write_text(slow * jit.RATE_SAMPLES)
-    monkeypatch.setenv("SLOSHPLAN_CACHE_DIR", str(cache))
-    monkeypatch.setenv(jit.NATIVE_ENV, "0")
-    refine.clear_compiled()
-    verify.clear_compiled()
-
     planner = Planner.from_scene(scene)
     first = planner.plan()
     assert first.ok and planner.compiling
@@ -268,17 +276,9 @@ def test_a_replan_that_needs_a_new_shape_does_not_wait_for_its_compile(tmp_path,
     load it. Here the joints' implied-speed ratio at 0 stands in for a goal that needs more joints,
     and a wait of 0 s for a compile longer than the wait."""
     from sloshplan import jit
-    from sloshplan.stages import refine, verify
+    from sloshplan.stages import refine
 
-    data = yaml.safe_load(SMALL_ROBOT.read_text())
-    data["optimizer"].update({"n_intervals": 24, "jit": "on"})
-    scene = tmp_path / "small.yaml"
-    scene.write_text(yaml.safe_dump(data))
-    cache = tmp_path / "cache"
-    monkeypatch.setenv("SLOSHPLAN_CACHE_DIR", str(cache))
-    monkeypatch.setenv(jit.NATIVE_ENV, "0")
-    refine.clear_compiled()
-    verify.clear_compiled()
+    scene, _ = _compiled_small(SMALL_ROBOT, tmp_path, monkeypatch)
     planner = Planner.from_scene(scene)
     first = planner.plan()
     assert first.ok and not planner.compiling and first.pipeline.refinement.build["ocp_build"] == "compiled"
