@@ -72,13 +72,18 @@ class PlanResult:
 
     @property
     def t_end_s(self) -> float | None:
-        law = self.pipeline.law
-        return None if law is None else law.t_end_s
+        """Duration (s) of the plan `export` writes: the point-to-point motion when it was kept."""
+        return self.pipeline.t_end_s
 
     @property
     def solve_time_s(self) -> float | None:
+        """OCP solve time (s) of the plan, all rounds: the path OCP's, and the point-to-point
+        OCP's when it ran (motion.optimize_path)."""
         ref = self.pipeline.refinement
-        return None if ref is None else ref.solve_time_s
+        if ref is None:
+            return None
+        p2p = (self.pipeline.planner or {}).get("p2p_solve_time_s", 0.0)  # report.json's `planner`
+        return float(ref.solve_time_s) + float(p2p)
 
     @property
     def verification(self) -> Any:
@@ -160,7 +165,8 @@ class Planner:
         joints = {"previous_joints": None if last is None else last.robot_path,
                   "robot": None if last is None else last.robot}
         wait_s = jit.compile_wait_s()  # a run's wait, not a plan's: a line waits for the re-plan
-        result = self._run(scene, warm=warm, wait_s=wait_s, **joints)
+        p2p_warm = None if last is None else last.p2p_warm
+        result = self._run(scene, warm=warm, wait_s=wait_s, p2p_warm=p2p_warm, **joints)
         if warm is not None and _warm_start_lost(result.pipeline):
             why = result.error.one_line()
             logger.info("the re-plan from the last plan failed (%s); planning the moved scene from scratch", why)
@@ -188,13 +194,13 @@ class Planner:
             verify.keep_compiled(scene.slosh.verify_model, container_constants_of(scene), scene.tray_layout().count)
 
     def _run(self, scene: Any, *, warm: Any, previous_joints: Any = None, robot: Any = None,
-             wait_s: float = math.inf) -> PlanResult:
+             wait_s: float = math.inf, p2p_warm: Any = None) -> PlanResult:
         """Run the pipeline on `scene`, waiting at most `wait_s` (s) for a compile (a plan: inf,
         within the time budget, since every re-plan solves its problem)."""
         t0 = time.perf_counter()
         with jit.compile_wait(wait_s):
             pipe = run(scene, base_dir=self._base_dir, warm=warm, baselines=self._baselines,
-                       previous_joints=previous_joints, robot=robot)
+                       previous_joints=previous_joints, robot=robot, p2p_warm=p2p_warm)
         result = PlanResult(pipe, time.perf_counter() - t0, self._base_dir)
         if result.ok:
             self._last = result

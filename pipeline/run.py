@@ -70,6 +70,7 @@ class PipelineResult:
     manifest: Any = None  # ExportManifest, once exported
     outdir: Path | None = None
     p2p: Any = None  # PointToPointResult, when the point-to-point plan is kept
+    p2p_warm: Any = None  # p2p.P2pWarmStart of the point-to-point plan, kept or not (a re-plan's start)
     planner: Mapping[str, Any] | None = None  # report.json `planner`: what was tried, kept and why
 
     @property
@@ -182,7 +183,7 @@ def container_constants_of(scene: Any) -> Any:
 
 def run(scene: Any, *, until: str | None = None, progress: Progress | None = None,
         base_dir: Path | None = None, warm: Any = None, baselines: bool = True,
-        previous_joints: Any = None, robot: Any = None) -> PipelineResult:
+        previous_joints: Any = None, robot: Any = None, p2p_warm: Any = None) -> PipelineResult:
     """Run the planning stages on a loaded scene, up to and including `until` (default: all).
 
     `base_dir` (the scene file's folder) resolves a relative URDF path. `warm` (a previous plan's
@@ -190,13 +191,15 @@ def run(scene: Any, *, until: str | None = None, progress: Progress | None = Non
     skipped. `baselines` False skips the same-duration baseline laws. `previous_joints` (the joint
     path of a previous plan of this scene's robot, before its goal moved) lets the joints stage take
     over the samples the new path shares with it (`joints.reusable_samples`); `robot`, the robot
-    the scene's `robot:` section loads, already loaded (a re-plan: only the goal moved). Never raises a
+    the scene's `robot:` section loads, already loaded (a re-plan: only the goal moved). `p2p_warm`
+    (a previous plan's `p2p.P2pWarmStart`, `PipelineResult.p2p_warm`) starts the point-to-point
+    OCP (motion.optimize_path) from that plan's optimum. Never raises a
     SloshplanError from a stage: it is recorded with its stage and returned in `result.error`.
     Programming errors (anything else) propagate.
     """
     if until is not None and until not in STAGES:
         raise ValueError(f"until must be one of {STAGES}, got {until!r}")
-    state = _RunState(scene, base_dir, warm, baselines, previous_joints, progress, robot)
+    state = _RunState(scene, base_dir, warm, baselines, previous_joints, progress, robot, p2p_warm)
     with budget.activate(scene_budget(scene)):
         return _run_stages(state, until)
 
@@ -218,7 +221,7 @@ def _run_stages(state: "_RunState", until: str | None) -> PipelineResult:
             step()
             if until == name:
                 return state.finish()
-        p2p_stage(state.scene, state.art, state.records, state.progress)
+        p2p_stage(state.scene, state.art, state.records, state.progress, warm=state.p2p_warm)
         return state.finish()
     except SloshplanError as exc:
         return state.finish(error=exc, failed_stage=state.records[-1].name if state.records else None)
@@ -236,6 +239,7 @@ class _RunState:
     previous_joints: Any
     progress: Progress | None
     robot: Any = None
+    p2p_warm: Any = None
     records: list[StageRecord] = field(default_factory=list)
     art: dict[str, Any] = field(default_factory=lambda: {"start_time_ns": time.time_ns()})
 
@@ -376,10 +380,12 @@ def check_points_reachable(robot: Any, scene: Any) -> None:
                                    f"({np.round(p, 4).tolist()} m)", s=float(chord[i] / max(chord[-1], 1e-300)))
 
 
-def p2p_stage(scene: Any, art: dict[str, Any], records: list[StageRecord], progress: Progress | None) -> None:
-    """Point-to-point from the refined plan (motion.optimize_path); keeps it in art['p2p'] if it is
-    verified, shorter and (robot scenes) passes the joint re-check along it. Never stops the run:
-    art['planner'] says what was tried, kept and why."""
+def p2p_stage(scene: Any, art: dict[str, Any], records: list[StageRecord], progress: Progress | None, *,
+              warm: Any = None) -> None:
+    """Point-to-point from the refined plan (motion.optimize_path), or from `warm` (a previous
+    plan's P2pWarmStart); keeps it in art['p2p'] if it is verified, shorter and (robot scenes)
+    passes the joint re-check along it, and its warm start in art['p2p_warm'] either way. Never
+    stops the run: art['planner'] says what was tried, kept and why."""
     if not getattr(scene.motion, "optimize_path", False):
         records.append(StageRecord("p2p", 0.0, "skipped", {"reason": "motion.optimize_path is false"}))
         return
@@ -395,7 +401,8 @@ def p2p_stage(scene: Any, art: dict[str, Any], records: list[StageRecord], progr
     planner: dict[str, Any] = {"tried": ["spline", "point-to-point"], "spline_t_end_s": spline_t}
     status = "ok"
     try:
-        res = _plan_p2p(scene, art)
+        res = _plan_p2p(scene, art, warm)
+        art["p2p_warm"] = res.warm
         planner.update(p2p_t_end_s=res.motion.t_end_s, p2p_solve_time_s=res.solve_time_s, p2p_rounds=res.rounds,
                        p2p_history=list(res.history), leg_durations_s=res.motion.diagnostics.get("leg_durations_s"),
                        passage_times="free (each leg's duration optimized)",
@@ -423,7 +430,7 @@ def p2p_stage(scene: Any, art: dict[str, Any], records: list[StageRecord], progr
     logger.info("stage p2p: kept %s (%s)", planner["kept"], planner["why"])
 
 
-def _plan_p2p(scene: Any, art: Mapping[str, Any]) -> Any:
+def _plan_p2p(scene: Any, art: Mapping[str, Any], warm: Any = None) -> Any:
     from sloshplan.stages.artifacts import PathMotion
     from sloshplan.stages.p2p import PointToPointOptions, plan_point_to_point
 
@@ -447,7 +454,7 @@ def _plan_p2p(scene: Any, art: Mapping[str, Any]) -> Any:
         rows = joint_row_model(art["robot"], np.asarray(art["robot_path"].q_at(0.0)))
     return plan_point_to_point(pts, (float(m.theta_rad[0]), float(m.theta_rad[1])), scene.tray_layout(),
                                container_constants_of(scene), scene.slosh_limits(), opts, start=start,
-                               volume_radii_m=radii, volume_half_extents_m=half, joint_rows=rows)
+                               volume_radii_m=radii, volume_half_extents_m=half, joint_rows=rows, warm=warm)
 
 
 JOINT_CHECK_HZ = 100.0

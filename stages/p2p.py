@@ -46,7 +46,7 @@ import casadi as ca
 import numpy as np
 
 from sloshplan.arrays import freeze_fields
-from sloshplan.errors import SolverError
+from sloshplan.errors import SolverError, VerificationError
 from sloshplan.jit import CompileTimeout, keyed_library_path, not_compiled_reason, ocp_jit_wanted
 from sloshplan.stages import slosh
 from sloshplan.stages.artifacts import SloshLimits, TrayLayout, TrayMotion, TrayState, Verification
@@ -657,6 +657,25 @@ class _P2pRounds:
         return Optimum(target.problem.layout.carry_over(np.asarray(start, float), self.problem.layout, ratio))
 
 
+P2P_REPLAN_MAX_ITERATIONS = 40
+"""A re-plan from the previous plan's optimum stops a solve after this many IPOPT iterations, about
+what a first round from the spline plan takes (goals moved 1-30 cm: 7-23 iterations in the first
+round from the previous optimum, 29-52 from the spline plan); past it, or when its rounds fail,
+the moved problem is planned from its start motion, as a first plan is."""
+
+
+@dataclass(frozen=True)
+class P2pWarmStart:
+    """A point-to-point plan as the start of a re-plan of its shape (a waypoint moved): the last
+    round's optimum (vector and multipliers) and model. Not its limit scale nor its joint-row
+    factors: a re-plan's first round plans to the first margin and the joint limits themselves, as a
+    first plan does, and tightens from there (the previous geometry's scale cost up to 0.8 % of
+    t_end 15-30 cm away)."""
+
+    optimum: Optimum
+    model: str
+
+
 @dataclass(frozen=True)
 class PointToPointResult:
     """The verified point-to-point motion, its NL check, and how it was reached."""
@@ -667,28 +686,69 @@ class PointToPointResult:
     solve_time_s: float
     history: tuple[RoundRecord, ...]
     build: Mapping[str, Any] = field(default_factory=dict)
+    warm: P2pWarmStart | None = None  # the last round's optimum (a start for a re-plan)
 
 
 def plan_point_to_point(waypoints_m: np.ndarray, theta_rad: tuple[float, float], tray: TrayLayout,
                         constants: slosh.SloshConstants, limits: SloshLimits, options: PointToPointOptions,
                         *, start: TrayMotion, volume_radii_m: Sequence[float] | None = None,
                         volume_half_extents_m: np.ndarray | None = None,
-                        joint_rows: JointRowModel | None = None) -> PointToPointResult:
+                        joint_rows: JointRowModel | None = None, warm: P2pWarmStart | None = None
+                        ) -> PointToPointResult:
     """Shortest motion through the waypoints (or their way-volumes: spheres `volume_radii_m` or
     boxes `volume_half_extents_m`) whose checked sloshing meets the limits (all containers), from
     `start` (any tray motion through the waypoints, e.g. a path plan). With `joint_rows` (robot
-    scenes) its rows are linearized on the start, then re-linearized while its check fails.
+    scenes) its rows are linearized on the start, then re-linearized while its check fails. With
+    `warm` (a plan of this shape before a waypoint moved) it starts from that plan's optimum and
+    multipliers, with its model, and from `start` only when that fails; it ends where a plan from
+    `start` ends (the same rounds, fewer iterations).
     Raises VerificationError after `options.max_rounds` rounds, SolverError when a round fails."""
     m = 0 if joint_rows is None else int(joint_rows.n_rows)
-    problem = build_point_to_point(waypoints_m, theta_rad, tray, constants, limits, options, volume_radii_m,
-                                   volume_half_extents_m, n_joint_rows=m)
+
+    def build(opts: PointToPointOptions) -> PointToPointProblem:
+        return build_point_to_point(waypoints_m, theta_rad, tray, constants, limits, opts, volume_radii_m,
+                                    volume_half_extents_m, n_joint_rows=m)
+
+    if warm is not None:
+        capped = min(options.max_iterations, P2P_REPLAN_MAX_ITERATIONS)
+        resumed = _resumed(build(replace(options, model=warm.model, max_iterations=capped)), joint_rows, warm)
+        if resumed is not None:
+            return resumed
+    return _planned(build(options), joint_rows, start, start, "start motion")
+
+
+def _resumed(problem: PointToPointProblem, joint_rows: JointRowModel | None, warm: P2pWarmStart
+             ) -> PointToPointResult | None:
+    """The plan of `problem` from `warm` (joint rows linearized on its motion), or None when its
+    layout is another or its rounds fail (logged)."""
+    lam = warm.optimum.multipliers
+    if warm.optimum.w.size != problem.layout.size or (lam is not None and lam.lam_g.size != problem.adapter.lbg.size):
+        logger.info("the previous point-to-point plan has another layout; starting from the start motion")
+        return None
+    try:
+        return _planned(problem, joint_rows, motion_of(problem, np.asarray(warm.optimum.w)), warm.optimum,
+                        "previous plan")
+    except (SolverError, VerificationError) as exc:
+        logger.info("the point-to-point re-plan from the previous plan failed (%s); from the start motion",
+                    exc.one_line())
+        return None
+
+
+def _planned(problem: PointToPointProblem, joint_rows: JointRowModel | None, rows_on: TrayMotion,
+             start: TrayMotion | Optimum, start_name: str) -> PointToPointResult:
+    """The rounds from `start` (the first at options.first_margin of the limits), the joint rows
+    (if any) linearized on `rows_on` at the joint limits; the result with its warm start."""
+    opts = problem.options
     factor = () if joint_rows is None else (1.0,) * len(joint_rows.kinds)
-    rows = None if joint_rows is None else joint_rows.rows(start, node_times(problem, start), factor)
-    out = run_rounds(_P2pRounds(problem, joint_rows, factor, rows), start, start_name="start motion",
-                     verify_model=options.verify_model, max_rounds=options.max_rounds,
-                     switch_to_verify_model=options.switch_to_verify_model, first_scale=options.first_margin)
+    rows = None if joint_rows is None else joint_rows.rows(rows_on, node_times(problem, rows_on), factor)
+    out = run_rounds(_P2pRounds(problem, joint_rows, factor, rows), start, start_name=start_name,
+                     verify_model=opts.verify_model, max_rounds=opts.max_rounds,
+                     switch_to_verify_model=opts.switch_to_verify_model, first_scale=opts.first_margin)
+    last: _P2pRounds = out.problem
+    warm = P2pWarmStart(out.optimum, last.problem.options.model)
     build = {"p2p_build_wall_s": problem.build_wall_s, **{f"p2p_{k}": v for k, v in problem.build_diagnostics.items()}}
-    return PointToPointResult(out.plan, out.verification, len(out.records), out.solve_time_s, out.records, build)
+    return PointToPointResult(out.plan, out.verification, len(out.records), out.solve_time_s, out.records, build,
+                              warm)
 
 
 def bang_bang_time_s(distance_m: float, jerk_max_m_s3: float) -> float:
@@ -697,6 +757,6 @@ def bang_bang_time_s(distance_m: float, jerk_max_m_s3: float) -> float:
 
 
 __all__ = ["PointToPointOptions", "Volumes", "JointRowModel", "JointRowCheck", "PointToPointProblem",
-           "PointToPointResult", "JerkMotion", "P2pShape", "chain", "kin_chain", "build_point_to_point",
+           "PointToPointResult", "P2pWarmStart", "P2P_REPLAN_MAX_ITERATIONS", "JerkMotion", "P2pShape", "chain", "kin_chain", "build_point_to_point",
            "solve_point_to_point", "plan_point_to_point", "initial_vector", "node_times", "motion_of",
            "clear_compiled", "bang_bang_time_s", "shape_nlp"]

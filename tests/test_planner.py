@@ -338,3 +338,63 @@ def test_a_plan_made_while_its_problem_compiles_sets_up_no_replan_solver(planner
         setups.clear()
         assert planner.plan() is fake
         assert len(setups) == expected
+
+
+P2P_SAME_T_END_REL = 1e-6
+"""A point-to-point re-plan from the previous optimum runs the rounds a plan from the spline plan
+runs (the same first margin, the same tightening) and ends at the same optimum, both to IPOPT's
+tolerance (measured on this scene, 1-30 cm moves: equal to 5 decimals)."""
+
+
+@pytest.fixture(scope="module")
+def p2p_planner(tmp_path_factory):
+    """A planner for a free-tray point-to-point scene (motion.optimize_path), its first plan made."""
+    from test_p2p_pipeline import BASE
+
+    path = tmp_path_factory.mktemp("p2p") / "p2p.yaml"
+    path.write_text(yaml.safe_dump(BASE))
+    planner = Planner.from_scene(path)
+    first = planner.plan()
+    assert first.ok and first.pipeline.planner["kept"] == "point-to-point"
+    return planner, first
+
+
+def test_a_point_to_point_replan_starts_from_the_previous_optimum_and_ends_where_a_fresh_plan_ends(p2p_planner):
+    """The point-to-point OCP re-plans from the last plan's optimum and multipliers: it ends at the
+    plan `run` makes of the moved scene, in fewer iterations; the result reports that plan (the
+    point-to-point motion, not the spline plan it was started from)."""
+    planner, first = p2p_planner
+    assert first.t_end_s == pytest.approx(first.pipeline.p2p.motion.t_end_s)
+    assert first.t_end_s < first.pipeline.refinement.law.t_end_s  # the spline plan is the longer
+    goal = np.asarray(planner.scene.motion.points_m[-1]) + [0.02, 0.01, 0.0]
+    moved = planner.replan(goal)
+    assert moved.ok and moved.verification.passed and moved.pipeline.planner["kept"] == "point-to-point"
+    warm = moved.pipeline.p2p.history
+    assert warm[0].start == "previous plan"
+    fresh = run(moved_goal(first.scene, goal), baselines=False)
+    assert fresh.ok and fresh.p2p.history[0].start == "start motion"
+    assert moved.t_end_s == pytest.approx(fresh.t_end_s, rel=P2P_SAME_T_END_REL)
+    assert sum(r.iterations for r in warm) < sum(r.iterations for r in fresh.p2p.history)
+    p2p_solve = sum(r.solve_time_s for r in warm)
+    assert moved.solve_time_s == pytest.approx(moved.pipeline.refinement.solve_time_s + p2p_solve)
+
+
+def test_a_point_to_point_replan_whose_start_is_lost_plans_from_the_spline_plan(p2p_planner, monkeypatch):
+    """Past P2P_REPLAN_MAX_ITERATIONS (here 1) the previous optimum is no start: the moved scene's
+    point-to-point OCP starts from its spline plan, as in a first plan; the same for a warm start
+    of another layout."""
+    from dataclasses import replace
+
+    from sloshplan.stages import p2p
+    from sloshplan.stages.ocp.solvers import Optimum
+
+    planner, _ = p2p_planner
+    goal = np.asarray(planner.scene.motion.points_m[-1]) + [0.0, 0.01, 0.0]
+    monkeypatch.setattr(p2p, "P2P_REPLAN_MAX_ITERATIONS", 1)
+    moved = planner.replan(goal)
+    assert moved.ok and moved.pipeline.p2p.history[0].start == "start motion"
+    monkeypatch.undo()
+    last = planner.last.pipeline
+    other = replace(last.p2p_warm, optimum=Optimum(np.zeros(3)))
+    again = run(last.scene, baselines=False, warm=last.refinement.warm, p2p_warm=other)
+    assert again.ok and again.p2p.history[0].start == "start motion"

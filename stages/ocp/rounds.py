@@ -110,6 +110,7 @@ class RoundsOutcome:
     solve_time_s: float
     problem: Any  # the problem of the last round (its model and solver)
     second: Any = None  # the last round's second check (friction), if the problem has one
+    optimum: Any = None  # the last round's optimum, as its problem's solve returned it (a start for a re-plan)
 
 
 TIME_LIMIT_STATUSES = ("run time budget exhausted", "max_solve_s exceeded")
@@ -190,7 +191,7 @@ def run_rounds(problem: RoundsProblem, start: Any, *, start_name: str, verify_mo
         logger.info("round %d: T = %.4f s, %s peak %.3f mm, %s", rnd, plan.t_end_s, verify_model,
                     ver.eta_max_m * 1e3, event)
         if event == "passed":
-            return RoundsOutcome(plan, ver, tuple(records), total, problem, second)
+            return RoundsOutcome(plan, ver, tuple(records), total, problem, second, w)
         if second is not None and event == f"tighten {_second_name(second)}":
             target = problem.tightened_for(second)
             start, problem = problem.carry(w, target), target
