@@ -856,13 +856,15 @@ def solve_refinement(problem: RefinementProblem, guess: TimeLaw | np.ndarray | O
 class WarmStart:
     """Where a plan ended, to start the next one of the same shape from: the optimal canonical
     vector, the limit scale and the model of its last round, and its joints with velocity rows
-    (a re-plan keeps them, so that a joint near its implied bound does not change the shape)."""
+    (a re-plan keeps them, so that a joint near its implied bound does not change the shape);
+    with IPOPT, the multipliers it ended with (an IPOPT re-plan resumes from them)."""
 
     w: np.ndarray
     eta_scale: float
     model: str
     joints: tuple[int, ...] = ()
     rk4_substeps: int = 1  # a re-plan keeps them too (`stable_substeps`)
+    multipliers: Multipliers | None = None
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "w", frozen(self.w, shape=(None,), name="w"))
@@ -926,7 +928,7 @@ def refine(path: GeometricPath, robot_path: RobotPath | None, tray: TrayLayout,
     if warm is not None:
         problem = build_refinement(path, robot_path, tray, constants, limits, replan_options(options, warm))
         if warm.w.size == problem.layout.size:
-            return _refine_from(problem, np.asarray(warm.w), "previous plan", first_scale=warm.eta_scale,
+            return _refine_from(problem, _replan_start(problem, warm), "previous plan", first_scale=warm.eta_scale,
                                 solver_fallback=False)
         logger.info("the previous plan has another layout; starting from the guess")
         if guess is None:
@@ -956,6 +958,16 @@ def refine(path: GeometricPath, robot_path: RobotPath | None, tray: TrayLayout,
                                for (name, _), o in zip(starts, outcomes))
         best = replace(best, starts=starts_summary)
     return best
+
+
+def _replan_start(problem: RefinementProblem, warm: WarmStart) -> np.ndarray | Optimum:
+    """The start of a re-plan from `warm`: for IPOPT its optimum and multipliers (resumed, as a
+    tightening round; experiment_1a, 12 goal moves of 1-5 cm: 163 iterations against 272 from the
+    vector alone, median 12 against 13.5, the same t_end), else the vector."""
+    lam = warm.multipliers
+    if problem.solver_name != "ipopt" or lam is None or lam.lam_g.size != problem.compiled.adapter.lbg.size:
+        return np.asarray(warm.w)
+    return Optimum(warm.w, lam)
 
 
 @dataclass(frozen=True)
@@ -1107,7 +1119,7 @@ class _PathRounds:
         return self._rebuilt(replace(self.problem.options, friction=replace(fr, margin=margin)))
 
 
-def _refine_from(problem: RefinementProblem, guess: TimeLaw | np.ndarray, start_name: str, *,
+def _refine_from(problem: RefinementProblem, guess: TimeLaw | np.ndarray | Optimum, start_name: str, *,
                  first_scale: float = OCP_LIMIT_MARGIN, solver_fallback: bool = True) -> RefinementResult:
     options = problem.options
     out = run_rounds(_PathRounds(problem, start_name == "guess", solver_fallback), guess, start_name=start_name,
@@ -1116,8 +1128,9 @@ def _refine_from(problem: RefinementProblem, guess: TimeLaw | np.ndarray, start_
     law = out.plan
     diag = dict(law.diagnostics)
     last = out.problem.problem
-    warm = WarmStart(np.asarray(diag.pop("w_opt")), out.records[-1].eta_scale, out.records[-1].model,
-                     last.data.joints, last.options.rk4_substeps)
+    warm = WarmStart(out.optimum.w, out.records[-1].eta_scale, out.records[-1].model, last.data.joints,
+                     last.options.rk4_substeps, out.optimum.multipliers)
+    diag.pop("w_opt")
     diag.pop("multipliers", None)
     diag.update({"rounds": len(out.records), "start": start_name})
     final = TimeLaw(law.breaks_s, law.coeffs, source="ocp", status=law.status, diagnostics=diag)

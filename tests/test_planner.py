@@ -49,6 +49,35 @@ def test_plan_then_replan_a_moved_goal(planner_and_first, tmp_path):
     assert (out / "report.json").exists() and (out / "joints.csv").exists()
 
 
+def test_an_ipopt_replan_resumes_from_the_last_optimum_and_its_multipliers(monkeypatch):
+    """IPOPT keeps its multipliers in the warm start, and a re-plan of the same shape (here the
+    same joint rows) starts its first solve from them, as a tightening round does; it still ends
+    where a plan from scratch ends."""
+    from sloshplan.stages.ocp.solvers import NlpsolAdapter
+
+    planner = Planner.from_scene(SMALL_ROBOT)
+    first = planner.plan()
+    warm = first.pipeline.refinement.warm
+    assert first.pipeline.refinement.history[-1]["solver"] == "ipopt"
+    assert warm.multipliers is not None and warm.multipliers.lam_x.size == warm.w.size
+    given = []
+    solve = NlpsolAdapter.solve
+
+    def recording(self, w0, params, multipliers=None):
+        given.append(multipliers is not None)
+        return solve(self, w0, params, multipliers)
+
+    monkeypatch.setattr(NlpsolAdapter, "solve", recording)
+    goal = np.asarray(planner.scene.motion.control_points_m[-1]) + [0.0, 0.0, -0.01]
+    moved = planner.replan(goal)
+    assert moved.ok and moved.verification.passed
+    assert moved.pipeline.refinement.build["ocp_joint_rows"] == first.pipeline.refinement.build["ocp_joint_rows"]
+    assert given[0] and moved.pipeline.refinement.law.diagnostics["warm_start"] == "optimum and multipliers"
+    monkeypatch.undo()
+    scratch = run(moved_goal(first.scene, goal), base_dir=SMALL_ROBOT.parent)
+    assert moved.t_end_s == pytest.approx(scratch.t_end_s, rel=SAME_T_END_REL)
+
+
 def test_a_bad_goal_is_bad_input(planner_and_first):
     planner, _ = planner_and_first
     with pytest.raises(SceneError, match="goal_m"):
