@@ -180,6 +180,16 @@ def keyed_library_path(tag: str, key: str, *, compiler: str = "gcc", flags: tupl
     return cache_directory() / f"{tag}_{_digest(key, compiler, flags)}.so"
 
 
+def keyed_compile_running(tag: str, key: str, *, compiler: str = "gcc", flags: tuple[str, ...] = ("-O1",)) -> bool:
+    """Whether a compile of `keyed_library(tag, key, ...)` holds its library's lock now (a
+    background compile of this process or another one's); False without fcntl."""
+    try:
+        import fcntl
+    except ImportError:
+        return False
+    return _slot_busy(cache_directory() / f"{tag}_{_digest(key, compiler, flags)}.lock", fcntl)
+
+
 def _digest(text: str, compiler: str, flags: tuple[str, ...]) -> str:
     import casadi as ca
 

@@ -28,8 +28,8 @@ from scipy.interpolate import make_interp_spline
 from sloshplan import budget
 from sloshplan.arrays import frozen
 from sloshplan.errors import InfeasibleError, SolverError, VerificationError
-from sloshplan.jit import (CompileTimeout, deferred, keyed_library_path, not_compiled_reason, ocp_jit_wanted,
-                           recording_active)
+from sloshplan.jit import (CompileTimeout, compile_wait_s, deferred, keyed_compile_running, keyed_library_path,
+                           not_compiled_reason, ocp_jit_wanted, recording_active)
 from sloshplan.stages import slosh
 from sloshplan.stages.artifacts import (GeometricPath, PathMotion, RobotPath, SloshLimits, TimeLaw,
                                         TrayLayout, Verification)
@@ -380,6 +380,17 @@ def clear_compiled() -> None:
     _FATROP_FALLBACKS.clear()
 
 
+def _library_pending(shape: PathOcpShape) -> bool:
+    """Whether this process solved the FATROP `shape` with IPOPT before and its compile still runs
+    (in the background), and the wait for compiles is finite: then a build goes to IPOPT at once
+    instead of waiting for a compile that may be about to end (a re-plan waited up to its 5 s
+    that way, with the virtual-machine problem in memory). Once the compile has ended, or when
+    none runs (refused: another compile went first), or under `compile_wait(inf)`, a build asks
+    for the library again: it loads it, waits for it or compiles it."""
+    return (shape in _FATROP_FALLBACKS and (shape, True) not in _NLPS and math.isfinite(compile_wait_s())
+            and keyed_compile_running(*library_key(shape)))
+
+
 def _library_since_fallback(shape: PathOcpShape, fallback: ShapeNlp) -> tuple[ShapeNlp, bool]:
     """For a shape this process solves on the virtual machine because its compile did not finish
     in time: its library if a background compile has put it in place since (kept instead, the
@@ -554,6 +565,9 @@ def build_refinement(path: GeometricPath, robot_path: RobotPath | None, tray: Tr
     solver_name = resolve_solver(options)
     data = scene_data(path, robot_path, tray, constants, limits, options, constrained, solver_name)
     try:
+        if solver_name == "fatrop" and _library_pending(data.shape):
+            raise SolverError("FATROP's compiled problem of this shape is not in place yet", solver="fatrop",
+                              status="not compiled")
         compiled, in_memory = compiled_ocp(data.shape, options)
     except SolverError as exc:
         if solver_name != "fatrop":

@@ -3,6 +3,7 @@ IPOPT, and the fall-back to IPOPT."""
 
 from __future__ import annotations
 
+import math
 import shutil
 from dataclasses import replace
 
@@ -254,3 +255,35 @@ def test_fatrop_on_ipopt_while_its_library_compiles_is_a_warning_once_per_shape(
         caplog.clear()
         build_refinement(arch_path(), None, tray, c, SloshLimits(0.015), opts)
     assert [r.levelno for r in caplog.records if "solving with IPOPT instead" in r.getMessage()] == [logging.WARNING]
+
+
+def test_a_fatrop_shape_on_ipopt_does_not_ask_for_its_library_while_its_compile_runs(compiled, monkeypatch):
+    """After a FATROP shape went to IPOPT, later builds of the shape go to IPOPT at once while its
+    compile runs in the background (no wait for a compile about to end); once it has ended, or
+    when none runs (refused: another compile went first), or when told to wait without limit, a
+    build asks for the library again."""
+    from sloshplan.jit import CompileTimeout, compile_wait
+
+    asked, running = [], [True]
+
+    def compiling(shape, built):
+        asked.append(shape.solver)
+        raise CompileTimeout("gcc needs about 55 s, more than the run's time budget", "budget")
+
+    monkeypatch.setattr(refine_mod, "library_nlp", compiling)
+    monkeypatch.setattr(refine_mod, "keyed_compile_running", lambda *key, **kw: running[0])
+    monkeypatch.setenv("SLOSHPLAN_COMPILE_WAIT_S", "5")  # a run's wait (the tests wait without limit)
+    refine_mod.clear_compiled()
+    tray, c = two_containers()
+    opts = replace(compiled, solver="fatrop", transcription="rk4")
+    for _ in range(3):
+        problem = build_refinement(arch_path(), None, tray, c, SloshLimits(0.015), opts)
+        assert problem.compiled.shape.solver == "ipopt"
+    assert asked.count("fatrop") == 1
+    with compile_wait(math.inf):
+        build_refinement(arch_path(), None, tray, c, SloshLimits(0.015), opts)
+    assert asked.count("fatrop") == 2
+    running[0] = False  # the compile has ended (or never ran)
+    build_refinement(arch_path(), None, tray, c, SloshLimits(0.015), opts)
+    assert asked.count("fatrop") == 3
+    refine_mod.clear_compiled()
