@@ -869,12 +869,12 @@ def solve_refinement(problem: RefinementProblem, guess: TimeLaw | np.ndarray | O
 @dataclass(frozen=True)
 class WarmStart:
     """Where a plan ended, to start the next one of the same shape from: the optimal canonical
-    vector, the limit scale and the model of its last round, and its joints with velocity rows
-    (a re-plan keeps them, so that a joint near its implied bound does not change the shape);
-    with IPOPT, the multipliers it ended with (an IPOPT re-plan resumes from them)."""
+    vector and the model of its last round, and its joints with velocity rows (a re-plan keeps
+    them, so that a joint near its implied bound does not change the shape); with IPOPT, the
+    multipliers it ended with (an IPOPT re-plan resumes from them). Not its limit scale: a
+    re-plan's first round plans to the first margin, as a plan from scratch does (`refine`)."""
 
     w: np.ndarray
-    eta_scale: float
     model: str
     joints: tuple[int, ...] = ()
     rk4_substeps: int = 1  # a re-plan keeps them too (`stable_substeps`)
@@ -937,13 +937,17 @@ def refine(path: GeometricPath, robot_path: RobotPath | None, tray: TrayLayout,
     continuous-time verifier on every container, and while the check fails scales the OCP's limit
     by limit/peak and re-solves from the previous optimum (at most options.max_rounds rounds).
     `warm` (a previous plan of the same shape, e.g. before its goal moved) starts the first round
-    from that plan's optimum, with its model and limit scale, instead of `guess`.
-    """
+    from that plan's optimum, with its model, instead of `guess`; the rounds are those of a plan
+    from scratch (the first at the first margin), so a re-plan depends on its goal, not on the
+    plans before it. Starting at the previous plan's limit scale made the scale only shrink along
+    a series of re-plans: experiment_1a walked back to its first goal planned 1.8847 s against the
+    first plan's 1.8761 s, and trajectory_2_4's same goal moves differed by 9 ms between two
+    series (now 3e-9 s), for 20.5 instead of 31 median iterations there (matrix_arc's re-plans
+    never tighten: the same)."""
     if warm is not None:
         problem = build_refinement(path, robot_path, tray, constants, limits, replan_options(options, warm))
         if warm.w.size == problem.layout.size:
-            return _refine_from(problem, _replan_start(problem, warm), "previous plan", first_scale=warm.eta_scale,
-                                solver_fallback=False)
+            return _refine_from(problem, _replan_start(problem, warm), "previous plan", solver_fallback=False)
         logger.info("the previous plan has another layout; starting from the guess")
         if guess is None:
             guess = initial_law("poly7", float(warm.w[0]))
@@ -1142,8 +1146,8 @@ def _refine_from(problem: RefinementProblem, guess: TimeLaw | np.ndarray | Optim
     law = out.plan
     diag = dict(law.diagnostics)
     last = out.problem.problem
-    warm = WarmStart(out.optimum.w, out.records[-1].eta_scale, out.records[-1].model, last.data.joints,
-                     last.options.rk4_substeps, out.optimum.multipliers)
+    warm = WarmStart(out.optimum.w, out.records[-1].model, last.data.joints, last.options.rk4_substeps,
+                     out.optimum.multipliers)
     diag.pop("w_opt")
     diag.pop("multipliers", None)
     diag.update({"rounds": len(out.records), "start": start_name})

@@ -71,7 +71,7 @@ def test_joints_whose_speed_the_tray_rows_bound_are_left_out():
 
 def test_a_replan_keeps_its_previous_plans_joint_rows():
     """replan_options: the previous plan's joints join those the new path needs."""
-    warm = WarmStart(np.zeros(3), 1.0, "NL", joints=(0, 4))
+    warm = WarmStart(np.zeros(3), "NL", joints=(0, 4))
     opts = replan_options(RefineOptions(tray_velocity_m_s=0.5, bound_joints=(2,)), warm)
     assert opts.bound_joints == (0, 2, 4)
     assert joints_to_bound(straight_path(), linear_joint_path(DQ_DS_RAD, np.ones(6)), opts) == (0, 1, 2, 3, 4)

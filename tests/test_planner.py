@@ -427,3 +427,27 @@ def test_a_point_to_point_replan_whose_start_is_lost_plans_from_the_spline_plan(
     other = replace(last.p2p_warm, optimum=Optimum(np.zeros(3)))
     again = run(last.scene, baselines=False, warm=last.refinement.warm, p2p_warm=other)
     assert again.ok and again.p2p.history[0].start == "start motion"
+
+
+@pytest.mark.slow
+def test_a_replan_depends_on_its_goal_not_on_the_plans_before_it(tmp_path):
+    """A scene whose plans tighten their limit (Trajectory 2 at N = 60: three rounds, NL at 0.88
+    of the limit): each re-plan runs the rounds of a plan from scratch, from the first margin, so
+    a planner walked back to its first goal plans the first plan again. (Starting at the last
+    plan's tightened scale let it only shrink along the walk.)"""
+    from sloshplan.stages.slosh_ocp import OCP_LIMIT_MARGIN
+
+    data = yaml.safe_load((SEMICIRCLE.parent / "trajectory_2_4.yaml").read_text())
+    data["optimizer"]["n_intervals"] = 60
+    scene = tmp_path / "t24.yaml"
+    scene.write_text(yaml.safe_dump(data))
+    planner = Planner.from_scene(scene)
+    first = planner.plan()
+    assert first.ok and first.pipeline.refinement.history[-1]["eta_scale"] < OCP_LIMIT_MARGIN  # it tightened
+    g0 = np.asarray(planner.scene.motion.control_points_m[-1])
+    for move in ([0.02, 0.0, 0.0], [0.0, 0.03, 0.0]):
+        assert planner.replan(g0 + move).ok
+    back = planner.replan(g0)
+    assert back.ok and back.pipeline.refinement.history[0]["start"] == "previous plan"
+    assert back.pipeline.refinement.history[0]["eta_scale"] == OCP_LIMIT_MARGIN
+    assert back.t_end_s == pytest.approx(first.t_end_s, rel=SAME_T_END_REL)
