@@ -12,7 +12,8 @@ follows it with the IK (taking over the samples before the part of the path that
 B-spline's last control point moves only its last span), and solves the sloshing OCP from the
 previous plan's optimum (IPOPT: and its multipliers): the problem has the same shape, so nothing
 is compiled and the toppra stage is skipped. A point-to-point scene (motion.optimize_path)
-re-plans its point-to-point OCP from the previous one's optimum and multipliers too. The continuous-time check's RK4 step is compiled once (disk cache) when the
+re-plans its point-to-point OCP from the previous one's optimum and multipliers too. The
+continuous-time check's RK4 step is compiled once (disk cache) when the
 planner is made, since every re-plan runs it. A planner waits for a new shape's compile as long
 as the run's time budget allows (a `sloshplan run` waits at most SLOSHPLAN_COMPILE_WAIT_S), since
 every re-plan solves that problem; a longer one goes on in the background while the first plan

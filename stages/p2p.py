@@ -721,8 +721,7 @@ def _resumed(problem: PointToPointProblem, joint_rows: JointRowModel | None, war
              ) -> PointToPointResult | None:
     """The plan of `problem` from `warm` (joint rows linearized on its motion), or None when its
     layout is another or its rounds fail (logged)."""
-    lam = warm.optimum.multipliers
-    if warm.optimum.w.size != problem.layout.size or (lam is not None and lam.lam_g.size != problem.adapter.lbg.size):
+    if not warm.optimum.fits(problem.layout.size, problem.adapter.lbg.size):
         logger.info("the previous point-to-point plan has another layout; starting from the start motion")
         return None
     try:
@@ -757,6 +756,6 @@ def bang_bang_time_s(distance_m: float, jerk_max_m_s3: float) -> float:
 
 
 __all__ = ["PointToPointOptions", "Volumes", "JointRowModel", "JointRowCheck", "PointToPointProblem",
-           "PointToPointResult", "P2pWarmStart", "P2P_REPLAN_MAX_ITERATIONS", "JerkMotion", "P2pShape", "chain", "kin_chain", "build_point_to_point",
-           "solve_point_to_point", "plan_point_to_point", "initial_vector", "node_times", "motion_of",
-           "clear_compiled", "bang_bang_time_s", "shape_nlp"]
+           "PointToPointResult", "P2pWarmStart", "P2P_REPLAN_MAX_ITERATIONS", "JerkMotion", "P2pShape", "chain",
+           "kin_chain", "build_point_to_point", "solve_point_to_point", "plan_point_to_point", "initial_vector",
+           "node_times", "motion_of", "clear_compiled", "bang_bang_time_s", "shape_nlp"]

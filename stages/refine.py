@@ -939,11 +939,7 @@ def refine(path: GeometricPath, robot_path: RobotPath | None, tray: TrayLayout,
     `warm` (a previous plan of the same shape, e.g. before its goal moved) starts the first round
     from that plan's optimum, with its model, instead of `guess`; the rounds are those of a plan
     from scratch (the first at the first margin), so a re-plan depends on its goal, not on the
-    plans before it. Starting at the previous plan's limit scale made the scale only shrink along
-    a series of re-plans: experiment_1a walked back to its first goal planned 1.8847 s against the
-    first plan's 1.8761 s, and trajectory_2_4's same goal moves differed by 9 ms between two
-    series (now 3e-9 s), for 20.5 instead of 31 median iterations there (matrix_arc's re-plans
-    never tighten: the same)."""
+    plans before it (the previous plan's limit scale would only shrink along a series: README)."""
     if warm is not None:
         problem = build_refinement(path, robot_path, tray, constants, limits, replan_options(options, warm))
         if warm.w.size == problem.layout.size:
@@ -982,10 +978,11 @@ def _replan_start(problem: RefinementProblem, warm: WarmStart) -> np.ndarray | O
     """The start of a re-plan from `warm`: for IPOPT its optimum and multipliers (resumed, as a
     tightening round; experiment_1a, 12 goal moves of 1-5 cm: 163 iterations against 272 from the
     vector alone, median 12 against 13.5, the same t_end), else the vector."""
-    lam = warm.multipliers
-    if problem.solver_name != "ipopt" or lam is None or lam.lam_g.size != problem.compiled.adapter.lbg.size:
+    start = Optimum(warm.w, warm.multipliers)
+    if problem.solver_name != "ipopt" or warm.multipliers is None or not start.fits(
+            problem.layout.size, problem.compiled.adapter.lbg.size):
         return np.asarray(warm.w)
-    return Optimum(warm.w, lam)
+    return start
 
 
 @dataclass(frozen=True)
@@ -1138,11 +1135,11 @@ class _PathRounds:
 
 
 def _refine_from(problem: RefinementProblem, guess: TimeLaw | np.ndarray | Optimum, start_name: str, *,
-                 first_scale: float = OCP_LIMIT_MARGIN, solver_fallback: bool = True) -> RefinementResult:
+                 solver_fallback: bool = True) -> RefinementResult:
     options = problem.options
     out = run_rounds(_PathRounds(problem, start_name == "guess", solver_fallback), guess, start_name=start_name,
                      verify_model=options.verify_model, max_rounds=options.max_rounds,
-                     switch_to_verify_model=options.switch_to_verify_model, first_scale=first_scale)
+                     switch_to_verify_model=options.switch_to_verify_model, first_scale=OCP_LIMIT_MARGIN)
     law = out.plan
     diag = dict(law.diagnostics)
     last = out.problem.problem

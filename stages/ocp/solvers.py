@@ -158,6 +158,12 @@ class Optimum:
         if self.multipliers is not None and self.multipliers.lam_x.size != self.w.size:
             raise ValueError("Optimum: multipliers with one lam_x per variable of w")
 
+    def fits(self, n_w: int, n_g: int) -> bool:
+        """Whether it can start a solve of an NLP of `n_w` variables and `n_g` constraints (its
+        multipliers too, where it has them)."""
+        lam = self.multipliers
+        return self.w.size == n_w and (lam is None or lam.lam_g.size == n_g)
+
 
 class SolverAdapter(Protocol):
     """Solve from a canonical start vector with a parameter vector (and, where the solver takes
